@@ -1,0 +1,5 @@
+import sys
+
+from chi0.cli.main import main
+
+sys.exit(main())

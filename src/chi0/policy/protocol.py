@@ -1,0 +1,59 @@
+"""The `Policy` protocol: the one surface every other layer uses to get actions.
+
+Built-in checkpoints, an openpi-protocol server and LeRobot policies all implement it,
+so deployment, evaluation and DAgger never care where a chunk comes from.
+
+Observation convention (LeRobot names): `observation.state` float32 `[S]`,
+`observation.images.<camera>` uint8 HWC, optional `observation.environment_state`,
+and `task` (the prompt string). A chunk is float32 `[H, A]`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, Literal, Protocol, runtime_checkable
+
+import numpy as np
+
+Indicator = Literal["positive", "negative"] | None
+"""Advantage indicator a policy is conditioned on; None means unconditioned."""
+
+Observation = Mapping[str, Any]
+
+
+@dataclass(frozen=True)
+class PolicyMetadata:
+    """What a caller must know about a policy before asking it for chunks."""
+
+    action_dim: int
+    chunk_length: int
+    control_rate_hz: float = 50.0
+    state_dim: int | None = None
+    cameras: tuple[str, ...] = ()
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+@runtime_checkable
+class Policy(Protocol):
+    """Anything that maps an observation to a chunk of future actions."""
+
+    @property
+    def metadata(self) -> PolicyMetadata: ...
+
+    def predict_chunk(
+        self,
+        observation: Observation,
+        *,
+        prefix: np.ndarray | None = None,
+        delay: int = 0,
+        indicator: Indicator = None,
+    ) -> np.ndarray:
+        """Return a float32 `[H, A]` chunk starting at the observation's time step.
+
+        `prefix` (`[P, A]`) is the not-yet-executed part of the previous chunk that
+        real-time chunking keeps frozen (soft-masked); `delay` is how many of its
+        actions will execute while this call computes. Policies that cannot use a
+        prefix ignore it.
+        """
+        ...
