@@ -43,5 +43,7 @@ if ! $VENV/bin/python -c "import torch, sys; sys.exit(torch.__version__.split('+
 fi
 echo "setup: installing chi0[sim,dev]"
 $VENV/bin/pip install -q -e '.[sim,dev]' "torch==$TORCH_VERSION"
+# openpi-client pins numpy<2 but works with numpy 2; install it beside its other requirements.
+$VENV/bin/pip install -q --no-deps "openpi-client==0.1.2"
 echo "$want" > "$STAMP"
 echo "setup: done"
