@@ -1,0 +1,149 @@
+"""`chi0 eval`: log trials, report metrics, run simulated trials (logic lives in `chi0.eval`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def _bool(text: str) -> bool:
+    value = text.strip().lower()
+    if value in ("1", "true", "yes", "y", "success", "s"):
+        return True
+    if value in ("0", "false", "no", "n", "fail", "failure", "f"):
+        return False
+    raise argparse.ArgumentTypeError(f"--success expects yes/no (or true/false, 1/0), got {text!r}")
+
+
+def _milestones(values: list[str] | None) -> list[str]:
+    out: list[str] = []
+    for value in values or []:
+        out.extend(m.strip() for m in value.split(",") if m.strip())
+    return out
+
+
+def _run_log(args: argparse.Namespace) -> int:
+    from chi0.eval.records import log_trial
+    from chi0.eval.rubrics import RubricSet
+
+    milestones = _milestones(args.milestone)
+    rubrics = RubricSet.from_files(args.rubric or [])
+    rubric = rubrics.get(args.task)
+    if rubric is not None:
+        rubric.check_milestones(milestones, where=f"chi0 eval log --task {args.task}")
+    extra = json.loads(args.extra) if args.extra else None
+    if extra is not None and not isinstance(extra, dict):
+        raise ValueError(f"--extra must be a JSON object, got {args.extra!r}")
+    record = log_trial(args.records, task=args.task, variant=args.variant, success=args.success,
+                       duration_s=args.duration, retries=args.retries, milestones=milestones,
+                       notes=args.notes, seed=args.seed, score=args.score, extra=extra, check_rubric=False)
+    score = f", score={rubric.score(record.milestones):g}" if rubric is not None else ""
+    print(f"eval log: appended to {args.records}: task={record.task}, variant={record.variant}, "
+          f"success={record.success}, duration_s={record.duration_s:g}, retries={record.retries}{score}")
+    return 0
+
+
+def _run_report(args: argparse.Namespace) -> int:
+    from chi0.eval.report import report_from_files
+
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()] if args.variants else None
+    result = report_from_files(args.records, args.out, rubric_files=args.rubric or [], variants=variants,
+                               plots=not args.no_plots)
+    print(result["summary"])
+    return 0
+
+
+def _run_rubrics(args: argparse.Namespace) -> int:
+    from chi0.eval.rubrics import builtin_rubrics, load_rubric
+
+    rubrics = [load_rubric(p) for p in args.files] if args.files else list(builtin_rubrics().values())
+    for r in rubrics:
+        alias = f" (also {', '.join(r.aliases)})" if r.aliases else ""
+        print(f"{r.name}{alias}: {r.title}")
+        for ms, credit in r.milestones.items():
+            print(f"  {ms:32s} +{credit:g}")
+    return 0
+
+
+def _perturbations(text: str | None) -> dict | None:
+    """`--perturbations`: a JSON object, or a path to a JSON file holding one."""
+    if not text:
+        return None
+    from pathlib import Path
+
+    from chi0.utils import read_json
+
+    data = json.loads(text) if text.lstrip().startswith("{") else read_json(Path(text))
+    if not isinstance(data, dict):
+        raise ValueError(f"--perturbations: expected a JSON object of perturbation fields, got {text!r}")
+    return data
+
+
+def _run_sim(args: argparse.Namespace) -> int:
+    from chi0.eval.sim import MissingPart, SimTrialConfig, run_sim_trials
+
+    config = SimTrialConfig(task=args.task, buffer=args.buffer, latency=args.latency, trials=args.trials,
+                            seed=args.seed, variant=args.variant, init=args.init, obs=args.obs,
+                            max_delta=args.max_delta, perturbations=_perturbations(args.perturbations),
+                            max_steps=args.max_steps, failure_state=args.failure_state)
+    try:
+        result = run_sim_trials(args.policy, args.out, config)
+    except MissingPart as exc:
+        print(f"chi0: error: {exc}", file=sys.stderr)
+        return 1
+    print(result["summary"])
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval", help="evaluation protocol: log trials, report SR/throughput/retries/score")
+    g = p.add_subparsers(dest="eval_command", metavar="SUBCOMMAND")
+    p.set_defaults(handler=lambda a: (p.print_help(), 2)[1])
+
+    lg = g.add_parser("log", help="append one trial record (real-robot operators, scripts)")
+    lg.add_argument("--records", required=True, help="JSONL trial record file to append to")
+    lg.add_argument("--task", required=True, help="task name, e.g. task_a or transfer_cube")
+    lg.add_argument("--variant", required=True, help="what is being evaluated, e.g. baseline or chi0")
+    lg.add_argument("--success", required=True, type=_bool, help="yes/no")
+    lg.add_argument("--duration", required=True, type=float, help="operating time of the trial in seconds")
+    lg.add_argument("--retries", type=int, default=0, help="action retries in the trial (default 0)")
+    lg.add_argument("--milestone", action="append", metavar="NAME[,NAME...]",
+                    help="milestone reached (repeat or comma-separate); checked against the task's rubric")
+    lg.add_argument("--notes", default="", help="free-form notes")
+    lg.add_argument("--seed", type=int, default=None)
+    lg.add_argument("--score", type=float, default=None, help="score 0-100, only for tasks without a rubric")
+    lg.add_argument("--extra", default=None, help="JSON object of further facts, e.g. '{\"operator\": \"ana\"}'")
+    lg.add_argument("--rubric", action="append", metavar="FILE", help="custom rubric JSON (repeatable)")
+    lg.set_defaults(handler=_run_log)
+
+    rp = g.add_parser("report", help="table (markdown + JSON) and bar charts from trial records")
+    rp.add_argument("records", nargs="+", help="JSONL trial record files")
+    rp.add_argument("--out", required=True, help="report folder (report.md, report.json, <task>.png)")
+    rp.add_argument("--rubric", action="append", metavar="FILE", help="custom rubric JSON (repeatable)")
+    rp.add_argument("--variants", default=None, help="comma-separated variants to show, in this order")
+    rp.add_argument("--no-plots", action="store_true", help="skip the PNG charts")
+    rp.set_defaults(handler=_run_report)
+
+    rb = g.add_parser("rubrics", help="list the shipped rubrics, or validate rubric JSON files")
+    rb.add_argument("files", nargs="*", help="rubric JSON files to validate and show")
+    rb.set_defaults(handler=_run_rubrics)
+
+    sm = g.add_parser("sim", help="run simulated trials of a policy and append trial records")
+    sm.add_argument("--policy", required=True, help="chi0 checkpoint folder or ws://HOST:PORT policy server")
+    sm.add_argument("--task", default="transfer_cube")
+    sm.add_argument("--buffer", default="smoothing", help="action buffer strategy (chi0.deploy.make_buffer)")
+    sm.add_argument("--latency", type=int, default=0, help="injected inference delay in control steps")
+    sm.add_argument("--trials", type=int, default=10)
+    sm.add_argument("--out", required=True, help="JSONL trial record file to append to")
+    sm.add_argument("--variant", default=None, help="variant label (default: <buffer>-d<latency>)")
+    sm.add_argument("--seed", type=int, default=0, help="seed of the first trial; trial i uses seed+i")
+    sm.add_argument("--init", default="default", choices=["default", "wide", "ood"])
+    sm.add_argument("--obs", default=None, choices=["state", "pixels"],
+                    help="observation mode (default: what the policy consumes)")
+    sm.add_argument("--max-delta", type=float, default=0.2,
+                    help="safety: largest joint change per control tick (as chi0 deploy)")
+    sm.add_argument("--perturbations", default=None, help="JSON object (or file) of perturbation fields, e.g. '{\"slip_prob\": 0.01}' (docs/sim.md)")
+    sm.add_argument("--failure-state", default=None, help="start every trial in this designed failure state")
+    sm.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the task's)")
+    sm.set_defaults(handler=_run_sim)
