@@ -1,0 +1,38 @@
+"""On a dataset written by the real LeRobot library (video cameras): annotate, train with images, label."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from chi0.advantage import AdvantageTrainConfig, annotate_dataset, label_dataset, load_table, train_estimator
+from chi0.data import open_dataset
+
+
+def test_video_dataset_annotate_train_with_camera_and_label(lerobot_fixtures: Path, tmp_path: Path) -> None:
+    src = lerobot_fixtures / "v30_aloha_video"
+    ds = open_dataset(src)
+    bounds = {str(e): [n // 2] for e, n in enumerate(ds.episode_lengths)}
+    f = tmp_path / "b.json"
+    f.write_text(json.dumps({"num_stages": 2, "episodes": bounds}))
+    ann = tmp_path / "ann"
+    annotate_dataset(src, f, ann)
+    cam = "observation.images.top"
+    table = load_table(ann, camera_keys=[cam], image_size=(32, 32))
+    assert table.images[0][cam].shape == (ds.episode_lengths[0], 32, 32, 3)
+    assert table.images[0][cam].dtype == np.uint8 and table.images[0][cam].std() > 0
+    train_estimator(ann, tmp_path / "est", AdvantageTrainConfig(
+        variant="stage", steps=3, batch_size=8, hidden_dim=16, camera_keys=(cam,), image_size=(32, 32),
+        use_shared_trainer=False))
+    out = tmp_path / "lab"
+    res = label_dataset(ann, tmp_path / "est", out, interval=10, top=0.3, per_stage=True)
+    lab = open_dataset(out)
+    assert lab.camera_keys == ds.camera_keys and lab.num_frames == ds.num_frames
+    ind = np.concatenate([lab.episode(e)["advantage_indicator"] for e in range(lab.num_episodes)])
+    stage = np.concatenate([lab.episode(e)["stage_index"] for e in range(lab.num_episodes)])
+    assert res["frames"] == ds.num_frames
+    for k in (0, 1):
+        assert ind[stage == k].sum() == round(0.3 * (stage == k).sum())
+    assert lab.image(cam, 5).shape == (48, 64, 3)
