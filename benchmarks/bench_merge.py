@@ -1,0 +1,199 @@
+"""Benchmark: streaming merge vs reading the inputs once vs a naive load-everything merge.
+
+Generates `--candidates` synthetic checkpoints of `--size-gb` each (several shards, mixed
+dtypes: float32, bfloat16, float16, int64, bool) in a temporary folder, then runs, each in
+its own child process so peak RSS is measured per method (`VmHWM`):
+
+- `read`: read every input file once, sequentially (the I/O floor);
+- `stream`: `chi0.arithmetic.merge_checkpoints` (average);
+- `naive`: `chi0.arithmetic.merge.merge_naive` (every candidate fully in memory).
+
+Prints ONE JSON line: throughputs as input bytes per second, `throughput_vs_read`
+(stream / read; target ≥ 0.8), `rss_ratio` (stream peak RSS / naive peak RSS; target ≤ 0.3),
+and whether the streaming and naive outputs are identical. The folder is deleted after.
+
+    .venv/bin/python benchmarks/bench_merge.py              # 4 × 1 GB
+    .venv/bin/python benchmarks/bench_merge.py --size-gb 0.2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+CHILD_FLAG = "--child"
+
+
+def generate(root: Path, n: int, size_gb: float, shards: int, seed: int = 0) -> int:
+    """Write n checkpoints; return the input bytes of one."""
+    import torch
+    from safetensors.torch import save_file
+
+    total = int(size_gb * (1 << 30))
+    # layout: ~88% float32 matrices, ~8% bfloat16, ~4% float16, plus small int64 / bool buffers
+    layout: list[tuple[str, torch.dtype, tuple[int, ...]]] = []
+    cols = 1024
+    budget = {torch.float32: 0.88 * total, torch.bfloat16: 0.08 * total, torch.float16: 0.04 * total}
+    for dtype, nbytes in budget.items():
+        item = torch.empty((), dtype=dtype).element_size()
+        rows_total = int(nbytes // (item * cols))
+        per = max(1, rows_total // (4 * shards))
+        i = 0
+        while rows_total > 0:
+            rows = min(per, rows_total)
+            layout.append((f"layer{i}.{str(dtype).split('.')[-1]}.weight", dtype, (rows, cols)))
+            rows_total -= rows
+            i += 1
+    layout += [("step", torch.int64, (4,)), ("mask", torch.bool, (1024,)), ("scale", torch.float32, ())]
+    per_shard = [layout[i::shards] for i in range(shards)]
+    size = 0
+    for c in range(n):
+        folder = root / f"cand{c}"
+        folder.mkdir(parents=True)
+        weight_map = {}
+        g = torch.Generator().manual_seed(seed + c)
+        for s, specs in enumerate(per_shard):
+            name = f"model-{s + 1:05d}-of-{shards:05d}.safetensors"
+            tensors = {}
+            for key, dtype, shape in specs:
+                if dtype == torch.int64:
+                    tensors[key] = torch.arange(4)
+                elif dtype == torch.bool:
+                    tensors[key] = torch.arange(1024) % 3 == 0
+                else:
+                    tensors[key] = torch.randn(shape, generator=g).to(dtype)
+                weight_map[key] = name
+            save_file(tensors, str(folder / name))
+            del tensors
+        (folder / "model.safetensors.index.json").write_text(json.dumps({"metadata": {}, "weight_map": weight_map}))
+        size = sum(p.stat().st_size for p in folder.glob("*.safetensors"))
+    return size
+
+
+def peak_rss_mb() -> float:
+    """Peak RSS of this process: VmHWM (reset by exec, unlike ru_maxrss, which a child inherits from
+    the parent that forked it), falling back to ru_maxrss."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def child(mode: str, root: Path, n: int) -> dict:
+    """Run one method in this (child) process; report seconds and peak RSS."""
+    import torch
+
+    torch.set_num_threads(max(1, os.cpu_count() or 1))
+    cands = [root / f"cand{c}" for c in range(n)]
+    t0 = time.perf_counter()
+    if mode == "read":
+        buf = bytearray(16 << 20)
+        view = memoryview(buf)
+        for c in cands:
+            for p in sorted(c.glob("*.safetensors")):
+                with open(p, "rb", buffering=0) as fh:
+                    while fh.readinto(view):
+                        pass
+    elif mode == "stream":
+        from chi0.arithmetic.merge import merge_checkpoints
+
+        merge_checkpoints(cands, [1.0] * n, root / "out_stream")
+    elif mode == "naive":
+        from chi0.arithmetic.merge import merge_naive
+
+        merge_naive(cands, [1.0] * n, root / "out_naive")
+    elif mode == "compare":
+        from chi0.arithmetic.safetensors_io import SafetensorsFile
+
+        equal = True
+        for p in sorted((root / "out_stream").glob("*.safetensors")):
+            a, b = SafetensorsFile(p), SafetensorsFile(root / "out_naive" / p.name)
+            if a.tensors.keys() != b.tensors.keys():
+                equal = False
+                break
+            for k in a.tensors:
+                if a.tensors[k].dtype != b.tensors[k].dtype or not torch.equal(a.read_bytes(k), b.read_bytes(k)):
+                    equal = False
+            a.close()
+            b.close()
+        return {"equal": equal}
+    seconds = time.perf_counter() - t0
+    return {"seconds": seconds, "peak_rss_mb": peak_rss_mb()}
+
+
+def run_child(mode: str, root: Path, n: int) -> dict:
+    # Flush dirty pages (the generated inputs, the previous method's output) first: otherwise the
+    # kernel's write-back throttling of that data would be charged to whichever method runs next.
+    os.sync()
+    env = {**os.environ, "CHI0_NO_PROGRESS": "1"}
+    proc = subprocess.run([sys.executable, __file__, CHILD_FLAG, mode, str(root), str(n)], env=env,
+                          capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise RuntimeError(f"{mode} child failed:\n{proc.stderr[-3000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    if len(sys.argv) > 1 and sys.argv[1] == CHILD_FLAG:
+        print(json.dumps(child(sys.argv[2], Path(sys.argv[3]), int(sys.argv[4]))))
+        return
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--size-gb", type=float, default=1.0, help="size of each candidate (default 1.0)")
+    ap.add_argument("--candidates", type=int, default=4)
+    ap.add_argument("--shards", type=int, default=4)
+    ap.add_argument("--dir", default=None, help="parent folder for the temporary files (default: system temp)")
+    args = ap.parse_args()
+    root = Path(tempfile.mkdtemp(prefix="chi0-bench-merge-", dir=args.dir))
+    try:
+        t0 = time.perf_counter()
+        size = generate(root, args.candidates, args.size_gb, args.shards)
+        gen_s = time.perf_counter() - t0
+        bytes_in = size * args.candidates
+        run_child("read", root, args.candidates)  # warm the page cache the same way for every method
+        read = run_child("read", root, args.candidates)
+        stream = run_child("stream", root, args.candidates)
+        naive = run_child("naive", root, args.candidates)
+        read2 = run_child("read", root, args.candidates)
+        same = run_child("compare", root, args.candidates)["equal"]
+        read_s = min(read["seconds"], read2["seconds"])
+        gbps = lambda s: bytes_in / s / 1e9  # noqa: E731
+        result = {
+            "bench": "merge",
+            "candidates": args.candidates,
+            "size_gb_per_candidate": round(size / (1 << 30), 3),
+            "shards": args.shards,
+            "generate_s": round(gen_s, 2),
+            "read_s": round(read_s, 3),
+            "stream_s": round(stream["seconds"], 3),
+            "naive_s": round(naive["seconds"], 3),
+            "read_gb_per_s": round(gbps(read_s), 3),
+            "stream_gb_per_s": round(gbps(stream["seconds"]), 3),
+            "naive_gb_per_s": round(gbps(naive["seconds"]), 3),
+            "throughput_vs_read": round(read_s / stream["seconds"], 3),
+            "throughput_vs_naive": round(naive["seconds"] / stream["seconds"], 3),
+            "read_peak_rss_mb": round(read["peak_rss_mb"], 1),
+            "stream_peak_rss_mb": round(stream["peak_rss_mb"], 1),
+            "naive_peak_rss_mb": round(naive["peak_rss_mb"], 1),
+            "rss_ratio": round(stream["peak_rss_mb"] / naive["peak_rss_mb"], 3),
+            "outputs_equal": same,
+        }
+        result["targets_met"] = {"throughput_vs_read>=0.8": result["throughput_vs_read"] >= 0.8,
+                                 "rss_ratio<=0.3": result["rss_ratio"] <= 0.3}
+        print(json.dumps(result))
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()

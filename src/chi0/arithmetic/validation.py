@@ -1,0 +1,67 @@
+"""Candidates in memory and the validation evaluator for chi0 checkpoints.
+
+α search needs every candidate's weights in memory (a mix is evaluated many times); the
+final merge is streamed from disk. Statistics files are included in the state under
+`@stats/` so a mix of statistics is what the model normalises with during validation.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+
+from chi0.arithmetic.checkpoint import Checkpoint, open_checkpoint
+from chi0.arithmetic.evaluator import STATS_PREFIX, TorchLossEvaluator, fixed_batches
+from chi0.arithmetic.merge import load_tensors
+from chi0.arithmetic.strategies import MergeProblem
+
+
+def load_candidate_state(ck: Checkpoint | str | os.PathLike[str]) -> dict[str, torch.Tensor]:
+    """Every weight tensor, plus chi0 statistics as `@stats/<feature>/<stat>`."""
+    ck = ck if isinstance(ck, Checkpoint) else open_checkpoint(ck)
+    state = load_tensors(ck, ck.weight_files)
+    if ck.format == "chi0":
+        for name in ck.stats_files:
+            for key, t in load_tensors(ck, [name]).items():
+                state[f"{STATS_PREFIX}{key}"] = t
+    return state
+
+
+def chi0_evaluator(checkpoint: str | os.PathLike[str], val_root: str | os.PathLike[str], *,
+                   batch_size: int = 32, num_batches: int = 8, seed: int = 0) -> TorchLossEvaluator:
+    """Evaluator of chi0 FlowMatchingPolicy weights on fixed batches of the dataset `val_root`.
+
+    The model architecture comes from `checkpoint` (any candidate: they share it); batches are
+    the first `num_batches` of a loader shuffled with `seed`.
+    """
+    from chi0.data import ChunkDataset
+    from chi0.policy import load_checkpoint
+
+    model = load_checkpoint(checkpoint)
+    cfg = model.config
+    ds = ChunkDataset(val_root, chunk_length=cfg.chunk_length, camera_keys=list(cfg.cameras))
+    if len(ds) == 0:
+        raise ValueError(f"{val_root}: validation dataset has no frames")
+    batches = fixed_batches(ds, batch_size=batch_size, num_batches=num_batches, seed=seed)
+    return TorchLossEvaluator(model, batches, seed=seed)
+
+
+def build_problem(candidates: Sequence[str | os.PathLike[str] | Checkpoint], *,
+                  val: str | os.PathLike[str] | None = None, evaluator=None, batch_size: int = 32,
+                  num_batches: int = 8, seed: int = 0) -> MergeProblem:
+    """A `MergeProblem` over `candidates`: states loaded, evaluator built from `val` (chi0 checkpoints)
+    unless one is given."""
+    ckpts = [c if isinstance(c, Checkpoint) else open_checkpoint(c) for c in candidates]
+    if evaluator is None and val is not None:
+        if ckpts[0].format != "chi0":
+            raise ValueError(f"{ckpts[0].path}: validation loss is computed for chi0 checkpoints only "
+                             f"(this is a {ckpts[0].format} checkpoint); use strategy average or manual")
+        evaluator = chi0_evaluator(ckpts[0].path, val, batch_size=batch_size, num_batches=num_batches, seed=seed)
+    states = [load_candidate_state(ck) for ck in ckpts]
+    names = [Path(ck.path).name for ck in ckpts]
+    if len(set(names)) < len(names):
+        names = [str(ck.path) for ck in ckpts]
+    return MergeProblem(states, evaluator, names=names)

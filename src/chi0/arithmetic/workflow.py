@@ -1,0 +1,208 @@
+"""The Model Arithmetic pillar as one job: split → train candidates (+ full-data baseline) → merge → compare.
+
+1. `chi0.data.split_dataset` partitions the episodes (seed 42 in the reference) into n disjoint
+   subsets plus `val_episodes` held-out episodes (the in-domain validation set).
+2. `chi0.train.train_policy` trains one candidate per subset, and a full-data baseline on the
+   union of the subsets (the same episodes the candidates saw together).
+3. For each validation set — in-domain (held-out episodes) and OOD (`ood_val`, e.g. DAgger or
+   recovery data) — every strategy chooses α on that set and the merge is written
+   (`run_merge`); the full-data baseline and the single best candidate are scored with the same
+   evaluator (same batches, same noise and time), so every loss in the report is comparable.
+4. Optionally every model (single best, full data, every merge) runs simulated trials
+   (`chi0.eval.sim.run_sim_trials`): success rate, throughput, retry cost and score.
+
+Layers used here (data, train, eval/sim) are imported when called, so the merge itself works
+without them.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from chi0.arithmetic.api import MergeConfig, run_merge
+from chi0.arithmetic.report import plot_workflow
+from chi0.arithmetic.strategies import STRATEGIES
+from chi0.arithmetic.validation import chi0_evaluator, load_candidate_state
+from chi0.utils import get_logger, read_json, summary_line, write_result
+
+log = get_logger(__name__)
+
+DEFAULT_STRATEGIES = [s for s in STRATEGIES if s != "manual"]
+REPORT_NAME = "model_arithmetic_report.json"
+PLOT_NAME = "model_arithmetic_report.png"
+
+
+@dataclass
+class WorkflowConfig:
+    """Options of `run_model_arithmetic`; `train_overrides` are `TrainConfig` fields (JSON-style)."""
+
+    n_subsets: int = 4
+    seed: int = 42
+    val_episodes: int = 2
+    strategies: list[str] = field(default_factory=lambda: list(DEFAULT_STRATEGIES))
+    train_overrides: dict[str, Any] = field(default_factory=dict)
+    full_baseline: bool = True
+    batch_size: int = 32
+    num_batches: int = 8
+    val_seed: int = 0
+    gd_iterations: int = 50
+    sim_task: str | None = None
+    sim_episodes: int = 10
+    sim_buffer: str = "smoothing"
+    sim_latency: int = 0
+    sim_seed: int = 1000
+    sim_max_steps: int | None = None  # None: the task's own episode limit
+    overwrite: bool = False
+
+
+def _train_config(overrides: dict[str, Any], val_dir: Path | None) -> Any:
+    from chi0.train import TrainConfig
+
+    base = TrainConfig().to_json()
+    # The candidates' own validation loss is on the held-out episodes, not on a slice of their subset.
+    if val_dir is not None:
+        base.update(val_fraction=0.0, val_dataset=str(val_dir))
+    policy = {**base.pop("policy"), **overrides.get("policy", {})}
+    merged = {**base, **{k: v for k, v in overrides.items() if k != "policy"}, "policy": policy}
+    return TrainConfig.from_json(merged)
+
+
+def _train(dataset: Path, out: Path, cfg: Any) -> Path:
+    from chi0.train import train_policy
+
+    if (out / "config.json").is_file() and (out / "model.safetensors").is_file():
+        log.info("reusing trained checkpoint %s", out)
+        return out
+    result = train_policy(dataset, out, cfg)
+    return Path(result.checkpoint)
+
+
+def _sim(checkpoint: Path, out: Path, cfg: WorkflowConfig) -> dict[str, Any]:
+    from chi0.eval.metrics import average_score, retry_cost, success_rate, throughput
+    from chi0.eval.records import read_records
+    from chi0.eval.sim import SimTrialConfig, run_sim_trials
+
+    out.mkdir(parents=True, exist_ok=True)
+    records_path = out / f"{checkpoint.name}.jsonl"
+    if records_path.exists():
+        records_path.unlink()  # a rerun starts the trials afresh
+    run_sim_trials(checkpoint, records_path, SimTrialConfig(task=cfg.sim_task, trials=cfg.sim_episodes,
+                                                           seed=cfg.sim_seed, buffer=cfg.sim_buffer,
+                                                           latency=cfg.sim_latency,
+                                                           max_steps=cfg.sim_max_steps))
+    recs = read_records(records_path)
+    scores = [r.score for r in recs if r.score is not None]
+    return {
+        "success_rate": success_rate([r.success for r in recs]).to_dict(),
+        "throughput": throughput([r.success for r in recs], [r.duration_s for r in recs]).to_dict(),
+        "retry_cost": retry_cost([r.retries for r in recs]).to_dict(),
+        "average_score": average_score(scores).to_dict() if scores else None,
+        "records": str(records_path),
+    }
+
+
+def run_model_arithmetic(dataset_root: str | os.PathLike[str], out_dir: str | os.PathLike[str],
+                         config: WorkflowConfig | None = None, *,
+                         ood_val: str | os.PathLike[str] | None = None) -> dict[str, Any]:
+    """Run the whole pillar on `dataset_root` into `out_dir`; returns the report (also written to
+    `out_dir/model_arithmetic_report.json`). Finished training runs are reused on a rerun."""
+    from chi0.data import merge_datasets, split_dataset
+
+    cfg = config or WorkflowConfig()
+    t0 = time.perf_counter()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    split_dir = out / "split"
+    if (split_dir / "split.json").is_file() and not cfg.overwrite:
+        split = read_json(split_dir / "split.json")
+    else:
+        split = split_dataset(dataset_root, cfg.n_subsets, cfg.seed, split_dir, val_episodes=cfg.val_episodes,
+                              overwrite=cfg.overwrite)
+    subset_dirs = [split_dir / d for d in split["subset_dirs"]]
+    val_dir = split_dir / split["val_dir"] if split.get("val_dir") else None
+    train_cfg = _train_config(cfg.train_overrides, val_dir)
+
+    candidates = [_train(d, out / "candidates" / f"candidate_{i}", train_cfg) for i, d in enumerate(subset_dirs)]
+    full = None
+    if cfg.full_baseline:
+        union = out / "full_data"
+        if not (union / "meta" / "info.json").is_file():
+            merge_datasets(subset_dirs, union, overwrite=True)
+        full = _train(union, out / "full_baseline", train_cfg)
+
+    vals: dict[str, Path] = {}
+    if val_dir is not None:
+        vals["in_domain"] = val_dir
+    if ood_val is not None:
+        vals["ood"] = Path(ood_val)
+    if not vals:
+        raise ValueError("model arithmetic: no validation set (val_episodes=0 and no ood_val)")
+
+    evaluations: dict[str, Any] = {}
+    for name, vroot in vals.items():
+        ev = chi0_evaluator(candidates[0], vroot, batch_size=cfg.batch_size, num_batches=cfg.num_batches,
+                            seed=cfg.val_seed)
+        mcfg = MergeConfig(strategies=list(cfg.strategies), batch_size=cfg.batch_size, num_batches=cfg.num_batches,
+                           seed=cfg.val_seed, gd_iterations=cfg.gd_iterations, overwrite=True)
+        report = run_merge(candidates, out / "merges" / name, mcfg, evaluator=ev, val_label=str(vroot))
+        cand_losses = [c["loss"] for c in report["candidates"]]
+        best_i = int(np.argmin(cand_losses))
+        rows: dict[str, Any] = {"single_best": {"loss": cand_losses[best_i], "checkpoint": str(candidates[best_i])}}
+        if full is not None:
+            rows["full_data"] = {"loss": ev.loss(load_candidate_state(full)), "checkpoint": str(full)}
+        for st in report["strategies"]:
+            rows[st["strategy"]] = {"loss": st["merged_loss"], "alpha": st["alpha"], "checkpoint": st["out"]}
+        evaluations[name] = {"dataset": str(vroot), "candidate_losses": cand_losses, "models": rows,
+                             "merge_report": str(out / "merges" / name / "merge_report.json")}
+        # every merge scored on the other validation sets too (cross-domain comparison)
+        for other, oroot in vals.items():
+            if other == name:
+                continue
+            ev_o = chi0_evaluator(candidates[0], oroot, batch_size=cfg.batch_size, num_batches=cfg.num_batches,
+                                  seed=cfg.val_seed)
+            for row in rows.values():
+                row[f"loss_on_{other}"] = ev_o.loss(load_candidate_state(row["checkpoint"]))
+
+    sim: dict[str, Any] = {}
+    if cfg.sim_task:
+        sim_dir = out / "sim"
+        sim_dir.mkdir(parents=True, exist_ok=True)
+        seen: dict[str, Any] = {}
+        for vname, ev_rec in evaluations.items():
+            for model, row in ev_rec["models"].items():
+                ck = row["checkpoint"]
+                if ck not in seen:
+                    seen[ck] = _sim(Path(ck), sim_dir / vname if model not in ("single_best", "full_data")
+                                    else sim_dir, cfg) if Path(ck).exists() else None
+                sim[f"{vname}/{model}"] = seen[ck]
+    report = {
+        "dataset": str(dataset_root),
+        "split": split,
+        "candidates": [str(c) for c in candidates],
+        "full_baseline": None if full is None else str(full),
+        "train_config": train_cfg.to_json(),
+        "validation": evaluations,
+        "sim": sim or None,
+        "config": asdict(cfg),
+        "seconds": time.perf_counter() - t0,
+    }
+    report["plot"] = str(plot_workflow(out / PLOT_NAME, evaluations))
+    write_result(out / REPORT_NAME, "model_arithmetic", report)
+    figures: dict[str, Any] = {"candidates": len(candidates)}
+    for vname, ev_rec in evaluations.items():
+        models = ev_rec["models"]
+        figures[f"{vname}_single_best"] = models["single_best"]["loss"]
+        if "full_data" in models:
+            figures[f"{vname}_full_data"] = models["full_data"]["loss"]
+        merged = {k: v["loss"] for k, v in models.items() if k not in ("single_best", "full_data") and v["loss"]}
+        if merged:
+            best = min(merged, key=merged.get)
+            figures[f"{vname}_best_merge"] = f"{best}={merged[best]:.4g}"
+    print(summary_line("model_arithmetic", **figures))
+    return report

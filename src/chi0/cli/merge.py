@@ -1,0 +1,96 @@
+"""`chi0 merge` (merge candidates) and `chi0 model-arithmetic` (the whole pillar as one job)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def _size(text: str) -> int:
+    """'500MB', '2GB', '123' (bytes) -> bytes."""
+    t = text.strip().upper()
+    for suffix, mult in (("GB", 1 << 30), ("MB", 1 << 20), ("KB", 1 << 10), ("B", 1)):
+        if t.endswith(suffix):
+            return int(float(t[: -len(suffix)]) * mult)
+    return int(t)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    from chi0.arithmetic.api import ALL_STRATEGIES
+
+    p = subparsers.add_parser(
+        "merge", help="merge candidate checkpoints: θ = Σ αᵢθᵢ with α chosen by a strategy",
+        description="Merge checkpoints (chi0, LeRobot policy folders, plain safetensors) streaming tensor by "
+                    "tensor. Strategies that need losses use --val (chi0 checkpoints). Writes the merged "
+                    "checkpoint, merge_report.json and merge_report.png to --out.")
+    p.add_argument("--candidates", nargs="+", required=True, metavar="CKPT", help="candidate checkpoints")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--strategy", nargs="+", default=["average"], metavar="NAME",
+                   help=f"one or more of {', '.join(ALL_STRATEGIES)}, or 'all' (default: average)")
+    p.add_argument("--val", default=None, metavar="DATASET", help="validation dataset (LeRobot format)")
+    p.add_argument("--weights", nargs="+", type=float, default=None, help="weights for manual/task_arithmetic/ties")
+    p.add_argument("--base", default=None, help="base checkpoint for task_arithmetic / ties")
+    p.add_argument("--scale", type=float, default=1.0, help="λ for task_arithmetic / ties (default 1)")
+    p.add_argument("--density", type=float, default=0.2, help="fraction kept by ties (default 0.2)")
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--num-batches", type=int, default=8, help="fixed validation batches (default 8)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the validation batches, noise and time")
+    p.add_argument("--iterations", type=int, default=50, help="gradient-descent iterations (default 50)")
+    p.add_argument("--lr", type=float, default=0.05, help="gradient-descent learning rate (default 0.05)")
+    p.add_argument("--max-shard-size", type=_size, default=None, metavar="SIZE",
+                   help="re-shard the output (e.g. 2GB); default keeps the first candidate's sharding")
+    p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    p.set_defaults(handler=_merge)
+
+    w = subparsers.add_parser(
+        "model-arithmetic", help="the Model Arithmetic pillar: split, train candidates, merge, compare",
+        description="Split a dataset into n subsets, train one candidate per subset and a full-data baseline, "
+                    "merge with every strategy, score on in-domain and OOD validation (and in sim).")
+    w.add_argument("--dataset", required=True, help="training dataset (LeRobot format)")
+    w.add_argument("--out", required=True, help="output folder")
+    w.add_argument("--subsets", type=int, default=4, help="number of subsets/candidates (default 4)")
+    w.add_argument("--seed", type=int, default=42, help="subset split seed (reference: 42)")
+    w.add_argument("--val-episodes", type=int, default=2, help="held-out in-domain validation episodes")
+    w.add_argument("--ood-val", default=None, metavar="DATASET", help="OOD validation dataset (e.g. DAgger data)")
+    w.add_argument("--strategy", nargs="+", default=["all"], metavar="NAME")
+    w.add_argument("--steps", type=int, default=None, help="training steps per model (trainer default if unset)")
+    w.add_argument("--train-config", default=None, metavar="JSON", help="TrainConfig fields as a JSON object")
+    w.add_argument("--sim-task", default=None, help="also evaluate in sim on this task (e.g. transfer_cube)")
+    w.add_argument("--sim-episodes", type=int, default=10)
+    w.add_argument("--sim-max-steps", type=int, default=None, help="control steps per sim trial (task default)")
+    w.add_argument("--no-full-baseline", action="store_true", help="skip the full-data baseline")
+    w.add_argument("--overwrite", action="store_true")
+    w.set_defaults(handler=_workflow)
+
+
+def _strategies(names: list[str]) -> list[str]:
+    from chi0.arithmetic.api import ALL_STRATEGIES
+
+    if names == ["all"]:
+        return [s for s in ALL_STRATEGIES if s not in ("manual", "task_arithmetic", "ties")]
+    return names
+
+
+def _merge(args: argparse.Namespace) -> int:
+    from chi0.arithmetic.api import MergeConfig, run_merge
+
+    cfg = MergeConfig(strategies=_strategies(args.strategy), weights=args.weights, base=args.base,
+                      scale=args.scale, density=args.density, batch_size=args.batch_size,
+                      num_batches=args.num_batches, seed=args.seed, gd_iterations=args.iterations,
+                      gd_lr=args.lr, max_shard_bytes=args.max_shard_size, overwrite=args.overwrite)
+    run_merge(args.candidates, args.out, cfg, val=args.val)
+    return 0
+
+
+def _workflow(args: argparse.Namespace) -> int:
+    from chi0.arithmetic.workflow import WorkflowConfig, run_model_arithmetic
+
+    train_overrides = json.loads(args.train_config) if args.train_config else {}
+    if args.steps is not None:
+        train_overrides["steps"] = args.steps
+    cfg = WorkflowConfig(n_subsets=args.subsets, seed=args.seed, val_episodes=args.val_episodes,
+                         strategies=_strategies(args.strategy), train_overrides=train_overrides,
+                         sim_task=args.sim_task, sim_episodes=args.sim_episodes, sim_max_steps=args.sim_max_steps,
+                         full_baseline=not args.no_full_baseline, overwrite=args.overwrite)
+    run_model_arithmetic(args.dataset, args.out, cfg, ood_val=args.ood_val)
+    return 0
