@@ -1,0 +1,54 @@
+"""Simulated dual-arm benchmark on gym-aloha (MuJoCo ALOHA); knows nothing of policies.
+
+`make_env(task, ...)` gives a gymnasium env with LeRobot observation keys; `make_expert(env)`
+a closed-loop scripted expert that acts from any state. See docs/sim.md.
+"""
+
+# ruff: noqa: E402  (the GL backend must be chosen before anything imports mujoco)
+import logging as _logging
+import os as _os
+import sys as _sys
+
+_logging.getLogger("OpenGL").setLevel(_logging.WARNING)  # PyOpenGL's INFO chatter on import
+
+if "mujoco" not in _sys.modules and not _os.environ.get("MUJOCO_GL"):
+    # MuJoCo picks its GL backend once, at import: choose a headless one (egl, then osmesa) first.
+    from chi0.utils.gl import ensure_headless_gl as _ensure_gl
+
+    _ensure_gl()
+
+from chi0.sim.env import ACTION_DIM, CAMERAS, AlohaSimEnv, make_env
+from chi0.sim.expert import Expert, make_expert
+from chi0.sim.failures import FAILURE_STATES
+from chi0.sim.latency import advance, step_with_latency
+from chi0.sim.mirror import aloha_mirror_sign_map, mirror_episode
+from chi0.sim.perturb import Perturbations
+from chi0.sim.tasks import INITS, MILESTONES, NUM_STAGES, TASK_PROMPTS, TASKS
+
+__all__ = [
+    "ACTION_DIM",
+    "CAMERAS",
+    "FAILURE_STATES",
+    "INITS",
+    "MILESTONES",
+    "NUM_STAGES",
+    "TASKS",
+    "TASK_PROMPTS",
+    "AlohaSimEnv",
+    "Expert",
+    "Perturbations",
+    "advance",
+    "aloha_mirror_sign_map",
+    "make_env",
+    "make_expert",
+    "mirror_episode",
+    "replay_dataset",
+    "step_with_latency",
+]
+
+
+def replay_dataset(root, task=None, episodes=None):
+    """See `chi0.sim.replay.replay_dataset` (imported lazily: it needs chi0.data)."""
+    from chi0.sim.replay import replay_dataset as _replay
+
+    return _replay(root, task=task, episodes=episodes)

@@ -1,0 +1,235 @@
+"""Expert demonstrations -> LeRobot v3.0 dataset (`chi0 sim collect`).
+
+Episodes are simulated in worker processes (one env + expert each) and written in seed order
+by the parent through `chi0.data.create_dataset`, so the dataset is the same whatever the
+number of workers. Each episode records what open-loop replay needs: the exact initial
+physics state and the commanded actions.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import time
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from chi0.sim.env import make_env
+from chi0.sim.expert import make_expert
+from chi0.sim.failures import FAILURE_STATES
+from chi0.sim.model import CONTROL_HZ
+from chi0.sim.perturb import as_perturbations
+from chi0.sim.tasks import NUM_STAGES, TASK_PROMPTS, get_task
+
+JOINT_NAMES = [f"{side}_{j}" for side in ("left", "right") for j in
+               ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper")]
+
+
+
+@dataclass
+class CollectConfig:
+    """What to collect. `failure_state` names one of FAILURE_STATES[task] or "all" (cycled).
+
+    `extra_steps_after_success`: frames recorded after the success step (the expert keeps acting),
+    so an episode shows the settled outcome and replays robustly.
+    """
+
+    task: str = "transfer_cube"
+    episodes: int = 10
+    obs: str = "state"
+    init: str = "default"
+    seed: int = 0
+    failure_state: str | None = None
+    perturbations: dict[str, Any] | None = None
+    image_size: tuple[int, int] = (96, 128)
+    cameras: tuple[str, ...] = ("top",)
+    max_steps: int | None = None
+    workers: int = 1
+    only_success: bool = False
+    video_codec: str = "av1"
+    extra_steps_after_success: int = 10
+    overwrite: bool = False
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+
+    def validate(self) -> None:
+        spec = get_task(self.task)
+        if self.episodes < 1:
+            raise ValueError(f"episodes={self.episodes}: expected >= 1")
+        if self.workers < 1:
+            raise ValueError(f"workers={self.workers}: expected >= 1")
+        if self.failure_state not in (None, "all") and self.failure_state not in FAILURE_STATES[spec.name]:
+            raise KeyError(f"unknown failure state {self.failure_state!r} for task {self.task}; expected "
+                           f"'all' or one of {', '.join(FAILURE_STATES[spec.name])}")
+        as_perturbations(self.perturbations)
+
+
+def progress_labels(stages: np.ndarray, num_stages: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame (stage_progress_gt, progress_gt), with the meanings chi0.advantage gives them.
+
+    stage_progress_gt = k/S + (1/S)·(pos_in_stage / stage_len), DESIGN.md's formula, per contiguous
+    run of one stage (a drop that sends the expert back to an earlier stage starts a new run, so
+    the label falls with it); progress_gt = frame_index/(T-1), plain time progress.
+    """
+    stages = np.asarray(stages, dtype=np.int64)
+    within = np.zeros(len(stages), dtype=np.float64)
+    start = 0
+    for i in range(1, len(stages) + 1):
+        if i == len(stages) or stages[i] != stages[start]:
+            n = i - start
+            within[start:i] = np.arange(n, dtype=np.float64) / n
+            start = i
+    stage_progress = ((stages + within) / float(num_stages)).astype(np.float32)
+    n = len(stages)
+    time = (np.arange(n, dtype=np.float64) / (n - 1)).astype(np.float32) if n > 1 else np.zeros(n, np.float32)
+    return stage_progress, time
+
+
+def episode_failure(config: CollectConfig, i: int) -> str | None:
+    if config.failure_state == "all":
+        names = FAILURE_STATES[config.task]
+        return names[i % len(names)]
+    return config.failure_state
+
+
+def run_episode(config: CollectConfig, i: int) -> dict[str, Any]:
+    """Simulate episode `i` (seed = config.seed + i) with the expert; return its arrays and metadata."""
+    env = make_env(config.task, obs=config.obs, init=config.init, perturbations=config.perturbations,
+                   image_size=config.image_size, cameras=config.cameras, max_steps=config.max_steps,
+                   **config.env_kwargs)
+    seed = config.seed + i
+    failure = episode_failure(config, i)
+    obs, info = env.reset(seed=seed, options={"failure_state": failure} if failure else None)
+    initial = env.get_state()
+    expert = make_expert(env)
+    frames: dict[str, list[np.ndarray]] = {k: [] for k in obs}
+    frames["action"] = []
+    stages: list[int] = []
+    extra = 0
+    while True:
+        action = expert.act()
+        for k, v in obs.items():
+            frames[k].append(v)
+        frames["action"].append(action)
+        stages.append(expert.stage)
+        obs, _, terminated, truncated, info = env.step(action)
+        if terminated and extra < config.extra_steps_after_success:
+            extra += 1
+            if env.step_count < env.max_steps:
+                continue
+        if terminated or truncated:
+            break
+    env.close()
+    stage_prog, time_prog = progress_labels(np.array(stages), NUM_STAGES[config.task])
+    return {
+        "index": i,
+        "arrays": {k: np.stack(v) for k, v in frames.items()},
+        "stage_index": np.array(stages, dtype=np.int64),
+        "stage_progress_gt": stage_prog,
+        "progress_gt": time_prog,
+        "info": {
+            "success": bool(info["is_success"]), "score": int(info["score"]),
+            "milestones": list(info["milestones"]), "retries": int(info["retries"]), "seed": int(seed),
+            "sim_task": config.task, "sim_init": config.init, "sim_failure_state": failure or "",
+            "sim_perturbations": str(as_perturbations(config.perturbations).to_dict())
+            if as_perturbations(config.perturbations).active else "",
+            "sim_initial_qpos": initial["qpos"].tolist(), "sim_initial_qvel": initial["qvel"].tolist(),
+            "sim_initial_ctrl": initial["ctrl"].tolist(),
+            "sim_initial_qacc_warmstart": initial["qacc_warmstart"].tolist(),
+        },
+    }
+
+
+def features_for(config: CollectConfig) -> dict[str, dict[str, Any]]:
+    spec = get_task(config.task)
+    env_names = [f"{o}_{c}" for o in spec.objects for c in ("x", "y", "z", "qw", "qx", "qy", "qz")]
+    feats: dict[str, dict[str, Any]] = {
+        "observation.state": {"dtype": "float32", "shape": [14], "names": JOINT_NAMES},
+        "observation.environment_state": {"dtype": "float32", "shape": [len(env_names)], "names": env_names},
+        "action": {"dtype": "float32", "shape": [14], "names": JOINT_NAMES},
+        "stage_index": {"dtype": "int64", "shape": [1], "names": None},
+        "stage_progress_gt": {"dtype": "float32", "shape": [1], "names": None},
+        "progress_gt": {"dtype": "float32", "shape": [1], "names": None},
+    }
+    if config.obs == "pixels":
+        h, w = config.image_size
+        for cam in config.cameras:
+            feats[f"observation.images.{cam}"] = {"dtype": "video", "shape": [h, w, 3],
+                                                  "names": ["height", "width", "channels"]}
+    return feats
+
+
+def _worker(args: tuple[CollectConfig, int]) -> dict[str, Any]:
+    config, i = args
+    return run_episode(config, i)
+
+
+def iter_episodes(config: CollectConfig) -> Iterator[dict[str, Any]]:
+    """Episodes in index order, simulated in `config.workers` processes."""
+    jobs = [(config, i) for i in range(config.episodes)]
+    if config.workers == 1:
+        for job in jobs:
+            yield _worker(job)
+        return
+    if config.obs == "pixels":
+        from chi0.utils.gl import ensure_headless_gl
+
+        ensure_headless_gl()  # children inherit the backend choice
+    ctx = mp.get_context("spawn")  # MuJoCo/GL state must not be forked
+    with ctx.Pool(config.workers) as pool:
+        yield from pool.imap(_worker, jobs)
+
+
+def collect(out: str | os.PathLike[str], config: CollectConfig) -> dict[str, Any]:
+    """Collect `config.episodes` expert episodes into a new LeRobot v3.0 dataset at `out`.
+
+    Returns (and writes to `<out>/meta/chi0_collect.json`) the job result: success rate, mean
+    score, retries, frames, and the config.
+    """
+    from chi0.data import create_dataset
+    from chi0.utils import progress, write_result
+
+    config.validate()
+    out = Path(out)
+    t0 = time.perf_counter()
+    writer = create_dataset(out, fps=CONTROL_HZ, features=features_for(config), robot_type="aloha",
+                            video_codec=config.video_codec, overwrite=config.overwrite)
+    prompt = TASK_PROMPTS[config.task]
+    results = []
+    kept = 0
+    try:
+        for ep in progress(iter_episodes(config), desc=f"collect {config.task}", total=config.episodes,
+                           unit="episode"):
+            results.append(ep["info"])
+            if config.only_success and not ep["info"]["success"]:
+                continue
+            arrays = ep["arrays"]
+            for t in range(len(arrays["action"])):
+                frame = {k: v[t] for k, v in arrays.items()}
+                frame["stage_index"] = ep["stage_index"][t]
+                frame["stage_progress_gt"] = ep["stage_progress_gt"][t]
+                frame["progress_gt"] = ep["progress_gt"][t]
+                frame["task"] = prompt
+                writer.add_frame(frame)
+            writer.save_episode(ep["info"])
+            kept += 1
+        if kept == 0:
+            raise ValueError(f"{out}: no episode to write (all {len(results)} failed and only_success is set)")
+        root = writer.finalize()
+    except BaseException:
+        writer.abort()
+        raise
+    elapsed = time.perf_counter() - t0
+    n = len(results)
+    summary = {
+        "dataset": str(root), "task": config.task, "episodes": n, "episodes_written": kept,
+        "success_rate": sum(r["success"] for r in results) / n,
+        "mean_score": float(np.mean([r["score"] for r in results])),
+        "mean_retries": float(np.mean([r["retries"] for r in results])),
+        "seconds": elapsed, "config": {k: v for k, v in asdict(config).items() if k != "env_kwargs"},
+    }
+    write_result(root / "meta" / "chi0_collect.json", "sim.collect", summary)
+    return summary

@@ -1,0 +1,335 @@
+"""The gymnasium environment: gym-aloha's MuJoCo model driven directly at 50 Hz.
+
+Action: 14 absolute joint targets `[left 6, left gripper, right 6, right gripper]`, grippers
+normalised (0 closed, 1 open) as in gym-aloha. Observation: LeRobot keys
+(`observation.state`, `observation.environment_state`, `observation.images.<cam>`).
+"""
+
+from __future__ import annotations
+
+import atexit
+import weakref
+from typing import Any, ClassVar
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+from gymnasium import spaces
+
+from chi0.sim.model import (
+    ARM_SIDES,
+    N_SUBSTEPS,
+    START_ARM_QPOS,
+    START_FINGER,
+    arm_index,
+    load_model,
+    normalize_gripper,
+    object_index,
+    unnormalize_gripper,
+)
+from chi0.sim.perturb import Perturbations, as_perturbations
+from chi0.sim.scoring import Facts, SceneReader, Tracker, success
+from chi0.sim.tasks import TaskSpec, arm_start_noise, check_init, get_task, sample_object_poses
+
+_LIVE_ENVS: weakref.WeakSet[AlohaSimEnv] = weakref.WeakSet()
+_CLOSE_REGISTERED = False
+
+
+def _close_renderers() -> None:
+    """Free GL contexts at exit, before MuJoCo's own eglTerminate handler (registered when the
+    first context was made, so it runs after this one) — freeing them later raises EGL errors."""
+    for env in list(_LIVE_ENVS):
+        env.close()
+
+
+CAMERAS = ("top", "left_wrist", "right_wrist", "angle", "front_close", "left_pillar", "right_pillar")
+ACTION_DIM = 14
+OUT_OF_RANGE = ("error", "clip")
+
+
+class AlohaSimEnv(gym.Env):
+    """One ALOHA task. See `chi0.sim.make_env` for the arguments."""
+
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 50}
+
+    def __init__(self, task: str, *, obs: str = "state", init: str = "default",
+                 perturbations: Perturbations | dict[str, Any] | None = None, seed: int | None = None,
+                 image_size: tuple[int, int] = (96, 128), cameras: tuple[str, ...] | list[str] = ("top",),
+                 max_steps: int | None = None, out_of_range: str = "error") -> None:
+        super().__init__()
+        self.spec_task: TaskSpec = get_task(task)
+        if obs not in ("state", "pixels"):
+            raise ValueError(f"obs={obs!r}: expected 'state' or 'pixels'")
+        if out_of_range not in OUT_OF_RANGE:
+            raise ValueError(f"out_of_range={out_of_range!r}: expected one of {OUT_OF_RANGE}")
+        self.task = task
+        self.obs_mode = obs
+        self.init = check_init(init)
+        self.perturbations = as_perturbations(perturbations)
+        self.out_of_range = out_of_range
+        self.image_size = (int(image_size[0]), int(image_size[1]))
+        self.cameras = tuple(cameras)
+        for cam in self.cameras:
+            if cam not in CAMERAS:
+                raise ValueError(f"unknown camera {cam!r}; expected some of {CAMERAS}")
+        if obs == "pixels" and not self.cameras:
+            raise ValueError("obs='pixels' needs at least one camera")
+        self.max_steps = int(max_steps) if max_steps is not None else self.spec_task.max_steps
+        if self.max_steps < 1:
+            raise ValueError(f"max_steps={self.max_steps}: expected >= 1")
+        self.render_mode = "rgb_array"
+
+        self.model = load_model(self.spec_task.base)
+        self.data = mujoco.MjData(self.model)
+        self.arms = {side: arm_index(self.model, side) for side in ARM_SIDES}
+        self.objects = {name: object_index(self.model, name) for name in self.spec_task.objects}
+        self.reader = SceneReader(self.model, self.spec_task, self.arms, self.objects)
+        self._base_friction = self.model.geom_friction.copy()
+        self._base_priority = self.model.geom_priority.copy()
+        self._renderer: mujoco.Renderer | None = None
+
+        lo = np.concatenate([np.r_[self.arms[s].jnt_range[:, 0], 0.0] for s in ARM_SIDES]).astype(np.float32)
+        hi = np.concatenate([np.r_[self.arms[s].jnt_range[:, 1], 1.0] for s in ARM_SIDES]).astype(np.float32)
+        self.action_space = spaces.Box(lo, hi, dtype=np.float32)
+        env_dim = 7 * len(self.objects)
+        obs_spaces: dict[str, spaces.Space] = {
+            "observation.state": spaces.Box(-np.inf, np.inf, (ACTION_DIM,), np.float32),
+            "observation.environment_state": spaces.Box(-np.inf, np.inf, (env_dim,), np.float32),
+        }
+        if obs == "pixels":
+            h, w = self.image_size
+            for cam in self.cameras:
+                obs_spaces[f"observation.images.{cam}"] = spaces.Box(0, 255, (h, w, 3), np.uint8)
+        self.observation_space = spaces.Dict(obs_spaces)
+
+        self._rng = np.random.default_rng(seed)
+        self._seed = seed
+        self.step_count = 0
+        self.tracker = Tracker(self.spec_task)
+        self.facts: Facts | None = None
+        self._slip_left = 0
+        self._done_success = False
+        self.last_action = np.zeros(ACTION_DIM, dtype=np.float32)
+        self.episode_seed: int | None = None
+
+    # ----------------------------------------------------------------- state
+    @property
+    def np_random_generator(self) -> np.random.Generator:
+        return self._rng
+
+    def get_state(self) -> dict[str, np.ndarray]:
+        """Physics state (qpos, qvel, ctrl, qacc_warmstart); `set_state` restores it exactly."""
+        return {"qpos": self.data.qpos.copy(), "qvel": self.data.qvel.copy(), "ctrl": self.data.ctrl.copy(),
+                "qacc_warmstart": self.data.qacc_warmstart.copy()}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        for key, size in (("qpos", self.model.nq), ("qvel", self.model.nv), ("ctrl", self.model.nu)):
+            if key not in state:
+                raise KeyError(f"initial state: missing key {key!r}")
+            arr = np.asarray(state[key], dtype=np.float64)
+            if arr.shape != (size,):
+                raise ValueError(f"initial state[{key!r}]: shape {arr.shape}, expected ({size},) for {self.task}")
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[:] = np.asarray(state["qpos"], dtype=np.float64)
+        self.data.qvel[:] = np.asarray(state["qvel"], dtype=np.float64)
+        self.data.ctrl[:] = np.asarray(state["ctrl"], dtype=np.float64)
+        if state.get("qacc_warmstart") is not None:  # makes replay bit-exact after a failure-state prefix
+            self.data.qacc_warmstart[:] = np.asarray(state["qacc_warmstart"], dtype=np.float64)
+        mujoco.mj_forward(self.model, self.data)
+
+    def _default_state(self) -> None:
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        noise = arm_start_noise(self.init, self._rng)
+        for k, side in enumerate(ARM_SIDES):
+            arm = self.arms[side]
+            q = START_ARM_QPOS + noise[k]
+            d.qpos[arm.qpos] = q
+            d.qpos[arm.finger_qpos[0]] = START_FINGER
+            d.qpos[arm.finger_qpos[1]] = -START_FINGER
+            d.ctrl[arm.ctrl[:6]] = q
+            d.ctrl[arm.ctrl[6]] = START_FINGER
+            d.ctrl[arm.ctrl[7]] = -START_FINGER
+        for name, pose in sample_object_poses(self.spec_task, self.init, self._rng).items():
+            ob = self.objects[name]
+            d.qpos[ob.qpos:ob.qpos + 7] = pose
+        mujoco.mj_forward(m, d)
+
+    # ----------------------------------------------------------------- gym API
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
+              ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """Start an episode: sampled from `init`, or `options["failure_state"]`, or an exact
+        `options["initial_state"]` ({qpos, qvel, ctrl}, as recorded in datasets for replay)."""
+        super().reset(seed=seed)
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        self.episode_seed = seed
+        options = dict(options or {})
+        unknown = sorted(set(options) - {"failure_state", "initial_state"})
+        if unknown:
+            raise KeyError(f"reset options: unknown key(s) {unknown}; expected 'failure_state' or 'initial_state'")
+        self.model.geom_friction[:] = self._base_friction
+        self.model.geom_priority[:] = self._base_priority
+        self._slip_left = 0
+        if options.get("initial_state") is not None:
+            self.set_state(options["initial_state"])
+        else:
+            self._default_state()
+            name = options.get("failure_state")
+            if name is not None:
+                from chi0.sim.failures import apply_failure_state
+
+                apply_failure_state(self, name, self._rng)
+        self.step_count = 0
+        self.tracker = Tracker(self.spec_task)
+        self.facts = self.reader.read(self.data)
+        self.tracker.update(self.facts)
+        self.tracker.steps_in_stage = 0
+        self.last_action = self.current_action()
+        self._done_success = False
+        return self._observation(), self._info()
+
+    def current_action(self) -> np.ndarray:
+        """The action that holds the current commanded targets (ctrl in the action layout)."""
+        out = []
+        for side in ARM_SIDES:
+            arm = self.arms[side]
+            out.append(self.data.ctrl[arm.ctrl[:6]])
+            out.append([normalize_gripper(self.data.ctrl[arm.ctrl[6]])])
+        return np.concatenate(out).astype(np.float32)
+
+    def validate_action(self, action: Any) -> np.ndarray:
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (ACTION_DIM,):
+            raise ValueError(f"{self.task}: action shape {a.shape}, expected ({ACTION_DIM},) "
+                             "= [left 6 joints, left gripper, right 6 joints, right gripper]")
+        if not np.all(np.isfinite(a)):
+            bad = np.nonzero(~np.isfinite(a))[0].tolist()
+            raise ValueError(f"{self.task}: action has non-finite values at indices {bad}")
+        lo, hi = self.action_space.low, self.action_space.high
+        outside = np.nonzero((a < lo - 1e-6) | (a > hi + 1e-6))[0]
+        if len(outside):
+            if self.out_of_range == "error":
+                i = int(outside[0])
+                raise ValueError(f"{self.task}: action[{i}]={a[i]:.4g} outside [{lo[i]:.4g}, {hi[i]:.4g}] "
+                                 f"(indices out of range: {outside.tolist()}); clip it yourself or make the "
+                                 "env with out_of_range='clip'")
+            a = np.clip(a, lo, hi)
+        return a
+
+    def apply_action(self, a: np.ndarray) -> None:
+        d = self.data
+        for k, side in enumerate(ARM_SIDES):
+            arm = self.arms[side]
+            block = a[7 * k: 7 * k + 7]
+            d.ctrl[arm.ctrl[:6]] = block[:6]
+            finger = unnormalize_gripper(block[6])
+            d.ctrl[arm.ctrl[6]] = finger
+            d.ctrl[arm.ctrl[7]] = -finger
+
+    def step(self, action: Any) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        a = self.validate_action(action)
+        self.last_action = a.astype(np.float32)
+        p = self.perturbations
+        if p.action_noise > 0:
+            a = a + self._rng.normal(0.0, p.action_noise, size=a.shape)
+        self.apply_action(a)
+        self.tracker.note_gripper(self.data, self.arms, self.objects, {"left": a[6], "right": a[13]})
+        mujoco.mj_step(self.model, self.data, nstep=N_SUBSTEPS)
+        self.step_count += 1
+        self.facts = self.reader.read(self.data)
+        if p.active:
+            self._perturb(self.facts)
+        prev = self.tracker.score
+        self.tracker.update(self.facts)
+        ok = success(self.spec_task, self.facts)
+        self._done_success = self._done_success or ok
+        reward = (self.tracker.score - prev) / 100.0
+        terminated = bool(ok)
+        truncated = (not terminated) and self.step_count >= self.max_steps
+        return self._observation(), float(reward), terminated, bool(truncated), self._info()
+
+    def _perturb(self, f: Facts) -> None:
+        p, m, d = self.perturbations, self.model, self.data
+        if self._slip_left > 0:
+            self._slip_left -= 1
+            if self._slip_left == 0:
+                m.geom_friction[:] = self._base_friction
+                m.geom_priority[:] = self._base_priority
+        for name, ob in self.objects.items():
+            held = any(f.grasp[(s, name)] for s in ARM_SIDES) and f.lifted[name]
+            if held and self._slip_left == 0 and p.slip_prob > 0 and self._rng.random() < p.slip_prob:
+                # MuJoCo mixes friction by max unless a geom has priority: give the object priority
+                # so its low friction, not the fingers', governs the contact.
+                m.geom_friction[ob.geoms, 0] = p.slip_friction
+                m.geom_priority[ob.geoms] = 10
+                self._slip_left = p.slip_steps
+            if f.on_table[name] and not any(f.touch[(s, name)] for s in ARM_SIDES) and p.push_prob > 0 \
+                    and self._rng.random() < p.push_prob:
+                ang = self._rng.uniform(0, 2 * np.pi)
+                d.qvel[ob.dof:ob.dof + 2] += p.push_speed * np.array([np.cos(ang), np.sin(ang)])
+
+    # ----------------------------------------------------------------- observations
+    def joint_state(self) -> np.ndarray:
+        out = []
+        for side in ARM_SIDES:
+            arm = self.arms[side]
+            out.append(self.data.qpos[arm.qpos])
+            out.append([normalize_gripper(self.data.qpos[arm.finger_qpos[0]])])
+        return np.concatenate(out).astype(np.float32)
+
+    def environment_state(self) -> np.ndarray:
+        return np.concatenate([self.data.qpos[ob.qpos:ob.qpos + 7] for ob in self.objects.values()]
+                              ).astype(np.float32)
+
+    def _observation(self) -> dict[str, np.ndarray]:
+        obs = {"observation.state": self.joint_state(),
+               "observation.environment_state": self.environment_state()}
+        if self.obs_mode == "pixels":
+            for cam in self.cameras:
+                obs[f"observation.images.{cam}"] = self.render_camera(cam)
+        return obs
+
+    def _info(self) -> dict[str, Any]:
+        t = self.tracker
+        return {"is_success": bool(self._done_success), "score": t.score, "stage": t.stage,
+                "stage_progress": float(t.stage_progress), "milestones": list(t.reached),
+                "retries": t.retries, "step": self.step_count}
+
+    def render_camera(self, camera: str, size: tuple[int, int] | None = None) -> np.ndarray:
+        from chi0.utils.gl import ensure_headless_gl
+
+        h, w = size or self.image_size
+        if self._renderer is None or (self._renderer.height, self._renderer.width) != (h, w):
+            ensure_headless_gl()
+            if self._renderer is not None:
+                self._renderer.close()
+            self._renderer = mujoco.Renderer(self.model, h, w)
+            _LIVE_ENVS.add(self)
+            global _CLOSE_REGISTERED
+            if not _CLOSE_REGISTERED:
+                atexit.register(_close_renderers)
+                _CLOSE_REGISTERED = True
+        self._renderer.update_scene(self.data, camera=camera)
+        return self._renderer.render()
+
+    def render(self) -> np.ndarray:
+        return self.render_camera(self.cameras[0] if self.cameras else "top")
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+def make_env(task: str, *, obs: str = "state", init: str = "default",
+             perturbations: Perturbations | dict[str, Any] | None = None, seed: int | None = None,
+             image_size: tuple[int, int] = (96, 128), cameras: tuple[str, ...] | list[str] = ("top",),
+             max_steps: int | None = None, out_of_range: str = "error") -> AlohaSimEnv:
+    """A gym-aloha task as a gymnasium env (see docs/sim.md).
+
+    `out_of_range`: what to do with an action outside `action_space` (joint limits, grippers
+    in [0, 1]): "error" (default; never a silent clip) or "clip" (explicit opt-in).
+    """
+    return AlohaSimEnv(task, obs=obs, init=init, perturbations=perturbations, seed=seed,
+                       image_size=image_size, cameras=cameras, max_steps=max_steps, out_of_range=out_of_range)

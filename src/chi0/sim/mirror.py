@@ -1,0 +1,122 @@
+"""Mirror kinematics of the ALOHA model: the per-joint sign map and episode mirroring.
+
+Mirroring an episode through the plane x = 0 swaps the arms, and each swapped joint value
+must be multiplied by the sign with which that joint maps onto its mirror image (a reflection
+turns a rotation by θ about an axis into a rotation by −θ about the reflected axis, so joints
+about axes parallel to the mirror plane's normal keep their sign and the others flip).
+`aloha_mirror_sign_map` measures this on the MuJoCo model instead of assuming it: perturb one
+joint of the left arm, reflect the resulting gripper frame, and keep the sign on the right arm
+that reproduces it.
+
+The reference release mirrors by swapping the arm blocks only (no signs); chi0 applies the
+signs, and the test suite checks that only the signed mirror replays to success.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from chi0.sim.model import START_ARM_QPOS, arm_index, load_model
+
+_PROBE_LOCAL = np.array([[0.0, 0.0, 0.0], [0.13, 0.0, 0.0], [0.1, 0.0, 0.05]])  # in the arm's symmetry plane
+_REFLECT = np.diag([-1.0, 1.0, 1.0])
+
+
+def _probe_points(model: mujoco.MjModel, data: mujoco.MjData, side: str, q: np.ndarray) -> np.ndarray:
+    arm = arm_index(model, side)
+    data.qpos[arm.qpos] = q
+    mujoco.mj_kinematics(model, data)
+    rot = data.xmat[arm.gripper_body].reshape(3, 3)
+    return data.xpos[arm.gripper_body] + _PROBE_LOCAL @ rot.T
+
+
+@functools.cache
+def _sign_map_cached() -> tuple[float, ...]:
+    model = load_model("transfer_cube")
+    data = mujoco.MjData(model)
+    arm_signs = []
+    for j in range(6):
+        delta = np.zeros(6)
+        delta[j] = 0.3
+        left = _probe_points(model, data, "left", START_ARM_QPOS + delta) @ _REFLECT.T
+        errs = {}
+        for sign in (1.0, -1.0):
+            right = _probe_points(model, data, "right", START_ARM_QPOS + sign * delta)
+            errs[sign] = float(np.abs(right - left).max())
+        best = min(errs, key=errs.get)
+        if errs[best] > 1e-3:
+            raise RuntimeError(f"mirror sign map: joint {j} has no mirror image (errors {errs})")
+        arm_signs.append(best)
+    arm_signs.append(1.0)  # the normalised gripper opening is the same on both sides
+    return tuple(arm_signs + arm_signs)
+
+
+def aloha_mirror_sign_map() -> np.ndarray:
+    """14 signs in the action layout: mirrored[left] = signs[:7] * original[right], and vice versa."""
+    return np.array(_sign_map_cached(), dtype=np.float32)
+
+
+def mirror_joint_array(x: np.ndarray, signs: np.ndarray | None = None) -> np.ndarray:
+    """Mirror `[..., 14]` joint-layout arrays (state or action): swap arm blocks, apply signs."""
+    x = np.asarray(x)
+    if x.shape[-1] != 14:
+        raise ValueError(f"mirror: last dimension {x.shape[-1]}, expected 14 (ALOHA joint layout)")
+    s = aloha_mirror_sign_map() if signs is None else np.asarray(signs, dtype=np.float32)
+    swapped = np.concatenate([x[..., 7:], x[..., :7]], axis=-1)
+    return (swapped * s).astype(x.dtype)
+
+
+def mirror_poses(x: np.ndarray) -> np.ndarray:
+    """Mirror `[..., 7k]` object poses (pos, wxyz quat) through x = 0."""
+    x = np.array(x, copy=True)
+    if x.shape[-1] % 7:
+        raise ValueError(f"mirror: environment_state dimension {x.shape[-1]} is not a multiple of 7 (pos+quat)")
+    for k in range(x.shape[-1] // 7):
+        x[..., 7 * k] *= -1  # x
+        x[..., 7 * k + 5] *= -1  # quat y
+        x[..., 7 * k + 6] *= -1  # quat z
+    return x
+
+
+def mirror_physics_state(state: dict[str, Any], signs: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """Mirror a recorded `{qpos, qvel, ctrl}` of gym-aloha's model (layout: left 8, right 8, objects)."""
+    s = aloha_mirror_sign_map() if signs is None else np.asarray(signs, dtype=np.float64)
+    arm_s = np.r_[s[:6], 1.0, 1.0]  # 6 joints, then the two finger slides (unchanged)
+    qpos = np.asarray(state["qpos"], dtype=np.float64)
+    qvel = np.asarray(state["qvel"], dtype=np.float64)
+    ctrl = np.asarray(state["ctrl"], dtype=np.float64)
+    out_q = np.r_[qpos[8:16] * arm_s, qpos[:8] * arm_s, mirror_poses(qpos[16:])]
+    vel_obj = qvel[16:].copy()
+    for k in range(len(vel_obj) // 6):
+        vel_obj[6 * k] *= -1  # linear x
+        vel_obj[6 * k + 4] *= -1  # angular y (pseudo-vector)
+        vel_obj[6 * k + 5] *= -1  # angular z
+    out_v = np.r_[qvel[8:16] * arm_s, qvel[:8] * arm_s, vel_obj]
+    out_c = np.r_[ctrl[8:16] * arm_s, ctrl[:8] * arm_s]
+    return {"qpos": out_q, "qvel": out_v, "ctrl": out_c}
+
+
+def mirror_episode(episode: dict[str, Any], signs: np.ndarray | None = None) -> dict[str, Any]:
+    """Mirror the arrays of one episode (any of `observation.state`, `action`,
+    `observation.environment_state`, `initial_state`); other keys are copied unchanged.
+
+    `signs=np.ones(14)` gives the reference's swap-only mirror (for comparison).
+    """
+    out = dict(episode)
+    for key in ("observation.state", "action"):
+        if key in episode:
+            out[key] = mirror_joint_array(np.asarray(episode[key]), signs)
+    if "observation.environment_state" in episode:
+        out["observation.environment_state"] = mirror_poses(np.asarray(episode["observation.environment_state"]))
+    if "initial_state" in episode and episode["initial_state"] is not None:
+        out["initial_state"] = mirror_physics_state(episode["initial_state"], signs)
+    return out
+
+
+def mirrored_task(task: str) -> str:
+    """The task whose episodes are the mirror images of `task`'s."""
+    return task.removesuffix("_mirrored") if task.endswith("_mirrored") else f"{task}_mirrored"

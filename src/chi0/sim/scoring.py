@@ -1,0 +1,215 @@
+"""What the scene says after each control step: contacts, grasps, lifts, alignment; and the
+milestone / stage / retry bookkeeping built on it.
+
+Everything is computed from MuJoCo state (contacts and poses), never from what a policy
+intended, so the same rules score an expert, a learned policy or a replayed episode.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from chi0.sim.model import ArmIndex, ObjectIndex, tcp_pose
+from chi0.sim.tasks import CUBE_REST_Z, LIFT_MARGIN, PEG_HALF, PEG_REST_Z, SOCKET_REST_Z, TaskSpec
+
+_REST = {"box": CUBE_REST_Z, "peg": PEG_REST_Z, "socket": SOCKET_REST_Z}
+ALIGN_MAX_ANGLE = np.deg2rad(10.0)
+ALIGN_MAX_LATERAL = 0.008
+ALIGN_MAX_GAP = 0.03
+SOCKET_HALF_LEN = 0.06
+
+
+@dataclass
+class Facts:
+    touch: dict[tuple[str, str], bool]  # (side, object) -> any finger touches
+    grasp: dict[tuple[str, str], bool]  # (side, object) -> both fingers touch
+    on_table: dict[str, bool]
+    lifted: dict[str, bool]
+    pin: bool = False  # peg touches the socket's pin
+    aligned: bool = False  # peg in line with the socket, close to its entrance
+
+    def held(self, side: str, obj: str) -> bool:
+        return self.grasp[(side, obj)] and self.lifted[obj]
+
+
+class SceneReader:
+    """Turns MjData into `Facts` for one task."""
+
+    def __init__(self, model: mujoco.MjModel, spec: TaskSpec, arms: dict[str, ArmIndex],
+                 objects: dict[str, ObjectIndex]) -> None:
+        self.spec = spec
+        self.arms = arms
+        self.objects = objects
+        # geom label: 0 none, 1 table, 10+k object k, 100+2*side+finger fingers, 50 pin
+        self.labels = np.zeros(model.ngeom, dtype=np.int64)
+        self.labels[model.geom("table").id] = 1
+        self.obj_names = list(objects)
+        for k, name in enumerate(self.obj_names):
+            self.labels[objects[name].geoms] = 10 + k
+        self.side_names = list(arms)
+        for s, side in enumerate(self.side_names):
+            for f, g in enumerate(arms[side].finger_geoms):
+                self.labels[g] = 100 + 2 * s + f
+        self.peg_label = -1
+        if "socket" in objects:
+            self.labels[model.geom("pin").id] = 50
+            self.peg_label = 10 + self.obj_names.index("peg")
+
+    def read(self, data: mujoco.MjData) -> Facts:
+        n = data.ncon
+        touch = {(s, o): False for s in self.side_names for o in self.obj_names}
+        fingers = {(s, o): set() for s in self.side_names for o in self.obj_names}
+        on_table = {o: False for o in self.obj_names}
+        pin = False
+        if n:
+            pairs = self.labels[data.contact.geom[:n]]
+            for a, b in pairs:
+                if a > b:
+                    a, b = b, a
+                if a == 1 and 10 <= b < 50:
+                    on_table[self.obj_names[b - 10]] = True
+                elif 10 <= a < 50 and b >= 100:
+                    s, f = divmod(b - 100, 2)
+                    key = (self.side_names[s], self.obj_names[a - 10])
+                    fingers[key].add(f)
+                elif b == 50 and a == self.peg_label:
+                    pin = True
+        grasp = {k: len(v) == 2 for k, v in fingers.items()}
+        touch = {k: len(v) > 0 for k, v in fingers.items()}
+        lifted = {}
+        for o in self.obj_names:
+            z = data.xpos[self.objects[o].body][2]
+            lifted[o] = (not on_table[o]) and z > _REST[o] + LIFT_MARGIN
+        facts = Facts(touch=touch, grasp=grasp, on_table=on_table, lifted=lifted, pin=pin)
+        if self.spec.base == "insertion":
+            facts.aligned = self._aligned(data, facts)
+        return facts
+
+    def _aligned(self, data: mujoco.MjData, facts: Facts) -> bool:
+        if not (facts.lifted["peg"] and facts.lifted["socket"]):
+            return False
+        return peg_alignment(data, self.objects)[3]
+
+
+def peg_alignment(data: mujoco.MjData, objects: dict[str, ObjectIndex]) -> tuple[float, float, float, bool]:
+    """(angle, lateral offset, gap of the peg tip to the socket entrance, aligned?).
+
+    The gap is measured along the socket axis from the entrance facing the peg; negative
+    means the tip is inside the socket.
+    """
+    peg, sock = objects["peg"], objects["socket"]
+    p_pos, s_pos = data.xpos[peg.body], data.xpos[sock.body]
+    p_ax = data.xmat[peg.body].reshape(3, 3)[:, 0]
+    s_ax = data.xmat[sock.body].reshape(3, 3)[:, 0]
+    toward = np.sign(np.dot(p_pos - s_pos, s_ax)) or 1.0
+    s_dir = s_ax * toward  # from the socket centre toward the peg
+    cosang = abs(float(np.dot(p_ax, s_ax)))
+    angle = float(np.arccos(min(1.0, cosang)))
+    rel = p_pos - s_pos
+    lateral = float(np.linalg.norm(rel - np.dot(rel, s_dir) * s_dir))
+    tip_axial = float(np.dot(rel, s_dir)) - PEG_HALF[0]  # tip of the peg nearest the socket
+    gap = tip_axial - SOCKET_HALF_LEN
+    aligned = angle < ALIGN_MAX_ANGLE and lateral < ALIGN_MAX_LATERAL and gap < ALIGN_MAX_GAP
+    return angle, lateral, gap, aligned
+
+
+def milestone_conditions(spec: TaskSpec, f: Facts) -> dict[str, bool]:
+    """Which milestones hold in this instant (the tracker makes them sticky and cumulative)."""
+    if spec.base == "transfer_cube":
+        p, r = spec.roles["picker"], spec.roles["receiver"]
+        receiver_holds = f.grasp[(r, "box")] and not f.on_table["box"]
+        return {
+            "grasp": f.grasp[(p, "box")],
+            "lift": f.held(p, "box"),
+            "handover": receiver_holds and f.touch[(p, "box")],
+            "release": receiver_holds and not f.touch[(p, "box")] and f.lifted["box"],
+        }
+    pa, sa = spec.roles["peg"], spec.roles["socket"]
+    both_off = not f.on_table["peg"] and not f.on_table["socket"]
+    return {
+        "grasp_peg": f.grasp[(pa, "peg")],
+        "grasp_socket": f.grasp[(sa, "socket")],
+        "lift": f.held(pa, "peg") and f.held(sa, "socket"),
+        "align": f.aligned,
+        "insert": f.pin and both_off,
+    }
+
+
+def success(spec: TaskSpec, f: Facts) -> bool:
+    cond = milestone_conditions(spec, f)
+    return cond["release"] if spec.base == "transfer_cube" else cond["insert"]
+
+
+def stage_of(spec: TaskSpec, f: Facts) -> int:
+    """Semantic stage from the scene (see chi0.sim.tasks for the stage list)."""
+    if spec.base == "transfer_cube":
+        p, r = spec.roles["picker"], spec.roles["receiver"]
+        in_air = f.lifted["box"]
+        return 1 if in_air and (f.grasp[(p, "box")] or f.touch[(r, "box")] or f.grasp[(r, "box")]) else 0
+    pa, sa = spec.roles["peg"], spec.roles["socket"]
+    if f.pin:
+        return 2
+    if f.held(pa, "peg") and f.held(sa, "socket"):
+        return 2 if f.aligned else 1
+    return 0
+
+
+@dataclass
+class Tracker:
+    """Sticky milestones, score, online stage progress and retry counts for one episode."""
+
+    spec: TaskSpec
+    reached: list[str] = field(default_factory=list)
+    stage: int = 0
+    steps_in_stage: int = 0
+    attempts: dict[tuple[str, str], int] = field(default_factory=dict)
+    _gripper_open: dict[str, bool] = field(default_factory=dict)
+
+    @property
+    def score(self) -> int:
+        return int(sum(self.spec.milestones[m] for m in self.reached))
+
+    @property
+    def retries(self) -> int:
+        return int(sum(max(0, n - 1) for n in self.attempts.values()))
+
+    @property
+    def stage_progress(self) -> float:
+        """DESIGN.md's k/S + (1/S)·pos/len, with len the task's nominal stage length online."""
+        s = self.spec.num_stages
+        nominal = self.spec.nominal_stage_steps[self.stage]
+        return self.stage / s + min(self.steps_in_stage / nominal, 0.99) / s
+
+    def update(self, f: Facts) -> None:
+        cond = milestone_conditions(self.spec, f)
+        names = list(self.spec.milestones)
+        for i, name in enumerate(names):
+            if cond[name] and name not in self.reached:
+                # Rubric milestones are cumulative: a later one implies the earlier sub-goals.
+                for earlier in names[: i + 1]:
+                    if earlier not in self.reached:
+                        self.reached.append(earlier)
+        self.reached.sort(key=names.index)
+        st = stage_of(self.spec, f)
+        if st == self.stage:
+            self.steps_in_stage += 1
+        else:
+            self.stage, self.steps_in_stage = st, 0
+
+    def note_gripper(self, data: mujoco.MjData, arms: dict[str, ArmIndex], objects: dict[str, ObjectIndex],
+                     gripper_cmd: dict[str, float]) -> None:
+        """Count a grasp attempt when a gripper command closes within 8 cm of an object."""
+        for side, g in gripper_cmd.items():
+            was_open = self._gripper_open.get(side, True)
+            now_open = g > 0.5
+            if was_open and not now_open:
+                tcp, _ = tcp_pose(data, arms[side])
+                dists = {o: float(np.linalg.norm(data.xpos[ob.body] - tcp)) for o, ob in objects.items()}
+                obj = min(dists, key=dists.get)
+                if dists[obj] < 0.08:
+                    key = (side, obj)
+                    self.attempts[key] = self.attempts.get(key, 0) + 1
+            self._gripper_open[side] = now_open

@@ -1,0 +1,257 @@
+"""Parallel rollouts over processes, with a batched (vector) interface.
+
+The sim knows no policy: `rollout` takes a callable that maps a batch of observations to a
+batch of actions, and runs one env per worker process, each episode with its own seed (so
+results do not depend on the number of workers). `make_vector_env` gives a standard
+gymnasium `AsyncVectorEnv` for code that wants that interface instead.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+ActFn = Callable[[dict[str, np.ndarray], np.ndarray], np.ndarray]
+
+
+@dataclass
+class EpisodeResult:
+    episode: int
+    seed: int
+    success: bool
+    score: int
+    retries: int
+    steps: int
+    milestones: list[str] = field(default_factory=list)
+    failure_state: str | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+def _worker(conn: Any, env_kwargs: dict[str, Any]) -> None:
+    from chi0.sim.env import make_env
+    from chi0.sim.expert import make_expert
+
+    env = make_env(**env_kwargs)
+    expert = None
+    try:
+        while True:
+            cmd, arg = conn.recv()
+            if cmd == "reset":
+                seed, options = arg
+                obs, info = env.reset(seed=seed, options=options)
+                expert = None
+                conn.send((obs, info))
+            elif cmd == "step":
+                conn.send(env.step(arg))
+            elif cmd == "expert_episode":
+                seed, options = arg
+                env.reset(seed=seed, options=options)
+                expert = make_expert(env)
+                steps = 0
+                while True:
+                    _, _, term, trunc, info = env.step(expert.act())
+                    steps += 1
+                    if term or trunc:
+                        break
+                conn.send((info, steps))
+            elif cmd == "close":
+                break
+    except (EOFError, BrokenPipeError, KeyboardInterrupt):
+        pass
+    finally:
+        env.close()
+        conn.close()
+
+
+class _Local:
+    """Same protocol as a worker, in this process (num_workers=0)."""
+
+    def __init__(self, env_kwargs: dict[str, Any]) -> None:
+        from chi0.sim.env import make_env
+
+        self.env = make_env(**env_kwargs)
+        self._reply: Any = None
+
+    def send(self, msg: tuple[str, Any]) -> None:
+        from chi0.sim.expert import make_expert
+
+        cmd, arg = msg
+        if cmd == "reset":
+            self._reply = self.env.reset(seed=arg[0], options=arg[1])
+        elif cmd == "step":
+            self._reply = self.env.step(arg)
+        elif cmd == "expert_episode":
+            self.env.reset(seed=arg[0], options=arg[1])
+            ex = make_expert(self.env)
+            steps = 0
+            while True:
+                _, _, term, trunc, info = self.env.step(ex.act())
+                steps += 1
+                if term or trunc:
+                    break
+            self._reply = (info, steps)
+        elif cmd == "close":
+            self.env.close()
+
+    def recv(self) -> Any:
+        return self._reply
+
+
+class SimPool:
+    """`num_workers` environments in worker processes (0 = one env in this process)."""
+
+    def __init__(self, task: str, num_workers: int = 2, **env_kwargs: Any) -> None:
+        kwargs = {"task": task, **env_kwargs}
+        from chi0.sim.env import make_env
+
+        make_env(**kwargs).close()  # fail fast here on bad arguments, not inside a worker
+        self.conns: list[Any] = []
+        self.procs: list[Any] = []
+        if num_workers <= 0:
+            self.conns = [_Local(kwargs)]
+            return
+        if kwargs.get("obs") == "pixels":
+            from chi0.utils.gl import ensure_headless_gl
+
+            ensure_headless_gl()
+        ctx = mp.get_context("spawn")
+        for _ in range(num_workers):
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(target=_worker, args=(child, kwargs), daemon=True)
+            proc.start()
+            child.close()
+            self.conns.append(parent)
+            self.procs.append(proc)
+
+    @property
+    def size(self) -> int:
+        return len(self.conns)
+
+    def close(self) -> None:
+        for c in self.conns:
+            with contextlib.suppress(BrokenPipeError, OSError):
+                c.send(("close", None))
+        for p in self.procs:
+            p.join(timeout=5)
+            if p.is_alive():
+                p.terminate()
+        self.conns, self.procs = [], []
+
+    def __enter__(self) -> SimPool:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+def _options(failure: str | None) -> dict[str, Any] | None:
+    return {"failure_state": failure} if failure else None
+
+
+def _failures(failure_state: str | Sequence[str] | None, n: int) -> list[str | None]:
+    if failure_state is None or isinstance(failure_state, str):
+        return [failure_state] * n
+    names = list(failure_state)
+    return [names[i % len(names)] for i in range(n)]
+
+
+def rollout(task: str, act_fn: ActFn, seeds: Sequence[int], *, num_workers: int = 2,
+            failure_state: str | Sequence[str] | None = None,
+            on_episode_start: Callable[[int, int], None] | None = None, **env_kwargs: Any) -> list[EpisodeResult]:
+    """Run one episode per seed; `act_fn(obs_batch, slots) -> actions [B, 14]`.
+
+    `obs_batch` stacks the observations of the B envs that are still running (keys as in a
+    single env, leading dimension B) and adds `task`: B copies of the task's language
+    instruction (`TASK_PROMPTS`), as LeRobot observations carry it; `slots` [B] says which env slot each row is, so a
+    policy can keep per-slot state (e.g. an action-chunk buffer). `on_episode_start(slot,
+    episode)` is called whenever a slot starts a new episode. Results come back in seed order.
+    """
+    from chi0.sim.tasks import TASK_PROMPTS, get_task
+
+    prompt = TASK_PROMPTS[get_task(task).name]
+    seeds = [int(s) for s in seeds]
+    failures = _failures(failure_state, len(seeds))
+    results: list[EpisodeResult | None] = [None] * len(seeds)
+    with SimPool(task, num_workers, **env_kwargs) as pool:
+        queue = list(range(len(seeds)))
+        running: dict[int, tuple[int, dict[str, np.ndarray], int]] = {}  # slot -> (episode, obs, steps)
+
+        def start(slot: int) -> None:
+            ep = queue.pop(0)
+            pool.conns[slot].send(("reset", (seeds[ep], _options(failures[ep]))))
+            obs, _ = pool.conns[slot].recv()
+            if on_episode_start is not None:
+                on_episode_start(slot, ep)
+            running[slot] = (ep, obs, 0)
+
+        for slot in range(pool.size):
+            if queue:
+                start(slot)
+        while running:
+            slots = np.array(sorted(running))
+            batch: dict[str, Any] = {k: np.stack([running[s][1][k] for s in slots])
+                                     for k in running[int(slots[0])][1]}
+            batch["task"] = [prompt] * len(slots)
+            actions = np.asarray(act_fn(batch, slots), dtype=np.float32)
+            if actions.shape != (len(slots), 14):
+                raise ValueError(f"rollout: act_fn returned shape {actions.shape}, expected ({len(slots)}, 14)")
+            for row, s in enumerate(slots):
+                pool.conns[int(s)].send(("step", actions[row]))
+            for s in slots:
+                s = int(s)
+                obs, _, term, trunc, info = pool.conns[s].recv()
+                ep, _, steps = running[s]
+                steps += 1
+                if term or trunc:
+                    results[ep] = EpisodeResult(ep, seeds[ep], bool(info["is_success"]), int(info["score"]),
+                                                int(info["retries"]), steps, list(info["milestones"]), failures[ep])
+                    del running[s]
+                    if queue:
+                        start(s)
+                else:
+                    running[s] = (ep, obs, steps)
+    return [r for r in results if r is not None]
+
+
+def expert_rollouts(task: str, seeds: Sequence[int], *, num_workers: int = 2,
+                    failure_state: str | Sequence[str] | None = None, **env_kwargs: Any) -> list[EpisodeResult]:
+    """The scripted expert on each seed, episodes simulated entirely inside the workers."""
+    seeds = [int(s) for s in seeds]
+    failures = _failures(failure_state, len(seeds))
+    results: list[EpisodeResult | None] = [None] * len(seeds)
+    with SimPool(task, num_workers, **env_kwargs) as pool:
+        queue = list(range(len(seeds)))
+        busy: dict[int, int] = {}
+        while queue or busy:
+            for slot in range(pool.size):
+                if slot not in busy and queue:
+                    ep = queue.pop(0)
+                    pool.conns[slot].send(("expert_episode", (seeds[ep], _options(failures[ep]))))
+                    busy[slot] = ep
+            if num_workers <= 0:
+                ready = list(busy)
+            else:
+                ready = [s for s in busy if pool.conns[s].poll(0.01)]
+            for slot in ready:
+                info, steps = pool.conns[slot].recv()
+                ep = busy.pop(slot)
+                results[ep] = EpisodeResult(ep, seeds[ep], bool(info["is_success"]), int(info["score"]),
+                                            int(info["retries"]), steps, list(info["milestones"]), failures[ep])
+    return [r for r in results if r is not None]
+
+
+def make_vector_env(task: str, num_envs: int = 2, **env_kwargs: Any) -> Any:
+    """A gymnasium `AsyncVectorEnv` of `num_envs` copies of the task (standard autoreset)."""
+    import gymnasium as gym
+
+    from chi0.sim.env import make_env
+
+    return gym.vector.AsyncVectorEnv([lambda: make_env(task, **env_kwargs) for _ in range(num_envs)],
+                                     context="spawn")

@@ -1,0 +1,87 @@
+"""Collection to a LeRobot v3.0 dataset, open-loop replay, the CLI."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from chi0.sim import NUM_STAGES, replay_dataset
+from chi0.sim.collect import CollectConfig, collect, progress_labels
+
+data = pytest.importorskip("chi0.data")
+
+
+def test_progress_labels_follow_design_formula() -> None:
+    stages = np.array([0, 0, 0, 0, 1, 1, 0, 0, 1, 1, 1, 1])
+    stage_prog, time_prog = progress_labels(stages, 2)
+    np.testing.assert_allclose(stage_prog[:4], 0.5 * np.array([0, 0.25, 0.5, 0.75]))
+    np.testing.assert_allclose(stage_prog[4:6], 0.5 + 0.5 * np.array([0, 0.5]))
+    np.testing.assert_allclose(stage_prog[6:8], [0, 0.25])  # a drop sends progress back
+    np.testing.assert_allclose(stage_prog[8:], 0.5 + 0.5 * np.array([0, 0.25, 0.5, 0.75]))
+    np.testing.assert_allclose(time_prog, np.arange(12) / 11, rtol=1e-6)
+    assert progress_labels(np.array([0]), 2)[1].tolist() == [0.0]
+
+
+def test_collect_state_dataset_opens_and_replays(tmp_path: Path) -> None:
+    out = tmp_path / "tc"
+    res = collect(out, CollectConfig(task="transfer_cube", episodes=2, seed=5))
+    assert res["episodes"] == 2 and res["success_rate"] == 1.0
+    ds = data.open_dataset(out)
+    assert ds.num_episodes == 2 and ds.fps == 50
+    for key in ("observation.state", "observation.environment_state", "action", "stage_index",
+                "stage_progress_gt", "progress_gt"):
+        assert key in ds.features
+    ep = ds.episode(1)
+    assert ep["action"].shape == (ds.episode_lengths[1], 14)
+    stages = ep["stage_index"]
+    assert np.all(np.diff(stages) >= 0) and stages[0] == 0 and stages[-1] == NUM_STAGES["transfer_cube"] - 1
+    assert np.all(np.diff(ep["stage_progress_gt"]) > 0)  # monotonic progress on a clean demo
+    assert ep["stage_progress_gt"][0] == 0 and ep["progress_gt"][-1] == pytest.approx(1.0)
+    info = ds.episode_info(1)
+    assert info["success"] and info["score"] == 100 and info["seed"] == 6 and info["sim_task"] == "transfer_cube"
+    assert len(info["sim_initial_qpos"]) == 23
+    assert (out / "meta" / "chi0_collect.json").is_file()
+    rep = replay_dataset(out)
+    assert rep["replayed"] == 2 and rep["succeeded"] == 2 and rep["failed_episodes"] == []
+    # corrupt the recorded actions: replay must notice (open loop, no feedback)
+    assert not _replay_with_offset(ds, 1)
+
+
+def _replay_with_offset(ds, e: int) -> bool:
+    from chi0.sim.replay import initial_state_of, replay_actions
+
+    actions = ds.episode(e)["action"].copy()
+    actions[:, 7] += 0.25  # right waist: the picker misses the cube
+    return replay_actions("transfer_cube", initial_state_of(ds.episode_info(e)), actions)["success"]
+
+
+def test_collect_pixels_parallel_with_failure_states(tmp_path: Path) -> None:
+    out = tmp_path / "px"
+    cfg = CollectConfig(task="insertion", episodes=2, obs="pixels", image_size=(48, 64), workers=2,
+                        failure_state="all", max_steps=60, seed=1)
+    res = collect(out, cfg)
+    ds = data.open_dataset(out)
+    assert ds.camera_keys == ["observation.images.top"]
+    frame = ds.frame(3)
+    assert frame["observation.images.top"].shape == (48, 64, 3)
+    assert [ds.episode_info(e)["sim_failure_state"] for e in range(2)] == ["peg_dropped", "socket_dropped"]
+    assert res["episodes_written"] == 2
+    # the same config simulated in one process gives the same data
+    serial = collect(tmp_path / "px1", CollectConfig(**{**cfg.__dict__, "workers": 1, "obs": "state"}))
+    ds1 = data.open_dataset(serial["dataset"])
+    np.testing.assert_array_equal(ds1.episode(1)["action"], ds.episode(1)["action"])
+
+
+def test_cli_collect_and_replay(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from chi0.cli.main import main
+
+    out = tmp_path / "cli"
+    assert main(["sim", "collect", "--task", "transfer_cube_mirrored", "--episodes", "1", "--workers", "1",
+                 "--out", str(out)]) == 0
+    assert "sim collect:" in capsys.readouterr().out
+    assert main(["sim", "replay", str(out), "--json-out", str(tmp_path / "r.json")]) == 0
+    assert "succeeded=1" in capsys.readouterr().out
+    assert main(["sim", "collect", "--failure-state", "nope", "--out", str(tmp_path / "x")]) == 1
+    assert "unknown failure state" in capsys.readouterr().err
