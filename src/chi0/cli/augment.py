@@ -1,0 +1,88 @@
+"""`chi0 augment mirror|time-scale`: spatio-temporal augmentation of a LeRobot dataset.
+
+(The lead may alias these as `chi0 data mirror` / `chi0 data time-scale`.)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def _camera_map(text: str | None) -> dict[str, str] | None:
+    if not text:
+        return None
+    if text.lstrip().startswith("{"):
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"--camera-map: not valid JSON ({exc})") from None
+        if not isinstance(value, dict):
+            raise ValueError("--camera-map: expected a JSON object {camera: camera}")
+        return {str(k): str(v) for k, v in value.items()}
+    out = {}
+    for pair in text.split(","):
+        a, sep, b = pair.partition("=")
+        if not sep:
+            raise ValueError(f"--camera-map: expected A=B[,C=D], got {pair!r}")
+        out[a.strip()] = b.strip()
+    return out
+
+
+def _mirror(args: argparse.Namespace) -> int:
+    from chi0.data.augment import MirrorConfig, mirror_dataset
+
+    signs = [float(v) for v in args.signs.split(",")] if args.signs else None
+    cfg = MirrorConfig(robot=args.robot, signs=signs, camera_map=_camera_map(args.camera_map), ratio=args.ratio,
+                       merge=args.merge, seed=args.seed, environment_state=args.env_state,
+                       swap_task_words=not args.keep_task)
+    mirror_dataset(args.dataset, args.out, config=cfg, overwrite=args.overwrite)
+    return 0
+
+
+def _time_scale(args: argparse.Namespace) -> int:
+    from chi0.data.augment import TimeScaleConfig, time_scale_dataset
+
+    cfg = TimeScaleConfig(factor=args.factor, ratio=args.ratio, merge=args.merge, seed=args.seed)
+    time_scale_dataset(args.dataset, args.out, config=cfg, overwrite=args.overwrite)
+    return 0
+
+
+def register(sub: argparse._SubParsersAction, name: str = "augment") -> argparse.ArgumentParser:
+    p = sub.add_parser(name, help="mirror or speed up episodes of a dataset (spatio-temporal augmentation)")
+    asub = p.add_subparsers(dest="augment_command", metavar="COMMAND")
+    add_commands(asub)
+    p.set_defaults(handler=lambda a: p.print_help() or 2)
+    return p
+
+
+def add_commands(asub: argparse._SubParsersAction) -> None:
+    """Add `mirror` and `time-scale` to any subparser group (so `chi0 data` can offer them too)."""
+    m = asub.add_parser("mirror", help="flip images, swap left/right cameras and arms, apply the joint sign map")
+    m.add_argument("dataset", help="source LeRobot dataset (v3.0 or v2.1)")
+    m.add_argument("--out", required=True, help="output dataset folder")
+    m.add_argument("--robot", default="aloha",
+                   help="sign-map preset (aloha, piper, arx, swap-only) or a JSON file {\"signs\": [...], "
+                        "\"cameras\": {...}}")
+    m.add_argument("--signs", default=None, help="explicit comma-separated ±1 per joint (7 or 14 values)")
+    m.add_argument("--camera-map", default=None,
+                   help="camera pairs A=B[,C=D] or JSON; default pairs *left*/*right* names, centred cameras stay")
+    m.add_argument("--env-state", choices=("keep", "poses", "drop"), default="keep",
+                   help="observation.environment_state: copy, mirror as object poses (x,y,z,quat) through "
+                        "x = 0 (the simulator's layout), or drop")
+    m.add_argument("--keep-task", action="store_true",
+                   help="keep task strings as they are (default: swap the words left/right in them)")
+    m.add_argument("--ratio", type=float, default=1.0, help="fraction of episodes to mirror")
+    m.add_argument("--merge", action="store_true", help="write the originals too (mirrored copies after them)")
+    m.add_argument("--seed", type=int, default=0)
+    m.add_argument("--overwrite", action="store_true")
+    m.set_defaults(handler=_mirror)
+    t = asub.add_parser("time-scale", help="keep every N-th frame of a fraction of episodes (speed variation)")
+    t.add_argument("dataset", help="source LeRobot dataset (v3.0 or v2.1)")
+    t.add_argument("--out", required=True, help="output dataset folder")
+    t.add_argument("--factor", type=int, default=2, help="keep every N-th frame (N >= 2)")
+    t.add_argument("--ratio", type=float, default=0.5, help="fraction of episodes to speed up")
+    t.add_argument("--merge", action="store_true", help="write the originals too (sped-up copies after them)")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--overwrite", action="store_true")
+    t.set_defaults(handler=_time_scale)

@@ -1,0 +1,141 @@
+"""`chi0 dagger collect`: heuristic or standard DAgger episodes from the simulated benchmark."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+
+def make_deploy_runner(buffer: str = "smoothing", delay: int = 0, max_delta: float | None = 0.2,
+                       request_every: int | None = None) -> Any:
+    """The deploy runtime as a DAgger `PolicyRunner` (composition lives here, not in the pillars).
+
+    `request_every`: control ticks between policy requests (None = back-to-back, as `chi0 deploy`)."""
+    from chi0.deploy.buffers import make_buffer
+    from chi0.deploy.jobs import robot_safety
+    from chi0.deploy.runtime import SimRunConfig, run_simulated
+
+    def run(policy: Any, robot: Any, max_steps: int) -> Any:
+        safety = robot_safety(robot, policy.metadata.action_dim, max_delta)
+        return run_simulated(policy, robot, make_buffer(buffer),
+                             config=SimRunConfig(delay=delay, max_steps=max_steps, request_every=request_every),
+                             safety=safety)
+
+    return run
+
+
+def default_evidence_parts(*, train_steps: int = 2000, trials: int = 10, buffer: str = "smoothing",
+                           seed: int = 0, request_every: int | None = 10) -> dict[str, Any]:
+    """The built-in trainer, the simulated evaluation and the deploy runtime, as the evidence needs them."""
+    from pathlib import Path
+
+    from chi0.deploy.jobs import load_any_policy
+    from chi0.eval.metrics import average_score, retry_cost, success_rate, throughput
+    from chi0.eval.records import read_records
+    from chi0.eval.sim import SimTrialConfig, run_sim_trials
+    from chi0.train import TrainConfig, train_policy
+
+    def train_fn(dataset: Path, out: Path) -> Path:
+        if (out / "config.json").is_file():
+            return out  # trained in an earlier (interrupted) run
+        return Path(train_policy(dataset, out, TrainConfig(steps=train_steps, seed=seed)).checkpoint)
+
+    def eval_fn(ckpt: Path, task: str, perturbations: Any, out: Path) -> dict[str, Any]:
+        records = out / "trials.jsonl"
+        if records.exists():
+            records.unlink()
+        run_sim_trials(ckpt, records, SimTrialConfig(task=task, trials=trials, buffer=buffer, seed=seed,
+                                                       perturbations=perturbations, request_every=request_every))
+        recs = read_records(records)
+        scores = [r.score if r.score is not None else 0.0 for r in recs]
+        return {"success_rate": success_rate([r.success for r in recs]).to_dict(),
+                "throughput": throughput([r.success for r in recs], [r.duration_s for r in recs]).to_dict(),
+                "retry_cost": retry_cost([r.retries for r in recs]).to_dict(),
+                "average_score": average_score(scores).to_dict(), "trials": len(recs)}
+
+    return {"train_fn": train_fn, "eval_fn": eval_fn, "load_policy": lambda p: load_any_policy(str(p), seed=seed),
+            "runner": make_deploy_runner(buffer, request_every=request_every)}
+
+
+def _evidence(args: argparse.Namespace) -> int:
+    from chi0.dagger.evidence import EvidenceConfig, run_dagger_evidence
+
+    cfg = EvidenceConfig(task=args.task, arms=tuple(a for a in args.arms.split(",") if a), slip_prob=args.slip_prob,
+                         heuristic_episodes=args.heuristic_episodes)
+    parts = default_evidence_parts(train_steps=args.train_steps, trials=args.trials, buffer=args.buffer,
+                                   request_every=args.request_every or None)
+    run_dagger_evidence(args.demos, args.work, config=cfg, **parts)
+    return 0
+
+
+def _run(args: argparse.Namespace) -> int:
+    from chi0.dagger import CollectConfig, DetectorConfig, collect
+
+    perturbations = None
+    if args.slip_prob is not None:
+        perturbations = {"slip_prob": args.slip_prob}
+    cfg = CollectConfig(
+        task=args.task, mode=args.mode, episodes=args.episodes, seed=args.seed, prompt=args.prompt,
+        obs="state" if args.no_images else "pixels",
+        cameras=tuple(c for c in args.cameras.split(",") if c), image_dtype=args.image_format,
+        perturbations=perturbations,
+        failure_states=tuple(s for s in args.failure_states.split(",") if s) if args.failure_states else None,
+        max_policy_steps=args.max_policy_steps, max_expert_steps=args.max_expert_steps,
+        keep_failed=args.keep_failed, only_interventions=args.only_interventions,
+        detector=DetectorConfig(patience=args.patience, max_failed_grasps=args.max_failed_grasps))
+    policy = runner = None
+    if args.mode == "standard":
+        if not args.policy:
+            raise ValueError("--mode standard needs --policy CKPT (a chi0 checkpoint folder or ws://HOST:PORT)")
+        from chi0.deploy.jobs import load_any_policy
+
+        policy = load_any_policy(args.policy, seed=args.seed)
+        runner = make_deploy_runner(args.buffer, args.latency, args.max_delta, args.request_every or None)
+    elif args.policy:
+        raise ValueError("--policy is only used with --mode standard (heuristic DAgger runs no policy)")
+    collect(args.out, cfg, policy=policy, runner=runner)
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("dagger", help="collect DAgger data (heuristic failure-state starts or policy + expert)")
+    dsub = p.add_subparsers(dest="dagger_command", metavar="COMMAND")
+    c = dsub.add_parser("collect", help="record DAgger episodes from the simulated benchmark into a dataset")
+    c.add_argument("--mode", choices=("heuristic", "standard"), default="heuristic")
+    c.add_argument("--policy", default=None, help="standard mode: checkpoint folder or ws://HOST:PORT")
+    c.add_argument("--task", default="transfer_cube")
+    c.add_argument("--episodes", type=int, default=10)
+    c.add_argument("--out", required=True, help="dataset folder (appended to if it exists)")
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--prompt", default=None, help="task string stored per frame (default: the sim demonstrations' prompt)")
+    c.add_argument("--cameras", default="top", help="comma-separated sim cameras to record")
+    c.add_argument("--no-images", action="store_true", help="record state only (no cameras)")
+    c.add_argument("--image-format", choices=("video", "image"), default="video")
+    c.add_argument("--slip-prob", type=float, default=None, help="slip perturbation probability per held tick")
+    c.add_argument("--failure-states", default=None, help="heuristic: comma-separated subset of the library")
+    c.add_argument("--max-policy-steps", type=int, default=None, help="default: the task's episode length")
+    c.add_argument("--max-expert-steps", type=int, default=None, help="default: the task's episode length")
+    c.add_argument("--patience", type=int, default=125, help="ticks without progress before interrupting")
+    c.add_argument("--max-failed-grasps", type=int, default=10, help="interrupt after more failed grasps than this")
+    c.add_argument("--keep-failed", action="store_true", help="keep episodes whose correction did not succeed")
+    c.add_argument("--only-interventions", action="store_true", help="standard: drop episodes the policy solved")
+    c.add_argument("--buffer", default="smoothing", help="deploy action buffer (see chi0 deploy --help)")
+    c.add_argument("--latency", type=int, default=0, help="injected inference delay in control ticks")
+    c.add_argument("--max-delta", type=float, default=0.2, help="safety: max joint change per tick")
+    c.add_argument("--request-every", type=int, default=0,
+                   help="control ticks between policy requests (0 = back-to-back, as chi0 deploy)")
+    c.set_defaults(handler=_run)
+    e = dsub.add_parser("evidence", help="train/evaluate demos vs +heuristic/+standard DAgger vs mirror/time-scale")
+    e.add_argument("--demos", required=True, help="demonstration dataset (e.g. from chi0 sim collect)")
+    e.add_argument("--work", required=True, help="folder for datasets, checkpoints, evaluations, the result")
+    e.add_argument("--task", default="transfer_cube")
+    e.add_argument("--arms", default="demos,heuristic,standard,mirror,time_scale")
+    e.add_argument("--slip-prob", type=float, default=0.02, help="per held control tick")
+    e.add_argument("--heuristic-episodes", type=int, default=10)
+    e.add_argument("--train-steps", type=int, default=2000)
+    e.add_argument("--trials", type=int, default=10)
+    e.add_argument("--buffer", default="smoothing")
+    e.add_argument("--request-every", type=int, default=10,
+                   help="control ticks between policy requests (10 = 5 Hz at 50 Hz; 0 = back-to-back)")
+    e.set_defaults(handler=_evidence)
+    p.set_defaults(handler=lambda a: p.print_help() or 2)

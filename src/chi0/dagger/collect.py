@@ -1,0 +1,379 @@
+"""DAgger collection in simulation: heuristic (failure-state starts) and standard (policy + expert).
+
+* **Heuristic DAgger** resets the benchmark into each designed failure state of its library
+  (`chi0.sim.FAILURE_STATES[task]`, round-robin) and records the scripted expert recovering from
+  it; only recoveries that reach success are kept (the rest are discarded). No policy runs.
+* **Standard DAgger** runs a policy through the deployment runtime (an injected `runner`, so this
+  pillar never imports the deploy pillar; `chi0 dagger collect` wires `chi0.deploy`), watches it
+  with a `FailureDetector`, interrupts it, and lets the expert take over from that exact state. The
+  policy's frames are labelled `intervention = 0`, the expert's `1`; both are saved.
+
+Every episode goes through `EpisodeRecorder`, so each finished episode is durable before the next
+starts.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import Counter
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from chi0.dagger.detect import AdvantageFn, DetectorConfig, FailureDetector
+from chi0.dagger.recorder import EpisodeRecorder, features_from_observation
+from chi0.utils import get_logger, progress, summary_line, write_result
+
+log = get_logger(__name__)
+
+MODES = ("heuristic", "standard")
+
+PolicyRunner = Callable[[Any, Any, int], Any]
+"""`runner(policy, robot, max_steps)`: drive `robot` with `policy` until `robot.done` or max_steps."""
+
+
+@dataclass
+class CollectConfig:
+    """What to collect. Defaults give a small pixel dataset of the sim benchmark's ALOHA task."""
+
+    task: str = "transfer_cube"
+    mode: str = "heuristic"
+    episodes: int = 10
+    seed: int = 0
+    prompt: str | None = None
+    """Task string stored with every frame (default: the prompt `chi0 sim collect` gives the demonstrations)."""
+    obs: str = "pixels"
+    cameras: tuple[str, ...] = ("top",)
+    image_size: tuple[int, int] = (96, 128)
+    image_dtype: str = "video"
+    video_codec: str = "h264"
+    perturbations: dict[str, Any] | None = None
+    init: str = "default"
+    failure_states: tuple[str, ...] | None = None
+    """Heuristic mode: which library states to start from (default: all of the task's)."""
+    max_policy_steps: int | None = None
+    max_expert_steps: int | None = None
+    """Step budgets of the policy part and of the expert part (None: the task's episode length each)."""
+    keep_failed: bool = False
+    """Keep episodes whose expert part did not reach success (default: discard them)."""
+    only_interventions: bool = False
+    """Standard mode: save only episodes in which the expert took over."""
+    label_stages: bool = True
+    """Record `stage_index` (the scene's stage), `stage_progress_gt` and `progress_gt` (DESIGN.md's
+    formula over the episode) like the simulator's demonstrations, so the datasets merge."""
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
+
+
+@dataclass
+class CollectResult:
+    out: Path
+    mode: str
+    episodes_attempted: int = 0
+    episodes_saved: int = 0
+    episodes_discarded: int = 0
+    frames: int = 0
+    policy_frames: int = 0
+    expert_frames: int = 0
+    interventions: int = 0
+    policy_successes: int = 0
+    expert_successes: int = 0
+    reasons: dict[str, int] = field(default_factory=dict)
+    failure_states: dict[str, int] = field(default_factory=dict)
+
+    def summary(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["out"] = str(self.out)
+        d["intervention_frame_ratio"] = self.expert_frames / self.frames if self.frames else 0.0
+        return d
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def _sim():
+    from chi0.utils.gl import ensure_headless_gl
+
+    ensure_headless_gl()  # MUJOCO_GL must be set before MuJoCo is first imported
+    import chi0.sim as sim  # the benchmark (dagger may depend on sim: it knows no policy)
+
+    return sim
+
+
+def _budgets(cfg: CollectConfig) -> tuple[int, int]:
+    from chi0.sim.tasks import get_task
+
+    default = int(get_task(cfg.task).max_steps)
+    return (cfg.max_policy_steps or default), (cfg.max_expert_steps or default)
+
+
+def make_sim_env(cfg: CollectConfig, cameras: tuple[str, ...] | None = None) -> Any:
+    sim = _sim()
+    policy_steps, expert_steps = _budgets(cfg)
+    return sim.make_env(cfg.task, obs=cfg.obs, init=cfg.init, perturbations=cfg.perturbations, seed=cfg.seed,
+                        image_size=cfg.image_size, cameras=cameras or cfg.cameras,
+                        max_steps=policy_steps + expert_steps)
+
+
+_STAGE_COLUMNS = ("stage_index", "stage_progress_gt", "progress_gt")
+_STAGE_FEATURES = {
+    "stage_index": {"dtype": "int64", "shape": [1], "names": None},
+    "stage_progress_gt": {"dtype": "float32", "shape": [1], "names": None},
+    "progress_gt": {"dtype": "float32", "shape": [1], "names": None},
+}
+
+
+def _label_progress(ep: _Episode, task: str) -> None:
+    """Progress ground truth for the whole episode, with the simulator's own formula."""
+    from chi0.sim.collect import progress_labels
+
+    within, prog = progress_labels(np.asarray(ep.stages, dtype=np.int64), int(_sim().NUM_STAGES[task]))
+    ep.recorder.set_column("stage_progress_gt", within)
+    ep.recorder.set_column("progress_gt", prog)
+
+
+def _default_prompt(task: str) -> str:
+    try:
+        from chi0.sim.collect import TASK_PROMPTS
+    except ImportError:
+        return task
+    return TASK_PROMPTS.get(task, task)
+
+
+def _frame(obs: Mapping[str, Any], action: np.ndarray, intervention: int, prompt: str,
+           keys: list[str]) -> dict[str, Any]:
+    frame = {k: obs[k] for k in keys}
+    frame["action"] = np.asarray(action, dtype=np.float32)
+    frame["intervention"] = np.int64(intervention)
+    frame["task"] = prompt
+    return frame
+
+
+class _Episode:
+    """Steps one env, records each (observation, action) pair with its intervention label."""
+
+    def __init__(self, env: Any, recorder: EpisodeRecorder, prompt: str) -> None:
+        self.env = env
+        self.recorder = recorder
+        self.prompt = prompt
+        self.keys = [k for k in recorder.features if k.startswith("observation.")]
+        self.obs: dict[str, Any] = {}
+        self.info: dict[str, Any] = {}
+        self.terminated = self.truncated = False
+        self.counts = {0: 0, 1: 0}
+        self.stages: list[int] = []
+
+    def reset(self, seed: int, options: dict[str, Any] | None = None) -> None:
+        obs, info = self.env.reset(seed=seed, options=options)
+        self.obs, self.info = dict(obs), dict(info)
+        self.terminated = self.truncated = False
+
+    def step(self, action: np.ndarray, intervention: int) -> None:
+        frame = _frame(self.obs, action, intervention, self.prompt, self.keys)
+        stage = int(self.info.get("stage", 0) or 0)
+        self.stages.append(stage)
+        for name in _STAGE_COLUMNS:
+            if name in self.recorder.features:
+                frame[name] = stage if name == "stage_index" else 0.0  # progress filled in at save time
+        self.recorder.add_frame(frame)
+        self.counts[intervention] += 1
+        obs, _, terminated, truncated, info = self.env.step(action)
+        self.obs, self.info = dict(obs), dict(info)
+        self.terminated, self.truncated = bool(terminated), bool(truncated)
+
+    @property
+    def done(self) -> bool:
+        return self.terminated or self.truncated
+
+    def run_expert(self, max_steps: int) -> bool:
+        """Let the scripted expert act from the current state until success, time-out or `max_steps`."""
+        expert = _sim().make_expert(self.env)
+        expert.reset()
+        for _ in range(max_steps):
+            if self.done:
+                break
+            self.step(expert.act(), 1)
+        return bool(self.info.get("is_success", False))
+
+
+class InterruptibleRobot:
+    """The deploy runtime's `Robot` view of a recorded episode: `act` records a policy frame and
+    feeds the failure detector; once it fires, `done` turns true and the runtime stops."""
+
+    def __init__(self, episode: _Episode, detector: FailureDetector) -> None:
+        self.episode = episode
+        self.detector = detector
+        self.env = episode.env
+        self.interrupted: str | None = None
+        fps = float(getattr(episode.env, "metadata", {}).get("render_fps", 50) or 50)
+        self._period = 1.0 / fps
+
+    @property
+    def control_period(self) -> float:
+        return self._period
+
+    @property
+    def action_limits(self) -> tuple[np.ndarray, np.ndarray] | None:
+        space = getattr(self.env, "action_space", None)
+        if space is None:
+            return None
+        return np.asarray(space.low, np.float32), np.asarray(space.high, np.float32)
+
+    @property
+    def info(self) -> dict[str, Any]:
+        return self.episode.info
+
+    def observe(self) -> dict[str, Any]:
+        obs = dict(self.episode.obs)
+        obs.setdefault("task", self.episode.prompt)
+        return obs
+
+    def act(self, action: np.ndarray) -> None:
+        if self.done:
+            return
+        self.episode.step(np.asarray(action, dtype=np.float32), 0)
+        if not self.episode.done:
+            self.interrupted = self.detector.update(self.episode.obs, self.episode.info)
+
+    @property
+    def done(self) -> bool:
+        return self.episode.done or self.interrupted is not None
+
+
+def check_policy_matches(policy: Any, env: Any, task: str) -> None:
+    """A policy whose action (or state) size differs from the task's cannot drive it: say so."""
+    meta = getattr(policy, "metadata", None)
+    if meta is None:
+        raise TypeError(f"policy {type(policy).__name__} has no 'metadata' (expected chi0.policy.Policy)")
+    need = int(env.action_space.shape[0])
+    if int(meta.action_dim) != need:
+        raise ValueError(f"policy action_dim is {meta.action_dim}, task {task!r} needs {need} "
+                         f"([left 6 joints, left gripper, right 6 joints, right gripper])")
+    state_dim = getattr(meta, "state_dim", None)
+    have = int(env.observation_space["observation.state"].shape[0])
+    if state_dim is not None and int(state_dim) != have:
+        raise ValueError(f"policy state_dim is {state_dim}, task {task!r} observes {have}-d observation.state")
+
+
+def _policy_cameras(policy: Any, cfg: CollectConfig) -> tuple[str, ...]:
+    cams = tuple(getattr(getattr(policy, "metadata", None), "cameras", ()) or ())
+    short = tuple(c.removeprefix("observation.images.") for c in cams)
+    return tuple(dict.fromkeys(short + tuple(cfg.cameras)))
+
+
+def collect(out: str | os.PathLike[str], config: CollectConfig | None = None, *, policy: Any = None,
+            runner: PolicyRunner | None = None, advantage_fn: AdvantageFn | None = None,
+            on_episode: Callable[[dict[str, Any]], None] | None = None) -> CollectResult:
+    """Collect `config.episodes` DAgger episodes into the dataset at `out` (appended if it exists).
+
+    Heuristic mode needs nothing else; standard mode needs `policy` (a `chi0.policy.Policy`) and
+    `runner` (see `PolicyRunner`). Writes `<out>.dagger.json` and prints one summary line.
+    """
+    cfg = config or CollectConfig()
+    if cfg.mode not in MODES:
+        raise ValueError(f"mode {cfg.mode!r}: expected one of {MODES}")
+    if cfg.episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {cfg.episodes}")
+    out = Path(out)
+    sim = _sim()
+    if cfg.mode == "standard":
+        if policy is None or runner is None:
+            raise ValueError("standard DAgger needs a policy (--policy CKPT) and a runner (the deploy runtime)")
+        meta = getattr(policy, "metadata", None)
+        shape = (getattr(meta, "extra", None) or {}).get("image_shape")
+        if shape and len(shape) == 3 and cfg.obs == "pixels":  # CHW the policy was trained on
+            cfg = replace(cfg, image_size=(int(shape[1]), int(shape[2])))
+        env = make_sim_env(cfg, _policy_cameras(policy, cfg) if cfg.obs == "pixels" else None)
+        check_policy_matches(policy, env, cfg.task)
+    else:
+        env = make_sim_env(cfg)
+        library = tuple(sim.FAILURE_STATES[cfg.task])
+        states = tuple(cfg.failure_states) if cfg.failure_states else library
+        unknown = [s for s in states if s not in library]
+        if unknown or not states:
+            raise KeyError(f"failure states {unknown or list(states)} are not in the {cfg.task!r} library "
+                           f"{list(library)}")
+    policy_steps, expert_steps = _budgets(cfg)
+    prompt = cfg.prompt or _default_prompt(cfg.task)
+    first_obs, _ = env.reset(seed=cfg.seed)
+    features = features_from_observation(first_obs, int(env.action_space.shape[0]), image_dtype=cfg.image_dtype,
+                                         extra=_STAGE_FEATURES if cfg.label_stages else None)
+    fps = round(float(env.metadata.get("render_fps", 50)))
+    recorder = EpisodeRecorder(out, fps=fps, features=features, robot_type="aloha", video_codec=cfg.video_codec)
+    result = CollectResult(out=out, mode=cfg.mode)
+    reasons: Counter[str] = Counter()
+    starts: Counter[str] = Counter()
+    bar = progress(range(cfg.episodes), desc=f"dagger {cfg.mode}", unit="episode")
+    try:
+        for i in bar:
+            ep = _Episode(env, recorder, prompt)
+            seed = cfg.seed + i
+            info: dict[str, Any] = {"dagger_mode": cfg.mode, "seed": seed}
+            if cfg.mode == "heuristic":
+                name = states[i % len(states)]
+                ep.reset(seed, {"failure_state": name})
+                starts[name] += 1
+                ok = ep.run_expert(expert_steps)
+                info.update(failure_state=name, expert_success=ok)
+                keep = ok or cfg.keep_failed
+                intervened = True
+                if ok:
+                    result.expert_successes += 1
+            else:
+                ep.reset(seed)
+                detector = FailureDetector(cfg.detector, advantage_fn=advantage_fn)
+                robot = InterruptibleRobot(ep, detector)
+                runner(policy, robot, policy_steps)
+                policy_ok = bool(ep.info.get("is_success", False))
+                reason = robot.interrupted or (None if policy_ok or ep.done else "step_budget")
+                intervened = reason is not None and not ep.done
+                ok = policy_ok
+                if intervened:
+                    reasons[str(reason)] += 1
+                    ok = ep.run_expert(expert_steps)
+                    if ok:
+                        result.expert_successes += 1
+                elif policy_ok:
+                    result.policy_successes += 1
+                info.update(interrupted=bool(intervened), interrupt_reason=reason or "",
+                            policy_success=policy_ok)
+                keep = (intervened or not cfg.only_interventions) and (ok or cfg.keep_failed or not intervened)
+            info.update(success=bool(ep.info.get("is_success", False)), score=float(ep.info.get("score", 0.0)),
+                        retries=int(ep.info.get("retries", 0)), policy_frames=ep.counts[0],
+                        expert_frames=ep.counts[1])
+            result.episodes_attempted += 1
+            if keep and recorder.frames_in_episode:
+                if cfg.label_stages:
+                    _label_progress(ep, cfg.task)
+                n = recorder.save(info)
+                result.episodes_saved += 1
+                result.frames += n
+                result.policy_frames += ep.counts[0]
+                result.expert_frames += ep.counts[1]
+                result.interventions += int(intervened and ep.counts[1] > 0)
+            else:
+                recorder.discard()
+                result.episodes_discarded += 1
+            if on_episode is not None:
+                on_episode({**info, "saved": bool(keep)})
+            bar.set_postfix(saved=result.episodes_saved, interventions=result.interventions)
+    finally:
+        bar.close()
+        env.close()
+    result.reasons = dict(reasons)
+    result.failure_states = dict(starts)
+    write_result(out.parent / f"{out.name}.dagger.json", f"dagger.{cfg.mode}",
+                 {**result.summary(), "config": _jsonable_config(cfg)})
+    print(summary_line(f"dagger.{cfg.mode}", saved=result.episodes_saved, discarded=result.episodes_discarded,
+                       frames=result.frames, expert_frames=result.expert_frames,
+                       interventions=result.interventions, out=str(out)))
+    return result
+
+
+def _jsonable_config(cfg: CollectConfig) -> dict[str, Any]:
+    d = asdict(cfg)
+    d["cameras"] = list(cfg.cameras)
+    d["image_size"] = list(cfg.image_size)
+    return d
