@@ -1,0 +1,220 @@
+"""Deploy speed figures, each against a baseline measured in the same process; prints ONE JSON line.
+
+1. `integrate` µs per 50×14 chunk for every buffer (steady state: 8 actions popped between chunks),
+   against Algorithm 1 written with plain Python lists (`smoothing_reference`) — target ≥ 10×.
+2. Control-loop period jitter p50/p99 at 100 Hz while a flow-matching policy infers concurrently
+   (in-process thread, and over a websocket to `chi0 serve`-style server), against the same loop
+   with no inference — target p99 ≤ 1 ms.
+3. Server round trip for the reference observation (14-d state + three 224×224 images) against a
+   bare websocket echo server replying with bytes of the same size.
+
+Usage: .venv/bin/python benchmarks/bench_deploy.py [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import statistics
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from chi0.deploy import (
+    BUFFERS,
+    AsyncRuntime,
+    KinematicRobot,
+    SafetyConfig,
+    SafetyLayer,
+    make_buffer,
+    smoothing_reference,
+)
+from chi0.deploy.client import WebsocketPolicy
+from chi0.deploy.codec import packb
+from chi0.deploy.server import PolicyServer, ServerConfig
+
+H, A, K = 50, 14, 8
+
+
+def bench_integrate(reps: int) -> dict:
+    rng = np.random.default_rng(0)
+    chunks = rng.standard_normal((64, H, A)).astype(np.float32)
+    out: dict = {}
+    for name in BUFFERS:
+        buf = make_buffer(name)
+        buf.integrate(chunks[0])
+        times = []
+        for r in range(reps):
+            for _ in range(K):
+                buf.pop()
+            c = chunks[r % 64]
+            obs_step = buf.t - K
+            t0 = time.perf_counter()
+            buf.integrate(c, obs_step=obs_step)
+            times.append(time.perf_counter() - t0)
+        out[name] = 1e6 * statistics.median(times)
+    lists = [c.tolist() for c in chunks]
+    buf_l, k = lists[0], 0
+    last = None
+    times = []
+    for r in range(reps):
+        for _ in range(K):  # pop K
+            last = buf_l.pop(0) if buf_l else last
+            k += 1
+        t0 = time.perf_counter()
+        buf_l, k = smoothing_reference(buf_l, k, lists[r % 64], 8, 8, last)
+        times.append(time.perf_counter() - t0)
+    ref_us = 1e6 * statistics.median(times)
+    return {"integrate_us": out, "integrate_reference_python_us": ref_us,
+            "smoothing_speedup_vs_python": ref_us / out["smoothing"]}
+
+
+def tiny_policy(folder: Path):
+    import torch
+
+    from chi0.policy import FlowMatchingPolicy, PolicyConfig, load_policy, save_checkpoint
+
+    torch.set_num_threads(1)
+    cfg = PolicyConfig(state_dim=A, action_dim=A, chunk_length=H, num_steps=10)  # the default-size model
+    ones = np.ones(A, np.float32)
+    stats = {k: {"mean": 0 * ones, "std": ones, "min": -ones, "max": ones, "q01": -ones, "q99": ones}
+             for k in ("observation.state", "action")}
+    save_checkpoint(FlowMatchingPolicy(cfg, stats=stats), folder)
+    return load_policy(folder, seed=0)
+
+
+def _serve_subprocess(ckpt: Path):
+    """`chi0 serve` in its own process, as deployed: inference never competes for this process's GIL."""
+    import os
+    import socket
+    import subprocess
+    import sys
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = dict(os.environ, OMP_NUM_THREADS="1", CHI0_NO_PROGRESS="1")
+    proc = subprocess.Popen([sys.executable, "-m", "chi0", "serve", "--policy", str(ckpt), "--port", str(port)],
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        try:
+            socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+            return proc, port
+        except OSError:
+            time.sleep(0.2)
+    proc.kill()
+    raise RuntimeError("chi0 serve did not start")
+
+
+def bench_jitter(policy, ckpt: Path, ticks: int) -> dict:
+    def loop(pol, realtime: int | None = None) -> dict:
+        robot = KinematicRobot(np.zeros(A, np.float32), control_rate_hz=100)
+        rt = AsyncRuntime(pol, robot, make_buffer("smoothing"), safety=SafetyLayer(SafetyConfig(max_delta=None)),
+                          realtime_priority=realtime)
+        res = rt.run(max_steps=ticks)
+        s = res.summary()
+        return {k: s.get(k) for k in ("jitter_p50_ms", "jitter_p99_ms", "jitter_max_ms", "rate_hz", "requests",
+                                       "latency_median_ms")}
+
+    class Idle:  # a policy that is never ready: the same loop with no inference at all (baseline)
+        metadata = policy.metadata
+
+        def predict_chunk(self, *a, **k):
+            raise ConnectionError("idle")
+
+    out = {"jitter_no_inference": loop(Idle()), "jitter_inprocess_inference": loop(policy),
+           "jitter_inprocess_inference_realtime": loop(policy, realtime=10)}
+    proc, port = _serve_subprocess(ckpt)
+    try:
+        client = WebsocketPolicy(f"ws://127.0.0.1:{port}")
+        out["jitter_websocket_inference"] = loop(client)
+        out["jitter_websocket_inference_realtime"] = loop(client, realtime=10)
+        client.close()
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    return out
+
+
+def bench_roundtrip(reps: int) -> dict:
+    from websockets.asyncio.server import serve
+    from websockets.sync.client import connect
+
+    from chi0.deploy import ReplayPolicy
+
+    rng = np.random.default_rng(0)
+    obs = {"observation.state": rng.standard_normal(A).astype(np.float32), "task": "fold the towel"}
+    for cam in ("top_head", "hand_left", "hand_right"):
+        obs[f"observation.images.{cam}"] = rng.integers(0, 255, (224, 224, 3), dtype=np.uint8)
+    chunk = rng.standard_normal((1, H, A)).astype(np.float32)
+    request = packb(obs)
+    reply_size = len(packb({"actions": chunk[0], "server_timing": {"infer_ms": 0.01, "prev_total_ms": 0.01}}))
+    echo_reply = b"\x00" * reply_size
+
+    async def echo(ws):
+        await ws.send(b"meta")
+        async for _ in ws:
+            await ws.send(echo_reply)
+
+    loop = asyncio.new_event_loop()
+    holder: dict = {}
+
+    def run_echo():
+        async def main():
+            holder["server"] = await serve(echo, "127.0.0.1", 0, compression=None, max_size=None)
+            holder["ready"].set()
+            await holder["server"].wait_closed()
+        loop.run_until_complete(main())
+
+    holder["ready"] = threading.Event()
+    th = threading.Thread(target=run_echo, daemon=True)
+    th.start()
+    holder["ready"].wait(10)
+    port = next(iter(holder["server"].sockets)).getsockname()[1]
+
+    def time_rt(url: str) -> float:
+        with connect(url, compression=None, max_size=None) as ws:
+            ws.recv()
+            for _ in range(5):
+                ws.send(request)
+                ws.recv()
+            ts = []
+            for _ in range(reps):
+                t0 = time.perf_counter()
+                ws.send(request)
+                ws.recv()
+                ts.append(time.perf_counter() - t0)
+        return 1000 * statistics.median(ts)
+
+    echo_ms = time_rt(f"ws://127.0.0.1:{port}")
+    loop.call_soon_threadsafe(holder["server"].close)
+    th.join(5)
+    server = PolicyServer(ReplayPolicy(chunk), ServerConfig(port=0)).start()
+    try:
+        chi0_ms = time_rt(server.url)
+    finally:
+        server.stop()
+    return {"request_bytes": len(request), "roundtrip_echo_ms": echo_ms, "roundtrip_chi0_ms": chi0_ms,
+            "server_overhead_ms": chi0_ms - echo_ms, "server_vs_echo_ratio": chi0_ms / echo_ms}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer repetitions (smoke run)")
+    args = ap.parse_args()
+    figures: dict = {"bench": "deploy"}
+    figures.update(bench_integrate(300 if args.quick else 3000))
+    with tempfile.TemporaryDirectory() as tmp:
+        policy = tiny_policy(Path(tmp) / "ckpt")
+        figures.update(bench_jitter(policy, Path(tmp) / "ckpt", 200 if args.quick else 1000))
+    figures.update(bench_roundtrip(20 if args.quick else 200))
+    print(json.dumps(figures))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,74 @@
+"""`chi0 deploy`: drive a robot with a policy (checkpoint or ws:// server) through an action buffer."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def _params(items: list[str]) -> dict:
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--buffer-param: expected KEY=VALUE, got {item!r}")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
+def _run(args: argparse.Namespace) -> int:
+    if args.compare:
+        from chi0.deploy.evidence import compare_buffers, format_table
+        from chi0.deploy.jobs import load_any_policy
+
+        kind, _, task = args.robot.partition(":")
+        if kind != "sim" or not task:
+            raise ValueError(f"--robot: --compare needs sim:<task>, got {args.robot!r}")
+        policy = load_any_policy(args.policy, api_key=args.api_key, obs_format=args.obs_format, seed=args.seed)
+        result = compare_buffers(
+            policy, task=task, buffers=[b for b in args.buffers.split(",") if b],
+            delays=[int(d) for d in args.delays.split(",") if d], episodes=args.episodes, seed=args.seed,
+            max_steps=args.steps, out=args.out)
+        print(format_table(result))
+        return 0
+    from chi0.deploy.jobs import DeployConfig, run_deploy
+
+    run_deploy(DeployConfig(
+        policy=args.policy, robot=args.robot, buffer=args.buffer, buffer_params=_params(args.buffer_param),
+        latency=args.latency, rate=args.rate, steps=args.steps, episodes=args.episodes, seed=args.seed,
+        max_delta=args.max_delta, api_key=args.api_key, obs_format=args.obs_format, indicator=args.indicator,
+        inference_rate=args.inference_rate, realtime_priority=args.realtime_priority, out=args.out))
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("deploy", help="run a policy on a robot through an action buffer (sim or wall clock)")
+    p.add_argument("--policy", required=True, help="chi0 checkpoint folder or ws://HOST:PORT")
+    p.add_argument("--robot", default="sim:transfer_cube", help="sim:<task>")
+    p.add_argument("--buffer", default="smoothing",
+                   help="sync | naive_async | temporal_ensembling | aggregate[:fn] | smoothing | rtc | smoothing+rtc")
+    p.add_argument("--buffer-param", action="append", default=[], metavar="KEY=VALUE",
+                   help="buffer parameter, e.g. d_max=8 (repeatable)")
+    p.add_argument("--latency", type=int, default=None,
+                   help="simulated time with this injected delay in control ticks (default: wall-clock time)")
+    p.add_argument("--rate", type=float, default=None, help="control rate in Hz (wall clock; default robot's)")
+    p.add_argument("--inference-rate", type=float, default=None, help="request rate in Hz (default back-to-back)")
+    p.add_argument("--realtime-priority", type=int, default=None, metavar="N",
+                   help="wall clock: run the control thread SCHED_FIFO at priority N (Linux, CAP_SYS_NICE)")
+    p.add_argument("--steps", type=int, default=400, help="control ticks per episode (bounded)")
+    p.add_argument("--episodes", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-delta", type=float, default=0.2, help="safety: max joint change per tick")
+    p.add_argument("--api-key", default=None, help="API key for a ws:// server (or CHI0_API_KEY)")
+    p.add_argument("--obs-format", choices=("lerobot", "openpi"), default="lerobot",
+                   help="observation keys sent to a ws:// server")
+    p.add_argument("--indicator", choices=("positive", "negative"), default=None)
+    p.add_argument("--out", default=None, help="folder for the JSON result")
+    p.add_argument("--compare", action="store_true",
+                   help="run every --buffers × --delays in simulated time instead (evidence table)")
+    p.add_argument("--buffers", default="sync,naive_async,temporal_ensembling,aggregate,smoothing,rtc,smoothing+rtc")
+    p.add_argument("--delays", default="0,4,8,12")
+    p.set_defaults(handler=_run)

@@ -1,0 +1,49 @@
+"""`chi0 serve`: a policy checkpoint behind openpi's websocket protocol (see docs/deploy.md)."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import ipaddress
+import os
+import sys
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _run(args: argparse.Namespace) -> int:
+    from chi0.deploy.jobs import load_any_policy
+    from chi0.deploy.server import PolicyServer, ServerConfig
+
+    api_key = args.api_key or os.environ.get("CHI0_API_KEY") or None
+    if not _is_loopback(args.host) and not api_key:
+        print(f"chi0 serve: warning: listening on {args.host} without an API key (set --api-key or "
+              "CHI0_API_KEY)", file=sys.stderr)
+    policy = load_any_policy(args.policy, seed=args.seed, num_steps=args.num_steps,
+                             default_indicator=args.indicator)
+    server = PolicyServer(policy, ServerConfig(host=args.host, port=args.port, api_key=api_key,
+                                               max_message_bytes=int(args.max_message_mb * 1024 * 1024)))
+    print(f"chi0 serve: {args.policy} on ws://{args.host}:{args.port} (health: /healthz)", flush=True)
+    asyncio.run(server.serve_forever())
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("serve", help="serve a policy checkpoint over openpi's websocket protocol")
+    p.add_argument("--policy", required=True, help="chi0 checkpoint folder")
+    p.add_argument("--host", default="127.0.0.1", help="bind address (default loopback only)")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--api-key", default=None, help="require 'Authorization: Api-Key KEY' (or set CHI0_API_KEY)")
+    p.add_argument("--max-message-mb", type=float, default=32.0, help="largest accepted request (MiB)")
+    p.add_argument("--num-steps", type=int, default=None, help="flow sampling steps (default: checkpoint's)")
+    p.add_argument("--indicator", choices=("positive", "negative"), default=None,
+                   help="advantage indicator used when a request gives none")
+    p.add_argument("--seed", type=int, default=0, help="sampling noise seed")
+    p.set_defaults(handler=_run)

@@ -1,0 +1,118 @@
+"""`chi0 deploy` as a library call: load a policy (checkpoint or ws:// server), drive a robot, report."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from chi0.deploy.buffers import make_buffer
+from chi0.deploy.robot import SimRobot, make_robot
+from chi0.deploy.runtime import AsyncRuntime, RunResult, SimRunConfig, run_simulated
+from chi0.deploy.safety import SafetyConfig, SafetyLayer
+from chi0.utils import get_logger, summary_line, write_result
+
+__all__ = ["DeployConfig", "load_any_policy", "robot_safety", "run_deploy"]
+
+log = get_logger(__name__)
+
+
+def load_any_policy(spec: str, *, api_key: str | None = None, obs_format: str = "lerobot",
+                    seed: int | None = 0, **policy_kwargs: Any) -> Any:
+    """`ws://HOST:PORT` → a `WebsocketPolicy`; anything else → a chi0 checkpoint folder via `load_policy`."""
+    if spec.startswith(("ws://", "wss://")):
+        from chi0.deploy.client import WebsocketPolicy
+
+        return WebsocketPolicy(spec, api_key=api_key, obs_format=obs_format)  # type: ignore[arg-type]
+    path = Path(spec)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: policy checkpoint folder not found (or pass ws://HOST:PORT)")
+    from chi0.policy import load_policy
+
+    return load_policy(path, seed=seed, **policy_kwargs)
+
+
+def robot_safety(robot: Any, action_dim: int | None, max_delta: float | None) -> SafetyLayer:
+    """Safety limits from the robot's action bounds (when it has them) and a max change per tick."""
+    limits = getattr(robot, "action_limits", None)
+    lo, hi = (None, None) if limits is None else (limits[0].tolist(), limits[1].tolist())
+    return SafetyLayer(SafetyConfig(lower=lo, upper=hi, max_delta=max_delta, action_dim=action_dim))
+
+
+def env_kwargs_for(policy: Any) -> dict[str, Any]:
+    """Ask the simulator for what the policy consumes: pixels for its cameras at its image size."""
+    meta = policy.metadata
+    if not meta.cameras:
+        return {"obs": "state"}
+    kw: dict[str, Any] = {"obs": "pixels", "cameras": tuple(meta.cameras)}
+    shape = (meta.extra or {}).get("image_shape")
+    if shape and len(shape) == 3:
+        kw["image_size"] = (int(shape[1]), int(shape[2]))
+    return kw
+
+
+@dataclass
+class DeployConfig:
+    policy: str = ""
+    robot: str = "sim:transfer_cube"
+    buffer: str = "smoothing"
+    buffer_params: dict[str, Any] = field(default_factory=dict)
+    latency: int | None = None
+    """Injected delay in control ticks → simulated time; None → wall-clock time at `rate`."""
+    rate: float | None = None
+    steps: int = 400
+    episodes: int = 1
+    seed: int = 0
+    max_delta: float | None = 0.2
+    api_key: str | None = None
+    obs_format: str = "lerobot"
+    indicator: str | None = None
+    inference_rate: float | None = None
+    realtime_priority: int | None = None
+    out: str | None = None
+
+
+def run_deploy(cfg: DeployConfig) -> dict[str, Any]:
+    """Run `cfg.episodes` episodes and return (and optionally write) the result summary."""
+    api_key = cfg.api_key or os.environ.get("CHI0_API_KEY")
+    policy = load_any_policy(cfg.policy, api_key=api_key, obs_format=cfg.obs_format, seed=cfg.seed)
+    episodes: list[dict[str, Any]] = []
+    for e in range(cfg.episodes):
+        kw = env_kwargs_for(policy) if cfg.robot.startswith("sim:") else {}
+        robot = make_robot(cfg.robot, seed=cfg.seed + e, **kw)
+        try:
+            robot.reset(seed=cfg.seed + e)
+            safety = robot_safety(robot, policy.metadata.action_dim or None, cfg.max_delta)
+            buffer = make_buffer(cfg.buffer, **cfg.buffer_params)
+            res: RunResult
+            if cfg.latency is not None:
+                res = run_simulated(policy, robot, buffer, safety=safety, config=SimRunConfig(
+                    delay=cfg.latency, max_steps=cfg.steps, indicator=cfg.indicator))
+            else:
+                res = AsyncRuntime(policy, robot, buffer, safety=safety, rate_hz=cfg.rate,
+                                   inference_rate_hz=cfg.inference_rate, indicator=cfg.indicator,
+                                   realtime_priority=cfg.realtime_priority).run(
+                    max_steps=cfg.steps)
+            episodes.append({"episode": e, "seed": cfg.seed + e, **res.summary()})
+        finally:
+            if isinstance(robot, SimRobot):
+                robot.close()
+    if hasattr(policy, "close"):
+        policy.close()
+    result: dict[str, Any] = {
+        "config": {k: v for k, v in asdict(cfg).items() if k != "api_key"},
+        "clock": "simulated" if cfg.latency is not None else "wall",
+        "episodes": episodes,
+        "success_rate": float(np.mean([bool(ep.get("is_success", False)) for ep in episodes])),
+        "mean_score": float(np.mean([float(ep.get("score", 0.0)) for ep in episodes])),
+    }
+    if cfg.out:
+        out = Path(cfg.out)
+        out.mkdir(parents=True, exist_ok=True)
+        result["result_path"] = str(write_result(out / "deploy_result.json", "deploy", result))
+    print(summary_line("deploy", buffer=cfg.buffer, clock=result["clock"], episodes=cfg.episodes,
+                       success_rate=result["success_rate"], mean_score=result["mean_score"]))
+    return result
