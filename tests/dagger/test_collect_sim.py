@@ -9,10 +9,10 @@ import pytest
 
 pytest.importorskip("gym_aloha")
 
-from chi0.cli.dagger import make_deploy_runner
 from chi0.dagger import CollectConfig, DetectorConfig, collect
 from chi0.data import open_dataset
 from chi0.policy import PolicyMetadata
+from chi0.recipe.parts import make_deploy_runner
 
 
 class HoldPolicy:

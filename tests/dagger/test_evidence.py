@@ -9,10 +9,10 @@ pytest.importorskip("gym_aloha")
 
 @pytest.mark.slow
 def test_evidence_pipeline_tiny(tmp_path):
-    from chi0.cli.dagger import default_evidence_parts
     from chi0.dagger.detect import DetectorConfig
     from chi0.dagger.evidence import EvidenceConfig, run_dagger_evidence
     from chi0.data import open_dataset
+    from chi0.recipe.parts import default_evidence_parts
     from chi0.sim.collect import CollectConfig as DemoConfig
     from chi0.sim.collect import collect as collect_demos
 

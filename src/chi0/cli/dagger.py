@@ -3,62 +3,11 @@
 from __future__ import annotations
 
 import argparse
-from typing import Any
-
-
-def make_deploy_runner(buffer: str = "smoothing", delay: int = 0, max_delta: float | None = 0.2,
-                       request_every: int | None = None) -> Any:
-    """The deploy runtime as a DAgger `PolicyRunner` (composition lives here, not in the pillars).
-
-    `request_every`: control ticks between policy requests (None = back-to-back, as `chi0 deploy`)."""
-    from chi0.deploy.buffers import make_buffer
-    from chi0.deploy.jobs import robot_safety
-    from chi0.deploy.runtime import SimRunConfig, run_simulated
-
-    def run(policy: Any, robot: Any, max_steps: int) -> Any:
-        safety = robot_safety(robot, policy.metadata.action_dim, max_delta)
-        return run_simulated(policy, robot, make_buffer(buffer),
-                             config=SimRunConfig(delay=delay, max_steps=max_steps, request_every=request_every),
-                             safety=safety)
-
-    return run
-
-
-def default_evidence_parts(*, train_steps: int = 2000, trials: int = 10, buffer: str = "smoothing",
-                           seed: int = 0, request_every: int | None = 10) -> dict[str, Any]:
-    """The built-in trainer, the simulated evaluation and the deploy runtime, as the evidence needs them."""
-    from pathlib import Path
-
-    from chi0.deploy.jobs import load_any_policy
-    from chi0.eval.metrics import average_score, retry_cost, success_rate, throughput
-    from chi0.eval.records import read_records
-    from chi0.eval.sim import SimTrialConfig, run_sim_trials
-    from chi0.train import TrainConfig, train_policy
-
-    def train_fn(dataset: Path, out: Path) -> Path:
-        if (out / "config.json").is_file():
-            return out  # trained in an earlier (interrupted) run
-        return Path(train_policy(dataset, out, TrainConfig(steps=train_steps, seed=seed)).checkpoint)
-
-    def eval_fn(ckpt: Path, task: str, perturbations: Any, out: Path) -> dict[str, Any]:
-        records = out / "trials.jsonl"
-        if records.exists():
-            records.unlink()
-        run_sim_trials(ckpt, records, SimTrialConfig(task=task, trials=trials, buffer=buffer, seed=seed,
-                                                       perturbations=perturbations, request_every=request_every))
-        recs = read_records(records)
-        scores = [r.score if r.score is not None else 0.0 for r in recs]
-        return {"success_rate": success_rate([r.success for r in recs]).to_dict(),
-                "throughput": throughput([r.success for r in recs], [r.duration_s for r in recs]).to_dict(),
-                "retry_cost": retry_cost([r.retries for r in recs]).to_dict(),
-                "average_score": average_score(scores).to_dict(), "trials": len(recs)}
-
-    return {"train_fn": train_fn, "eval_fn": eval_fn, "load_policy": lambda p: load_any_policy(str(p), seed=seed),
-            "runner": make_deploy_runner(buffer, request_every=request_every)}
 
 
 def _evidence(args: argparse.Namespace) -> int:
     from chi0.dagger.evidence import EvidenceConfig, run_dagger_evidence
+    from chi0.recipe.parts import default_evidence_parts
 
     cfg = EvidenceConfig(task=args.task, arms=tuple(a for a in args.arms.split(",") if a), slip_prob=args.slip_prob,
                          heuristic_episodes=args.heuristic_episodes)
@@ -90,6 +39,8 @@ def _run(args: argparse.Namespace) -> int:
         from chi0.deploy.jobs import load_any_policy
 
         policy = load_any_policy(args.policy, seed=args.seed)
+        from chi0.recipe.parts import make_deploy_runner
+
         runner = make_deploy_runner(args.buffer, args.latency, args.max_delta, args.request_every or None)
     elif args.policy:
         raise ValueError("--policy is only used with --mode standard (heuristic DAgger runs no policy)")

@@ -1,0 +1,91 @@
+"""Settings of the whole χ0 recipe; `RecipeConfig.quick()` keeps every step but shrinks the counts."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+# The ablation grid: which pillars each variant uses.
+VARIANTS: dict[str, tuple[str, ...]] = {
+    "baseline": (),
+    "MA": ("MA",),
+    "SA": ("SA",),
+    "TDA": ("TDA",),
+    "MA+SA": ("MA", "SA"),
+    "MA+TDA": ("MA", "TDA"),
+    "SA+TDA": ("SA", "TDA"),
+    "chi0": ("MA", "SA", "TDA"),
+}
+
+BUFFERS = ("sync", "naive_async", "temporal_ensembling", "aggregate", "rtc", "smoothing", "smoothing+rtc")
+
+
+@dataclass
+class RecipeConfig:
+    """Scale settings; the defaults finish within about 20 minutes on a 2-core CPU."""
+
+    task: str = "transfer_cube"
+    obs: str = "state"
+    seed: int = 0
+    # data
+    demo_episodes: int = 40
+    heuristic_episodes: int = 12  # half are the OOD validation set, half join the TDA training data
+    standard_episodes: int = 6
+    mirror_ratio: float = 0.5
+    time_scale_ratio: float = 0.3
+    workers: int = 2
+    # training
+    train_steps: int = 600
+    batch_size: int = 64
+    n_subsets: int = 4
+    merge_strategies: tuple[str, ...] = ("average", "inverse_loss", "gradient_descent",
+                                         "adaptive_gradient_descent", "greedy", "greedy_soup")
+    merge_val_batches: int = 4
+    gd_iterations: int = 20
+    estimator_steps: int = 600
+    estimator_seeds: tuple[int, ...] = (0, 1)
+    advantage_interval: int = 50
+    advantage_top: float = 0.3
+    # evaluation
+    trials: int = 10
+    latency: int = 8
+    request_every: int = 10  # a chunk request every 10 ticks: 5 Hz inference at 50 Hz control
+    buffer_delays: tuple[int, ...] = (0, 4, 8, 12)
+    buffer_trials: int = 5
+    slip_prob: float = 0.01
+    action_noise: float = 0.0
+    max_steps: int | None = None  # None: the task's episode limit
+    threads: int = 1  # torch threads: small models train fastest on one thread per process
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def quick(cls, **overrides: Any) -> RecipeConfig:
+        """Every step of the recipe at toy counts (about 3 minutes on 2 cores): checks the wiring."""
+        base = dict(demo_episodes=8, heuristic_episodes=4, standard_episodes=2, train_steps=40, batch_size=32,
+                    merge_val_batches=2, gd_iterations=3, estimator_steps=40, estimator_seeds=(0,), trials=2,
+                    buffer_delays=(8,), buffer_trials=1, max_steps=150, workers=1,
+                    merge_strategies=("average", "inverse_loss", "gradient_descent", "greedy", "greedy_soup"))
+        base.update(overrides)
+        return cls(**base).validate()
+
+    def validate(self) -> RecipeConfig:
+        if self.demo_episodes < self.n_subsets + 1:
+            raise ValueError(f"demo_episodes={self.demo_episodes}: need at least n_subsets+1={self.n_subsets + 1}")
+        if self.heuristic_episodes < 2:
+            raise ValueError(f"heuristic_episodes={self.heuristic_episodes}: need >= 2 (validation + training)")
+        if not 0.0 < self.advantage_top < 1.0:
+            raise ValueError(f"advantage_top={self.advantage_top}: expected in (0, 1)")
+        if self.trials < 1 or self.train_steps < 1:
+            raise ValueError("trials and train_steps must be >= 1")
+        for name in ("mirror_ratio", "time_scale_ratio"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"{name}={value}: expected in [0, 1]")
+        return self
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def replace(self, **changes: Any) -> RecipeConfig:
+        return dataclasses.replace(self, **changes).validate()

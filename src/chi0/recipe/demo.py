@@ -1,0 +1,46 @@
+"""`run_demo`: the whole χ0 recipe on the simulated default, resumable, with one report at the end."""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+from chi0.recipe.config import RecipeConfig
+from chi0.recipe.pipeline import build_steps
+from chi0.recipe.report import write_recipe_report
+from chi0.recipe.runner import StepRunner
+from chi0.utils import get_logger, read_json, summary_line, write_json
+
+log = get_logger(__name__)
+
+
+def run_demo(out: str | os.PathLike[str], config: RecipeConfig | None = None) -> dict[str, Any]:
+    """Run (or resume) every step in `out`; write `out/report.md` and `out/report.json`."""
+    cfg = (config or RecipeConfig()).validate()
+    import torch
+
+    torch.set_num_threads(cfg.threads)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    config_path = out / "recipe_config.json"
+    if config_path.exists() and read_json(config_path) != cfg.to_json():
+        log.info("%s: settings changed since the last run; changed steps are recomputed", out)
+    write_json(config_path, cfg.to_json())
+    t0 = time.perf_counter()
+
+    def announce(i: int, n: int, name: str, skipped: bool) -> None:
+        state = "already done, reusing" if skipped else "running"
+        print(f"[{i + 1}/{n}] {name}: {state}", flush=True)
+
+    runner = StepRunner(out, build_steps(cfg))
+    outputs = runner.run(on_step=announce)
+    payload = write_recipe_report(outputs, out, config=cfg.to_json(), seconds=runner.seconds())
+    verdicts = {f"claim{c['claim']}": c["verdict"] for c in payload["claims"]}
+    grid = payload["models"]
+    print(summary_line("chi0 demo", seconds=round(time.perf_counter() - t0, 1),
+                       baseline_sr=grid["grid/baseline"]["success_rate"]["mean"],
+                       chi0_sr=grid["grid/chi0"]["success_rate"]["mean"], report=str(out / "report.md"),
+                       **verdicts), flush=True)
+    return payload

@@ -1,0 +1,313 @@
+"""The χ0 recipe's steps on the simulated benchmark, each a function of its folder and earlier outputs.
+
+Data flows: expert demos → Model Arithmetic (subsets, candidates, merges; its full-data model
+is the plain-BC baseline) → Stage Advantage (estimators, labels, conditioned policy) →
+Train-Deploy Alignment data (DAgger, mirror, time-scale) → pillar combinations → buffer
+comparison → the ablation grid's simulated trials. Every step returns JSON-able outputs
+that later steps and the report read; paths are stored as strings.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from chi0.recipe.config import VARIANTS, RecipeConfig
+from chi0.recipe.parts import make_deploy_runner, summarise_records, train_checkpoint
+from chi0.recipe.runner import Step
+from chi0.utils import get_logger
+
+log = get_logger(__name__)
+
+TDA_BUFFER = "smoothing+rtc"
+PLAIN_BUFFER = "sync"
+
+
+def _perturbations(cfg: RecipeConfig) -> dict[str, float]:
+    return {"slip_prob": cfg.slip_prob, "action_noise": cfg.action_noise}
+
+
+def _train_overrides(cfg: RecipeConfig) -> dict[str, Any]:
+    """The `TrainConfig` fields the recipe sets; everything else keeps the trainer's defaults."""
+    return {"steps": cfg.train_steps, "batch_size": cfg.batch_size, "seed": cfg.seed,
+            "warmup_steps": min(100, max(1, cfg.train_steps // 10)), "val_every": max(cfg.train_steps, 1),
+            "val_batches": 2}
+
+
+def _train_config(cfg: RecipeConfig) -> Any:
+    from chi0.train import TrainConfig
+
+    return TrainConfig(**_train_overrides(cfg))
+
+
+def _with_intervention(root: Path, out: Path, value: int) -> Path:
+    """The same dataset with a constant per-frame `intervention` column, so it merges with DAgger data."""
+    from chi0.data import open_dataset, with_columns
+
+    if (out / "meta" / "info.json").is_file():
+        return out
+    ds = open_dataset(root)
+    if "intervention" in ds.features:
+        return root
+    cols = {"intervention": ({"dtype": "int64", "shape": [1], "names": None},
+                             [np.full(n, value, dtype=np.int64) for n in ds.episode_lengths])}
+    return Path(with_columns(root, out, cols, overwrite=True))
+
+
+def _ma(cfg: RecipeConfig, dataset: Path, out: Path, ood_val: Path, *, strategies: tuple[str, ...],
+        full_baseline: bool, val_episodes: int) -> dict[str, Any]:
+    from chi0.arithmetic import WorkflowConfig, run_model_arithmetic
+
+    wcfg = WorkflowConfig(n_subsets=cfg.n_subsets, seed=42, val_episodes=val_episodes, strategies=list(strategies),
+                          train_overrides=_train_overrides(cfg),
+                          full_baseline=full_baseline, batch_size=cfg.batch_size, num_batches=cfg.merge_val_batches,
+                          gd_iterations=cfg.gd_iterations)
+    return run_model_arithmetic(dataset, out, wcfg, ood_val=ood_val)
+
+
+# ---------------------------------------------------------------- steps
+
+
+def step_demos(cfg: RecipeConfig):
+    def run(folder: Path, prev: dict[str, Any]) -> dict[str, Any]:
+        from chi0.sim.collect import CollectConfig, collect
+
+        out = folder / "demos"
+        if not (out / "meta" / "info.json").is_file():
+            collect(out, CollectConfig(task=cfg.task, episodes=cfg.demo_episodes, obs=cfg.obs, seed=cfg.seed,
+                                       workers=cfg.workers, overwrite=True))
+        from chi0.data import open_dataset
+
+        ds = open_dataset(out)
+        return {"demos": str(out), "episodes": ds.num_episodes, "frames": ds.num_frames}
+
+    return run
+
+
+def step_heuristic_dagger(cfg: RecipeConfig):
+    def run(folder: Path, prev: dict[str, Any]) -> dict[str, Any]:
+        from chi0.dagger import CollectConfig, collect
+        from chi0.data import open_dataset, select_episodes
+
+        raw = folder / "heuristic"
+        if not (raw / "meta" / "info.json").is_file():
+            collect(raw, CollectConfig(task=cfg.task, mode="heuristic", episodes=cfg.heuristic_episodes,
+                                       seed=cfg.seed + 10_000, obs=cfg.obs))
+        ds = open_dataset(raw)
+        if ds.num_episodes < 2:
+            raise ValueError(f"{raw}: heuristic DAgger kept {ds.num_episodes} episode(s); need >= 2")
+        half = ds.num_episodes // 2
+        val = select_episodes(raw, list(range(half)), folder / "ood_val", overwrite=True)
+        train = select_episodes(raw, list(range(half, ds.num_episodes)), folder / "heuristic_train", overwrite=True)
+        return {"heuristic": str(raw), "ood_val": str(val), "heuristic_train": str(train),
+                "episodes": ds.num_episodes, "frames": ds.num_frames}
+
+    return run
+
+
+def step_model_arithmetic(cfg: RecipeConfig):
+    def run(folder: Path, prev: dict[str, Any]) -> dict[str, Any]:
+        demos = Path(prev["demos"]["demos"])
+        report = _ma(cfg, demos, folder, Path(prev["heuristic_dagger"]["ood_val"]), strategies=cfg.merge_strategies,
+                     full_baseline=True, val_episodes=max(2, cfg.demo_episodes // 10))
+        split_dir = folder / "split"
+        return {"report": str(folder / "model_arithmetic_report.json"),
+                "full_data": str(folder / "full_data"),
+                "in_domain_val": str(split_dir / report["split"]["val_dir"]),
+                "baseline": report["full_baseline"],
+                "candidates": report["candidates"],
+                "validation": {name: {model: {k: v for k, v in row.items() if k != "alpha"} | {
+                    "alpha": row.get("alpha")} for model, row in ev["models"].items()}
+                    for name, ev in report["validation"].items()}}
+
+    return run
+
+
+def step_stage_advantage(cfg: RecipeConfig):
+    def run(folder: Path, prev: dict[str, Any]) -> dict[str, Any]:
+        from chi0.advantage import AdvantageTrainConfig, compare_estimators, label_dataset
+
+        ma = prev["model_arithmetic"]
+        train_data, heldout = Path(ma["full_data"]), Path(ma["in_domain_val"])
+        est_dir = folder / "estimators"
+        comparison = compare_estimators(train_data, heldout, out_dir=est_dir, seeds=cfg.estimator_seeds,
+                                        config=AdvantageTrainConfig(steps=cfg.estimator_steps, seed=cfg.seed),
+                                        interval=cfg.advantage_interval, top=cfg.advantage_top, per_stage=True)
+        seed0 = cfg.estimator_seeds[0]
+        labelled: dict[str, str] = {}
+        for variant in ("stage", "value"):
+            out = folder / f"demos_{variant}_labelled"
+            if not (out / "meta" / "info.json").is_file():
+                label_dataset(train_data, est_dir / variant / f"seed{seed0}", out, interval=cfg.advantage_interval,
+                              top=cfg.advantage_top, per_stage=True, overwrite=True)
+            labelled[variant] = str(out)
+        sa = train_checkpoint(labelled["stage"], folder / "policy_stage", _train_config(cfg))
+        value = train_checkpoint(labelled["value"], folder / "policy_value", _train_config(cfg))
+        return {"comparison": str(est_dir / "comparison.json"), "rows": comparison["rows"],
+                "stage_estimator": str(est_dir / "stage" / f"seed{seed0}"),
+                "labelled": labelled, "policy_stage": str(sa), "policy_value": str(value)}
+
+    return run
+
+
+def step_tda_data(cfg: RecipeConfig):
+    def run(folder: Path, prev: dict[str, Any]) -> dict[str, Any]:
+        from chi0.dagger import CollectConfig, collect
+        from chi0.data import merge_datasets, open_dataset
+        from chi0.data.augment import MirrorConfig, TimeScaleConfig, mirror_dataset, time_scale_dataset
+        from chi0.deploy.jobs import load_any_policy
+
+        ma, hd = prev["model_arithmetic"], prev["heuristic_dagger"]
+        baseline = ma["baseline"]
+        standard = folder / "standard"
+        if not (standard / "meta" / "info.json").is_file():
+            collect(standard, CollectConfig(task=cfg.task, mode="standard", episodes=cfg.standard_episodes,
+                                            seed=cfg.seed + 20_000, obs=cfg.obs, keep_failed=True),
+                    policy=load_any_policy(baseline, seed=cfg.seed),
+                    runner=make_deploy_runner(TDA_BUFFER, cfg.latency, request_every=cfg.request_every))
+        demos_i = _with_intervention(Path(ma["full_data"]), folder / "demos_intervention", 1)
+        plus_heuristic = folder / "demos_heuristic"
+        if not (plus_heuristic / "meta" / "info.json").is_file():
+            merge_datasets([demos_i, Path(hd["heuristic_train"])], plus_heuristic, overwrite=True)
+        dagger_all = folder / "demos_dagger"
+        if not (dagger_all / "meta" / "info.json").is_file():
+            merge_datasets([plus_heuristic, standard], dagger_all, overwrite=True)
+        mirrored = folder / "demos_dagger_mirror"
+        if not (mirrored / "meta" / "info.json").is_file():
+            mirror_dataset(dagger_all, mirrored, config=MirrorConfig(ratio=cfg.mirror_ratio, merge=True,
+                                                                     environment_state="poses", seed=cfg.seed),
+                           overwrite=True)
+        tda = folder / "tda_data"
+        if not (tda / "meta" / "info.json").is_file():
+            time_scale_dataset(mirrored, tda, config=TimeScaleConfig(factor=2, ratio=cfg.time_scale_ratio, merge=True,
+                                                                     seed=cfg.seed), overwrite=True)
+        sizes = {name: open_dataset(p).num_frames for name, p in
+                 (("demos", demos_i), ("standard", standard), ("demos_heuristic", plus_heuristic),
+                  ("demos_dagger", dagger_all), ("tda_data", tda))}
+        heuristic_policy = train_checkpoint(plus_heuristic, folder / "policy_heuristic", _train_config(cfg))
+        tda_policy = train_checkpoint(tda, folder / "policy_tda", _train_config(cfg))
+        return {"tda_data": str(tda), "demos_heuristic": str(plus_heuristic), "frames": sizes,
+                "policy_heuristic": str(heuristic_policy), "policy_tda": str(tda_policy)}
+
+    return run
+
+
+def step_combinations(cfg: RecipeConfig):
+    def run(folder: Path, prev: dict[str, Any]) -> dict[str, Any]:
+        from chi0.advantage import label_dataset
+
+        sa, tda, hd = prev["stage_advantage"], prev["tda_data"], prev["heuristic_dagger"]
+        ood_val = Path(hd["ood_val"])
+        tda_sa = folder / "tda_stage_labelled"
+        if not (tda_sa / "meta" / "info.json").is_file():
+            label_dataset(tda["tda_data"], sa["stage_estimator"], tda_sa, interval=cfg.advantage_interval,
+                          top=cfg.advantage_top, per_stage=True, overwrite=True)
+        sa_tda = train_checkpoint(tda_sa, folder / "policy_sa_tda", _train_config(cfg))
+        merged: dict[str, str] = {}
+        for name, data in (("MA+SA", Path(sa["labelled"]["stage"])), ("MA+TDA", Path(tda["tda_data"])),
+                           ("chi0", tda_sa)):
+            report = _ma(cfg, data, folder / name.replace("+", "_"), ood_val, strategies=("greedy",),
+                         full_baseline=False, val_episodes=0)
+            merged[name] = report["validation"]["ood"]["models"]["greedy"]["checkpoint"]
+        return {"policy_sa_tda": str(sa_tda), "merged": merged, "tda_stage_labelled": str(tda_sa)}
+
+    return run
+
+
+def step_buffers(cfg: RecipeConfig):
+    def run(folder: Path, prev: dict[str, Any]) -> dict[str, Any]:
+        from chi0.deploy.evidence import compare_buffers
+        from chi0.deploy.jobs import load_any_policy
+        from chi0.recipe.config import BUFFERS
+
+        ckpt = prev["tda_data"]["policy_tda"]
+        table = compare_buffers(load_any_policy(ckpt, seed=cfg.seed), task=cfg.task, buffers=BUFFERS,
+                                delays=cfg.buffer_delays, episodes=cfg.buffer_trials, seed=cfg.seed + 30_000,
+                                max_steps=cfg.max_steps or 400, env_kwargs={"perturbations": _perturbations(cfg)},
+                                out=folder / "deploy_compare.json", policy_info={"checkpoint": ckpt})
+        return {"table": str(folder / "deploy_compare.json"), "policy": ckpt, "cells": table["cells"]}
+
+    return run
+
+
+def grid_models(prev: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Every model the evaluation step runs: the ablation grid plus the pillars' own comparisons."""
+    ma, sa, tda, combo = (prev["model_arithmetic"], prev["stage_advantage"], prev["tda_data"], prev["combinations"])
+    ood = ma["validation"]["ood"]
+    grid_ckpt = {"baseline": ma["baseline"], "MA": ood["greedy"]["checkpoint"], "SA": sa["policy_stage"],
+                 "TDA": tda["policy_tda"], "MA+SA": combo["merged"]["MA+SA"], "MA+TDA": combo["merged"]["MA+TDA"],
+                 "SA+TDA": combo["policy_sa_tda"], "chi0": combo["merged"]["chi0"]}
+    models: dict[str, dict[str, Any]] = {}
+    for variant, pillars in VARIANTS.items():
+        models[f"grid/{variant}"] = {"checkpoint": grid_ckpt[variant],
+                                     "buffer": TDA_BUFFER if "TDA" in pillars else PLAIN_BUFFER,
+                                     "indicator": "positive" if "SA" in pillars else None}
+    for val_name, rows in ma["validation"].items():
+        for model, row in rows.items():
+            if model in ("full_data",):
+                continue
+            key = f"ma/{model}" if model == "single_best" else f"ma/{val_name}/{model}"
+            models[key] = {"checkpoint": row["checkpoint"], "buffer": PLAIN_BUFFER, "indicator": None}
+    models["ma/full_data"] = {"checkpoint": ma["baseline"], "buffer": PLAIN_BUFFER, "indicator": None}
+    models["sa/value"] = {"checkpoint": sa["policy_value"], "buffer": PLAIN_BUFFER, "indicator": "positive"}
+    models["dagger/heuristic"] = {"checkpoint": tda["policy_heuristic"], "buffer": PLAIN_BUFFER, "indicator": None}
+    return models
+
+
+def step_evaluate(cfg: RecipeConfig):
+    def run(folder: Path, prev: dict[str, Any]) -> dict[str, Any]:
+        from chi0.eval.sim import SimTrialConfig, run_sim_trials
+
+        results: dict[str, Any] = {}
+        by_ckpt: dict[tuple[str, str, str | None], dict[str, Any]] = {}
+        for name, spec in grid_models(prev).items():
+            key = (spec["checkpoint"], spec["buffer"], spec["indicator"])
+            if key not in by_ckpt:  # the same model run the same way is evaluated once
+                records = folder / (name.replace("/", "__").replace("+", "_") + ".jsonl")
+                if not records.is_file():
+                    tmp = records.with_suffix(".partial")
+                    tmp.unlink(missing_ok=True)
+                    run_sim_trials(spec["checkpoint"], tmp, SimTrialConfig(
+                        task=cfg.task, buffer=spec["buffer"], latency=cfg.latency, trials=cfg.trials,
+                        seed=cfg.seed + 40_000, variant=name, perturbations=_perturbations(cfg),
+                        max_steps=cfg.max_steps, indicator=spec["indicator"], request_every=cfg.request_every))
+                    tmp.replace(records)
+                by_ckpt[key] = summarise_records(records)
+            results[name] = {**spec, **by_ckpt[key]}
+        return {"models": results}
+
+    return run
+
+
+# The config fields each step's result depends on (a change reruns that step and every later one).
+STEP_FIELDS: dict[str, tuple[str, ...]] = {
+    "demos": ("task", "obs", "seed", "demo_episodes"),
+    "heuristic_dagger": ("heuristic_episodes",),
+    "model_arithmetic": ("train_steps", "batch_size", "n_subsets", "merge_strategies", "merge_val_batches",
+                         "gd_iterations"),
+    "stage_advantage": ("estimator_steps", "estimator_seeds", "advantage_interval", "advantage_top"),
+    "tda_data": ("standard_episodes", "mirror_ratio", "time_scale_ratio", "latency", "request_every"),
+    "combinations": (),
+    "buffers": ("buffer_delays", "buffer_trials", "slip_prob", "action_noise", "max_steps"),
+    "evaluate": ("trials", "latency", "request_every", "slip_prob", "action_noise", "max_steps"),
+}
+
+STEP_FUNCTIONS = {
+    "demos": step_demos,
+    "heuristic_dagger": step_heuristic_dagger,
+    "model_arithmetic": step_model_arithmetic,
+    "stage_advantage": step_stage_advantage,
+    "tda_data": step_tda_data,
+    "combinations": step_combinations,
+    "buffers": step_buffers,
+    "evaluate": step_evaluate,
+}
+
+
+def build_steps(cfg: RecipeConfig) -> list[Step]:
+    """The recipe as resumable steps, in order."""
+    settings = cfg.to_json()
+    return [Step(name, make(cfg), {k: settings[k] for k in STEP_FIELDS[name]})
+            for name, make in STEP_FUNCTIONS.items()]

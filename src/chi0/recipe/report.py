@@ -1,0 +1,167 @@
+"""The recipe's report: one markdown page with tables, figures and a verdict per claim, plus JSON.
+
+Every number in it is read from the step outputs of this run (nothing is typed in), so the
+report can be regenerated from `steps.json` alone.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+from chi0.recipe.claims import evaluate_claims
+from chi0.recipe.config import VARIANTS
+from chi0.utils import atomic_write_text, write_result
+
+
+def _pm(metric: dict[str, Any] | None, digits: int = 1) -> str:
+    if not metric or metric.get("mean") is None:
+        return "—"
+    se = metric.get("se")
+    se_s = "n/a" if se is None or not math.isfinite(float(se)) else f"{float(se):.{digits}f}"
+    return f"{float(metric['mean']):.{digits}f} ± {se_s}"
+
+
+def _model_table(models: dict[str, Any], names: list[str], label: dict[str, str] | None = None) -> list[str]:
+    lines = ["| model | buffer | SR % | throughput /h | retries | score |", "|---|---|---|---|---|---|"]
+    for name in names:
+        m = models[name]
+        lines.append(f"| {(label or {}).get(name, name)} | {m['buffer']} | {_pm(m['success_rate'])} | "
+                     f"{_pm(m['throughput'], 1)} | {_pm(m['retry_cost'], 2)} | {_pm(m['average_score'])} |")
+    return lines
+
+
+def _fmt(x: Any, digits: int = 4) -> str:
+    if x is None:
+        return "—"
+    if isinstance(x, float):
+        return "inf" if math.isinf(x) else f"{x:.{digits}g}"
+    return str(x)
+
+
+def plot_grid(models: dict[str, Any], path: Path) -> Path:
+    """Bar chart of the ablation grid: SR, throughput, retry cost, score with SE error bars."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    variants = list(VARIANTS)
+    metrics = (("success_rate", "success rate (%)"), ("throughput", "throughput (tasks/h)"),
+               ("retry_cost", "retries / episode"), ("average_score", "score (/100)"))
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.6))
+    for ax, (key, title) in zip(axes, metrics):
+        means = [models[f"grid/{v}"][key]["mean"] or 0.0 for v in variants]
+        errs = [models[f"grid/{v}"][key]["se"] or 0.0 for v in variants]
+        colours = ["#999999" if v == "baseline" else "#d62728" if v == "chi0" else "#1f77b4" for v in variants]
+        ax.bar(range(len(variants)), means, yerr=errs, color=colours, capsize=3)
+        ax.set_xticks(range(len(variants)), variants, rotation=45, ha="right", fontsize=8)
+        ax.set_title(title, fontsize=10)
+    fig.suptitle("χ0 ablation grid (mean ± SE over trials)")
+    fig.tight_layout()
+    tmp = path.with_name(f".tmp-{path.name}")
+    fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    tmp.replace(path)
+    return path
+
+
+def plot_buffers(cells: list[dict[str, Any]], path: Path) -> Path:
+    """Success rate and chunk-boundary jump per buffer, one line per injected delay."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    buffers = list(dict.fromkeys(c["buffer"] for c in cells))
+    delays = sorted({c["delay"] for c in cells})
+    fig, axes = plt.subplots(1, 2, figsize=(12, 3.6))
+    width = 0.8 / max(len(delays), 1)
+    for j, d in enumerate(delays):
+        row = {c["buffer"]: c for c in cells if c["delay"] == d}
+        xs = [i + (j - (len(delays) - 1) / 2) * width for i in range(len(buffers))]
+        for ax, key in zip(axes, ("success_rate", "boundary_jump")):
+            vals = [row[b][key] if b in row and row[b][key] == row[b][key] else 0.0 for b in buffers]
+            errs = [row[b].get(f"{key}_se") or 0.0 if b in row else 0.0 for b in buffers]
+            ax.bar(xs, vals, width=width, yerr=errs, capsize=2, label=f"d={d}")
+    for ax, title in zip(axes, ("success rate", "jump at chunk boundaries (rad)")):
+        ax.set_xticks(range(len(buffers)), buffers, rotation=30, ha="right", fontsize=8)
+        ax.set_title(title, fontsize=10)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    tmp = path.with_name(f".tmp-{path.name}")
+    fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    tmp.replace(path)
+    return path
+
+
+def write_recipe_report(outputs: dict[str, Any], out_dir: Path, *, config: dict[str, Any],
+                        seconds: dict[str, float]) -> dict[str, Any]:
+    """Write `report.md`, `report.json` and figures into `out_dir`; return the JSON payload."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    outputs = {**outputs, "_config": config}
+    claims = evaluate_claims(outputs)
+    models = outputs["evaluate"]["models"]
+    grid_png = plot_grid(models, out_dir / "ablation_grid.png")
+    buffers_png = plot_buffers(outputs["buffers"]["cells"], out_dir / "buffers.png")
+    ma = outputs["model_arithmetic"]
+    sa = outputs["stage_advantage"]
+
+    lines = ["# χ0 recipe report", "",
+             f"Task `{config['task']}`, {config['obs']} observations, seed {config['seed']}; "
+             f"{config['trials']} trials per model, injected inference delay {config['latency']} control steps, "
+             f"slip probability {config['slip_prob']}. Total time {sum(seconds.values()):.0f} s.", "",
+             "## Claims", "", "| # | claim | verdict | evidence |", "|---|---|---|---|"]
+    for c in claims:
+        ev = "; ".join(f"{x['comparison']}: {_fmt(x['a'], 3)} vs {_fmt(x['b'], 3)} ({x['status']})"
+                       for x in c["comparisons"])
+        if "loss_verdict" in c:
+            ev += f"; by OOD validation loss: {c['loss_verdict']}"
+        if "chi0_over_baseline" in c:
+            ev += f"; χ0 / baseline success = {_fmt(c['chi0_over_baseline'], 3)}×"
+        lines.append(f"| {c['claim']} | {c['text']} | **{c['verdict']}** | {ev} |")
+    lines += ["", "A comparison holds when its difference exceeds the combined standard error; "
+              "*supported* = all hold, *contradicted* = one fails beyond noise, else *inconclusive*.", "",
+              "## Ablation grid", "", f"![ablation grid]({grid_png.name})", ""]
+    lines += _model_table(models, [f"grid/{v}" for v in VARIANTS], {f"grid/{v}": v for v in VARIANTS})
+    lines += ["", "## Model Arithmetic", "",
+              "| strategy | OOD val loss | in-domain val loss | α (OOD) |", "|---|---|---|---|"]
+    for name, row in ma["validation"]["ood"].items():
+        idr = ma["validation"].get("in_domain", {}).get(name, {})
+        alpha = row.get("alpha")
+        alpha_s = "—" if alpha is None else "[" + ", ".join(f"{a:.2f}" for a in alpha) + "]"
+        lines.append(f"| {name} | {_fmt(row['loss'])} | {_fmt(idr.get('loss'))} | {alpha_s} |")
+    ma_models = [k for k in models if k.startswith("ma/")]
+    lines += ["", *_model_table(models, ma_models)]
+    lines += ["", "## Stage Advantage", "", "| estimator | MSTD ↓ | SFR ↑ | progress ρ ↑ | indicator agreement ↑ |",
+              "|---|---|---|---|---|"]
+    for name, row in sa["rows"].items():
+        lines.append(f"| {name} | " + " | ".join(
+            f"{_fmt(row[k]['mean'])} ± {_fmt(row[k].get('sem'), 2)}"
+            for k in ("mstd", "sfr", "progress_spearman", "indicator_agreement")) + " |")
+    lines += ["", f"Plots of the per-episode cumulative value: `{Path(sa['comparison']).parent / 'plots'}`.", ""]
+    lines += _model_table(models, ["grid/baseline", "grid/SA", "sa/value"],
+                          {"grid/baseline": "plain BC", "grid/SA": "stage-conditioned", "sa/value": "value-conditioned"})
+    lines += ["", "## Train-Deploy Alignment", "", "Training frames: " + ", ".join(
+        f"{k} {v}" for k, v in outputs["tda_data"]["frames"].items()), ""]
+    lines += _model_table(models, ["grid/baseline", "dagger/heuristic", "grid/TDA"],
+                          {"grid/baseline": "demos only", "dagger/heuristic": "+ heuristic DAgger",
+                           "grid/TDA": "+ DAgger + mirror + time-scale"})
+    lines += ["", f"Buffers with the TDA policy (`{outputs['buffers']['policy']}`):", "",
+              f"![buffers]({buffers_png.name})", "",
+              "| buffer | delay | SR | score | retries | mean abs jerk | boundary jump |",
+              "|---|---|---|---|---|---|---|"]
+    for c in outputs["buffers"]["cells"]:
+        lines.append(f"| {c['buffer']} | {c['delay']} | {_fmt(c['success_rate'], 3)} | {_fmt(c['score'], 3)} | "
+                     f"{_fmt(c['retries'], 3)} | {_fmt(c['mean_abs_jerk'], 3)} | {_fmt(c['boundary_jump'], 3)} |")
+    lines += ["", "## Time per step", "", "| step | seconds |", "|---|---|"]
+    lines += [f"| {k} | {v:.1f} |" for k, v in seconds.items()]
+    atomic_write_text(out_dir / "report.md", "\n".join(lines) + "\n")
+    payload = {"config": config, "claims": claims, "models": models, "buffers": outputs["buffers"]["cells"],
+               "model_arithmetic": ma["validation"], "stage_advantage": sa["rows"],
+               "tda_frames": outputs["tda_data"]["frames"], "seconds": seconds,
+               "figures": [grid_png.name, buffers_png.name]}
+    write_result(out_dir / "report.json", "chi0.demo", payload)
+    return payload

@@ -1,0 +1,75 @@
+"""`chi0 demo --quick` end to end: every step runs, the report is complete, and its numbers are the run's."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from chi0.eval.metrics import success_rate
+from chi0.eval.records import read_records
+from chi0.recipe.claims import CLAIMS
+from chi0.recipe.config import VARIANTS, RecipeConfig
+from chi0.recipe.pipeline import STEP_FUNCTIONS
+
+pytestmark = [pytest.mark.slow, pytest.mark.sim]
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    from chi0.recipe.demo import run_demo
+
+    out = tmp_path_factory.mktemp("demo")
+    payload = run_demo(out, RecipeConfig.quick())
+    return out, payload
+
+
+def test_report_has_every_claim_and_grid_variant(quick_run: tuple[Path, dict]) -> None:
+    out, payload = quick_run
+    on_disk = json.loads((out / "report.json").read_text())
+    assert on_disk["job"] == "chi0.demo"
+    assert [c["claim"] for c in on_disk["claims"]] == sorted(CLAIMS)
+    assert {c["verdict"] for c in on_disk["claims"]} <= {"supported", "contradicted", "inconclusive"}
+    for variant in VARIANTS:
+        assert f"grid/{variant}" in on_disk["models"]
+    for name in ("ablation_grid.png", "buffers.png", "report.md"):
+        assert (out / name).stat().st_size > 0
+    md = (out / "report.md").read_text()
+    for c in on_disk["claims"]:
+        assert f"**{c['verdict']}**" in md
+    assert set(json.loads((out / "steps.json").read_text())) == set(STEP_FUNCTIONS)
+
+
+def test_every_success_rate_is_recomputed_from_the_trial_records(quick_run: tuple[Path, dict]) -> None:
+    _, payload = quick_run
+    cfg = RecipeConfig.quick()
+    for name, model in payload["models"].items():
+        records = read_records(model["records"])
+        assert len(records) == cfg.trials, name
+        expected = success_rate([r.success for r in records])
+        assert math.isclose(model["success_rate"]["mean"], expected.mean), name
+        assert model["checkpoint"] and Path(model["checkpoint"], "model.safetensors").is_file(), name
+
+
+def test_grid_deploys_tda_variants_with_smoothing_and_sa_with_positive(quick_run: tuple[Path, dict]) -> None:
+    _, payload = quick_run
+    for variant, pillars in VARIANTS.items():
+        model = payload["models"][f"grid/{variant}"]
+        assert (model["buffer"] == "smoothing+rtc") == ("TDA" in pillars)
+        assert (model["indicator"] == "positive") == ("SA" in pillars)
+        records = read_records(model["records"])
+        assert all(r.extra["latency"] == RecipeConfig.quick().latency for r in records)
+
+
+def test_rerun_resumes_without_redoing_steps(quick_run: tuple[Path, dict], capsys) -> None:
+    from chi0.recipe.demo import run_demo
+
+    out, payload = quick_run
+    before = (out / "steps.json").read_text()
+    again = run_demo(out, RecipeConfig.quick())
+    printed = capsys.readouterr().out
+    assert printed.count("already done, reusing") == len(STEP_FUNCTIONS)
+    assert (out / "steps.json").read_text() == before
+    assert again["claims"] == payload["claims"]

@@ -1,0 +1,49 @@
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from chi0.recipe.runner import Step, StepRunner
+
+
+def _steps(calls: list[str], fail_at: str | None = None, scale: int = 1) -> list[Step]:
+    def make(name: str):
+        def fn(folder: Path, prev: dict) -> dict:
+            calls.append(name)
+            if name == fail_at:
+                raise RuntimeError(f"{name} interrupted")
+            (folder / "out.txt").write_text(name)
+            total = sum(v["value"] for v in prev.values())
+            return {"value": total + scale}
+        return fn
+
+    return [Step("a", make("a"), {"scale": scale}), Step("b", make("b")), Step("c", make("c"))]
+
+
+def test_resume_skips_finished_steps(tmp_path: Path) -> None:
+    calls: list[str] = []
+    with pytest.raises(RuntimeError, match="b interrupted"):
+        StepRunner(tmp_path, _steps(calls, fail_at="b")).run()
+    assert calls == ["a", "b"]
+    calls.clear()
+    out = StepRunner(tmp_path, _steps(calls)).run()
+    assert calls == ["b", "c"]  # a was finished and is not redone
+    assert out == {"a": {"value": 1}, "b": {"value": 2}, "c": {"value": 4}}
+    calls.clear()
+    StepRunner(tmp_path, _steps(calls)).run()
+    assert calls == []
+
+
+def test_changed_settings_rerun_that_step_and_all_after(tmp_path: Path) -> None:
+    calls: list[str] = []
+    StepRunner(tmp_path, _steps(calls)).run()
+    calls.clear()
+    out = StepRunner(tmp_path, _steps(calls, scale=10)).run()
+    assert calls == ["a", "b", "c"]
+    assert out["c"] == {"value": 40}
+
+
+def test_duplicate_names_rejected(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="unique"):
+        StepRunner(tmp_path, [Step("a", lambda f, p: {}), Step("a", lambda f, p: {})])
