@@ -72,4 +72,4 @@ def test_rerun_resumes_without_redoing_steps(quick_run: tuple[Path, dict], capsy
     printed = capsys.readouterr().out
     assert printed.count("already done, reusing") == len(STEP_FUNCTIONS)
     assert (out / "steps.json").read_text() == before
-    assert again["claims"] == payload["claims"]
+    assert json.dumps(again["claims"]) == json.dumps(payload["claims"])  # NaN-safe comparison

@@ -1,0 +1,130 @@
+"""`load_policy(path) -> Policy`: a checkpoint folder behind the `Policy` protocol (numpy in, chunk out).
+
+The adapter checks every observation against what the checkpoint expects and names the
+key and shape on a mismatch, so a wrong camera or state layout fails loudly at the
+first call instead of producing plausible garbage.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from chi0.policy.checkpoint import load_checkpoint
+from chi0.policy.model import ENV_KEY, STATE_KEY, FlowMatchingPolicy
+from chi0.policy.protocol import Indicator, Observation, PolicyMetadata
+
+IMAGE_PREFIX = "observation.images."
+
+
+class FlowPolicyAdapter:
+    """Serves a `FlowMatchingPolicy` through the `Policy` protocol.
+
+    cfg_scale: None = plain conditioning on the indicator; β = classifier-free guidance
+    (used only when an indicator is given). default_indicator applies when a call passes
+    none (e.g. "positive" for an advantage-conditioned policy at deployment). noise_scale
+    scales the initial noise of sampling (1 = the trained distribution; 0 = deterministic,
+    the flow's "mean" chunk, often steadier for closed-loop control).
+    """
+
+    def __init__(self, model: FlowMatchingPolicy, *, num_steps: int | None = None,
+                 cfg_scale: float | None = None, rtc: str = "auto", max_guidance: float | None = None,
+                 default_indicator: Indicator = None, seed: int | None = None, noise_scale: float = 1.0,
+                 source: str = "") -> None:
+        self.model = model.eval()
+        self.noise_scale = float(noise_scale)
+        self.num_steps = num_steps
+        self.cfg_scale = cfg_scale
+        self.rtc = rtc
+        self.max_guidance = max_guidance
+        self.default_indicator = default_indicator
+        self.source = source
+        self._gen = torch.Generator(device="cpu")
+        self._gen.manual_seed(int(seed) if seed is not None else int(torch.randint(0, 2**31 - 1, ()).item()))
+        cfg = model.config
+        self._metadata = PolicyMetadata(
+            action_dim=cfg.action_dim, chunk_length=cfg.chunk_length, control_rate_hz=cfg.control_rate_hz,
+            state_dim=cfg.state_dim,
+            cameras=tuple(c.removeprefix(IMAGE_PREFIX) for c in cfg.cameras),
+            extra={"policy_type": "flow_matching", "image_keys": list(cfg.cameras),
+                   "image_shape": list(cfg.image_shape), "env_state_dim": cfg.env_state_dim,
+                   "advantage_conditioned": cfg.advantage_conditioned,
+                   "train_rtc_max_delay": cfg.train_rtc_max_delay, "action_mode": cfg.action_mode,
+                   "num_steps": num_steps or cfg.num_steps, "tasks": list(cfg.tasks), "checkpoint": source},
+        )
+
+    @property
+    def metadata(self) -> PolicyMetadata:
+        return self._metadata
+
+    def _vector(self, observation: Observation, key: str, dim: int) -> torch.Tensor:
+        if key not in observation:
+            raise KeyError(f"observation: missing {key!r} (checkpoint {self.source or '?'} expects keys "
+                           f"{self.expected_keys()})")
+        arr = np.asarray(observation[key], dtype=np.float32)
+        if arr.shape != (dim,):
+            raise ValueError(f"observation {key!r}: expected shape ({dim},), got {arr.shape}")
+        return torch.from_numpy(arr.copy())[None]
+
+    def expected_keys(self) -> list[str]:
+        cfg = self.model.config
+        return [STATE_KEY] + ([ENV_KEY] if cfg.env_state_dim > 0 else []) + list(cfg.cameras)
+
+    def to_batch(self, observation: Observation) -> dict[str, Any]:
+        """One observation (numpy, images uint8 HWC) -> a batch of one in the model's input format."""
+        cfg = self.model.config
+        batch: dict[str, Any] = {STATE_KEY: self._vector(observation, STATE_KEY, cfg.state_dim)}
+        if cfg.env_state_dim > 0:
+            batch[ENV_KEY] = self._vector(observation, ENV_KEY, cfg.env_state_dim)
+        for cam in cfg.cameras:
+            if cam not in observation:
+                raise KeyError(f"observation: missing camera {cam!r} (checkpoint expects {self.expected_keys()})")
+            img = np.asarray(observation[cam])
+            c, h, w = cfg.image_shape
+            if img.shape != (h, w, c):
+                raise ValueError(f"observation {cam!r}: expected uint8 HWC shape {(h, w, c)}, got {img.shape}")
+            t = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)
+            t = t.float() / 255.0 if img.dtype == np.uint8 else t.float()
+            batch[cam] = t[None]
+        task = observation.get("task", "")
+        batch["task"] = [str(task)]
+        return batch
+
+    def predict_chunk(self, observation: Observation, *, prefix: np.ndarray | None = None, delay: int = 0,
+                      indicator: Indicator = None) -> np.ndarray:
+        cfg = self.model.config
+        batch = self.to_batch(observation)
+        if indicator is None:
+            indicator = self.default_indicator
+        if indicator not in (None, "positive", "negative"):
+            raise ValueError(f"indicator: expected 'positive', 'negative' or None, got {indicator!r}")
+        pre = None
+        if prefix is not None:
+            pre = np.asarray(prefix, dtype=np.float32)
+            if pre.ndim != 2 or pre.shape[1] != cfg.action_dim:
+                raise ValueError(f"prefix: expected shape [P, {cfg.action_dim}], got {pre.shape}")
+            if len(pre) == 0:
+                pre = None
+        if delay < 0:
+            raise ValueError(f"delay: expected >= 0, got {delay}")
+        noise = torch.randn((1, cfg.chunk_length, cfg.action_dim), generator=self._gen) * self.noise_scale
+        chunk = self.model.sample(batch, noise=noise, num_steps=self.num_steps, indicator=indicator,
+                                  cfg_scale=self.cfg_scale if indicator is not None else None,
+                                  prefix=pre, delay=delay, rtc=self.rtc, max_guidance=self.max_guidance)
+        return chunk[0].detach().cpu().numpy().astype(np.float32)
+
+
+def load_policy(path: str | os.PathLike[str], *, device: str = "cpu", num_steps: int | None = None,
+                cfg_scale: float | None = None, rtc: str = "auto", max_guidance: float | None = None,
+                default_indicator: Indicator = None, seed: int | None = None, noise_scale: float = 1.0
+                ) -> FlowPolicyAdapter:
+    """Load a checkpoint folder as a `Policy` (see `FlowPolicyAdapter` for the options)."""
+    model = load_checkpoint(path, map_location=device)
+    assert isinstance(model, FlowMatchingPolicy)
+    return FlowPolicyAdapter(model, num_steps=num_steps, cfg_scale=cfg_scale, rtc=rtc,
+                             max_guidance=max_guidance, default_indicator=default_indicator, seed=seed,
+                             noise_scale=noise_scale, source=str(Path(path)))

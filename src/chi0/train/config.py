@@ -1,0 +1,134 @@
+"""`TrainConfig`: optimisation, logging and data options for `fit` and `train_policy`.
+
+The defaults are sized for the simulated benchmark on a 2-core CPU (a state-observation
+policy in a few minutes); the paper's fine-tuning table (AdamW, cosine decay, gradient
+clip 1.0, batch 128, lr 2.5e-5 for a pretrained VLA) is reachable by overrides.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+from chi0.policy.config import PolicyConfig
+
+
+@dataclass
+class TrainConfig:
+    """Options for `chi0.train.fit` (optimisation) and `chi0.train.train_policy` (data, policy)."""
+
+    # optimisation
+    steps: int = 3000
+    batch_size: int = 64
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    betas: tuple[float, float] = (0.9, 0.95)
+    warmup_steps: int = 100
+    min_lr_ratio: float = 0.05  # cosine decays lr to lr * min_lr_ratio at `steps`
+    grad_clip: float = 1.0
+    ema_decay: float | None = None  # e.g. 0.999; the saved model is then the EMA
+    mixed_precision: str = "no"  # "no" | "bf16" (autocast)
+    device: str = "auto"  # "auto" | "cpu" (force CPU even with a GPU)
+    seed: int = 0
+    max_time_s: float | None = None  # stop early (and save) after this much training time
+
+    # bookkeeping
+    log_every: int = 25
+    val_every: int = 250
+    val_batches: int = 8
+    checkpoint_every: int = 0  # 0: only the final checkpoint (plus training state for resume)
+    keep_checkpoints: int = 2  # periodic snapshots kept under checkpoints/
+    resume: bool = False  # continue from out_dir/training_state if present
+    plot: bool = True
+    num_workers: int = 0
+
+    # data (train_policy only)
+    val_fraction: float = 0.1  # held-out episodes for the validation loss
+    val_dataset: str | None = None  # or a separate dataset for validation (e.g. DAgger data)
+    use_environment_state: bool = True
+    cameras: list[str] | None = None  # None: every camera of the dataset; [] for state-only
+    advantage: str = "auto"  # "auto" (condition iff the dataset has advantage_indicator) | "on" | "off"
+    stats_samples: int = 4096  # items used to compute stats the dataset lacks (e.g. delta actions)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+
+    def validate(self) -> TrainConfig:
+        if self.steps < 1 or self.batch_size < 1:
+            raise ValueError(f"train: steps and batch_size must be >= 1, got {self.steps}, {self.batch_size}")
+        if self.mixed_precision not in ("no", "bf16"):
+            raise ValueError(f"train.mixed_precision: expected 'no' or 'bf16', got {self.mixed_precision!r}")
+        if self.device not in ("auto", "cpu"):
+            raise ValueError(f"train.device: expected 'auto' or 'cpu', got {self.device!r}")
+        if self.advantage not in ("auto", "on", "off"):
+            raise ValueError(f"train.advantage: expected 'auto', 'on' or 'off', got {self.advantage!r}")
+        if self.ema_decay is not None and not 0.0 < self.ema_decay < 1.0:
+            raise ValueError(f"train.ema_decay: expected in (0, 1), got {self.ema_decay}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"train.val_fraction: expected in [0, 1), got {self.val_fraction}")
+        return self
+
+    def to_json(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["policy"] = self.policy.to_json()
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> TrainConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"train config: unknown field(s) {unknown}")
+        d = dict(d)
+        if "policy" in d and isinstance(d["policy"], dict):
+            d["policy"] = PolicyConfig.from_json(d["policy"])
+        if "betas" in d:
+            d["betas"] = tuple(d["betas"])
+        return cls(**d).validate()
+
+
+def _parse_value(text: str, current: Any) -> Any:
+    import json
+
+    if text.lower() in ("none", "null"):
+        return None
+    if isinstance(current, bool):
+        if text.lower() in ("1", "true", "yes", "on"):
+            return True
+        if text.lower() in ("0", "false", "no", "off"):
+            return False
+        raise ValueError(f"expected a boolean, got {text!r}")
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError:
+        value = text
+    if isinstance(current, float) and isinstance(value, int):
+        value = float(value)
+    if isinstance(current, list | tuple) and isinstance(value, str):
+        value = [v for v in value.split(",") if v]
+    if isinstance(current, tuple) and isinstance(value, list):
+        value = tuple(value)
+    return value
+
+
+def apply_overrides(config: TrainConfig, overrides: list[str]) -> TrainConfig:
+    """Apply `key=value` overrides (`steps=500`, `policy.dim=64`, `cameras=[]`) to a copy of `config`."""
+    cfg = dataclasses.replace(config, policy=dataclasses.replace(config.policy))
+    for item in overrides:
+        if "=" not in item:
+            raise ValueError(f"override {item!r}: expected key=value")
+        key, text = item.split("=", 1)
+        target: Any = cfg
+        parts = key.strip().split(".")
+        for p in parts[:-1]:
+            if not dataclasses.is_dataclass(getattr(target, p, None)):
+                raise KeyError(f"override {item!r}: {p!r} is not a config section")
+            target = getattr(target, p)
+        name = parts[-1]
+        if name not in {f.name for f in fields(target)}:
+            raise KeyError(f"override {item!r}: unknown field {name!r} of {type(target).__name__}")
+        try:
+            setattr(target, name, _parse_value(text, getattr(target, name)))
+        except ValueError as exc:
+            raise ValueError(f"override {item!r}: {exc}") from None
+    cfg.policy.validate()
+    return cfg.validate()

@@ -1,0 +1,147 @@
+"""`train_policy`: a `FlowMatchingPolicy` from a LeRobot dataset folder, via `fit`.
+
+It reads the dataset's features to size the policy (state/action/environment-state
+widths, cameras and their image shape, fps), holds out whole episodes for the
+validation loss, computes normalisation stats over the training episodes (chunk-level
+for delta actions), switches on advantage conditioning when the dataset carries an
+`advantage_indicator` column (or "…, Advantage: positive|negative" task prompts), and
+writes a checkpoint that `chi0.policy.load_policy(out_dir)` serves.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from chi0.policy.model import ACTION_KEY, ENV_KEY, INDICATOR_KEY, STATE_KEY, FlowMatchingPolicy, split_task
+from chi0.train.config import TrainConfig
+from chi0.train.fit import FitResult, fit
+from chi0.utils import get_logger
+
+log = get_logger(__name__)
+
+
+def split_episodes(num_episodes: int, val_fraction: float, seed: int) -> tuple[list[int], list[int]]:
+    """Random whole-episode split; at least one validation episode when asked for and possible."""
+    if val_fraction <= 0 or num_episodes < 2:
+        return list(range(num_episodes)), []
+    n_val = min(num_episodes - 1, max(1, round(num_episodes * val_fraction)))
+    perm = np.random.default_rng(seed).permutation(num_episodes)
+    return sorted(int(e) for e in perm[n_val:]), sorted(int(e) for e in perm[:n_val])
+
+
+def _feature_dim(features: dict[str, Any], key: str, root: Path) -> int:
+    if key not in features:
+        raise KeyError(f"{root}: dataset has no {key!r} feature (features: {sorted(features)})")
+    shape = features[key]["shape"]
+    if len(shape) != 1:
+        raise ValueError(f"{root}: feature {key!r} must be 1-D, has shape {shape}")
+    return int(shape[0])
+
+
+def policy_stats(chunks: Any, train_episodes: list[int], config: TrainConfig, keys: list[str]
+                 ) -> dict[str, dict[str, np.ndarray]]:
+    """Stats of state / env-state / action over the training frames (chunk deltas for delta actions)."""
+    from chi0.data import ChunkDataset, compute_stats
+
+    ds = chunks.dataset
+    cols = ds.columns()
+    starts = ds.episode_from_index
+    idx = np.concatenate([np.arange(starts[e], starts[e + 1]) for e in train_episodes])
+    arrays = {k: np.asarray(cols[k])[idx].astype(np.float32) for k in keys}
+    pcfg = config.policy
+    if pcfg.action_mode == "delta":
+        plain = ChunkDataset(ds, pcfg.chunk_length, camera_keys=[], episodes=train_episodes)
+        rng = np.random.default_rng(config.seed)
+        pick = rng.choice(len(plain), size=min(len(plain), config.stats_samples), replace=False)
+        mask = np.ones(pcfg.action_dim, np.float32) if pcfg.delta_mask is None else \
+            np.asarray(pcfg.delta_mask, np.float32)
+        deltas = []
+        for i in pick:
+            item = plain[int(i)]
+            a = item[ACTION_KEY].numpy()
+            s = item[STATE_KEY].numpy().reshape(-1)[: pcfg.action_dim]
+            deltas.append((a - mask * s)[~item["action_is_pad"].numpy()])
+        arrays[ACTION_KEY] = np.concatenate(deltas).astype(np.float32)
+    stats = compute_stats(arrays, features=keys)
+    return {k: {n: np.asarray(v, np.float32) for n, v in per.items() if n != "count"} for k, per in stats.items()}
+
+
+def build_policy_for_dataset(dataset_root: str | os.PathLike[str], config: TrainConfig
+                             ) -> tuple[FlowMatchingPolicy, Any, Any, dict[str, Any]]:
+    """Size a policy for the dataset; returns (model, train ChunkDataset, val ChunkDataset | None, info)."""
+    from chi0.data import ChunkDataset, open_dataset
+
+    root = Path(dataset_root)
+    ds = open_dataset(root)
+    feats = ds.features
+    pcfg = dataclasses.replace(config.policy)
+    pcfg.state_dim = _feature_dim(feats, STATE_KEY, root)
+    pcfg.action_dim = _feature_dim(feats, ACTION_KEY, root)
+    pcfg.env_state_dim = _feature_dim(feats, ENV_KEY, root) if (config.use_environment_state and ENV_KEY in feats) \
+        else 0
+    cams = list(ds.camera_keys) if config.cameras is None else [
+        c if c.startswith("observation.images.") else f"observation.images.{c}" for c in config.cameras]
+    missing = [c for c in cams if c not in ds.camera_keys]
+    if missing:
+        raise KeyError(f"{root}: cameras {missing} not in the dataset (cameras: {ds.camera_keys})")
+    pcfg.cameras = cams
+    if cams:
+        h, w, c = (int(x) for x in feats[cams[0]]["shape"])
+        for cam in cams[1:]:
+            if [int(x) for x in feats[cam]["shape"]] != [h, w, c]:
+                raise ValueError(f"{root}: camera {cam!r} has shape {feats[cam]['shape']}, expected the same as "
+                                 f"{cams[0]!r} ({[h, w, c]})")
+        pcfg.image_shape = [c, h, w]
+    pcfg.control_rate_hz = float(ds.fps)
+    base_tasks = sorted({split_task(t)[0] for t in ds.tasks})
+    pcfg.tasks = base_tasks
+    suffixed = any(split_task(t)[1] is not None for t in ds.tasks)
+    has_indicator = INDICATOR_KEY in feats
+    if config.advantage == "on" and not (has_indicator or suffixed):
+        raise KeyError(f"{root}: advantage='on' but the dataset has no {INDICATOR_KEY!r} column and no "
+                       f"', Advantage: ...' task prompts")
+    pcfg.advantage_conditioned = config.advantage == "on" or (config.advantage == "auto" and
+                                                              (has_indicator or suffixed))
+    pcfg.validate()
+
+    train_eps, val_eps = split_episodes(ds.num_episodes, config.val_fraction, config.seed)
+    if config.val_dataset:
+        train_eps, val_eps = list(range(ds.num_episodes)), []
+    train = ChunkDataset(ds, pcfg.chunk_length, camera_keys=cams, episodes=train_eps)
+    val = None
+    if config.val_dataset:
+        val = ChunkDataset(config.val_dataset, pcfg.chunk_length, camera_keys=cams)
+    elif val_eps:
+        val = ChunkDataset(ds, pcfg.chunk_length, camera_keys=cams, episodes=val_eps)
+    keys = [STATE_KEY, ACTION_KEY] + ([ENV_KEY] if pcfg.env_state_dim else [])
+    stats = policy_stats(train, train_eps, dataclasses.replace(config, policy=pcfg), keys)
+    model = FlowMatchingPolicy(pcfg, stats)
+    info = {"dataset": str(root), "train_episodes": train_eps, "val_episodes": val_eps,
+            "val_dataset": config.val_dataset, "num_train_items": len(train),
+            "num_val_items": 0 if val is None else len(val)}
+    return model, train, val, info
+
+
+def train_policy(dataset_root: str | os.PathLike[str], out_dir: str | os.PathLike[str],
+                 config: TrainConfig | None = None) -> FitResult:
+    """Train the built-in chunk policy on a dataset folder; `out_dir` becomes a loadable checkpoint."""
+    cfg = (config or TrainConfig()).validate()
+    model, train, val, info = build_policy_for_dataset(dataset_root, cfg)
+    log.info("training %s policy on %s: %d train / %d val items, advantage_conditioned=%s",
+             model.config.image_encoder if model.config.cameras else "state", dataset_root, info["num_train_items"],
+             info["num_val_items"], model.config.advantage_conditioned)
+    extra = {"dataset": info["dataset"], "train_episodes": info["train_episodes"],
+             "val_episodes": info["val_episodes"], "train_config": cfg.to_json()}
+
+    def save(m: Any, folder: Path) -> Any:
+        return m.save_checkpoint(folder, extra=extra)
+
+    return fit(model, train, config=cfg, out_dir=out_dir, val_data=val, save_fn=save,
+               extra_result={"dataset": info["dataset"], "num_train_items": info["num_train_items"],
+                             "num_val_items": info["num_val_items"],
+                             "advantage_conditioned": model.config.advantage_conditioned})
