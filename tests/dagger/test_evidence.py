@@ -20,7 +20,8 @@ def test_evidence_pipeline_tiny(tmp_path):
     collect_demos(demos, DemoConfig(task="transfer_cube", episodes=3, obs="state", video_codec="h264"))
     parts = default_evidence_parts(train_steps=5, trials=1)
     cfg = EvidenceConfig(arms=("demos", "heuristic", "standard", "mirror"), heuristic_episodes=1,
-                         max_standard_episodes=2, detector=DetectorConfig(patience=40))
+                         max_standard_episodes=4, slip_prob=0.0,  # no slips: the expert's corrections succeed
+                         detector=DetectorConfig(patience=40))
     result = run_dagger_evidence(demos, tmp_path / "work", config=cfg, **parts)
     n_demo = open_dataset(demos).num_frames
     arms = result["arms"]
