@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -109,9 +110,14 @@ def _sim(checkpoint: Path, out: Path, cfg: WorkflowConfig) -> dict[str, Any]:
 
 def run_model_arithmetic(dataset_root: str | os.PathLike[str], out_dir: str | os.PathLike[str],
                          config: WorkflowConfig | None = None, *,
-                         ood_val: str | os.PathLike[str] | None = None) -> dict[str, Any]:
+                         ood_val: str | os.PathLike[str] | None = None,
+                         train_many: Callable[[list[tuple[Path, Path, Any]]], list[Path]] | None = None
+                         ) -> dict[str, Any]:
     """Run the whole pillar on `dataset_root` into `out_dir`; returns the report (also written to
-    `out_dir/model_arithmetic_report.json`). Finished training runs are reused on a rerun."""
+    `out_dir/model_arithmetic_report.json`). Finished training runs are reused on a rerun.
+
+    `train_many(jobs)` trains `(dataset, out, TrainConfig)` jobs and returns their checkpoints
+    (e.g. in parallel processes); by default they are trained one after another here."""
     from chi0.data import merge_datasets, split_dataset
 
     cfg = config or WorkflowConfig()
@@ -128,13 +134,15 @@ def run_model_arithmetic(dataset_root: str | os.PathLike[str], out_dir: str | os
     val_dir = split_dir / split["val_dir"] if split.get("val_dir") else None
     train_cfg = _train_config(cfg.train_overrides, val_dir)
 
-    candidates = [_train(d, out / "candidates" / f"candidate_{i}", train_cfg) for i, d in enumerate(subset_dirs)]
-    full = None
+    jobs = [(d, out / "candidates" / f"candidate_{i}", train_cfg) for i, d in enumerate(subset_dirs)]
     if cfg.full_baseline:
         union = out / "full_data"
         if not (union / "meta" / "info.json").is_file():
             merge_datasets(subset_dirs, union, overwrite=True)
-        full = _train(union, out / "full_baseline", train_cfg)
+        jobs.append((union, out / "full_baseline", train_cfg))
+    trained = train_many(jobs) if train_many is not None else [_train(*job) for job in jobs]
+    candidates = trained[:len(subset_dirs)]
+    full = trained[len(subset_dirs)] if cfg.full_baseline else None
 
     vals: dict[str, Path] = {}
     if val_dir is not None:

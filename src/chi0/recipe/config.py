@@ -64,7 +64,7 @@ class RecipeConfig:
         """Every step of the recipe at toy counts (about 3 minutes on 2 cores): checks the wiring."""
         base = dict(demo_episodes=8, heuristic_episodes=4, standard_episodes=2, train_steps=40, batch_size=32,
                     merge_val_batches=2, gd_iterations=3, estimator_steps=40, estimator_seeds=(0,), trials=2,
-                    buffer_delays=(8,), buffer_trials=1, max_steps=150, workers=1,
+                    buffer_delays=(8,), buffer_trials=1, max_steps=150, workers=2,
                     merge_strategies=("average", "inverse_loss", "gradient_descent", "greedy", "greedy_soup"))
         base.update(overrides)
         return cls(**base).validate()

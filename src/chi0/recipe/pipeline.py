@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from chi0.recipe.config import VARIANTS, RecipeConfig
+from chi0.recipe.parallel import run_parallel
 from chi0.recipe.parts import make_deploy_runner, summarise_records, train_checkpoint
 from chi0.recipe.runner import Step
 from chi0.utils import get_logger
@@ -64,7 +65,13 @@ def _ma(cfg: RecipeConfig, dataset: Path, out: Path, ood_val: Path, *, strategie
                           train_overrides=_train_overrides(cfg),
                           full_baseline=full_baseline, batch_size=cfg.batch_size, num_batches=cfg.merge_val_batches,
                           gd_iterations=cfg.gd_iterations)
-    return run_model_arithmetic(dataset, out, wcfg, ood_val=ood_val)
+    return run_model_arithmetic(dataset, out, wcfg, ood_val=ood_val,
+                                train_many=lambda jobs: _train_all(cfg, jobs))
+
+
+def _train_all(cfg: RecipeConfig, jobs: list[tuple[Any, ...]]) -> list[Path]:
+    """Train `(dataset, out, TrainConfig)` jobs in `cfg.workers` processes (finished ones are reused)."""
+    return [Path(p) for p in run_parallel(train_checkpoint, jobs, workers=cfg.workers, threads=cfg.threads)]
 
 
 # ---------------------------------------------------------------- steps
@@ -143,8 +150,8 @@ def step_stage_advantage(cfg: RecipeConfig):
                 label_dataset(train_data, est_dir / variant / f"seed{seed0}", out, interval=cfg.advantage_interval,
                               top=cfg.advantage_top, per_stage=True, overwrite=True)
             labelled[variant] = str(out)
-        sa = train_checkpoint(labelled["stage"], folder / "policy_stage", _train_config(cfg))
-        value = train_checkpoint(labelled["value"], folder / "policy_value", _train_config(cfg))
+        sa, value = _train_all(cfg, [(labelled["stage"], folder / "policy_stage", _train_config(cfg)),
+                                     (labelled["value"], folder / "policy_value", _train_config(cfg))])
         return {"comparison": str(est_dir / "comparison.json"), "rows": comparison["rows"],
                 "stage_estimator": str(est_dir / "stage" / f"seed{seed0}"),
                 "labelled": labelled, "policy_stage": str(sa), "policy_value": str(value)}
@@ -186,8 +193,9 @@ def step_tda_data(cfg: RecipeConfig):
         sizes = {name: open_dataset(p).num_frames for name, p in
                  (("demos", demos_i), ("standard", standard), ("demos_heuristic", plus_heuristic),
                   ("demos_dagger", dagger_all), ("tda_data", tda))}
-        heuristic_policy = train_checkpoint(plus_heuristic, folder / "policy_heuristic", _train_config(cfg))
-        tda_policy = train_checkpoint(tda, folder / "policy_tda", _train_config(cfg))
+        heuristic_policy, tda_policy = _train_all(cfg, [
+            (plus_heuristic, folder / "policy_heuristic", _train_config(cfg)),
+            (tda, folder / "policy_tda", _train_config(cfg))])
         return {"tda_data": str(tda), "demos_heuristic": str(plus_heuristic), "frames": sizes,
                 "policy_heuristic": str(heuristic_policy), "policy_tda": str(tda_policy)}
 
@@ -216,18 +224,29 @@ def step_combinations(cfg: RecipeConfig):
     return run
 
 
+def _buffer_cells(checkpoint: str, buffer: str, kwargs: dict[str, Any]) -> list[dict[str, Any]]:
+    """One buffer's rows of the buffers × delays table (a worker-process job)."""
+    from chi0.deploy.evidence import compare_buffers
+    from chi0.deploy.jobs import load_any_policy
+
+    table = compare_buffers(load_any_policy(checkpoint, seed=kwargs.pop("policy_seed")), buffers=[buffer], **kwargs)
+    return table["cells"]
+
+
 def step_buffers(cfg: RecipeConfig):
     def run(folder: Path, prev: dict[str, Any]) -> dict[str, Any]:
-        from chi0.deploy.evidence import compare_buffers
-        from chi0.deploy.jobs import load_any_policy
         from chi0.recipe.config import BUFFERS
+        from chi0.utils import write_result
 
         ckpt = prev["tda_data"]["policy_tda"]
-        table = compare_buffers(load_any_policy(ckpt, seed=cfg.seed), task=cfg.task, buffers=BUFFERS,
-                                delays=cfg.buffer_delays, episodes=cfg.buffer_trials, seed=cfg.seed + 30_000,
-                                max_steps=cfg.max_steps or 400, env_kwargs={"perturbations": _perturbations(cfg)},
-                                out=folder / "deploy_compare.json", policy_info={"checkpoint": ckpt})
-        return {"table": str(folder / "deploy_compare.json"), "policy": ckpt, "cells": table["cells"]}
+        kwargs = {"task": cfg.task, "delays": list(cfg.buffer_delays), "episodes": cfg.buffer_trials,
+                  "seed": cfg.seed + 30_000, "max_steps": cfg.max_steps or 400, "policy_seed": cfg.seed,
+                  "env_kwargs": {"perturbations": _perturbations(cfg)}}
+        per_buffer = run_parallel(_buffer_cells, [(ckpt, b, dict(kwargs)) for b in BUFFERS], workers=cfg.workers,
+                                  threads=cfg.threads)
+        cells = [c for rows in per_buffer for c in rows]
+        write_result(folder / "deploy_compare.json", "deploy_compare", {"policy": ckpt, "cells": cells, **kwargs})
+        return {"table": str(folder / "deploy_compare.json"), "policy": ckpt, "cells": cells}
 
     return run
 
@@ -256,26 +275,37 @@ def grid_models(prev: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return models
 
 
+def _trials_job(checkpoint: str, records: str, config: Any) -> str:
+    """Run one model's simulated trials into `records` (a worker-process job; all or nothing)."""
+    from chi0.eval.sim import run_sim_trials
+
+    final = Path(records)
+    if not final.is_file():
+        tmp = final.with_suffix(".partial")
+        tmp.unlink(missing_ok=True)
+        run_sim_trials(checkpoint, tmp, config)
+        tmp.replace(final)
+    return str(final)
+
+
 def step_evaluate(cfg: RecipeConfig):
     def run(folder: Path, prev: dict[str, Any]) -> dict[str, Any]:
-        from chi0.eval.sim import SimTrialConfig, run_sim_trials
+        from chi0.eval.sim import SimTrialConfig
 
-        results: dict[str, Any] = {}
-        by_ckpt: dict[tuple[str, str, str | None], dict[str, Any]] = {}
-        for name, spec in grid_models(prev).items():
+        specs = grid_models(prev)
+        jobs: dict[tuple[str, str, str | None], tuple[str, str, Any]] = {}
+        for name, spec in specs.items():
             key = (spec["checkpoint"], spec["buffer"], spec["indicator"])
-            if key not in by_ckpt:  # the same model run the same way is evaluated once
+            if key not in jobs:  # the same model run the same way is evaluated once
                 records = folder / (name.replace("/", "__").replace("+", "_") + ".jsonl")
-                if not records.is_file():
-                    tmp = records.with_suffix(".partial")
-                    tmp.unlink(missing_ok=True)
-                    run_sim_trials(spec["checkpoint"], tmp, SimTrialConfig(
-                        task=cfg.task, buffer=spec["buffer"], latency=cfg.latency, trials=cfg.trials,
-                        seed=cfg.seed + 40_000, variant=name, perturbations=_perturbations(cfg),
-                        max_steps=cfg.max_steps, indicator=spec["indicator"], request_every=cfg.request_every))
-                    tmp.replace(records)
-                by_ckpt[key] = summarise_records(records)
-            results[name] = {**spec, **by_ckpt[key]}
+                jobs[key] = (spec["checkpoint"], str(records), SimTrialConfig(
+                    task=cfg.task, buffer=spec["buffer"], latency=cfg.latency, trials=cfg.trials,
+                    seed=cfg.seed + 40_000, variant=name, perturbations=_perturbations(cfg),
+                    max_steps=cfg.max_steps, indicator=spec["indicator"], request_every=cfg.request_every))
+        done = run_parallel(_trials_job, list(jobs.values()), workers=cfg.workers, threads=cfg.threads)
+        summaries = {key: summarise_records(path) for key, path in zip(jobs, done)}
+        results = {name: {**spec, **summaries[(spec["checkpoint"], spec["buffer"], spec["indicator"])]}
+                   for name, spec in specs.items()}
         return {"models": results}
 
     return run
