@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import pytest
 import torch
-from .policy_helpers import E, H, small_config
 
 from chi0.policy import FlowMatchingPolicy
 from chi0.policy.synthetic import SyntheticChunkDataset
 from chi0.train import TrainConfig, fit
+
+from .policy_helpers import E, H, small_config
 
 torch.set_num_threads(1)  # the CI box has 2 cores shared by many test processes
 

@@ -7,7 +7,6 @@ import json
 import numpy as np
 import pytest
 import torch
-from .policy_helpers import A, E, H, batch_of, small_config
 from safetensors.torch import load_file, save_file
 
 from chi0.policy import (
@@ -22,6 +21,8 @@ from chi0.policy import (
     save_checkpoint,
 )
 from chi0.policy.synthetic import SyntheticChunkDataset
+
+from .policy_helpers import A, E, H, batch_of, small_config
 
 CAM = "observation.images.top"
 

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import pytest
 import torch
-from .policy_helpers import A, E, H, batch_of, small_config
 
 from chi0.policy import FlowMatchingPolicy, split_task
 from chi0.policy.model import task_bucket
 from chi0.policy.synthetic import SyntheticChunkDataset
+
+from .policy_helpers import A, E, H, batch_of, small_config
 
 
 def test_loss_is_scalar_with_gradients_everywhere_used():

@@ -6,9 +6,10 @@ import math
 
 import pytest
 import torch
-from .policy_helpers import A, H, batch_of
 
 from chi0.policy import guidance_weight, prefix_weights
+
+from .policy_helpers import A, H, batch_of
 
 
 @pytest.mark.parametrize("schedule", ["exp", "linear", "ones", "zeros"])

@@ -27,7 +27,7 @@ def quick_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
 
 
 def test_report_has_every_claim_and_grid_variant(quick_run: tuple[Path, dict]) -> None:
-    out, payload = quick_run
+    out, _payload = quick_run
     on_disk = json.loads((out / "report.json").read_text())
     assert on_disk["job"] == "chi0.demo"
     assert [c["claim"] for c in on_disk["claims"]] == sorted(CLAIMS)

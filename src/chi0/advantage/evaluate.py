@@ -24,6 +24,7 @@ from chi0.advantage.model import VARIANTS, AdvantageEstimator, load_estimator
 from chi0.advantage.table import EpisodeTable, load_table
 from chi0.advantage.training import AdvantageTrainConfig, train_estimator
 from chi0.utils import atomic_write_text, get_logger, summary_line, write_result
+from chi0.utils.stats import mean_and_se
 
 log = get_logger(__name__)
 
@@ -107,12 +108,6 @@ def ground_truth_metrics(table: EpisodeTable, *, interval: int, top: float, per_
     return signal_metrics(adv, flags, table.progress, adv, flags, interval=interval, delta=delta)
 
 
-def _mean_sem(values: Sequence[float]) -> tuple[float, float]:
-    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=np.float64)
-    if v.size == 0:
-        return float("nan"), float("nan")
-    sem = float(v.std(ddof=1) / np.sqrt(v.size)) if v.size > 1 else 0.0
-    return float(v.mean()), sem
 
 
 def comparison_markdown(rows: dict[str, dict[str, Any]], *, title: str = "") -> str:
@@ -169,7 +164,7 @@ def evaluate_many(data: str | os.PathLike[str] | EpisodeTable, estimators: Seque
     for name, rs in groups.items():
         rows[name] = {"seeds": len(rs)}
         for k, _ in TABLE_METRICS:
-            m, sem = _mean_sem([r[k] for r in rs])
+            m, sem = mean_and_se([r[k] for r in rs])
             rows[name][k] = {"mean": m, "sem": sem, "values": [r[k] for r in rs]}
     gt = ground_truth_metrics(table, interval=interval, top=top, per_stage=per_stage, delta=delta)
     rows["ground_truth"] = {"seeds": 0, **{k: {"mean": gt[k], "sem": 0.0} for k, _ in TABLE_METRICS}}
@@ -235,7 +230,7 @@ def compare_estimators(train_data: EpisodeTable | str | os.PathLike[str],
     for variant, rs in runs.items():
         row: dict[str, Any] = {"seeds": len(rs)}
         for key, _ in TABLE_METRICS:
-            m, s = _mean_sem([r[key] for r in rs])
+            m, s = mean_and_se([r[key] for r in rs])
             row[key] = {"mean": m, "sem": s, "values": [r[key] for r in rs]}
         rows[variant] = row
     gt = ground_truth_metrics(heldout_table, interval=interval, top=top, per_stage=per_stage, delta=delta)

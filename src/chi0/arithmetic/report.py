@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import io
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from chi0.utils import atomic_write_bytes
+from chi0.utils.figures import save_png
 
 
 def plot_report(path: str | os.PathLike[str], candidates: Sequence[Mapping[str, Any]],
@@ -61,11 +60,7 @@ def plot_report(path: str | os.PathLike[str], candidates: Sequence[Mapping[str, 
     ax_l.set_title("validation loss — gray: candidates, orange: baselines, blue: merges", fontsize=9)
     fig.suptitle(title)
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
-    return Path(path)
+    return save_png(fig, path)
 
 
 def plot_workflow(path: str | os.PathLike[str], evaluations: Mapping[str, Mapping[str, Any]]) -> Path:
@@ -91,8 +86,4 @@ def plot_workflow(path: str | os.PathLike[str], evaluations: Mapping[str, Mappin
         ax.set_title(f"{name} validation loss (orange: baselines)", fontsize=9)
     fig.suptitle("Model Arithmetic: merges vs single best vs full data")
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
-    plt.close(fig)
-    atomic_write_bytes(path, buf.getvalue())
-    return Path(path)
+    return save_png(fig, path)

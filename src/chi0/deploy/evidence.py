@@ -8,7 +8,6 @@ episode, score (0–100), mean absolute jerk and the jump at chunk boundaries (d
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -20,6 +19,7 @@ from chi0.deploy.buffers import make_buffer
 from chi0.deploy.jobs import env_kwargs_for, robot_safety
 from chi0.deploy.runtime import SimRunConfig, run_simulated
 from chi0.utils import progress, summary_line, write_result
+from chi0.utils.stats import mean_and_se
 
 __all__ = ["DEFAULT_BUFFERS", "DEFAULT_DELAYS", "compare_buffers", "format_table"]
 
@@ -29,12 +29,6 @@ DEFAULT_BUFFERS: tuple[str, ...] = (
 DEFAULT_DELAYS: tuple[int, ...] = (0, 4, 8, 12)
 
 
-def _mean_se(values: Sequence[float]) -> tuple[float, float]:
-    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=np.float64)
-    if v.size == 0:
-        return float("nan"), float("nan")
-    se = float(v.std(ddof=1) / math.sqrt(v.size)) if v.size > 1 else 0.0
-    return float(v.mean()), se
 
 
 def compare_buffers(
@@ -100,7 +94,7 @@ def compare_buffers(
                          ("mean_abs_jerk", "mean_abs_jerk"), ("boundary_jump", "boundary_jump"),
                          ("step_change", "step_change"), ("held_ticks", "held_ticks"), ("steps", "steps")):
             vals = [float(ep[src]) for ep in per_ep if src in ep and ep[src] is not None]
-            cell[key], cell[key + "_se"] = _mean_se(vals)
+            cell[key], cell[key + "_se"] = mean_and_se(vals)
         cell["throughput_per_hour"] = 3600.0 * successes / sim_s if sim_s > 0 else float("nan")
         cell["safety_rejected_chunks"] = int(sum(ep.get("chunks_rejected", 0) for ep in per_ep))
         cells.append(cell)

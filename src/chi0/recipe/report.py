@@ -13,6 +13,7 @@ from typing import Any
 from chi0.recipe.claims import evaluate_claims
 from chi0.recipe.config import VARIANTS
 from chi0.utils import atomic_write_text, write_result
+from chi0.utils.figures import pyplot, save_png
 
 
 def _pm(metric: dict[str, Any] | None, digits: int = 1) -> str:
@@ -42,10 +43,7 @@ def _fmt(x: Any, digits: int = 4) -> str:
 
 def plot_grid(models: dict[str, Any], path: Path) -> Path:
     """Bar chart of the ablation grid: SR, throughput, retry cost, score with SE error bars."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     variants = list(VARIANTS)
     metrics = (("success_rate", "success rate (%)"), ("throughput", "throughput (tasks/h)"),
@@ -60,19 +58,12 @@ def plot_grid(models: dict[str, Any], path: Path) -> Path:
         ax.set_title(title, fontsize=10)
     fig.suptitle("χ0 ablation grid (mean ± SE over trials)")
     fig.tight_layout()
-    tmp = path.with_name(f".tmp-{path.name}")
-    fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-    tmp.replace(path)
-    return path
+    return save_png(fig, path)
 
 
 def plot_buffers(cells: list[dict[str, Any]], path: Path) -> Path:
     """Success rate and chunk-boundary jump per buffer, one line per injected delay."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     buffers = list(dict.fromkeys(c["buffer"] for c in cells))
     delays = sorted({c["delay"] for c in cells})
@@ -90,11 +81,7 @@ def plot_buffers(cells: list[dict[str, Any]], path: Path) -> Path:
         ax.set_title(title, fontsize=10)
     axes[0].legend(fontsize=8)
     fig.tight_layout()
-    tmp = path.with_name(f".tmp-{path.name}")
-    fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-    tmp.replace(path)
-    return path
+    return save_png(fig, path)
 
 
 def write_recipe_report(outputs: dict[str, Any], out_dir: Path, *, config: dict[str, Any],
