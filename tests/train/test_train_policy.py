@@ -128,3 +128,43 @@ def test_cli_trains_and_reports_errors_in_one_line(tmp_path, capsys):
     assert json.loads((tmp_path / "run" / "train_result.json").read_text())["steps"] == 5
     assert cli_main(["train", "--dataset", str(tmp_path / "missing"), "--out", str(tmp_path / "r2")]) == 1
     assert "missing" in capsys.readouterr().err
+
+
+def test_init_checkpoint_fine_tunes_from_the_base_weights(tmp_path):
+    """A fine-tune starts exactly at the base's weights; a base of another shape is refused by name."""
+    import dataclasses
+
+    import numpy as np
+    import pytest
+    import torch
+
+    from chi0.data import create_dataset
+    from chi0.policy import load_state_dict
+    from chi0.train import TrainConfig
+    from chi0.train.policy import build_policy_for_dataset, train_policy
+
+    def write(root, dim):
+        feats = {"observation.state": {"dtype": "float32", "shape": [dim], "names": None},
+                 "action": {"dtype": "float32", "shape": [dim], "names": None}}
+        w = create_dataset(root, fps=50, features=feats)
+        rng = np.random.default_rng(dim)
+        for _ in range(3):
+            for t in range(30):
+                w.add_frame({"observation.state": rng.normal(size=dim).astype(np.float32),
+                             "action": np.full(dim, t / 30, np.float32), "task": "reach"})
+            w.save_episode()
+        w.finalize()
+        return root
+
+    data = write(tmp_path / "d14", 14)
+    cfg = TrainConfig(steps=3, batch_size=8, plot=False, val_fraction=0.0)
+    cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, chunk_length=10))
+    base = train_policy(data, tmp_path / "base", cfg).checkpoint
+    model, *_ = build_policy_for_dataset(data, dataclasses.replace(cfg, init_checkpoint=str(base), seed=7))
+    base_state = load_state_dict(base)
+    for key, value in model.state_dict().items():
+        if key in base_state:
+            assert torch.equal(value, base_state[key]), key
+    other = write(tmp_path / "d7", 7)
+    with pytest.raises(ValueError, match="does not fit this model"):
+        build_policy_for_dataset(other, dataclasses.replace(cfg, init_checkpoint=str(base)))

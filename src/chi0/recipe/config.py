@@ -35,7 +35,10 @@ class RecipeConfig:
     mirror_ratio: float = 0.5
     time_scale_ratio: float = 0.3
     workers: int = 2
-    # training
+    # training: every policy fine-tunes one base pretrained on a related task (None: `<task>_mirrored`)
+    pretrain_task: str | None = None
+    pretrain_episodes: int = 40
+    pretrain_steps: int = 1500  # 0: no pretraining (policies start from random init)
     train_steps: int = 600
     batch_size: int = 64
     n_subsets: int = 4
@@ -62,7 +65,7 @@ class RecipeConfig:
     @classmethod
     def quick(cls, **overrides: Any) -> RecipeConfig:
         """Every step of the recipe at toy counts (about 3 minutes on 2 cores): checks the wiring."""
-        base = dict(demo_episodes=8, heuristic_episodes=4, standard_episodes=2, train_steps=40, batch_size=32,
+        base = dict(demo_episodes=8, pretrain_episodes=4, pretrain_steps=40, heuristic_episodes=4, standard_episodes=2, train_steps=40, batch_size=32,
                     merge_val_batches=2, gd_iterations=3, estimator_steps=40, estimator_seeds=(0,), trials=2,
                     buffer_delays=(8,), buffer_trials=1, max_steps=150, workers=2,
                     merge_strategies=("average", "inverse_loss", "gradient_descent", "greedy", "greedy_soup"))

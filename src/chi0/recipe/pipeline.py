@@ -30,17 +30,26 @@ def _perturbations(cfg: RecipeConfig) -> dict[str, float]:
     return {"slip_prob": cfg.slip_prob, "action_noise": cfg.action_noise}
 
 
-def _train_overrides(cfg: RecipeConfig) -> dict[str, Any]:
-    """The `TrainConfig` fields the recipe sets; everything else keeps the trainer's defaults."""
-    return {"steps": cfg.train_steps, "batch_size": cfg.batch_size, "seed": cfg.seed,
-            "warmup_steps": min(100, max(1, cfg.train_steps // 10)), "val_every": max(cfg.train_steps, 1),
-            "val_batches": 2}
+def _train_overrides(cfg: RecipeConfig, base: str | None, steps: int | None = None) -> dict[str, Any]:
+    """The `TrainConfig` fields the recipe sets; everything else keeps the trainer's defaults.
+
+    Every policy is a fine-tune of one pretrained `base` (as χ0 fine-tunes π0.5), which keeps
+    candidates in one basin so that their weights can be merged.
+    """
+    steps = steps or cfg.train_steps
+    return {"steps": steps, "batch_size": cfg.batch_size, "seed": cfg.seed,
+            "warmup_steps": min(100, max(1, steps // 10)), "val_every": max(steps, 1), "val_batches": 2,
+            "init_checkpoint": base}
 
 
-def _train_config(cfg: RecipeConfig) -> Any:
+def _train_config(cfg: RecipeConfig, base: str | None) -> Any:
     from chi0.train import TrainConfig
 
-    return TrainConfig(**_train_overrides(cfg))
+    return TrainConfig(**_train_overrides(cfg, base))
+
+
+def _base(prev: dict[str, Any]) -> str | None:
+    return prev["pretrain"]["base"]
 
 
 def _with_intervention(root: Path, out: Path, value: int) -> Path:
@@ -58,11 +67,11 @@ def _with_intervention(root: Path, out: Path, value: int) -> Path:
 
 
 def _ma(cfg: RecipeConfig, dataset: Path, out: Path, ood_val: Path, *, strategies: tuple[str, ...],
-        full_baseline: bool, val_episodes: int) -> dict[str, Any]:
+        full_baseline: bool, val_episodes: int, base: str | None) -> dict[str, Any]:
     from chi0.arithmetic import WorkflowConfig, run_model_arithmetic
 
     wcfg = WorkflowConfig(n_subsets=cfg.n_subsets, seed=42, val_episodes=val_episodes, strategies=list(strategies),
-                          train_overrides=_train_overrides(cfg),
+                          train_overrides=_train_overrides(cfg, base),
                           full_baseline=full_baseline, batch_size=cfg.batch_size, num_batches=cfg.merge_val_batches,
                           gd_iterations=cfg.gd_iterations)
     return run_model_arithmetic(dataset, out, wcfg, ood_val=ood_val,
@@ -75,6 +84,28 @@ def _train_all(cfg: RecipeConfig, jobs: list[tuple[Any, ...]]) -> list[Path]:
 
 
 # ---------------------------------------------------------------- steps
+
+
+def step_pretrain(cfg: RecipeConfig):
+    """A base policy pretrained on a related task (the mirrored one: other arm, mirrored scene)."""
+
+    def run(folder: Path, prev: dict[str, Any]) -> dict[str, Any]:
+        from chi0.sim import TASKS
+        from chi0.sim.collect import CollectConfig, collect
+        from chi0.train import TrainConfig
+
+        related = cfg.pretrain_task or f"{cfg.task}_mirrored"
+        if cfg.pretrain_steps <= 0 or related not in TASKS:
+            return {"base": None, "task": None}
+        data = folder / "pretrain_demos"
+        if not (data / "meta" / "info.json").is_file():
+            collect(data, CollectConfig(task=related, episodes=cfg.pretrain_episodes, obs=cfg.obs,
+                                        seed=cfg.seed + 50_000, workers=cfg.workers, overwrite=True))
+        base = train_checkpoint(data, folder / "base",
+                                TrainConfig(**_train_overrides(cfg, None, steps=cfg.pretrain_steps)))
+        return {"base": str(base), "task": related, "dataset": str(data)}
+
+    return run
 
 
 def step_demos(cfg: RecipeConfig):
@@ -118,7 +149,7 @@ def step_model_arithmetic(cfg: RecipeConfig):
     def run(folder: Path, prev: dict[str, Any]) -> dict[str, Any]:
         demos = Path(prev["demos"]["demos"])
         report = _ma(cfg, demos, folder, Path(prev["heuristic_dagger"]["ood_val"]), strategies=cfg.merge_strategies,
-                     full_baseline=True, val_episodes=max(2, cfg.demo_episodes // 10))
+                     full_baseline=True, val_episodes=max(2, cfg.demo_episodes // 10), base=_base(prev))
         split_dir = folder / "split"
         return {"report": str(folder / "model_arithmetic_report.json"),
                 "full_data": str(folder / "full_data"),
@@ -150,8 +181,8 @@ def step_stage_advantage(cfg: RecipeConfig):
                 label_dataset(train_data, est_dir / variant / f"seed{seed0}", out, interval=cfg.advantage_interval,
                               top=cfg.advantage_top, per_stage=True, overwrite=True)
             labelled[variant] = str(out)
-        sa, value = _train_all(cfg, [(labelled["stage"], folder / "policy_stage", _train_config(cfg)),
-                                     (labelled["value"], folder / "policy_value", _train_config(cfg))])
+        sa, value = _train_all(cfg, [(labelled["stage"], folder / "policy_stage", _train_config(cfg, _base(prev))),
+                                     (labelled["value"], folder / "policy_value", _train_config(cfg, _base(prev)))])
         return {"comparison": str(est_dir / "comparison.json"), "rows": comparison["rows"],
                 "stage_estimator": str(est_dir / "stage" / f"seed{seed0}"),
                 "labelled": labelled, "policy_stage": str(sa), "policy_value": str(value)}
@@ -194,8 +225,8 @@ def step_tda_data(cfg: RecipeConfig):
                  (("demos", demos_i), ("standard", standard), ("demos_heuristic", plus_heuristic),
                   ("demos_dagger", dagger_all), ("tda_data", tda))}
         heuristic_policy, tda_policy = _train_all(cfg, [
-            (plus_heuristic, folder / "policy_heuristic", _train_config(cfg)),
-            (tda, folder / "policy_tda", _train_config(cfg))])
+            (plus_heuristic, folder / "policy_heuristic", _train_config(cfg, _base(prev))),
+            (tda, folder / "policy_tda", _train_config(cfg, _base(prev)))])
         return {"tda_data": str(tda), "demos_heuristic": str(plus_heuristic), "frames": sizes,
                 "policy_heuristic": str(heuristic_policy), "policy_tda": str(tda_policy)}
 
@@ -212,12 +243,12 @@ def step_combinations(cfg: RecipeConfig):
         if not (tda_sa / "meta" / "info.json").is_file():
             label_dataset(tda["tda_data"], sa["stage_estimator"], tda_sa, interval=cfg.advantage_interval,
                           top=cfg.advantage_top, per_stage=True, overwrite=True)
-        sa_tda = train_checkpoint(tda_sa, folder / "policy_sa_tda", _train_config(cfg))
+        sa_tda = train_checkpoint(tda_sa, folder / "policy_sa_tda", _train_config(cfg, _base(prev)))
         merged: dict[str, str] = {}
         for name, data in (("MA+SA", Path(sa["labelled"]["stage"])), ("MA+TDA", Path(tda["tda_data"])),
                            ("chi0", tda_sa)):
             report = _ma(cfg, data, folder / name.replace("+", "_"), ood_val, strategies=("greedy",),
-                         full_baseline=False, val_episodes=0)
+                         full_baseline=False, val_episodes=0, base=_base(prev))
             merged[name] = report["validation"]["ood"]["models"]["greedy"]["checkpoint"]
         return {"policy_sa_tda": str(sa_tda), "merged": merged, "tda_stage_labelled": str(tda_sa)}
 
@@ -313,7 +344,8 @@ def step_evaluate(cfg: RecipeConfig):
 
 # The config fields each step's result depends on (a change reruns that step and every later one).
 STEP_FIELDS: dict[str, tuple[str, ...]] = {
-    "demos": ("task", "obs", "seed", "demo_episodes"),
+    "pretrain": ("task", "obs", "seed", "pretrain_task", "pretrain_episodes", "pretrain_steps", "batch_size"),
+    "demos": ("demo_episodes",),
     "heuristic_dagger": ("heuristic_episodes",),
     "model_arithmetic": ("train_steps", "batch_size", "n_subsets", "merge_strategies", "merge_val_batches",
                          "gd_iterations"),
@@ -325,6 +357,7 @@ STEP_FIELDS: dict[str, tuple[str, ...]] = {
 }
 
 STEP_FUNCTIONS = {
+    "pretrain": step_pretrain,
     "demos": step_demos,
     "heuristic_dagger": step_heuristic_dagger,
     "model_arithmetic": step_model_arithmetic,

@@ -48,6 +48,7 @@ class TrainConfig:
     val_dataset: str | None = None  # or a separate dataset for validation (e.g. DAgger data)
     use_environment_state: bool = True
     cameras: list[str] | None = None  # None: every camera of the dataset; [] for state-only
+    init_checkpoint: str | None = None  # fine-tune from this chi0 checkpoint's weights (a shared pretrained base)
     advantage: str = "auto"  # "auto" (condition iff the dataset has advantage_indicator) | "on" | "off"
     stats_samples: int = 4096  # items used to compute stats the dataset lacks (e.g. delta actions)
     policy: PolicyConfig = field(default_factory=PolicyConfig)

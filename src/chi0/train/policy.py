@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from chi0.policy.model import ACTION_KEY, ENV_KEY, INDICATOR_KEY, STATE_KEY, FlowMatchingPolicy, split_task
 from chi0.train.config import TrainConfig
@@ -71,6 +72,33 @@ def policy_stats(chunks: Any, train_episodes: list[int], config: TrainConfig, ke
     return {k: {n: np.asarray(v, np.float32) for n, v in per.items() if n != "count"} for k, per in stats.items()}
 
 
+def init_from_checkpoint(model: torch.nn.Module, folder: str | os.PathLike[str]) -> dict[str, list[str]]:
+    """Copy a pretrained checkpoint's weights into `model` before fine-tuning.
+
+    Every tensor both share must have the same shape (else an error names it and both shapes);
+    tensors only the new model has (e.g. an indicator embedding the base lacked) keep their
+    initialisation and are logged. Fine-tunes of one base stay in one basin, which is what makes
+    their weights mergeable (Model Arithmetic).
+    """
+    from chi0.policy import load_state_dict
+
+    base = load_state_dict(folder)
+    own = model.state_dict()
+    mismatched = [f"{k}: base {tuple(base[k].shape)} vs model {tuple(v.shape)}" for k, v in own.items()
+                  if k in base and base[k].shape != v.shape]
+    if mismatched:
+        raise ValueError(f"{folder}: init_checkpoint does not fit this model: {mismatched[0]}"
+                         + (f" (+{len(mismatched) - 1} more)" if len(mismatched) > 1 else ""))
+    shared = {k: base[k] for k in own if k in base}
+    model.load_state_dict({**own, **shared})
+    report = {"loaded": sorted(shared), "kept_init": sorted(set(own) - set(base)),
+              "ignored": sorted(set(base) - set(own))}
+    log.info("initialised from %s: %d tensors loaded, %d kept their init (%s), %d ignored", folder,
+             len(report["loaded"]), len(report["kept_init"]), ", ".join(report["kept_init"][:4]),
+             len(report["ignored"]))
+    return report
+
+
 def build_policy_for_dataset(dataset_root: str | os.PathLike[str], config: TrainConfig
                              ) -> tuple[FlowMatchingPolicy, Any, Any, dict[str, Any]]:
     """Size a policy for the dataset; returns (model, train ChunkDataset, val ChunkDataset | None, info)."""
@@ -121,6 +149,8 @@ def build_policy_for_dataset(dataset_root: str | os.PathLike[str], config: Train
     keys = [STATE_KEY, ACTION_KEY] + ([ENV_KEY] if pcfg.env_state_dim else [])
     stats = policy_stats(train, train_eps, dataclasses.replace(config, policy=pcfg), keys)
     model = FlowMatchingPolicy(pcfg, stats)
+    if config.init_checkpoint:
+        init_from_checkpoint(model, config.init_checkpoint)
     info = {"dataset": str(root), "train_episodes": train_eps, "val_episodes": val_eps,
             "val_dataset": config.val_dataset, "num_train_items": len(train),
             "num_val_items": 0 if val is None else len(val)}
