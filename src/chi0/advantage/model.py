@@ -42,10 +42,19 @@ class EstimatorConfig:
     dropout: float = 0.0
     state_keys: tuple[str, ...] = ("observation.state",)
     progress_key: str = "stage_formula"
+    image_encoder: str = "cnn"  # "cnn" (the policy's small CNN) | "backbone" (a pretrained ResNet-style folder)
+    backbone_path: str | None = None  # folder with config.json + model.safetensors (read when building)
+    backbone_config: dict | None = None  # the backbone's architecture, recorded so a checkpoint rebuilds it
+    freeze_backbone: bool = True
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
+        if self.image_encoder not in ("cnn", "backbone"):
+            raise ValueError(f"image_encoder must be 'cnn' or 'backbone', got {self.image_encoder!r}")
+        if self.image_encoder == "backbone" and self.camera_keys and not (self.backbone_path or
+                                                                          self.backbone_config):
+            raise ValueError("image_encoder='backbone' needs backbone_path (a folder written by save_backbone)")
         if self.num_stages < 1:
             raise ValueError(f"num_stages must be >= 1, got {self.num_stages}")
         self.camera_keys = tuple(self.camera_keys)
@@ -70,6 +79,39 @@ def _mlp(in_dim: int, hidden: int, out_dim: int, depth: int, dropout: float = 0.
     return nn.Sequential(*layers)
 
 
+class _FrozenAware(nn.Sequential):
+    """Backbone + projection; a frozen backbone stays in eval mode (BatchNorm statistics untouched)."""
+
+    def __init__(self, backbone: nn.Module, proj: nn.Module, frozen: bool) -> None:
+        super().__init__(backbone, proj)
+        self.frozen = frozen
+        if frozen:
+            for p in backbone.parameters():
+                p.requires_grad_(False)
+
+    def train(self, mode: bool = True) -> _FrozenAware:
+        super().train(mode)
+        if self.frozen:
+            self[0].eval()
+        return self
+
+
+def _pretrained_encoder(cfg: EstimatorConfig) -> nn.Module:
+    """The policy layer's pretrained backbone (real loading code) followed by a projection.
+
+    When building for training the weights come from `backbone_path`; a saved estimator
+    rebuilds the architecture from `backbone_config` and gets every weight from its own file.
+    """
+    from chi0.policy.backbone import build_backbone, load_backbone
+
+    if cfg.backbone_config is None:
+        backbone, arch = load_backbone(cfg.backbone_path)  # type: ignore[arg-type]
+        cfg.backbone_config = dict(arch)
+    else:
+        backbone = build_backbone(cfg.backbone_config)
+    return _FrozenAware(backbone, nn.Linear(backbone.out_dim, cfg.hidden_dim), cfg.freeze_backbone)
+
+
 class ObservationEncoder(nn.Module):
     """Normalised state through an MLP, each camera through a shared CNN, concatenated and projected."""
 
@@ -80,7 +122,10 @@ class ObservationEncoder(nn.Module):
         self.register_buffer("state_std", torch.ones(cfg.state_dim))
         self.state_mlp = _mlp(cfg.state_dim, cfg.hidden_dim, cfg.hidden_dim, 2)
         in_dim = cfg.hidden_dim
-        if cfg.camera_keys:
+        if cfg.camera_keys and cfg.image_encoder == "backbone":
+            self.cnn = _pretrained_encoder(cfg)
+            in_dim += cfg.hidden_dim * len(cfg.camera_keys)
+        elif cfg.camera_keys:
             from chi0.policy.backbone import SmallCNN  # the policy's image encoder, shared by all cameras
 
             c = cfg.image_channels

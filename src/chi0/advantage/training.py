@@ -44,6 +44,9 @@ class AdvantageTrainConfig:
     p_any: float = 0.5
     camera_keys: tuple[str, ...] = ()
     image_size: tuple[int, int] = (64, 64)
+    image_encoder: str = "cnn"  # "cnn" | "backbone" (pretrained, from backbone_path)
+    backbone_path: str | None = None
+    freeze_backbone: bool = True
     state_keys: tuple[str, ...] = ()
     progress_key: str | None = None
     use_shared_trainer: bool = True
@@ -64,7 +67,8 @@ def build_estimator(table: EpisodeTable, cfg: AdvantageTrainConfig) -> Advantage
     ecfg = EstimatorConfig(variant=cfg.variant, state_dim=table.state_dim, num_stages=table.num_stages,
                            hidden_dim=cfg.hidden_dim, depth=cfg.depth, camera_keys=table.camera_keys,
                            image_size=cfg.image_size, state_keys=table.state_keys,
-                           progress_key=table.progress_key)
+                           progress_key=table.progress_key, image_encoder=cfg.image_encoder,
+                           backbone_path=cfg.backbone_path, freeze_backbone=cfg.freeze_backbone)
     torch.manual_seed(cfg.seed)
     model = AdvantageEstimator(ecfg)
     allstate = np.concatenate(table.state, axis=0)

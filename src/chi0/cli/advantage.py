@@ -35,7 +35,9 @@ def _train_config(args: argparse.Namespace, variant: str):
     cams = tuple(c for c in (args.cameras or "").split(",") if c)
     return AdvantageTrainConfig(variant=variant, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                                 seed=args.seed, hidden_dim=args.hidden_dim, max_delta=args.max_delta,
-                                camera_keys=cams, use_shared_trainer=not args.plain_loop)
+                                camera_keys=cams, use_shared_trainer=not args.plain_loop,
+                                image_encoder="backbone" if getattr(args, "backbone", None) else "cnn",
+                                backbone_path=getattr(args, "backbone", None))
 
 
 def _annotate(args: argparse.Namespace) -> int:
@@ -117,6 +119,8 @@ def _add_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--hidden-dim", type=int, default=256)
     p.add_argument("--max-delta", type=int, default=100, help="largest span of the near pairs (frames)")
     p.add_argument("--cameras", default="", help="comma-separated camera keys to encode (default: state only)")
+    p.add_argument("--backbone", default=None, metavar="DIR",
+                   help="encode cameras with this pretrained backbone folder (frozen) instead of the small CNN")
     p.add_argument("--plain-loop", action="store_true", help="use the built-in loop, not chi0.train.fit")
     p.add_argument("--threads", type=int, default=None,
                    help="torch CPU threads (1 is fastest for small estimators on a busy machine)")
