@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -11,7 +12,8 @@ from chi0.advantage import AdvantageTrainConfig, annotate_dataset, label_dataset
 from chi0.data import open_dataset
 
 
-def test_video_dataset_annotate_train_with_camera_and_label(lerobot_fixtures: Path, tmp_path: Path) -> None:
+def _annotated(lerobot_fixtures: Path, tmp_path: Path) -> tuple[Path, Path, Any]:
+    """The LeRobot video fixture annotated with two stages per episode (split at the middle)."""
     src = lerobot_fixtures / "v30_aloha_video"
     ds = open_dataset(src)
     bounds = {str(e): [n // 2] for e, n in enumerate(ds.episode_lengths)}
@@ -19,6 +21,11 @@ def test_video_dataset_annotate_train_with_camera_and_label(lerobot_fixtures: Pa
     f.write_text(json.dumps({"num_stages": 2, "episodes": bounds}))
     ann = tmp_path / "ann"
     annotate_dataset(src, f, ann)
+    return src, ann, ds
+
+
+def test_video_dataset_annotate_train_with_camera_and_label(lerobot_fixtures: Path, tmp_path: Path) -> None:
+    _, ann, ds = _annotated(lerobot_fixtures, tmp_path)
     cam = "observation.images.top"
     table = load_table(ann, camera_keys=[cam], image_size=(32, 32))
     assert table.images[0][cam].shape == (ds.episode_lengths[0], 32, 32, 3)
@@ -45,13 +52,7 @@ def test_pretrained_backbone_encodes_images_stays_frozen_and_travels_in_the_chec
     from chi0.advantage import load_estimator
     from chi0.policy.backbone import ResNetBackbone, save_backbone
 
-    src = lerobot_fixtures / "v30_aloha_video"
-    ds = open_dataset(src)
-    bounds = {str(e): [n // 2] for e, n in enumerate(ds.episode_lengths)}
-    f = tmp_path / "b.json"
-    f.write_text(json.dumps({"num_stages": 2, "episodes": bounds}))
-    ann = tmp_path / "ann"
-    annotate_dataset(src, f, ann)
+    _, ann, _ = _annotated(lerobot_fixtures, tmp_path)
     torch.manual_seed(3)
     bcfg = {"architecture": "chi0_resnet", "widths": [8, 16], "blocks": [1, 1]}
     backbone = ResNetBackbone(bcfg["widths"], bcfg["blocks"])
