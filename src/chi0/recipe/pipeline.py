@@ -175,17 +175,18 @@ def step_stage_advantage(cfg: RecipeConfig):
                                         interval=cfg.advantage_interval, top=cfg.advantage_top, per_stage=True)
         seed0 = cfg.estimator_seeds[0]
         labelled: dict[str, str] = {}
-        for variant in ("stage", "value"):
+        for variant in ("stage", "direct", "value"):
             out = folder / f"demos_{variant}_labelled"
             if not (out / "meta" / "info.json").is_file():
                 label_dataset(train_data, est_dir / variant / f"seed{seed0}", out, interval=cfg.advantage_interval,
                               top=cfg.advantage_top, per_stage=True, overwrite=True)
             labelled[variant] = str(out)
-        sa, value = _train_all(cfg, [(labelled["stage"], folder / "policy_stage", _train_config(cfg, _base(prev))),
-                                     (labelled["value"], folder / "policy_value", _train_config(cfg, _base(prev)))])
+        sa, direct, value = _train_all(cfg, [(labelled[v], folder / f"policy_{v}", _train_config(cfg, _base(prev)))
+                                             for v in ("stage", "direct", "value")])
         return {"comparison": str(est_dir / "comparison.json"), "rows": comparison["rows"],
                 "stage_estimator": str(est_dir / "stage" / f"seed{seed0}"),
-                "labelled": labelled, "policy_stage": str(sa), "policy_value": str(value)}
+                "labelled": labelled, "policy_stage": str(sa), "policy_direct": str(direct),
+                "policy_value": str(value)}
 
     return run
 
@@ -301,6 +302,7 @@ def grid_models(prev: dict[str, Any]) -> dict[str, dict[str, Any]]:
             key = f"ma/{model}" if model == "single_best" else f"ma/{val_name}/{model}"
             models[key] = {"checkpoint": row["checkpoint"], "buffer": PLAIN_BUFFER, "indicator": None}
     models["ma/full_data"] = {"checkpoint": ma["baseline"], "buffer": PLAIN_BUFFER, "indicator": None}
+    models["sa/direct"] = {"checkpoint": sa["policy_direct"], "buffer": PLAIN_BUFFER, "indicator": "positive"}
     models["sa/value"] = {"checkpoint": sa["policy_value"], "buffer": PLAIN_BUFFER, "indicator": "positive"}
     models["dagger/heuristic"] = {"checkpoint": tda["policy_heuristic"], "buffer": PLAIN_BUFFER, "indicator": None}
     return models

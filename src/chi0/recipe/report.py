@@ -129,8 +129,9 @@ def write_recipe_report(outputs: dict[str, Any], out_dir: Path, *, config: dict[
             f"{_fmt(row[k]['mean'])} ± {_fmt(row[k].get('sem'), 2)}"
             for k in ("mstd", "sfr", "progress_spearman", "indicator_agreement")) + " |")
     lines += ["", f"Plots of the per-episode cumulative value: `{Path(sa['comparison']).parent / 'plots'}`.", ""]
-    lines += _model_table(models, ["grid/baseline", "grid/SA", "sa/value"],
-                          {"grid/baseline": "plain BC", "grid/SA": "stage-conditioned", "sa/value": "value-conditioned"})
+    lines += _model_table(models, ["grid/baseline", "grid/SA", "sa/direct", "sa/value"],
+                          {"grid/baseline": "plain BC", "grid/SA": "stage-conditioned",
+                           "sa/direct": "direct-conditioned", "sa/value": "value-conditioned"})
     lines += ["", "## Train-Deploy Alignment", "", "Training frames: " + ", ".join(
         f"{k} {v}" for k, v in outputs["tda_data"]["frames"].items()), ""]
     lines += _model_table(models, ["grid/baseline", "dagger/heuristic", "grid/TDA"],
