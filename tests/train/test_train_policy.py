@@ -160,6 +160,9 @@ def test_init_checkpoint_fine_tunes_from_the_base_weights(tmp_path):
     cfg = TrainConfig(steps=3, batch_size=8, plot=False, val_fraction=0.0)
     cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, chunk_length=10))
     base = train_policy(data, tmp_path / "base", cfg).checkpoint
+    torch.rand(7)  # whatever ran before must not change what the same seed trains
+    again = train_policy(data, tmp_path / "again", cfg).checkpoint
+    assert all(torch.equal(v, load_state_dict(again)[k]) for k, v in load_state_dict(base).items())
     model, *_ = build_policy_for_dataset(data, dataclasses.replace(cfg, init_checkpoint=str(base), seed=7))
     base_state = load_state_dict(base)
     for key, value in model.state_dict().items():

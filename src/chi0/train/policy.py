@@ -148,6 +148,7 @@ def build_policy_for_dataset(dataset_root: str | os.PathLike[str], config: Train
         val = ChunkDataset(ds, pcfg.chunk_length, camera_keys=cams, episodes=val_eps)
     keys = [STATE_KEY, ACTION_KEY] + ([ENV_KEY] if pcfg.env_state_dim else [])
     stats = policy_stats(train, train_eps, dataclasses.replace(config, policy=pcfg), keys)
+    torch.manual_seed(config.seed)  # the initial weights follow the seed, not whatever ran before in this process
     model = FlowMatchingPolicy(pcfg, stats)
     if config.init_checkpoint:
         init_from_checkpoint(model, config.init_checkpoint)
