@@ -19,6 +19,7 @@ broadcasted multiply-add and one concatenate.
 
 from __future__ import annotations
 
+import abc
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -64,7 +65,7 @@ def crossfade_weights(length: int) -> np.ndarray:
     return w
 
 
-class ActionBuffer:
+class ActionBuffer(abc.ABC):
     """Base class: a queue of future actions with a control-tick clock.
 
     `t` counts control ticks (every `pop()`, also those that return `None`), so a chunk observed at
@@ -111,9 +112,9 @@ class ActionBuffer:
         return arr, stale
 
     # -- interface -----------------------------------------------------------------------------
+    @abc.abstractmethod
     def integrate(self, chunk: Any, *, obs_step: int | None = None) -> None:
         """Merge a new chunk predicted from the observation taken at tick `obs_step` (default: now)."""
-        raise NotImplementedError
 
     def pop(self) -> np.ndarray | None:
         """Advance one control tick; return its action (float32 `[A]`) or None when empty."""

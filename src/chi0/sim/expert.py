@@ -12,6 +12,7 @@ expert may take over mid-episode (DAgger corrections, failure-state starts).
 
 from __future__ import annotations
 
+import abc
 from dataclasses import dataclass
 
 import numpy as np
@@ -130,7 +131,7 @@ class ArmController:
         return np.r_[self.q_cmd, self.gripper]
 
 
-class Expert:
+class Expert(abc.ABC):
     """Base: holds per-arm controllers and the stage the expert believes it is in."""
 
     def __init__(self, env: AlohaSimEnv) -> None:
@@ -248,8 +249,9 @@ class Expert:
         lo, hi = self.env.action_space.low, self.env.action_space.high
         return np.clip(a, lo, hi)  # IK already clamps to joint limits; keep float32 rounding inside
 
-    def plan(self) -> dict[str, ArmPlan]:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abc.abstractmethod
+    def plan(self) -> dict[str, ArmPlan]:
+        """Each arm's next end-effector target and gripper command, from the current scene."""
 
 
 class TransferCubeExpert(Expert):
