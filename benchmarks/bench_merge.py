@@ -5,12 +5,21 @@ dtypes: float32, bfloat16, float16, int64, bool) in a temporary folder, then run
 its own child process so peak RSS is measured per method (`VmHWM`):
 
 - `read`: read every input file once, sequentially (the I/O floor);
-- `stream`: `chi0.arithmetic.merge_checkpoints` (average);
+- `stream`: `chi0.arithmetic.merge_checkpoints` (average; durable output, fsynced);
 - `naive`: `chi0.arithmetic.merge.merge_naive` (every candidate fully in memory).
 
-Prints ONE JSON line: throughputs as input bytes per second, `throughput_vs_read`
-(stream / read; target ≥ 0.8), `rss_ratio` (stream peak RSS / naive peak RSS; target ≤ 0.3),
-and whether the streaming and naive outputs are identical. The folder is deleted after.
+Two regimes, because they differ by 3-6x on any machine:
+- `cold`: the inputs are evicted from the page cache before each run (`posix_fadvise
+  DONTNEED`), so reading means reading the disk — the case of real multi-GB checkpoints, which
+  do not stay cached (4 candidates of a 3B model are 24 GB). Each cold figure is the best of
+  `--repeats` runs, read and stream interleaved.
+- `warm`: the inputs are in the page cache, so "reading" is a memory copy (several GB/s) and
+  the merge is CPU-bound: it shows the arithmetic's cost, not the I/O.
+
+Prints ONE JSON line: throughputs as input bytes per second, `throughput_vs_read` (cold
+stream / cold read; target ≥ 0.8) and `throughput_vs_read_warm`, `rss_ratio` (stream peak RSS /
+naive peak RSS; target ≤ 0.3), and whether the streaming and naive outputs are identical.
+The folder is deleted after.
 
     .venv/bin/python benchmarks/bench_merge.py              # 4 × 1 GB
     .venv/bin/python benchmarks/bench_merge.py --size-gb 0.2
@@ -96,6 +105,8 @@ def child(mode: str, root: Path, n: int) -> dict:
 
     torch.set_num_threads(max(1, os.cpu_count() or 1))
     cands = [root / f"cand{c}" for c in range(n)]
+    from chi0.arithmetic.merge import merge_checkpoints, merge_naive  # imports are not merge time
+
     t0 = time.perf_counter()
     if mode == "read":
         buf = bytearray(16 << 20)
@@ -105,13 +116,12 @@ def child(mode: str, root: Path, n: int) -> dict:
                 with open(p, "rb", buffering=0) as fh:
                     while fh.readinto(view):
                         pass
-    elif mode == "stream":
-        from chi0.arithmetic.merge import merge_checkpoints
-
-        merge_checkpoints(cands, [1.0] * n, root / "out_stream")
+    elif mode.startswith("stream"):
+        out = root / ("out_stream" if mode == "stream" else "out_stream_cold")
+        shutil.rmtree(out, ignore_errors=True)
+        t0 = time.perf_counter()
+        merge_checkpoints(cands, [1.0] * n, out)
     elif mode == "naive":
-        from chi0.arithmetic.merge import merge_naive
-
         merge_naive(cands, [1.0] * n, root / "out_naive")
     elif mode == "compare":
         from chi0.arithmetic.safetensors_io import SafetensorsFile
@@ -130,6 +140,18 @@ def child(mode: str, root: Path, n: int) -> dict:
         return {"equal": equal}
     seconds = time.perf_counter() - t0
     return {"seconds": seconds, "peak_rss_mb": peak_rss_mb()}
+
+
+def evict_inputs(root: Path, n: int) -> None:
+    """Drop the inputs from the page cache (clean pages only: `run_child` syncs first)."""
+    os.sync()
+    for c in range(n):
+        for p in (root / f"cand{c}").glob("*.safetensors"):
+            fd = os.open(p, os.O_RDONLY)
+            try:
+                os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+            finally:
+                os.close(fd)
 
 
 def run_child(mode: str, root: Path, n: int) -> dict:
@@ -152,6 +174,7 @@ def main() -> None:
     ap.add_argument("--size-gb", type=float, default=1.0, help="size of each candidate (default 1.0)")
     ap.add_argument("--candidates", type=int, default=4)
     ap.add_argument("--shards", type=int, default=4)
+    ap.add_argument("--repeats", type=int, default=2, help="cold runs of read and stream (best counts)")
     ap.add_argument("--dir", default=None, help="parent folder for the temporary files (default: system temp)")
     args = ap.parse_args()
     root = Path(tempfile.mkdtemp(prefix="chi0-bench-merge-", dir=args.dir))
@@ -160,28 +183,42 @@ def main() -> None:
         size = generate(root, args.candidates, args.size_gb, args.shards)
         gen_s = time.perf_counter() - t0
         bytes_in = size * args.candidates
-        run_child("read", root, args.candidates)  # warm the page cache the same way for every method
-        read = run_child("read", root, args.candidates)
-        stream = run_child("stream", root, args.candidates)
-        naive = run_child("naive", root, args.candidates)
-        read2 = run_child("read", root, args.candidates)
-        same = run_child("compare", root, args.candidates)["equal"]
+        n = args.candidates
+        run_child("read", root, n)  # warm the page cache the same way for every warm method
+        read = run_child("read", root, n)
+        stream = run_child("stream", root, n)
+        naive = run_child("naive", root, n)
+        read2 = run_child("read", root, n)
+        same = run_child("compare", root, n)["equal"]
+        cold_read, cold_stream = [], []
+        for _ in range(args.repeats):
+            evict_inputs(root, n)
+            cold_read.append(run_child("read", root, n)["seconds"])
+            evict_inputs(root, n)
+            cold_stream.append(run_child("stream_cold", root, n)["seconds"])
         read_s = min(read["seconds"], read2["seconds"])
+        cread_s, cstream_s = min(cold_read), min(cold_stream)
         gbps = lambda s: bytes_in / s / 1e9  # noqa: E731
         result = {
             "bench": "merge",
-            "candidates": args.candidates,
+            "candidates": n,
             "size_gb_per_candidate": round(size / (1 << 30), 3),
             "shards": args.shards,
+            "cpus": os.cpu_count(),
             "generate_s": round(gen_s, 2),
-            "read_s": round(read_s, 3),
-            "stream_s": round(stream["seconds"], 3),
-            "naive_s": round(naive["seconds"], 3),
-            "read_gb_per_s": round(gbps(read_s), 3),
-            "stream_gb_per_s": round(gbps(stream["seconds"]), 3),
-            "naive_gb_per_s": round(gbps(naive["seconds"]), 3),
-            "throughput_vs_read": round(read_s / stream["seconds"], 3),
-            "throughput_vs_naive": round(naive["seconds"] / stream["seconds"], 3),
+            "cold_read_s": [round(x, 3) for x in cold_read],
+            "cold_stream_s": [round(x, 3) for x in cold_stream],
+            "cold_read_gb_per_s": round(gbps(cread_s), 3),
+            "cold_stream_gb_per_s": round(gbps(cstream_s), 3),
+            "throughput_vs_read": round(cread_s / cstream_s, 3),
+            "warm_read_s": round(read_s, 3),
+            "warm_stream_s": round(stream["seconds"], 3),
+            "warm_naive_s": round(naive["seconds"], 3),
+            "warm_read_gb_per_s": round(gbps(read_s), 3),
+            "warm_stream_gb_per_s": round(gbps(stream["seconds"]), 3),
+            "warm_naive_gb_per_s": round(gbps(naive["seconds"]), 3),
+            "throughput_vs_read_warm": round(read_s / stream["seconds"], 3),
+            "throughput_vs_naive_warm": round(naive["seconds"] / stream["seconds"], 3),
             "read_peak_rss_mb": round(read["peak_rss_mb"], 1),
             "stream_peak_rss_mb": round(stream["peak_rss_mb"], 1),
             "naive_peak_rss_mb": round(naive["peak_rss_mb"], 1),

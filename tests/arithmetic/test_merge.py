@@ -197,8 +197,32 @@ def test_ties_on_a_hand_computed_case():
 
 
 def test_parallel_workers_write_the_same_bytes(chi0_candidates, tmp_path):
-    one = merge_checkpoints(chi0_candidates, [0.1, 0.6, 0.3], tmp_path / "w1", workers=1, max_shard_bytes=2000).out
-    many = merge_checkpoints(chi0_candidates, [0.1, 0.6, 0.3], tmp_path / "w4", workers=4, max_shard_bytes=2000).out
+    # several files, and pieces of 4 elements so one tensor is split over several thread jobs
+    kw = {"max_shard_bytes": 2000, "chunk_elements": 4}
+    one = merge_checkpoints(chi0_candidates, [0.1, 0.6, 0.3], tmp_path / "w1", workers=1, **kw).out
+    many = merge_checkpoints(chi0_candidates, [0.1, 0.6, 0.3], tmp_path / "w4", workers=4, **kw)
+    assert many.workers == 4
     files = sorted(p.name for p in one.glob("*.safetensors"))
-    assert len(files) > 3 and files == sorted(p.name for p in many.glob("*.safetensors"))
-    assert all((one / f).read_bytes() == (many / f).read_bytes() for f in files)
+    assert len(files) > 3 and files == sorted(p.name for p in many.out.glob("*.safetensors"))
+    assert all((one / f).read_bytes() == (many.out / f).read_bytes() for f in files)
+    whole = merge_checkpoints(chi0_candidates, [0.1, 0.6, 0.3], tmp_path / "big", workers=1,
+                              max_shard_bytes=2000, chunk_elements=10**6).out
+    assert all((one / f).read_bytes() == (whole / f).read_bytes() for f in files)  # piece size changes nothing
+
+
+def test_float32_accumulation_is_used_when_asked(chi0_candidates, tmp_path):
+    w = [0.3, 0.7]
+    r32 = merge_checkpoints(chi0_candidates[:2], w, tmp_path / "f32", accumulate="float32", chunk_elements=7)
+    assert r32.accumulate == "float32"
+    m32 = load_weights(r32.out)
+    m64 = load_weights(merge_checkpoints(chi0_candidates[:2], w, tmp_path / "f64").out)
+    a, b = (load_weights(c)["enc.weight"] for c in chi0_candidates[:2])
+    a0, a1 = torch.tensor(0.3, dtype=torch.float32), torch.tensor(0.7, dtype=torch.float32)
+    assert torch.equal(m32["enc.weight"], a * a0 + b * a1)  # float32 products, float32 sum
+    assert torch.equal(m64["enc.weight"], (0.3 * a.double() + 0.7 * b.double()).float())
+    assert not torch.equal(m32["enc.weight"], m64["enc.weight"])  # the two accumulations do differ
+    assert torch.equal(load_weights(merge_naive(chi0_candidates[:2], w, tmp_path / "n32", accumulate="float32"))
+                       ["enc.weight"], m32["enc.weight"])
+    with pytest.raises(ValueError, match="accumulate: expected one of"):
+        merge_checkpoints(chi0_candidates[:2], w, tmp_path / "bad", accumulate="float16")
+    assert not (tmp_path / "bad").exists()

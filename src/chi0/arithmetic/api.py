@@ -19,7 +19,14 @@ import numpy as np
 
 from chi0.arithmetic.checkpoint import open_checkpoint
 from chi0.arithmetic.evaluator import LossEvaluator
-from chi0.arithmetic.merge import DEFAULT_CHUNK_ELEMENTS, normalize_weights, open_candidates, write_merged
+from chi0.arithmetic.merge import (
+    DEFAULT_ACCUMULATE,
+    DEFAULT_CHUNK_ELEMENTS,
+    accumulate_dtype,
+    normalize_weights,
+    open_candidates,
+    write_merged,
+)
 from chi0.arithmetic.report import plot_report
 from chi0.arithmetic.strategies import NEEDS_LOSS, STRATEGIES, MergeProblem, StrategyResult, choose_alpha
 from chi0.arithmetic.validation import build_problem, load_candidate_state
@@ -52,6 +59,8 @@ class MergeConfig:
     inverse_eps: float = 1e-8
     max_shard_bytes: int | None = None
     chunk_elements: int = DEFAULT_CHUNK_ELEMENTS
+    accumulate: str = DEFAULT_ACCUMULATE  # "float64" or "float32": dtype of the weighted sum
+    workers: int | None = None  # merge threads (None: one per CPU core)
     overwrite: bool = False
 
     def check(self) -> MergeConfig:
@@ -62,6 +71,7 @@ class MergeConfig:
             raise ValueError(f"strategy {bad[0]!r}: expected one of {ALL_STRATEGIES}")
         if len(set(self.strategies)) != len(self.strategies):
             raise ValueError(f"strategies: listed twice in {self.strategies}")
+        accumulate_dtype(self.accumulate)  # a clear error before any work
         if any(s in RELATIVE_METHODS for s in self.strategies) and self.base is None:
             raise ValueError("strategies task_arithmetic/ties need a base checkpoint (--base)")
         return self
@@ -132,7 +142,8 @@ def run_merge(candidates: Sequence[str | os.PathLike[str]], out: str | os.PathLi
             target.mkdir(parents=True, exist_ok=True)
             merged = write_merged(ckpts, res.alpha, target, method=method, base=cfg.base, scale=cfg.scale,
                                   density=cfg.density, max_shard_bytes=cfg.max_shard_bytes,
-                                  chunk_elements=cfg.chunk_elements)
+                                  chunk_elements=cfg.chunk_elements, accumulate=cfg.accumulate,
+                                  workers=cfg.workers)
             if method != "linear" and problem is not None and problem.evaluator is not None:
                 # Non-linear merges are scored from the written files.
                 res.merged_loss = problem.evaluator.loss(load_candidate_state(open_checkpoint(target)))

@@ -1,14 +1,17 @@
 """Streaming weight merging: θ = Σ αᵢ θᵢ, tensor by tensor, piece by piece.
 
 Why streaming: real candidates are billions of parameters. Each output tensor is produced
-from element ranges of the same tensor in every candidate (`chunk_elements` each) and
-written straight into an output safetensors file whose header was written first, so peak
-memory is a few chunk buffers — never a whole candidate.
+from element ranges of the same tensor in every candidate (`chunk_elements` each, read with
+positioned reads into reused per-thread buffers) and written at its final offset in an output
+safetensors file whose header was written first, so peak memory is a few piece buffers per
+thread — never a whole candidate. Pieces are independent, so the work is spread over threads
+(the reads, writes and tensor kernels all release the GIL).
 
-Accumulation is float64 (as the reference averages in float64) and the result is cast back
-to each tensor's own dtype. Integer and bool tensors (step counters, index buffers) are not
-averaged: they must be identical across candidates and are copied. Normalisation statistics
-files are mixed linearly with the same α whatever the weight method.
+Accumulation is float64 by default (as the reference averages in float64; `accumulate=
+"float32"` halves the arithmetic's memory traffic) and the result is cast back to each
+tensor's own dtype. Integer and bool tensors (step counters, index buffers) are not averaged:
+they must be identical across candidates and are copied. Normalisation statistics files are
+mixed linearly with the same α whatever the weight method.
 
 Methods: `linear` (θ = Σ αᵢθᵢ), and, relative to a base checkpoint, `task_arithmetic`
 (θ = θ_b + λ Σ αᵢ(θᵢ − θ_b)) and `ties` (trim each task vector to its top-`density` magnitudes,
@@ -17,13 +20,14 @@ elect a sign per element, average the agreeing values with weights α, θ = θ_b
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import shutil
 import threading
 import time
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,22 +37,28 @@ from safetensors.torch import load_file, save_file
 
 from chi0.arithmetic.checkpoint import INDEX_NAME, WEIGHTS_NAME, Checkpoint, open_checkpoint
 from chi0.arithmetic.safetensors_io import (
+    DTYPE_SIZES,
     DTYPES,
-    StreamingWriter,
+    PositionalWriter,
+    SafetensorsFile,
     TensorSpec,
     data_order,
     element_ranges,
     is_float,
+    pread_exact,
 )
 from chi0.utils import atomic_dir, get_logger, progress, write_json
 
 log = get_logger(__name__)
 
 METHODS = ("linear", "task_arithmetic", "ties")
-# Elements per piece: the float64 accumulator and scratch (2 × 256 KiB) stay in the CPU cache, which
-# makes the mix several times faster than with large pieces; Python overhead per piece stays small.
+ACCUMULATE_DTYPES = {"float64": torch.float64, "float32": torch.float32}
+DEFAULT_ACCUMULATE = "float64"
+# Elements per piece: a piece of every candidate plus the accumulator and scratch stay in the
+# CPU's L2 cache between the read and the arithmetic; Python overhead per piece stays small.
 DEFAULT_CHUNK_ELEMENTS = 32768
-RELEASE_EVERY = 16  # pieces between madvise calls: ~2 MiB of float32 per candidate resident at most
+SLAB_PIECES = 32  # pieces per unit of thread work: enough units to balance threads, few enough to be cheap
+FLUSH_BYTES = 64 << 20  # start write-back of an output file every this many bytes
 
 
 def normalize_weights(weights: Sequence[float] | np.ndarray, n: int) -> np.ndarray:
@@ -66,58 +76,85 @@ def normalize_weights(weights: Sequence[float] | np.ndarray, n: int) -> np.ndarr
     return w / total
 
 
+def accumulate_dtype(name: str) -> torch.dtype:
+    if name not in ACCUMULATE_DTYPES:
+        raise ValueError(f"accumulate: expected one of {tuple(ACCUMULATE_DTYPES)}, got {name!r}")
+    return ACCUMULATE_DTYPES[name]
+
+
 # ---------------------------------------------------------------------------------------------
 # The arithmetic on one piece of one tensor (shared by the streaming and the naive merge, so
 # the two agree bit for bit).
 
 
-def linear_mix(parts: Sequence[torch.Tensor | None], alpha: Sequence[float], out_dtype: torch.dtype
-               ) -> torch.Tensor:
-    """Σ αᵢ partsᵢ accumulated in float64, cast to `out_dtype`.
+class Mixer:
+    """Σ αᵢ partsᵢ of one piece in the accumulation dtype, into reused buffers.
 
-    Each term is added as `acc.add_(part, alpha=αᵢ)` onto float64 zeros (one pass per candidate,
-    the part converted on the fly). Zero-weight parts are skipped, so a one-hot α reproduces a
-    candidate exactly (0 + 1·θ), even next to a candidate holding inf/NaN.
+    Every term is converted, scaled and added as separate, exactly rounded IEEE operations (no
+    fused multiply-add, which vectorised and scalar code paths use differently), so an element's
+    result does not depend on how the tensor is cut into pieces or how many threads run: the
+    streaming and the naive merge agree bit for bit. Callers pass only non-zero weights, so a
+    one-hot α reproduces a candidate exactly (1·θ), even beside a candidate holding inf/NaN.
+    The returned tensor is a buffer reused by the next call: write it out first.
     """
-    n = next(p.numel() for p, a in zip(parts, alpha) if a != 0.0 and p is not None)
-    acc = torch.zeros(n, dtype=torch.float64)
-    for part, a in zip(parts, alpha):
-        if a != 0.0:
-            acc.add_(part.reshape(-1), alpha=float(a))
-    return acc.to(out_dtype)
 
+    def __init__(self, accumulate: torch.dtype = torch.float64) -> None:
+        self.acc_dtype = accumulate
+        self._bufs: dict[object, torch.Tensor] = {}
 
-class ScratchMixer:
-    """`linear_mix` into reused buffers: the same kernels (so the same bits), no allocation per piece."""
+    def _buf(self, key: object, n: int, dtype: torch.dtype) -> torch.Tensor:
+        buf = self._bufs.get(key)
+        if buf is None or buf.numel() < n:
+            buf = self._bufs[key] = torch.empty(n, dtype=dtype)
+        return buf[:n]
 
-    def __init__(self) -> None:
-        self._acc = torch.empty(0, dtype=torch.float64)
-        self._out: dict[torch.dtype, torch.Tensor] = {}
-
-    def mix(self, parts: Sequence[torch.Tensor | None], alpha: Sequence[float], out_dtype: torch.dtype
-            ) -> torch.Tensor:
-        n = next(p.numel() for p, a in zip(parts, alpha) if a != 0.0 and p is not None)
-        if self._acc.numel() < n:
-            self._acc = torch.empty(n, dtype=torch.float64)
-        acc = self._acc[:n]
-        acc.zero_()
-        for part, a in zip(parts, alpha):
-            if a != 0.0:
-                acc.add_(part, alpha=float(a))
-        out = self._out.get(out_dtype)
-        if out is None or out.numel() < n:
-            out = self._out[out_dtype] = torch.empty(n, dtype=out_dtype)
-        out = out[:n]
+    def _cast(self, acc: torch.Tensor, out_dtype: torch.dtype) -> torch.Tensor:
+        if out_dtype == acc.dtype:
+            return acc
+        out = self._buf(("out", out_dtype), acc.numel(), out_dtype)
         out.copy_(acc)
         return out
 
+    def _accumulate(self, parts: Sequence[torch.Tensor], alpha: Sequence[float]) -> torch.Tensor:
+        n = parts[0].numel()
+        acc = self._buf("acc", n, self.acc_dtype)
+        self._scaled(parts[0], alpha[0], acc)
+        if len(parts) > 1:
+            tmp = self._buf("tmp", n, self.acc_dtype)
+            for part, a in zip(parts[1:], alpha[1:]):
+                acc.add_(self._scaled(part, a, tmp))
+        return acc
 
-def task_arithmetic_mix(base: torch.Tensor, parts: Sequence[torch.Tensor], alpha: Sequence[float],
+    def _scaled(self, part: torch.Tensor, a: float, out: torch.Tensor) -> torch.Tensor:
+        """out = a·part in the accumulation dtype (converted first: a product in a narrower input
+        dtype would be rounded there)."""
+        if part.dtype == out.dtype:
+            return torch.mul(part, float(a), out=out)
+        out.copy_(part)
+        return out.mul_(float(a))
+
+    def linear(self, parts: Sequence[torch.Tensor], alpha: Sequence[float], out_dtype: torch.dtype
+               ) -> torch.Tensor:
+        """Σ αᵢ partsᵢ (flat), cast to `out_dtype`."""
+        return self._cast(self._accumulate(parts, alpha), out_dtype)
+
+    def task_arithmetic(self, base: torch.Tensor, parts: Sequence[torch.Tensor], alpha: Sequence[float],
                         scale: float, out_dtype: torch.dtype) -> torch.Tensor:
-    """θ_b + λ Σ αᵢ(θᵢ − θ_b) in float64 (α sums to 1, so Σ αᵢθᵢ − θ_b is the mixed task vector)."""
-    b = base.to(torch.float64)
-    mixed = linear_mix(parts, alpha, torch.float64)
-    return mixed.sub_(b).mul_(float(scale)).add_(b).to(out_dtype)
+        """θ_b + λ(Σ αᵢθᵢ − θ_b): with α summing to 1 this is θ_b + λ Σ αᵢ(θᵢ − θ_b)."""
+        acc = self._accumulate(parts, alpha)
+        b = self._buf("base", acc.numel(), self.acc_dtype)
+        b.copy_(base)
+        acc.sub_(b).mul_(float(scale)).add_(b)
+        return self._cast(acc, out_dtype)
+
+
+def mix_tensors(parts: Sequence[torch.Tensor], alpha: Sequence[float], out_dtype: torch.dtype,
+                accumulate: torch.dtype = torch.float64) -> torch.Tensor:
+    """Σ αᵢ partsᵢ of whole tensors (a fresh tensor of `parts[0]`'s shape), with the streaming
+    merge's arithmetic, so an in-memory mix equals the merged file."""
+    used = [(p.reshape(-1), float(a)) for p, a in zip(parts, alpha) if a != 0.0]
+    out = Mixer(accumulate).linear([p for p, _ in used], [a for _, a in used], out_dtype)
+    return out.reshape(parts[0].shape)
 
 
 def ties_mix(base: torch.Tensor, parts: Sequence[torch.Tensor], alpha: Sequence[float], scale: float,
@@ -214,6 +251,8 @@ class MergeResult:
     format: str
     method: str
     alpha: list[float]
+    accumulate: str = DEFAULT_ACCUMULATE
+    workers: int = 1
     num_tensors: int = 0
     mixed_tensors: int = 0
     copied_tensors: int = 0
@@ -250,110 +289,228 @@ def _output_layout(ref: Checkpoint, ref_map: dict[str, str], max_shard_bytes: in
     return {f"model-{i + 1:05d}-of-{n:05d}.safetensors": keys for i, keys in enumerate(shards)}
 
 
+@dataclass(frozen=True)
+class _Job:
+    """One unit of thread work: elements `[start, stop)` of one output tensor."""
+
+    writer: PositionalWriter
+    key: str
+    dtype: str
+    sources: tuple[SafetensorsFile, ...]
+    base: SafetensorsFile | None
+    method: str
+    start: int
+    stop: int
+
+
 class _Merger:
-    """Holds the opened candidates and writes merged safetensors files into a folder."""
+    """Holds the opened candidates, plans output files as jobs and runs jobs from any thread."""
 
     def __init__(self, ckpts: Sequence[Checkpoint], alpha: np.ndarray, method: str, base: Checkpoint | None,
-                 scale: float, density: float, chunk_elements: int) -> None:
+                 scale: float, density: float, chunk_elements: int, accumulate: torch.dtype) -> None:
         self.ckpts, self.alpha, self.method = list(ckpts), [float(a) for a in alpha], method
-        self.base, self.scale, self.density, self.chunk = base, scale, density, chunk_elements
-        self.mixed = self.copied = self.bytes = 0
-        self._local = threading.local()  # one set of scratch buffers per worker thread
-        self._lock = threading.Lock()
+        self.base, self.scale, self.density = base, scale, density
+        self.chunk = max(1, int(chunk_elements))
+        self.accumulate = accumulate
+        self.mixed = self.copied = 0
+        self._local = threading.local()  # per worker thread: a Mixer and read buffers
 
-    @property
-    def mixer(self) -> ScratchMixer:
-        if not hasattr(self._local, "mixer"):
-            self._local.mixer = ScratchMixer()
-        return self._local.mixer
+    def _thread_state(self) -> _ThreadState:
+        state = getattr(self._local, "state", None)
+        if state is None:
+            state = self._local.state = _ThreadState(Mixer(self.accumulate), len(self.ckpts) + 1, self.chunk)
+        return state
 
-    def _count(self, **kw: int) -> None:
-        with self._lock:
-            for k, v in kw.items():
-                setattr(self, k, getattr(self, k) + v)
-
-    def write_file(self, path: Path, keys: Sequence[str], maps: Sequence[dict[str, str]],
-                   base_map: dict[str, str] | None, method: str, bar) -> None:
-        ref = self.ckpts[0].file(maps[0][keys[0]]) if keys else None
-        specs = []
-        for k in keys:
-            info = self.ckpts[0].file(maps[0][k]).tensors[k]
-            specs.append(TensorSpec(k, info.dtype, info.shape))
-        metadata = ref.metadata if ref is not None else None
-        writer = StreamingWriter(path, data_order(specs), metadata)
-        try:
-            for spec in writer.specs:
-                self._write_tensor(writer, spec, maps, base_map, method)
-                bar.update(spec.nbytes)
-            writer.close()
-        except BaseException:
-            writer.abort()
-            raise
-        self._count(bytes=path.stat().st_size)
-
-    def _sources(self, key: str, maps: Sequence[dict[str, str]]):
-        return [ck.file(m[key]) for ck, m in zip(self.ckpts, maps)]
-
-    def _write_tensor(self, writer: StreamingWriter, spec: TensorSpec, maps, base_map, method: str) -> None:
-        sources = self._sources(spec.name, maps)
-        base_src = self.base.file(base_map[spec.name]) if (base_map is not None and method != "linear") else None
-        info = sources[0].tensors[spec.name]
-        dtype = DTYPES[spec.dtype]
-        if not is_float(spec.dtype):
-            others = [*sources[1:], *([base_src] if base_src is not None else [])]
-            for start, stop in element_ranges(info.numel, self.chunk):
-                first = sources[0].view_flat(spec.name, start, stop)
-                for src in others:
-                    if not torch.equal(first, src.view_flat(spec.name, start, stop)):
-                        raise ValueError(f"{spec.dtype} tensor {spec.name!r} differs between "
-                                         f"{sources[0].path} and {src.path}; integer/bool tensors must be "
-                                         "identical across candidates")
-                writer.write(first)
-                del first
-                for src in (sources[0], *others):
-                    src.release(spec.name, start, stop)
-            self._count(copied=1)
-            return
-        self._count(mixed=1)
-        if method == "ties":
-            parts = [s.read(spec.name) for s in sources]
-            writer.write(ties_mix(base_src.read(spec.name), parts, self.alpha, self.scale, self.density, dtype))
-            return
-        used = [s for s, a in zip(sources, self.alpha) if a != 0.0]
-        if base_src is not None:
-            used.append(base_src)
-        released = 0
-        for start, stop in element_ranges(info.numel, self.chunk):
-            parts = [s.view_flat(spec.name, start, stop) if a != 0.0 else None
-                     for s, a in zip(sources, self.alpha)]
-            if method == "task_arithmetic":
-                base_part = base_src.view_flat(spec.name, start, stop)
-                out = task_arithmetic_mix(base_part, [p if p is not None else base_part for p in parts],
-                                          self.alpha, self.scale, dtype)
+    def plan_file(self, path: Path, keys: Sequence[str], maps: Sequence[dict[str, str]],
+                  base_map: dict[str, str] | None, method: str) -> tuple[PositionalWriter, list[_Job]]:
+        """Create the output file (header written, size set) and the jobs that fill it."""
+        first = self.ckpts[0]
+        infos = {k: first.file(maps[0][k]).tensors[k] for k in keys}
+        specs = data_order([TensorSpec(k, infos[k].dtype, infos[k].shape) for k in keys])
+        metadata = first.file(maps[0][keys[0]]).metadata if keys else None
+        writer = PositionalWriter(path, specs, metadata)
+        jobs = []
+        for spec in writer.specs:
+            sources = tuple(ck.file(m[spec.name]) for ck, m in zip(self.ckpts, maps))
+            base = self.base.file(base_map[spec.name]) if (base_map is not None and method != "linear") else None
+            numel = infos[spec.name].numel
+            if not is_float(spec.dtype):
+                self.copied += 1
             else:
-                out = self.mixer.mix(parts, self.alpha, dtype)
-            writer.write(out)
-            del parts
-            if stop - released >= RELEASE_EVERY * self.chunk or stop == info.numel:
-                for s in used:  # keep RSS at the pieces in flight
-                    s.release(spec.name, released, stop)
-                released = stop
+                self.mixed += 1
+            if numel == 0:
+                continue
+            slab = numel if (method == "ties" and is_float(spec.dtype)) else self.chunk * SLAB_PIECES
+            for start, stop in element_ranges(numel, slab):
+                jobs.append(_Job(writer, spec.name, spec.dtype, sources, base, method, start, stop))
+        return writer, jobs
+
+    def prefetch(self, job: _Job) -> None:
+        """Start asynchronous reads of the job's input ranges into the page cache (a hint only)."""
+        if not hasattr(os, "posix_fadvise"):
+            return
+        size = DTYPE_SIZES[job.dtype]
+        files = [s for s, a in zip(job.sources, self.alpha) if a != 0.0 or not is_float(job.dtype)]
+        if job.base is not None:
+            files.append(job.base)
+        for f in files:
+            begin = f.tensors[job.key].begin + job.start * size
+            with contextlib.suppress(OSError):
+                os.posix_fadvise(f.fileno(), begin, (job.stop - job.start) * size, os.POSIX_FADV_WILLNEED)
+
+    def run(self, job: _Job) -> int:
+        """Produce and write the job's elements; return the output bytes it wrote."""
+        if not is_float(job.dtype):
+            return self._copy_identical(job)
+        dtype = DTYPES[job.dtype]
+        if job.method == "ties":
+            key = job.key
+            out = ties_mix(job.base.read(key), [s.read(key) for s in job.sources], self.alpha, self.scale,
+                           self.density, dtype)
+            job.writer.write_at(key, 0, out.reshape(-1))
+            return out.numel() * out.element_size()
+        state = self._thread_state()
+        slots = [i for i, a in enumerate(self.alpha) if a != 0.0]
+        alpha = [self.alpha[i] for i in slots]
+        files = [job.sources[i] for i in slots]
+        if job.method == "task_arithmetic":
+            slots.append(len(self.ckpts))
+            files.append(job.base)
+        # The hot loop: positioned reads straight into this thread's buffers, mix, positioned write.
+        fds = [f.fileno() for f in files]
+        begins = [f.tensors[job.key].begin for f in files]
+        views = [state.raw[i] for i in slots]
+        typed = [state.typed(i, dtype) for i in slots]
+        size = DTYPE_SIZES[job.dtype]
+        for start in range(job.start, job.stop, self.chunk):
+            n = min(self.chunk, job.stop - start)
+            nbytes, offset = n * size, start * size
+            for fd, begin, view in zip(fds, begins, views):
+                pread_exact(fd, view[:nbytes], begin + offset, job.key)
+            parts = [t[:n] for t in typed]
+            if job.method == "task_arithmetic":
+                out = state.mixer.task_arithmetic(parts[-1], parts[:-1], alpha, self.scale, dtype)
+            else:
+                out = state.mixer.linear(parts, alpha, dtype)
+            job.writer.write_at(job.key, start, out)
+        return (job.stop - job.start) * size
+
+    def _copy_identical(self, job: _Job) -> int:
+        """Integer/bool tensors: check every candidate (and the base) holds the same values; copy them."""
+        state, key = self._thread_state(), job.key
+        others = [*job.sources[1:], *([job.base] if job.base is not None else [])]
+        for start in range(job.start, job.stop, self.chunk):
+            stop = min(job.stop, start + self.chunk)
+            first = job.sources[0].read_into(key, start, stop, state.buffers[0])
+            for src in others:
+                if not torch.equal(first, src.read_into(key, start, stop, state.buffers[1])):
+                    raise ValueError(f"{job.dtype} tensor {key!r} differs between {job.sources[0].path} "
+                                     f"and {src.path}; integer/bool tensors must be identical across candidates")
+            job.writer.write_at(key, start, first)
+        return (job.stop - job.start) * DTYPE_SIZES[job.dtype]
+
+
+class _ThreadState:
+    """One worker thread's Mixer and read buffers (one per candidate slot, plus the base)."""
+
+    def __init__(self, mixer: Mixer, slots: int, chunk: int) -> None:
+        self.mixer = mixer
+        # 8 bytes fit any dtype's element
+        self.buffers = [torch.empty(chunk * 8, dtype=torch.uint8) for _ in range(slots)]
+        self.raw = [memoryview(b.numpy()) for b in self.buffers]
+        self._typed: dict[tuple[int, torch.dtype], torch.Tensor] = {}
+
+    def typed(self, slot: int, dtype: torch.dtype) -> torch.Tensor:
+        view = self._typed.get((slot, dtype))
+        if view is None:
+            view = self._typed[(slot, dtype)] = self.buffers[slot].view(dtype)
+        return view
+
+
+class _Scheduler:
+    """Runs jobs on worker threads and makes each output file durable as soon as it is complete.
+
+    Write-back overlaps the arithmetic: a file is fsynced (on a flusher thread) once its last job
+    is done, and a file still being filled is flushed every `FLUSH_BYTES`, so the disk writes
+    while the CPU mixes instead of all at the end.
+    """
+
+    def __init__(self, merger: _Merger, writers: Sequence[PositionalWriter], jobs: Sequence[_Job],
+                 workers: int, bar) -> None:
+        self.merger, self.jobs, self.workers, self.bar = merger, list(jobs), workers, bar
+        self.writers = list(writers)
+        self._left = {id(w): 0 for w in writers}
+        for job in jobs:
+            self._left[id(job.writer)] += 1
+        self._lock = threading.Lock()
+        self._flusher = ThreadPoolExecutor(max_workers=1, thread_name_prefix="merge-fsync")
+        self._closing: list = []
+
+    def _done(self, job: _Job, nbytes: int) -> None:
+        w = job.writer
+        with self._lock:
+            self.bar.update(nbytes)
+            self._left[id(w)] -= 1
+            last = self._left[id(w)] == 0
+            flush = not last and w.unflushed >= FLUSH_BYTES
+            if flush:
+                w.unflushed = 0
+        if last:
+            self._closing.append(self._flusher.submit(w.close))
+        elif flush:
+            self._flusher.submit(w.flush)
+
+    def _run_one(self, i: int) -> None:
+        # Ask the kernel to start reading a job that comes `workers` jobs later: with inputs on
+        # disk, the reads then overlap the arithmetic instead of waiting piece by piece.
+        if i + self.workers < len(self.jobs):
+            self.merger.prefetch(self.jobs[i + self.workers])
+        job = self.jobs[i]
+        self._done(job, self.merger.run(job))
+
+    def run(self) -> None:
+        try:
+            for w in self.writers:
+                if self._left[id(w)] == 0:  # only empty tensors: nothing to wait for
+                    self._closing.append(self._flusher.submit(w.close))
+            for job in self.jobs[: self.workers]:
+                self.merger.prefetch(job)
+            if self.workers == 1:
+                for i in range(len(self.jobs)):
+                    self._run_one(i)
+            else:
+                with ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="merge") as pool:
+                    futures = [pool.submit(self._run_one, i) for i in range(len(self.jobs))]
+                    done, pending = wait(futures, return_when=FIRST_EXCEPTION)
+                    for fut in pending:
+                        fut.cancel()
+                    for fut in done:
+                        fut.result()  # re-raise the first failure
+            for fut in self._closing:
+                fut.result()
+        except BaseException:
+            self._flusher.shutdown(wait=True, cancel_futures=True)
+            for w in self.writers:
+                w.abort()
+            raise
+        self._flusher.shutdown(wait=True)
 
 
 def write_merged(candidates: Sequence[str | os.PathLike[str] | Checkpoint], weights: Sequence[float],
                  target: Path, *, method: str = "linear", base: str | os.PathLike[str] | None = None,
                  scale: float = 1.0, density: float = 0.2, max_shard_bytes: int | None = None,
                  chunk_elements: int = DEFAULT_CHUNK_ELEMENTS, single_file_name: str | None = None,
-                 workers: int | None = None) -> MergeResult:
+                 workers: int | None = None, accumulate: str = DEFAULT_ACCUMULATE) -> MergeResult:
     """Write the merge into the existing empty folder `target` (no atomicity; see `merge_checkpoints`).
 
-    `workers`: output files written in parallel (default: one per CPU core, at most one per file).
-
+    `workers`: threads producing pieces (default: one per CPU core).
+    `accumulate`: "float64" (default) or "float32".
     `single_file_name`: for bare `.safetensors` inputs, the output file name (default `model.safetensors`).
     """
     t0 = time.perf_counter()
     if method not in METHODS:
         raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
+    acc_dtype = accumulate_dtype(accumulate)
     ckpts = open_candidates(candidates)
     alpha = normalize_weights(weights, len(ckpts))
     if not 0.0 < density <= 1.0:
@@ -371,24 +528,28 @@ def write_merged(candidates: Sequence[str | os.PathLike[str] | Checkpoint], weig
     stats = _stats_maps(ckpts)
     ref = ckpts[0]
     layout = _output_layout(ref, maps[0], max_shard_bytes, single_file_name or WEIGHTS_NAME)
-    merger = _Merger(ckpts, alpha, method, base_ck, scale, density, chunk_elements)
-    total = sum(ref.file(maps[0][k]).tensors[k].nbytes for keys in layout.values() for k in keys)
-    total += sum(ref.file(name).tensors[k].nbytes for name in ref.stats_files for k in ref.file(name).tensors)
-    result = MergeResult(out=target, format=ref.format, method=method, alpha=alpha.tolist())
-    jobs = [(target / out_name, keys, maps, base_map, method) for out_name, keys in layout.items()]
-    jobs += [(target / name, list(smaps[0]), smaps, None, "linear") for name, smaps in zip(ref.stats_files, stats)]
-    workers = max(1, min(len(jobs), workers if workers is not None else (os.cpu_count() or 1)))
+    merger = _Merger(ckpts, alpha, method, base_ck, scale, density, chunk_elements, acc_dtype)
+    files = [(target / out_name, keys, maps, base_map, method) for out_name, keys in layout.items()]
+    files += [(target / name, list(smaps[0]), smaps, None, "linear") for name, smaps in zip(ref.stats_files, stats)]
+    result = MergeResult(out=target, format=ref.format, method=method, alpha=alpha.tolist(), accumulate=accumulate)
+    writers: list[PositionalWriter] = []
+    jobs: list[_Job] = []
+    try:
+        for spec in files:
+            writer, file_jobs = merger.plan_file(*spec)
+            writers.append(writer)
+            jobs += file_jobs
+    except BaseException:
+        for writer in writers:
+            writer.abort()
+        raise
+    total = sum(s.nbytes for w in writers for s in w.specs)
+    workers = max(1, min(len(jobs) or 1, workers if workers is not None else (os.cpu_count() or 1)))
     with progress(total=total, desc="merge", unit="B", unit_scale=True) as bar:
-        if workers == 1:
-            for job in jobs:
-                merger.write_file(*job, bar)
-        else:
-            # Output files are independent: write them in parallel (the arithmetic and the file I/O
-            # release the GIL), each worker streaming its own file piece by piece.
-            with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="merge") as pool:
-                for fut in [pool.submit(merger.write_file, *job, bar) for job in jobs]:
-                    fut.result()
-    result.files += [job[0].name for job in jobs]
+        _Scheduler(merger, writers, jobs, workers, bar).run()
+    result.files += [spec[0].name for spec in files]
+    result.bytes_written = sum(spec[0].stat().st_size for spec in files)
+    result.workers = workers
     if len(layout) > 1 or ref.index is not None:
         weight_map = {k: fname for fname, keys in layout.items() for k in keys}
         meta = dict((ref.index or {}).get("metadata", {}))
@@ -406,7 +567,6 @@ def write_merged(candidates: Sequence[str | os.PathLike[str] | Checkpoint], weig
         ck.close()
     result.num_tensors = merger.mixed + merger.copied
     result.mixed_tensors, result.copied_tensors = merger.mixed, merger.copied
-    result.bytes_written = merger.bytes
     result.seconds = time.perf_counter() - t0
     return result
 
@@ -415,7 +575,8 @@ def merge_checkpoints(candidates: Sequence[str | os.PathLike[str] | Checkpoint],
                       out: str | os.PathLike[str], *, method: str = "linear",
                       base: str | os.PathLike[str] | None = None, scale: float = 1.0, density: float = 0.2,
                       max_shard_bytes: int | None = None, chunk_elements: int = DEFAULT_CHUNK_ELEMENTS,
-                      workers: int | None = None, overwrite: bool = False) -> MergeResult:
+                      workers: int | None = None, accumulate: str = DEFAULT_ACCUMULATE,
+                      overwrite: bool = False) -> MergeResult:
     """Merge `candidates` with `weights` into `out`, atomically, keeping the input format.
 
     `out` is a folder; when every candidate is a bare `.safetensors` file and `out` ends in
@@ -429,14 +590,16 @@ def merge_checkpoints(candidates: Sequence[str | os.PathLike[str] | Checkpoint],
             raise FileExistsError(f"{out} already exists (pass overwrite=True to replace it)")
         with atomic_dir(out.with_name(f".{out.name}.merge"), overwrite=True) as tmp:
             result = write_merged(ckpts, weights, tmp, method=method, base=base, scale=scale, density=density,
-                                  chunk_elements=chunk_elements, single_file_name=out.name, workers=workers)
+                                  chunk_elements=chunk_elements, single_file_name=out.name, workers=workers,
+                                  accumulate=accumulate)
             os.replace(tmp / out.name, out)
         shutil.rmtree(out.with_name(f".{out.name}.merge"), ignore_errors=True)
         result.out = out
         return result
     with atomic_dir(out, overwrite=overwrite) as tmp:
         result = write_merged(ckpts, weights, tmp, method=method, base=base, scale=scale, density=density,
-                              max_shard_bytes=max_shard_bytes, chunk_elements=chunk_elements, workers=workers)
+                              max_shard_bytes=max_shard_bytes, chunk_elements=chunk_elements, workers=workers,
+                              accumulate=accumulate)
     result.out = out
     return result
 
@@ -453,8 +616,11 @@ def load_tensors(ck: Checkpoint, files: Sequence[str]) -> dict[str, torch.Tensor
 
 
 def merge_naive(candidates: Sequence[str | os.PathLike[str]], weights: Sequence[float],
-                out: str | os.PathLike[str]) -> Path:
-    """Linear merge holding every candidate in memory (what a simple script does). Baseline only."""
+                out: str | os.PathLike[str], *, accumulate: str = DEFAULT_ACCUMULATE) -> Path:
+    """Linear merge holding every candidate in memory (what a simple script does). Baseline only.
+
+    Same arithmetic as the streaming merge, on whole tensors at once."""
+    acc_dtype = accumulate_dtype(accumulate)
     ckpts = open_candidates(candidates)
     alpha = normalize_weights(weights, len(ckpts)).tolist()
     out = Path(out)
@@ -467,7 +633,7 @@ def merge_naive(candidates: Sequence[str | os.PathLike[str]], weights: Sequence[
         merged = {}
         for k, t in states[0].items():
             if t.is_floating_point():
-                merged[k] = linear_mix([s[k].reshape(-1) for s in states], alpha, t.dtype).reshape(t.shape)
+                merged[k] = mix_tensors([s[k] for s in states], alpha, t.dtype, acc_dtype)
             else:
                 merged[k] = t
         wmap = ref.weight_map() if files is ref.weight_files else {k: files[0] for k in merged}

@@ -1,16 +1,14 @@
 """Read and write safetensors files piece by piece, so a merge never holds a whole checkpoint.
 
-`safetensors.safe_open` validates each input header. Tensor data is then read through a
-memory map of the file, as zero-copy views of element ranges (the float64 accumulation reads
-straight from the page cache, no intermediate copy). A touched page of a memory map stays
-resident, and counts in the process RSS, until the map is closed, so streaming gigabytes
-through one map would grow RSS to the size of the inputs: `release()` tells the kernel
-(`madvise(MADV_DONTNEED)`) that a consumed range is no longer needed, which keeps RSS at the
-size of the chunks in flight. Whole tensors can also be read with `os.pread` into a buffer.
+`safetensors.safe_open` validates each input header. Tensor data is then read with positioned
+reads (`os.preadv`) of element ranges into buffers the caller reuses: the page cache serves
+them at copy speed, nothing is mapped into the process (so RSS stays at the buffers, with no
+page-fault cost per 4 KiB), and any number of threads can read one file at once.
 
-`StreamingWriter` writes the safetensors header first (every shape and dtype is known before
-a single value is mixed) and then appends each tensor's bytes in order, so an output tensor
-can be produced and written in pieces.
+`PositionalWriter` writes the safetensors header first (every shape and dtype is known before
+a single value is mixed) and then lets any thread write any piece of any tensor at its final
+offset (`os.pwrite`), so output tensors are produced in parallel, in pieces, in any order; it
+checks on close that every byte arrived.
 """
 
 from __future__ import annotations
@@ -109,58 +107,20 @@ class SafetensorsFile:
             self.tensors[name] = TensorInfo(name, entry["dtype"], tuple(entry["shape"]), data_start + b,
                                             data_start + e)
         self._fd: int | None = None
-        self._mm: mmap.mmap | None = None
-        self._map_tensor: torch.Tensor | None = None
-        self._lock = threading.Lock()
         self._fd_lock = threading.Lock()
+        self._mm: mmap.mmap | None = None
 
-    def _map(self) -> torch.Tensor:
-        """The whole file as a read-only uint8 tensor backed by a memory map (created once)."""
-        with self._lock:
-            if self._map_tensor is None:
-                self._mm = mmap.mmap(self._fileno(), 0, access=mmap.ACCESS_READ)
-                with warnings.catch_warnings():  # read-only buffer: we never write through these views
-                    warnings.simplefilter("ignore", UserWarning)
-                    self._map_tensor = torch.frombuffer(self._mm, dtype=torch.uint8)
-            return self._map_tensor
-
-    def view_flat(self, name: str, start: int = 0, stop: int | None = None) -> torch.Tensor:
-        """Elements `[start, stop)` of tensor `name` as a zero-copy view of the memory map.
-
-        Read-only: never write to it. Call `release` once the range has been consumed."""
-        info = self.tensors[name]
-        size = info.itemsize
-        stop = info.numel if stop is None else stop
-        b = info.begin + start * size
-        return self._map()[b: info.begin + stop * size].view(DTYPES[info.dtype])
-
-    def release(self, name: str, start: int = 0, stop: int | None = None) -> None:
-        """Drop the pages of elements `[start, stop)` of `name` from this process (not from the
-        page cache): they no longer count in RSS; touching them again simply re-reads them."""
-        if self._mm is None:
-            return
-        info = self.tensors[name]
-        size = info.itemsize
-        stop = info.numel if stop is None else stop
-        page = mmap.PAGESIZE
-        b = (info.begin + start * size) // page * page
-        e = -(-(info.begin + stop * size) // page) * page
-        e = min(e, len(self._mm))
-        if e > b:
-            self._mm.madvise(mmap.MADV_DONTNEED, b, e - b)
-
-    def _fileno(self) -> int:
+    def fileno(self) -> int:
+        """The file opened for positioned reads (opened on first use, shared by every thread)."""
         with self._fd_lock:
             if self._fd is None:
                 self._fd = os.open(self.path, os.O_RDONLY)
             return self._fd
 
     def close(self) -> None:
-        self._map_tensor = None
-        if self._mm is not None:
-            with contextlib.suppress(BufferError):  # a view still alive elsewhere: let GC unmap it
-                self._mm.close()
-            self._mm = None
+        """Close the file. A memory map still viewed by `mapped()` tensors stays valid: the views
+        keep it alive (the file descriptor is not needed once mapped)."""
+        self._mm = None
         if self._fd is not None:
             os.close(self._fd)
             self._fd = None
@@ -174,18 +134,25 @@ class SafetensorsFile:
         info = self.tensors[name]
         stop = info.nbytes if stop is None else stop
         buf = torch.empty(stop - start, dtype=torch.uint8)
-        if stop > start:
-            view = memoryview(buf.numpy())
-            got = 0
-            while got < len(view):
-                n = os.preadv(self._fileno(), [view[got:]], info.begin + start + got)
-                if n <= 0:
-                    raise ValueError(f"{self.path}: truncated data for tensor {name!r}")
-                got += n
+        self._pread(name, info.begin + start, buf)
         return buf
 
+    def read_into(self, name: str, start: int, stop: int, out: torch.Tensor) -> torch.Tensor:
+        """Elements `[start, stop)` of tensor `name` into the front of `out` (a reused contiguous
+        buffer of any dtype, large enough); returns them as a flat view in the tensor's dtype."""
+        info = self.tensors[name]
+        size = info.itemsize
+        raw = out.reshape(-1).view(torch.uint8)[: (stop - start) * size]
+        self._pread(name, info.begin + start * size, raw)
+        return raw.view(DTYPES[info.dtype])
+
+    def _pread(self, name: str, offset: int, buf: torch.Tensor) -> None:
+        """Fill the uint8 tensor `buf` from absolute file `offset` (positioned: safe from any thread)."""
+        if buf.numel():
+            pread_exact(self.fileno(), memoryview(buf.numpy()), offset, f"{self.path}: tensor {name!r}")
+
     def read_flat(self, name: str, start: int = 0, stop: int | None = None) -> torch.Tensor:
-        """Elements `[start, stop)` of tensor `name` in its own dtype, flattened."""
+        """Elements `[start, stop)` of tensor `name` in its own dtype, flattened (a fresh tensor)."""
         info = self.tensors[name]
         size = info.itemsize
         stop = info.numel if stop is None else stop
@@ -194,6 +161,37 @@ class SafetensorsFile:
     def read(self, name: str) -> torch.Tensor:
         """The whole tensor `name` with its shape."""
         return self.read_flat(name).reshape(self.tensors[name].shape)
+
+    def mapped(self) -> dict[str, torch.Tensor]:
+        """Every tensor as a read-only view of a memory map of the file.
+
+        Why: the α search evaluates many mixes of all candidates; mapped, their weights live in
+        the page cache (clean, file-backed pages the kernel can drop and re-read) instead of
+        anonymous memory, so candidates larger than RAM slow the search down rather than kill it.
+        Never write to these tensors.
+        """
+        if self._mm is None:
+            self._mm = mmap.mmap(self.fileno(), 0, access=mmap.ACCESS_READ)
+        out = {}
+        with warnings.catch_warnings():  # torch warns that the buffer is not writable: we never write
+            warnings.simplefilter("ignore", UserWarning)
+            for name, info in self.tensors.items():
+                if info.numel == 0:
+                    out[name] = torch.empty(info.shape, dtype=DTYPES[info.dtype])
+                    continue
+                flat = torch.frombuffer(self._mm, dtype=DTYPES[info.dtype], count=info.numel, offset=info.begin)
+                out[name] = flat.reshape(info.shape)
+        return out
+
+
+def pread_exact(fd: int, view: memoryview, offset: int, what: str) -> None:
+    """Fill `view` from `fd` at `offset` (a short read means the file is truncated)."""
+    got = os.preadv(fd, [view], offset)
+    while got < len(view):
+        n = os.preadv(fd, [view[got:]], offset + got)
+        if n <= 0:
+            raise ValueError(f"{what}: truncated data")
+        got += n
 
 
 def element_ranges(numel: int, chunk_elements: int) -> Iterator[tuple[int, int]]:
@@ -227,11 +225,12 @@ def data_order(specs: Sequence[TensorSpec]) -> list[TensorSpec]:
     return sorted(specs, key=lambda s: -DTYPE_SIZES[s.dtype])
 
 
-class StreamingWriter:
-    """Write a safetensors file whose tensors arrive in pieces, in `specs` order.
+class PositionalWriter:
+    """Write a safetensors file whose tensors arrive in pieces, from any thread, in any order.
 
-    The header is written at once; `write(chunk)` appends bytes of the current tensor and
-    moves to the next one when it is full. `close()` checks every byte arrived.
+    The header is written at once and the file sized to its final length; `write_at(name,
+    start, chunk)` puts elements `[start, start + len(chunk))` of tensor `name` in place.
+    `close()` checks that every byte arrived, then makes the file durable (fsync).
     """
 
     def __init__(self, path: str | os.PathLike[str], specs: Sequence[TensorSpec],
@@ -242,52 +241,72 @@ class StreamingWriter:
         if metadata:
             header["__metadata__"] = {str(k): str(v) for k, v in metadata.items()}
         offset = 0
+        self._offsets: dict[str, int] = {}
         for spec in self.specs:
             header[spec.name] = {"dtype": spec.dtype, "shape": list(spec.shape),
                                  "data_offsets": [offset, offset + spec.nbytes]}
+            self._offsets[spec.name] = offset
             offset += spec.nbytes
         raw = json.dumps(header, separators=(",", ":")).encode("utf-8")
         raw += b" " * (-len(raw) % 8)  # 8-byte aligned data, as the reference writer does
-        self._fh = open(self.path, "wb")  # noqa: SIM115 - closed in close()
-        self._fh.write(struct.pack("<Q", len(raw)))
-        self._fh.write(raw)
-        self._index = 0
-        self._written = 0  # bytes of the current tensor
-        self._skip_empty()
+        self._data_start = 8 + len(raw)
+        self._by_name = {spec.name: spec for spec in self.specs}
+        self._written = dict.fromkeys(self._by_name, 0)
+        self._lock = threading.Lock()
+        self.unflushed = 0  # bytes written since the last `flush` (the merge starts write-back early)
+        self._fd: int | None = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        os.pwrite(self._fd, struct.pack("<Q", len(raw)) + raw, 0)
+        os.ftruncate(self._fd, self._data_start + offset)
 
-    def _skip_empty(self) -> None:
-        while self._index < len(self.specs) and self.specs[self._index].nbytes == 0:
-            self._index += 1
-
-    @property
-    def current(self) -> TensorSpec | None:
-        return self.specs[self._index] if self._index < len(self.specs) else None
-
-    def write(self, chunk: torch.Tensor) -> None:
-        if chunk.numel() == 0:  # empty tensors have no bytes (and were skipped in the header order)
-            return
-        spec = self.current
+    def write_at(self, name: str, start: int, chunk: torch.Tensor) -> None:
+        """Elements `[start, start + chunk.numel())` of tensor `name` (flat, in the tensor's dtype)."""
+        spec = self._by_name.get(name)
         if spec is None:
-            raise ValueError(f"{self.path}: more data written than the header declares")
+            raise ValueError(f"{self.path}: tensor {name!r} is not in the header")
         if DTYPE_NAMES.get(chunk.dtype) != spec.dtype:
-            raise ValueError(f"{self.path}: tensor {spec.name!r} is {spec.dtype}, got a {chunk.dtype} chunk")
-        data = chunk.contiguous().reshape(-1).view(torch.uint8).numpy()
-        if self._written + data.nbytes > spec.nbytes:
-            raise ValueError(f"{self.path}: tensor {spec.name!r} got more than its {spec.nbytes} bytes")
-        self._fh.write(memoryview(data))
-        self._written += data.nbytes
-        if self._written == spec.nbytes:
-            self._index += 1
-            self._written = 0
-            self._skip_empty()
+            raise ValueError(f"{self.path}: tensor {name!r} is {spec.dtype}, got a {chunk.dtype} chunk")
+        if chunk.numel() == 0:
+            return
+        data = memoryview(chunk.contiguous().reshape(-1).view(torch.uint8).numpy())
+        begin = start * DTYPE_SIZES[spec.dtype]
+        if start < 0 or begin + len(data) > spec.nbytes:
+            raise ValueError(f"{self.path}: tensor {name!r} got bytes [{begin}, {begin + len(data)}) "
+                             f"beyond its {spec.nbytes} bytes")
+        pos = self._data_start + self._offsets[name] + begin
+        done = 0
+        while done < len(data):
+            done += os.pwrite(self._fd, data[done:], pos + done)
+        with self._lock:
+            self._written[name] += len(data)
+            self.unflushed += len(data)
+
+    def flush(self) -> None:
+        """Write what has arrived to disk now (fdatasync), so that `close` has less left to wait for."""
+        with self._lock:
+            self.unflushed = 0
+            fd = self._fd
+        if fd is not None:
+            with contextlib.suppress(OSError):  # closed meanwhile by an abort
+                os.fdatasync(fd)
 
     def close(self) -> None:
-        missing = self.current
-        self._fh.flush()
-        os.fsync(self._fh.fileno())
-        self._fh.close()
-        if missing is not None:
-            raise ValueError(f"{self.path}: tensor {missing.name!r} and later ones were not fully written")
+        """Check completeness and fsync. Overlapping pieces count twice, so 'complete' means
+        exactly `nbytes` per tensor written once each, as the merge does."""
+        try:
+            missing = [s for s in self.specs if self._written[s.name] != s.nbytes]
+            if missing:
+                s = missing[0]
+                raise ValueError(f"{self.path}: tensor {s.name!r} got {self._written[s.name]} of its "
+                                 f"{s.nbytes} bytes ({len(missing)} tensors incomplete)")
+            os.fsync(self._fd)
+        finally:
+            self.abort()
 
     def abort(self) -> None:
-        self._fh.close()
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+    def __del__(self) -> None:
+        with contextlib.suppress(Exception):
+            self.abort()

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from chi0.arithmetic.evaluator import LossEvaluator, State
-from chi0.arithmetic.merge import linear_mix, normalize_weights
+from chi0.arithmetic.merge import mix_tensors, normalize_weights
 
 STRATEGIES = ("average", "inverse_loss", "gradient_descent", "adaptive_gradient_descent", "greedy",
               "greedy_soup", "manual")
@@ -41,7 +41,7 @@ def mix_states(states: Sequence[State], alpha: Sequence[float]) -> dict[str, tor
     out: dict[str, torch.Tensor] = {}
     for key, t in states[0].items():
         if t.is_floating_point():
-            out[key] = linear_mix([s[key].reshape(-1) for s in states], a, t.dtype).reshape(t.shape)
+            out[key] = mix_tensors([s[key] for s in states], a, t.dtype)
         else:
             out[key] = t
     return out

@@ -1,7 +1,8 @@
 """Candidates in memory and the validation evaluator for chi0 checkpoints.
 
-α search needs every candidate's weights in memory (a mix is evaluated many times); the
-final merge is streamed from disk. Statistics files are included in the state under
+α search needs every candidate's weights at hand (a mix is evaluated many times): they are
+memory-mapped from the checkpoint files, so they occupy the page cache, not anonymous memory,
+and the kernel may drop and re-read them. The final merge is streamed from disk. Statistics files are included in the state under
 `@stats/` so a mix of statistics is what the model normalises with during validation.
 """
 
@@ -15,17 +16,18 @@ import torch
 
 from chi0.arithmetic.checkpoint import Checkpoint, open_checkpoint
 from chi0.arithmetic.evaluator import STATS_PREFIX, TorchLossEvaluator, fixed_batches
-from chi0.arithmetic.merge import load_tensors
 from chi0.arithmetic.strategies import MergeProblem
 
 
 def load_candidate_state(ck: Checkpoint | str | os.PathLike[str]) -> dict[str, torch.Tensor]:
-    """Every weight tensor, plus chi0 statistics as `@stats/<feature>/<stat>`."""
+    """Every weight tensor (read-only, memory-mapped), plus chi0 statistics as `@stats/<feature>/<stat>`."""
     ck = ck if isinstance(ck, Checkpoint) else open_checkpoint(ck)
-    state = load_tensors(ck, ck.weight_files)
+    state: dict[str, torch.Tensor] = {}
+    for name in ck.weight_files:
+        state.update(ck.file(name).mapped())
     if ck.format == "chi0":
         for name in ck.stats_files:
-            for key, t in load_tensors(ck, [name]).items():
+            for key, t in ck.file(name).mapped().items():
                 state[f"{STATS_PREFIX}{key}"] = t
     return state
 

@@ -39,6 +39,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--lr", type=float, default=0.05, help="gradient-descent learning rate (default 0.05)")
     p.add_argument("--max-shard-size", type=_size, default=None, metavar="SIZE",
                    help="re-shard the output (e.g. 2GB); default keeps the first candidate's sharding")
+    p.add_argument("--accumulate", choices=("float64", "float32"), default=None,
+                   help="accumulation dtype of the weighted sum (default float64, as the reference)")
+    p.add_argument("--workers", type=int, default=None, help="merge threads (default: one per CPU core)")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     p.set_defaults(handler=_merge)
 
@@ -77,7 +80,8 @@ def _merge(args: argparse.Namespace) -> int:
     cfg = MergeConfig(strategies=_strategies(args.strategy), weights=args.weights, base=args.base,
                       scale=args.scale, density=args.density, batch_size=args.batch_size,
                       num_batches=args.num_batches, seed=args.seed, gd_iterations=args.iterations,
-                      gd_lr=args.lr, max_shard_bytes=args.max_shard_size, overwrite=args.overwrite)
+                      gd_lr=args.lr, max_shard_bytes=args.max_shard_size, workers=args.workers,
+                      overwrite=args.overwrite, **({"accumulate": args.accumulate} if args.accumulate else {}))
     run_merge(args.candidates, args.out, cfg, val=args.val)
     return 0
 
