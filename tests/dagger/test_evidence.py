@@ -34,3 +34,8 @@ def test_evidence_pipeline_tiny(tmp_path):
     merged = open_dataset(arms["standard"]["dataset"])
     assert {0, 1} >= set(merged.columns()["intervention"].tolist())
     assert (tmp_path / "work" / "dagger_evidence.json").is_file()
+    report = (tmp_path / "work" / "dagger_evidence.md").read_text()
+    assert "## Evaluated on `transfer_cube`" in report and "## Evaluated on `transfer_cube_mirrored`" in report
+    for arm in cfg.arms:  # one row per arm, with its training frame count
+        assert f"| {arm} | {arms[arm]['frames']} |" in report
+    assert (tmp_path / "work" / "dagger_evidence.png").read_bytes()[:4] == b"\x89PNG"

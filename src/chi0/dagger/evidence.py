@@ -26,7 +26,9 @@ import numpy as np
 
 from chi0.dagger.collect import CollectConfig, PolicyRunner, collect
 from chi0.dagger.detect import DetectorConfig
-from chi0.utils import get_logger, summary_line, write_result
+from chi0.utils import atomic_write_text, get_logger, summary_line, write_result
+from chi0.utils.figures import metric_bars
+from chi0.utils.stats import trial_table
 
 log = get_logger(__name__)
 
@@ -99,6 +101,30 @@ def _prefix_matching(ds: Any, target: int) -> list[int]:
     cum = np.cumsum(ds.episode_lengths)
     k = int(np.argmin(np.abs(cum - target))) + 1
     return list(range(k))
+
+
+def write_evidence_report(result: Mapping[str, Any], work: Path) -> Path:
+    """`dagger_evidence.md` (one table per evaluated task) and `dagger_evidence.png` (bars, task)."""
+    task = result["task"]
+    arms = result["arms"]
+    lines = ["# DAgger and augmentation evidence", "",
+             f"Task `{task}`, perturbations {result.get('perturbations')}; "
+             f"{result.get('demo_episodes')} demonstration episodes ({result.get('demo_frames')} frames)."]
+    if "heuristic_added_frames" in result:
+        lines.append(f"Heuristic DAgger added {result['heuristic_added_frames']} frames; standard DAgger "
+                     f"{result.get('standard_added_frames', '—')} frames in {result.get('standard_episodes', '—')} "
+                     f"episodes ({result.get('standard_expert_frames', '—')} of them expert corrections).")
+    tasks = [task, *sorted({t for row in arms.values() for t in row if t.endswith("_mirrored") and t != task})]
+    for t in tasks:
+        rows = {arm: row[t] for arm, row in arms.items() if t in row}
+        lines += ["", f"## Evaluated on `{t}`", ""]
+        lines += trial_table(rows, ("arm", "training frames"), {a: [str(arms[a]["frames"])] for a in rows})
+    lines += ["", "Mean ± standard error over trials (chi0.eval).", "", "![evidence](dagger_evidence.png)", ""]
+    metric_bars({arm: row[task] for arm, row in arms.items()}, work / "dagger_evidence.png",
+                title=f"{task} under {result.get('perturbations')} (mean ± SE)")
+    path = work / "dagger_evidence.md"
+    atomic_write_text(path, "\n".join(lines))
+    return path
 
 
 def run_dagger_evidence(demos_root: str | os.PathLike[str], work_dir: str | os.PathLike[str], *,
@@ -182,6 +208,7 @@ def run_dagger_evidence(demos_root: str | os.PathLike[str], work_dir: str | os.P
     result = {"task": cfg.task, "perturbations": cfg.perturbations, **facts, "arms": table,
               "config": asdict(cfg)}
     write_result(work / "dagger_evidence.json", "dagger.evidence", result)
+    write_evidence_report(result, work)
     print(summary_line("dagger.evidence", task=cfg.task, arms=",".join(cfg.arms),
                        **{f"{a}_sr": table[a][cfg.task].get("success_rate") for a in cfg.arms}))
     return result

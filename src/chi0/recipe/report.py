@@ -13,24 +13,13 @@ from typing import Any
 from chi0.recipe.claims import evaluate_claims
 from chi0.recipe.config import VARIANTS
 from chi0.utils import atomic_write_text, write_result
-from chi0.utils.figures import pyplot, save_png
-
-
-def _pm(metric: dict[str, Any] | None, digits: int = 1) -> str:
-    if not metric or metric.get("mean") is None:
-        return "—"
-    se = metric.get("se")
-    se_s = "n/a" if se is None or not math.isfinite(float(se)) else f"{float(se):.{digits}f}"
-    return f"{float(metric['mean']):.{digits}f} ± {se_s}"
+from chi0.utils.figures import metric_bars, pyplot, save_png
+from chi0.utils.stats import trial_table
 
 
 def _model_table(models: dict[str, Any], names: list[str], label: dict[str, str] | None = None) -> list[str]:
-    lines = ["| model | buffer | SR % | throughput /h | retries | score |", "|---|---|---|---|---|---|"]
-    for name in names:
-        m = models[name]
-        lines.append(f"| {(label or {}).get(name, name)} | {m['buffer']} | {_pm(m['success_rate'])} | "
-                     f"{_pm(m['throughput'], 1)} | {_pm(m['retry_cost'], 2)} | {_pm(m['average_score'])} |")
-    return lines
+    rows = {(label or {}).get(n, n): models[n] for n in names}
+    return trial_table(rows, ("model", "buffer"), {(label or {}).get(n, n): [models[n]["buffer"]] for n in names})
 
 
 def _fmt(x: Any, digits: int = 4) -> str:
@@ -43,22 +32,10 @@ def _fmt(x: Any, digits: int = 4) -> str:
 
 def plot_grid(models: dict[str, Any], path: Path) -> Path:
     """Bar chart of the ablation grid: SR, throughput, retry cost, score with SE error bars."""
-    plt = pyplot()
-
     variants = list(VARIANTS)
-    metrics = (("success_rate", "success rate (%)"), ("throughput", "throughput (tasks/h)"),
-               ("retry_cost", "retries / episode"), ("average_score", "score (/100)"))
-    fig, axes = plt.subplots(1, 4, figsize=(16, 3.6))
-    for ax, (key, title) in zip(axes, metrics):
-        means = [models[f"grid/{v}"][key]["mean"] or 0.0 for v in variants]
-        errs = [models[f"grid/{v}"][key]["se"] or 0.0 for v in variants]
-        colours = ["#999999" if v == "baseline" else "#d62728" if v == "chi0" else "#1f77b4" for v in variants]
-        ax.bar(range(len(variants)), means, yerr=errs, color=colours, capsize=3)
-        ax.set_xticks(range(len(variants)), variants, rotation=45, ha="right", fontsize=8)
-        ax.set_title(title, fontsize=10)
-    fig.suptitle("χ0 ablation grid (mean ± SE over trials)")
-    fig.tight_layout()
-    return save_png(fig, path)
+    colours = ["#999999" if v == "baseline" else "#d62728" if v == "chi0" else "#1f77b4" for v in variants]
+    return metric_bars({v: models[f"grid/{v}"] for v in variants}, path,
+                       title="χ0 ablation grid (mean ± SE over trials)", colours=colours)
 
 
 def plot_buffers(cells: list[dict[str, Any]], path: Path) -> Path:

@@ -27,3 +27,27 @@ def save_png(fig: Any, path: str | os.PathLike[str], *, dpi: int = 110) -> Path:
     pyplot().close(fig)
     atomic_write_bytes(path, buf.getvalue())
     return Path(path)
+
+
+TRIAL_METRICS = (("success_rate", "success rate (%)"), ("throughput", "throughput (tasks/h)"),
+                 ("retry_cost", "retries / episode"), ("average_score", "score (/100)"))
+"""The four trial figures every simulated comparison reports, with their axis titles."""
+
+
+def metric_bars(rows: dict[str, dict[str, Any]], path: str | os.PathLike[str], *, title: str,
+                colours: list[str] | None = None) -> Path:
+    """One bar per row for each of `TRIAL_METRICS`, with standard-error bars.
+
+    `rows[name][metric]` is `{"mean": …, "se": …}` (as `chi0.eval` summaries are)."""
+    plt = pyplot()
+    names = list(rows)
+    fig, axes = plt.subplots(1, len(TRIAL_METRICS), figsize=(4 * len(TRIAL_METRICS), 3.6))
+    for ax, (key, label) in zip(axes, TRIAL_METRICS):
+        means = [(rows[n].get(key) or {}).get("mean") or 0.0 for n in names]
+        errs = [(rows[n].get(key) or {}).get("se") or 0.0 for n in names]
+        ax.bar(range(len(names)), means, yerr=errs, color=colours, capsize=3)
+        ax.set_xticks(range(len(names)), names, rotation=45, ha="right", fontsize=8)
+        ax.set_title(label, fontsize=10)
+    fig.suptitle(title)
+    fig.tight_layout()
+    return save_png(fig, path)
