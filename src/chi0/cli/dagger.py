@@ -6,14 +6,14 @@ import argparse
 
 
 def _evidence(args: argparse.Namespace) -> int:
-    from chi0.dagger.evidence import EvidenceConfig, run_dagger_evidence
-    from chi0.recipe.parts import default_evidence_parts
+    from chi0.dagger.evidence import EvidenceConfig
+    from chi0.recipe.parts import run_dagger_evidence_seeds
 
     cfg = EvidenceConfig(task=args.task, arms=tuple(a for a in args.arms.split(",") if a), slip_prob=args.slip_prob,
                          heuristic_episodes=args.heuristic_episodes)
-    parts = default_evidence_parts(train_steps=args.train_steps, trials=args.trials, buffer=args.buffer,
-                                   request_every=args.request_every or None)
-    run_dagger_evidence(args.demos, args.work, config=cfg, **parts)
+    seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    run_dagger_evidence_seeds(args.demos, args.work, seeds, cfg, train_steps=args.train_steps, trials=args.trials,
+                              buffer=args.buffer, request_every=args.request_every or None)
     return 0
 
 
@@ -86,6 +86,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--train-steps", type=int, default=2000)
     e.add_argument("--trials", type=int, default=10)
     e.add_argument("--buffer", default="smoothing")
+    e.add_argument("--seeds", default="0", help="training seeds, e.g. 0,1,2: one run each in WORK/seed_<s>, "
+                                               "trials pooled in WORK/dagger_evidence.*")
     e.add_argument("--request-every", type=int, default=10,
                    help="control ticks between policy requests (10 = 5 Hz at 50 Hz; 0 = back-to-back)")
     e.set_defaults(handler=_evidence)

@@ -30,18 +30,20 @@ def make_deploy_runner(buffer: str = "smoothing", delay: int = 0, max_delta: flo
     return run
 
 
-def summarise_records(records_path: str | Path) -> dict[str, Any]:
-    """SR / throughput / retry cost / score (mean ± SE) of one trial-record file."""
+def summarise_records(records_path: str | Path | list[str | Path]) -> dict[str, Any]:
+    """SR / throughput / retry cost / score (mean ± SE) of one trial-record file, or of the
+    trials of several files pooled."""
     from chi0.eval.metrics import average_score, retry_cost, success_rate, throughput
     from chi0.eval.records import read_records
 
-    recs = read_records(records_path)
+    paths = records_path if isinstance(records_path, list) else [records_path]
+    recs = [r for p in paths for r in read_records(p)]
     scores = [r.score if r.score is not None else 0.0 for r in recs]
     return {"success_rate": success_rate([r.success for r in recs]).to_dict(),
             "throughput": throughput([r.success for r in recs], [r.duration_s for r in recs]).to_dict(),
             "retry_cost": retry_cost([r.retries for r in recs]).to_dict(),
             "average_score": average_score(scores).to_dict(), "trials": len(recs),
-            "records": str(records_path)}
+            "records": str(records_path) if not isinstance(records_path, list) else [str(p) for p in paths]}
 
 
 def train_checkpoint(dataset: str | Path, out: str | Path, config: Any) -> Path:
@@ -58,6 +60,7 @@ def default_evidence_parts(*, train_steps: int = 2000, trials: int = 10, buffer:
                            seed: int = 0, request_every: int | None = 10) -> dict[str, Any]:
     """The built-in trainer, the simulated evaluation and the deploy runtime, as DAgger evidence needs them."""
     from chi0.deploy.jobs import load_any_policy
+    from chi0.eval.records import read_records
     from chi0.eval.sim import SimTrialConfig, run_sim_trials
     from chi0.train import TrainConfig
 
@@ -65,12 +68,63 @@ def default_evidence_parts(*, train_steps: int = 2000, trials: int = 10, buffer:
         return train_checkpoint(dataset, out, TrainConfig(steps=train_steps, seed=seed))
 
     def eval_fn(ckpt: Path, task: str, perturbations: Any, out: Path) -> dict[str, Any]:
+        # Trial seeds 1000·seed + i: runs with different seeds start from different initial states.
         records = out / "trials.jsonl"
         if records.exists():
+            if len(read_records(records)) == trials:  # a finished evaluation of this work folder: reuse
+                return summarise_records(records)
             records.unlink()
-        run_sim_trials(ckpt, records, SimTrialConfig(task=task, trials=trials, buffer=buffer, seed=seed,
+        run_sim_trials(ckpt, records, SimTrialConfig(task=task, trials=trials, buffer=buffer, seed=1000 * seed,
                                                        perturbations=perturbations, request_every=request_every))
         return summarise_records(records)
 
     return {"train_fn": train_fn, "eval_fn": eval_fn, "load_policy": lambda p: load_any_policy(str(p), seed=seed),
             "runner": make_deploy_runner(buffer, request_every=request_every)}
+
+
+def run_dagger_evidence_seeds(demos: str | Path, work: str | Path, seeds: list[int], config: Any,
+                              **parts_options: Any) -> dict[str, Any]:
+    """DAgger evidence repeated over training seeds, with every arm's trials pooled.
+
+    Seed `s` trains with seed `s`, evaluates from trial seeds `1000·s + i` and collects DAgger data
+    from seed `config.seed + 100000·s`, in `work/seed_<s>` (a single seed: in `work`); the pooled table (`work/dagger_evidence.*`) sums
+    the trials of all seeds, so its standard errors cover training-seed and trial variation.
+    """
+    import dataclasses
+
+    from chi0.dagger.evidence import run_dagger_evidence, write_evidence_report
+    from chi0.utils import write_result
+
+    work = Path(work)
+    if len(seeds) == 1:
+        cfg = dataclasses.replace(config, seed=config.seed + 100_000 * seeds[0])
+        return run_dagger_evidence(demos, work, config=cfg, **default_evidence_parts(seed=seeds[0], **parts_options))
+    runs = []
+    for s in seeds:
+        cfg = dataclasses.replace(config, seed=config.seed + 100_000 * s)
+        runs.append(run_dagger_evidence(demos, work / f"seed_{s}", config=cfg,
+                                        **default_evidence_parts(seed=s, **parts_options)))
+    result = pool_evidence_runs(runs)
+    result["per_seed"] = [str(work / f"seed_{s}" / "dagger_evidence.json") for s in seeds]
+    result["seeds"] = list(seeds)
+    write_result(work / "dagger_evidence.json", "dagger.evidence", result)
+    write_evidence_report(result, work)
+    return result
+
+
+def pool_evidence_runs(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """One evidence table from several runs (`run_dagger_evidence` results): each arm's trials of
+    every run pooled per evaluated task, frame counts averaged (per-run counts kept)."""
+    first = runs[0]
+    arms: dict[str, Any] = {}
+    for arm, row in first["arms"].items():
+        pooled: dict[str, Any] = {"frames": round(sum(r["arms"][arm]["frames"] for r in runs) / len(runs)),
+                                  "frames_per_run": [r["arms"][arm]["frames"] for r in runs]}
+        for task in (t for t, v in row.items() if isinstance(v, dict)):
+            pooled[task] = summarise_records([r["arms"][arm][task]["records"] for r in runs])
+        arms[arm] = pooled
+    counts = ("heuristic_added_frames", "standard_added_frames", "standard_episodes", "standard_expert_frames")
+    return {"task": first["task"], "perturbations": first["perturbations"],
+            "demo_episodes": first["demo_episodes"], "demo_frames": first["demo_frames"],
+            **{k: round(sum(r[k] for r in runs) / len(runs)) for k in counts if all(k in r for r in runs)},
+            "arms": arms, "runs": len(runs)}
