@@ -1,41 +1,37 @@
-"""`chi0 augment mirror|time-scale` end to end through the argument parser."""
+"""`chi0 data mirror|time-scale` end to end through the real argument parser."""
 
 from __future__ import annotations
-
-import argparse
 
 import numpy as np
 import pytest
 
-from chi0.cli import augment as cli_augment
+from chi0.cli.main import build_parser
 from chi0.data import open_dataset
 
 
 def _run(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="chi0")
-    cli_augment.register(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(argv)
-    return args.handler(args)
+    args = build_parser().parse_args(argv)
+    return args.handler(args)  # called directly, so library errors reach the test
 
 
 def test_cli_mirror_and_time_scale(image_dataset, tmp_path, capsys):
-    assert _run(["augment", "mirror", str(image_dataset), "--out", str(tmp_path / "m"), "--merge",
+    assert _run(["data", "mirror", str(image_dataset), "--out", str(tmp_path / "m"), "--merge",
                  "--ratio", "1"]) == 0
     assert "augment.mirror:" in capsys.readouterr().out
     ds = open_dataset(tmp_path / "m")
     assert ds.num_episodes == 6
-    assert _run(["augment", "time-scale", str(image_dataset), "--out", str(tmp_path / "t"), "--factor", "3",
+    assert _run(["data", "time-scale", str(image_dataset), "--out", str(tmp_path / "t"), "--factor", "3",
                  "--ratio", "1"]) == 0
     assert open_dataset(tmp_path / "t").episode_lengths == [3, 3, 4]
 
 
 def test_cli_bad_inputs(image_dataset, tmp_path):
     with pytest.raises(ValueError, match="integer >= 2"):
-        _run(["augment", "time-scale", str(image_dataset), "--out", str(tmp_path / "t"), "--factor", "1"])
+        _run(["data", "time-scale", str(image_dataset), "--out", str(tmp_path / "t"), "--factor", "1"])
     with pytest.raises(ValueError, match="expected 7"):
-        _run(["augment", "mirror", str(image_dataset), "--out", str(tmp_path / "m"), "--signs", "1,-1"])
+        _run(["data", "mirror", str(image_dataset), "--out", str(tmp_path / "m"), "--signs", "1,-1"])
     with pytest.raises(KeyError, match="not in the dataset"):
-        _run(["augment", "mirror", str(image_dataset), "--out", str(tmp_path / "m"), "--camera-map",
+        _run(["data", "mirror", str(image_dataset), "--out", str(tmp_path / "m"), "--camera-map",
               "front=top"])
 
 
@@ -43,7 +39,7 @@ def test_cli_custom_json_map_with_cameras(image_dataset, tmp_path):
     mp = tmp_path / "robot.json"
     mp.write_text('{"signs": [1, 1, 1, 1, 1, 1, -1], "cameras": {"left_wrist": "left_wrist", '
                   '"right_wrist": "right_wrist"}}')
-    _run(["augment", "mirror", str(image_dataset), "--out", str(tmp_path / "m"), "--robot", str(mp)])
+    _run(["data", "mirror", str(image_dataset), "--out", str(tmp_path / "m"), "--robot", str(mp)])
     src, ds = open_dataset(image_dataset), open_dataset(tmp_path / "m")
     a, b = src.episode(0)["action"], ds.episode(0)["action"]
     np.testing.assert_array_equal(b[:, :6], a[:, 7:13])

@@ -1,6 +1,6 @@
-"""`chi0 augment mirror|time-scale`: spatio-temporal augmentation of a LeRobot dataset.
+"""`chi0 data mirror|time-scale`: spatio-temporal augmentation of a LeRobot dataset.
 
-(The lead may alias these as `chi0 data mirror` / `chi0 data time-scale`.)
+`chi0.cli.data` adds these commands to its group (`add_commands`).
 """
 
 from __future__ import annotations
@@ -46,14 +46,6 @@ def _time_scale(args: argparse.Namespace) -> int:
     cfg = TimeScaleConfig(factor=args.factor, ratio=args.ratio, merge=args.merge, seed=args.seed)
     time_scale_dataset(args.dataset, args.out, config=cfg, overwrite=args.overwrite)
     return 0
-
-
-def register(sub: argparse._SubParsersAction, name: str = "augment") -> argparse.ArgumentParser:
-    p = sub.add_parser(name, help="mirror or speed up episodes of a dataset (spatio-temporal augmentation)")
-    asub = p.add_subparsers(dest="augment_command", metavar="COMMAND")
-    add_commands(asub)
-    p.set_defaults(handler=lambda a: p.print_help() or 2)
-    return p
 
 
 def add_commands(asub: argparse._SubParsersAction) -> None:

@@ -164,8 +164,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--json-out", default=None, help="write the result JSON here")
     r.set_defaults(handler=_replay)
 
-    try:  # augmentation commands (chi0.cli.augment) are offered here too when that module exists
-        from chi0.cli.augment import add_commands
-    except ImportError:
-        return
-    add_commands(dsub)
+    from chi0.cli.augment import add_commands
+
+    add_commands(dsub)  # mirror, time-scale
