@@ -103,6 +103,11 @@ def _prefix_matching(ds: Any, target: int) -> list[int]:
     return list(range(k))
 
 
+def _mean(figure: Any) -> Any:
+    """A `{"mean": …, "se": …}` figure as its rounded mean (other values as they are)."""
+    return round(float(figure["mean"]), 1) if isinstance(figure, Mapping) and figure.get("mean") is not None else figure
+
+
 def write_evidence_report(result: Mapping[str, Any], work: Path) -> Path:
     """`dagger_evidence.md` (one table per evaluated task) and `dagger_evidence.png` (bars, task)."""
     task = result["task"]
@@ -210,5 +215,5 @@ def run_dagger_evidence(demos_root: str | os.PathLike[str], work_dir: str | os.P
     write_result(work / "dagger_evidence.json", "dagger.evidence", result)
     write_evidence_report(result, work)
     print(summary_line("dagger.evidence", task=cfg.task, arms=",".join(cfg.arms),
-                       **{f"{a}_sr": table[a][cfg.task].get("success_rate") for a in cfg.arms}))
+                       **{f"{a}_sr": _mean(table[a][cfg.task].get("success_rate")) for a in cfg.arms}))
     return result
