@@ -93,7 +93,7 @@ def run_dagger_evidence_seeds(demos: str | Path, work: str | Path, seeds: list[i
     import dataclasses
 
     from chi0.dagger.evidence import run_dagger_evidence, write_evidence_report
-    from chi0.utils import write_result
+    from chi0.utils import summary_line, write_result
 
     work = Path(work)
     if len(seeds) == 1:
@@ -109,6 +109,10 @@ def run_dagger_evidence_seeds(demos: str | Path, work: str | Path, seeds: list[i
     result["seeds"] = list(seeds)
     write_result(work / "dagger_evidence.json", "dagger.evidence", result)
     write_evidence_report(result, work)
+    task = result["task"]
+    print(summary_line("dagger.evidence.pooled", task=task, seeds=",".join(map(str, seeds)),
+                       **{f"{a}_sr": round(row[task]["success_rate"]["mean"], 1) for a, row in result["arms"].items()},
+                       report=str(work / "dagger_evidence.md")))
     return result
 
 
