@@ -86,6 +86,15 @@ def test_single_strategy_writes_checkpoint_in_out(lerobot_fixtures, tmp_path):
     assert report["candidates"][0]["format"] == "lerobot"
 
 
+def test_cli_accumulate_and_workers_reach_the_merge(lerobot_fixtures, tmp_path):
+    out = tmp_path / "f32"
+    code = main(["merge", "--candidates", str(lerobot_fixtures / "act_tiny"), str(lerobot_fixtures / "act_tiny_b"),
+                 "--out", str(out), "--accumulate", "float32", "--workers", "1"])
+    assert code == 0
+    merge = json.loads((out / "merge_report.json").read_text())["strategies"][0]["merge"]
+    assert merge["accumulate"] == "float32" and merge["workers"] == 1
+
+
 def test_cli_errors_are_one_line(lerobot_fixtures, tmp_path, capsys):
     code = main(["merge", "--candidates", str(lerobot_fixtures / "act_tiny"), str(lerobot_fixtures / "act_tiny_b"),
                  "--strategy", "greedy", "--out", str(tmp_path / "x")])
