@@ -47,3 +47,27 @@ def test_changed_settings_rerun_that_step_and_all_after(tmp_path: Path) -> None:
 def test_duplicate_names_rejected(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="unique"):
         StepRunner(tmp_path, [Step("a", lambda f, p: {}), Step("a", lambda f, p: {})])
+
+
+def test_interrupted_step_resumes_in_its_folder_only_under_the_same_settings(tmp_path: Path) -> None:
+    found: list[bool] = []  # per attempt of step b: was an earlier attempt's partial output there?
+    kill = {"b": True}
+
+    def partial(folder: Path, prev: dict) -> dict:
+        found.append((folder / "partial.bin").exists())
+        (folder / "partial.bin").write_bytes(b"x")
+        if kill.pop("b", False):
+            raise RuntimeError("killed")
+        return {}
+
+    def steps(scale: int) -> list[Step]:
+        return [Step("a", lambda f, p: {}, {"scale": scale}), Step("b", partial)]
+
+    with pytest.raises(RuntimeError, match="killed"):
+        StepRunner(tmp_path, steps(1)).run()
+    StepRunner(tmp_path, steps(1)).run()  # same settings: the partial output is reused
+    assert found == [False, True]
+    kill["b"] = True
+    with pytest.raises(RuntimeError, match="killed"):
+        StepRunner(tmp_path, steps(2)).run()  # upstream settings changed: b starts from an empty folder
+    assert found == [False, True, False]
