@@ -5,7 +5,8 @@ dtypes: float32, bfloat16, float16, int64, bool) in a temporary folder, then run
 its own child process so peak RSS is measured per method (`VmHWM`):
 
 - `read`: read every input file once, sequentially (the I/O floor);
-- `stream`: `chi0.arithmetic.merge_checkpoints` (average; durable output, fsynced);
+- `stream`: `chi0.arithmetic.merge_checkpoints` (average, float64 accumulation as by default;
+  durable output, fsynced); warm also with `accumulate="float32"`;
 - `naive`: `chi0.arithmetic.merge.merge_naive` (every candidate fully in memory).
 
 Two regimes, because they differ by 3-6x on any machine:
@@ -117,10 +118,10 @@ def child(mode: str, root: Path, n: int) -> dict:
                     while fh.readinto(view):
                         pass
     elif mode.startswith("stream"):
-        out = root / ("out_stream" if mode == "stream" else "out_stream_cold")
+        out = root / f"out_{mode}"
         shutil.rmtree(out, ignore_errors=True)
         t0 = time.perf_counter()
-        merge_checkpoints(cands, [1.0] * n, out)
+        merge_checkpoints(cands, [1.0] * n, out, accumulate="float32" if mode == "stream_f32" else "float64")
     elif mode == "naive":
         merge_naive(cands, [1.0] * n, root / "out_naive")
     elif mode == "compare":
@@ -187,6 +188,7 @@ def main() -> None:
         run_child("read", root, n)  # warm the page cache the same way for every warm method
         read = run_child("read", root, n)
         stream = run_child("stream", root, n)
+        stream_f32 = run_child("stream_f32", root, n)
         naive = run_child("naive", root, n)
         read2 = run_child("read", root, n)
         same = run_child("compare", root, n)["equal"]
@@ -218,6 +220,8 @@ def main() -> None:
             "warm_stream_gb_per_s": round(gbps(stream["seconds"]), 3),
             "warm_naive_gb_per_s": round(gbps(naive["seconds"]), 3),
             "throughput_vs_read_warm": round(read_s / stream["seconds"], 3),
+            "warm_stream_float32_s": round(stream_f32["seconds"], 3),
+            "throughput_vs_read_warm_float32": round(read_s / stream_f32["seconds"], 3),
             "throughput_vs_naive_warm": round(naive["seconds"] / stream["seconds"], 3),
             "read_peak_rss_mb": round(read["peak_rss_mb"], 1),
             "stream_peak_rss_mb": round(stream["peak_rss_mb"], 1),

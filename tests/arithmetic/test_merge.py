@@ -149,10 +149,13 @@ def test_integer_mismatch_fails_mid_merge_and_leaves_nothing(chi0_candidates, tm
     other = write_chi0_fn(tmp_path / "other_int", tensors_fn(5, int_seed=99))
     parent = tmp_path / "outs"
     parent.mkdir()
-    with pytest.raises(ValueError, match=r"'steps'.*differs") as info:
-        merge_checkpoints([chi0_candidates[0], other], [1, 1], parent / "merged")
-    assert str(chi0_candidates[0]) in str(info.value) and str(other) in str(info.value)
-    assert list(parent.iterdir()) == []  # no partial checkpoint, no temp folder
+    # 'steps' and 'mask' both differ; threads or not, the error names the first in file order
+    for workers in (1, 4, 4, 4):
+        with pytest.raises(ValueError, match=r"'steps'.*differs") as info:
+            merge_checkpoints([chi0_candidates[0], other], [1, 1], parent / "merged", workers=workers,
+                              chunk_elements=1)
+        assert str(chi0_candidates[0]) in str(info.value) and str(other) in str(info.value)
+        assert list(parent.iterdir()) == []  # no partial checkpoint, no temp folder
 
 
 def test_existing_output_is_kept_on_failure(chi0_candidates, tmp_path, write_chi0_fn, tensors_fn):

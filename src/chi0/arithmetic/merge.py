@@ -54,10 +54,12 @@ log = get_logger(__name__)
 METHODS = ("linear", "task_arithmetic", "ties")
 ACCUMULATE_DTYPES = {"float64": torch.float64, "float32": torch.float32}
 DEFAULT_ACCUMULATE = "float64"
-# Elements per piece: a piece of every candidate plus the accumulator and scratch stay in the
-# CPU's L2 cache between the read and the arithmetic; Python overhead per piece stays small.
-DEFAULT_CHUNK_ELEMENTS = 32768
-SLAB_PIECES = 32  # pieces per unit of thread work: enough units to balance threads, few enough to be cheap
+# Elements per piece (1 MiB of float32 per candidate): large enough that the Python and GIL cost
+# per piece is small next to the copying and arithmetic, which then run in parallel across
+# threads; small enough for a piece of every candidate to stay in the CPU caches (measured best
+# among 32k–1M on a 2-core machine: benchmarks/bench_merge.py).
+DEFAULT_CHUNK_ELEMENTS = 262144
+SLAB_PIECES = 8  # pieces per unit of thread work: enough units to balance threads, few enough to be cheap
 FLUSH_BYTES = 64 << 20  # start write-back of an output file every this many bytes
 
 
@@ -481,11 +483,14 @@ class _Scheduler:
             else:
                 with ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="merge") as pool:
                     futures = [pool.submit(self._run_one, i) for i in range(len(self.jobs))]
-                    done, pending = wait(futures, return_when=FIRST_EXCEPTION)
+                    _, pending = wait(futures, return_when=FIRST_EXCEPTION)
                     for fut in pending:
                         fut.cancel()
-                    for fut in done:
-                        fut.result()  # re-raise the first failure
+                # Jobs start in order, so every job before a failed one has run: raising the
+                # earliest failure names the same tensor a sequential merge would.
+                for fut in futures:
+                    if not fut.cancelled() and fut.exception() is not None:
+                        raise fut.exception()
             for fut in self._closing:
                 fut.result()
         except BaseException:
@@ -494,6 +499,22 @@ class _Scheduler:
                 w.abort()
             raise
         self._flusher.shutdown(wait=True)
+
+
+@contextlib.contextmanager
+def _torch_threads(n: int | None):
+    """Run with `n` torch intra-op threads (None: unchanged). The merge's worker threads already use
+    every core; torch splitting each piece over its own thread pool as well only adds contention
+    (measured 20–30 % slower). The setting is process-wide, so it is restored right after."""
+    if n is None:
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def write_merged(candidates: Sequence[str | os.PathLike[str] | Checkpoint], weights: Sequence[float],
@@ -545,7 +566,7 @@ def write_merged(candidates: Sequence[str | os.PathLike[str] | Checkpoint], weig
         raise
     total = sum(s.nbytes for w in writers for s in w.specs)
     workers = max(1, min(len(jobs) or 1, workers if workers is not None else (os.cpu_count() or 1)))
-    with progress(total=total, desc="merge", unit="B", unit_scale=True) as bar:
+    with progress(total=total, desc="merge", unit="B", unit_scale=True) as bar, _torch_threads(1 if workers > 1 else None):
         _Scheduler(merger, writers, jobs, workers, bar).run()
     result.files += [spec[0].name for spec in files]
     result.bytes_written = sum(spec[0].stat().st_size for spec in files)
