@@ -28,7 +28,7 @@ from chi0.sim.model import (
     unnormalize_gripper,
 )
 from chi0.sim.perturb import Perturbations, as_perturbations
-from chi0.sim.scoring import Facts, SceneReader, Tracker, success
+from chi0.sim.scoring import Facts, SceneReader, Tracker
 from chi0.sim.tasks import TaskSpec, arm_start_noise, check_init, get_task, sample_object_poses
 
 _LIVE_ENVS: weakref.WeakSet[AlohaSimEnv] = weakref.WeakSet()
@@ -242,7 +242,7 @@ class AlohaSimEnv(gym.Env):
             self._perturb(self.facts)
         prev = self.tracker.score
         self.tracker.update(self.facts)
-        ok = success(self.spec_task, self.facts)
+        ok = self.tracker.succeeded
         self._done_success = self._done_success or ok
         reward = (self.tracker.score - prev) / 100.0
         terminated = bool(ok)

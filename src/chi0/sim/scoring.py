@@ -138,9 +138,26 @@ def milestone_conditions(spec: TaskSpec, f: Facts) -> dict[str, bool]:
     }
 
 
-def success(spec: TaskSpec, f: Facts) -> bool:
+# Milestones that count only once another has actually been seen (not merely implied by the
+# cumulative rubric): the receiver holding the cube is a hand-over only if the picker held it
+# together with the receiver first. Without this, a receiver that grabs the cube by itself — an
+# un-mirrored policy's right arm reaching the cube in the mirrored task does — scored a success.
+PREREQUISITES: dict[str, dict[str, str]] = {"transfer_cube": {"release": "handover"}}
+GOAL = {"transfer_cube": "release", "insertion": "insert"}
+
+
+def success(spec: TaskSpec, f: Facts, observed: frozenset[str] | set[str] = frozenset()) -> bool:
+    """The task's final milestone holds now, its prerequisites having been `observed` (or holding now)."""
+    return gated_conditions(spec, f, observed)[GOAL[spec.base]]
+
+
+def gated_conditions(spec: TaskSpec, f: Facts, observed: frozenset[str] | set[str]) -> dict[str, bool]:
+    """`milestone_conditions` with every milestone whose prerequisite was never seen held false."""
     cond = milestone_conditions(spec, f)
-    return cond["release"] if spec.base == "transfer_cube" else cond["insert"]
+    for name, needed in PREREQUISITES.get(spec.base, {}).items():
+        if cond[name] and not (needed in observed or cond[needed]):
+            cond[name] = False
+    return cond
 
 
 def stage_of(spec: TaskSpec, f: Facts) -> int:
@@ -166,6 +183,8 @@ class Tracker:
     stage: int = 0
     steps_in_stage: int = 0
     attempts: dict[tuple[str, str], int] = field(default_factory=dict)
+    observed: set[str] = field(default_factory=set)  # milestones whose condition actually held at some step
+    succeeded: bool = False  # the goal held (with its prerequisites seen) at the last update
     _gripper_open: dict[str, bool] = field(default_factory=dict)
 
     @property
@@ -184,7 +203,9 @@ class Tracker:
         return self.stage / s + min(self.steps_in_stage / nominal, 0.99) / s
 
     def update(self, f: Facts) -> None:
-        cond = milestone_conditions(self.spec, f)
+        cond = gated_conditions(self.spec, f, self.observed)
+        self.observed.update(n for n, held in cond.items() if held)
+        self.succeeded = cond[GOAL[self.spec.base]]
         names = list(self.spec.milestones)
         for i, name in enumerate(names):
             if cond[name] and name not in self.reached:
