@@ -481,11 +481,12 @@ class _Scheduler:
                 for i in range(len(self.jobs)):
                     self._run_one(i)
             else:
-                with ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="merge") as pool:
+                pool = ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="merge")
+                try:
                     futures = [pool.submit(self._run_one, i) for i in range(len(self.jobs))]
-                    _, pending = wait(futures, return_when=FIRST_EXCEPTION)
-                    for fut in pending:
-                        fut.cancel()
+                    wait(futures, return_when=FIRST_EXCEPTION)
+                finally:  # a failure or Ctrl-C: drop the jobs not started, let running ones end
+                    pool.shutdown(wait=True, cancel_futures=True)
                 # Jobs start in order, so every job before a failed one has run: raising the
                 # earliest failure names the same tensor a sequential merge would.
                 for fut in futures:
