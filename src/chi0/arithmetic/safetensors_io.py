@@ -287,7 +287,7 @@ class PositionalWriter:
             fd = self._fd
         if fd is not None:
             with contextlib.suppress(OSError):  # closed meanwhile by an abort
-                os.fdatasync(fd)
+                getattr(os, "fdatasync", os.fsync)(fd)  # macOS has no fdatasync
 
     def close(self) -> None:
         """Check completeness and fsync. Overlapping pieces count twice, so 'complete' means
