@@ -108,12 +108,16 @@ def _mean(figure: Any) -> Any:
     return round(float(figure["mean"]), 1) if isinstance(figure, Mapping) and figure.get("mean") is not None else figure
 
 
+def _describe(perturbations: Mapping[str, Any] | None) -> str:
+    return ", ".join(f"{k}={v}" for k, v in perturbations.items()) if perturbations else "none"
+
+
 def write_evidence_report(result: Mapping[str, Any], work: Path) -> Path:
     """`dagger_evidence.md` (one table per evaluated task) and `dagger_evidence.png` (bars, task)."""
     task = result["task"]
     arms = result["arms"]
     lines = ["# DAgger and augmentation evidence", "",
-             f"Task `{task}`, perturbations {result.get('perturbations')}; "
+             f"Task `{task}`, perturbations: {_describe(result.get('perturbations'))}; "
              f"{result.get('demo_episodes')} demonstration episodes ({result.get('demo_frames')} frames)."]
     if "heuristic_added_frames" in result:
         lines.append(f"Heuristic DAgger added {result['heuristic_added_frames']} frames; standard DAgger "
@@ -126,7 +130,7 @@ def write_evidence_report(result: Mapping[str, Any], work: Path) -> Path:
         lines += trial_table(rows, ("arm", "training frames"), {a: [str(arms[a]["frames"])] for a in rows})
     lines += ["", "Mean ± standard error over trials (chi0.eval).", "", "![evidence](dagger_evidence.png)", ""]
     metric_bars({arm: row[task] for arm, row in arms.items()}, work / "dagger_evidence.png",
-                title=f"{task} under {result.get('perturbations')} (mean ± SE)")
+                title=f"{task} under {_describe(result.get('perturbations'))} (mean ± SE over trials)")
     path = work / "dagger_evidence.md"
     atomic_write_text(path, "\n".join(lines))
     return path
