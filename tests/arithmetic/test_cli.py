@@ -64,6 +64,16 @@ def test_merge_cli_every_strategy(policy_candidates, tmp_path, capsys):
     assert problem.candidate_losses()[0] == pytest.approx(inv["merged_loss"], rel=1e-6)
 
 
+def test_reported_loss_is_the_loss_of_the_written_merge_for_either_accumulation(policy_candidates, tmp_path):
+    cands, val = policy_candidates
+    for acc in ("float32", "float64"):
+        out = tmp_path / f"m_{acc}"
+        report = run_merge(cands, out, MergeConfig(strategies=["inverse_loss"], accumulate=acc, batch_size=8,
+                                                   num_batches=2), val=val)
+        on_disk = build_problem([out], val=val, batch_size=8, num_batches=2).candidate_losses()[0]
+        assert report["strategies"][0]["merged_loss"] == on_disk  # exactly: the same weights, bit for bit
+
+
 def test_stats_are_mixed_and_change_the_loss(policy_candidates):
     cands, val = policy_candidates
     problem = build_problem(cands[:2], val=val, batch_size=8, num_batches=1)

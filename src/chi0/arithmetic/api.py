@@ -125,7 +125,8 @@ def run_merge(candidates: Sequence[str | os.PathLike[str]], out: str | os.PathLi
     problem: MergeProblem | None = None
     if val is not None or evaluator is not None:
         problem = build_problem(ckpts, val=val, evaluator=evaluator, batch_size=cfg.batch_size,
-                                num_batches=cfg.num_batches, seed=cfg.seed)
+                                num_batches=cfg.num_batches, seed=cfg.seed,
+                                accumulate=accumulate_dtype(cfg.accumulate))
     cand_losses = problem.candidate_losses() if problem is not None else [None] * n
     results: list[tuple[StrategyResult, str]] = []
     for name in cfg.strategies:

@@ -32,16 +32,18 @@ NEEDS_LOSS = frozenset({"inverse_loss", "gradient_descent", "adaptive_gradient_d
                         "greedy_soup"})
 
 
-def mix_states(states: Sequence[State], alpha: Sequence[float]) -> dict[str, torch.Tensor]:
-    """Σ αᵢ stateᵢ per floating tensor (float64 accumulate, own dtype out), integers from the first.
+def mix_states(states: Sequence[State], alpha: Sequence[float], accumulate: torch.dtype = torch.float64
+               ) -> dict[str, torch.Tensor]:
+    """Σ αᵢ stateᵢ per floating tensor (own dtype out), integers from the first.
 
-    The same arithmetic as the streaming merge, so the loss of a mix is the loss of the file.
+    The same arithmetic as the streaming merge (with the same `accumulate` dtype), so the loss of
+    a mix is the loss of the file.
     """
     a = [float(x) for x in alpha]
     out: dict[str, torch.Tensor] = {}
     for key, t in states[0].items():
         if t.is_floating_point():
-            out[key] = mix_tensors([s[key] for s in states], a, t.dtype)
+            out[key] = mix_tensors([s[key] for s in states], a, t.dtype, accumulate)
         else:
             out[key] = t
     return out
@@ -51,7 +53,7 @@ class MergeProblem:
     """Candidates in memory + an evaluator; losses of candidates and mixes are cached."""
 
     def __init__(self, states: Sequence[State], evaluator: LossEvaluator | None,
-                 names: Sequence[str] | None = None) -> None:
+                 names: Sequence[str] | None = None, accumulate: torch.dtype = torch.float64) -> None:
         if not states:
             raise ValueError("merge: need at least one candidate")
         self.states = [dict(s) for s in states]
@@ -68,6 +70,7 @@ class MergeProblem:
                 if not t.is_floating_point() and not torch.equal(t, s[k]):
                     raise ValueError(f"merge: {t.dtype} tensor {k!r} differs between {self.names[0]} and {name}")
         self.evaluator = evaluator
+        self.accumulate = accumulate  # the final merge's accumulation dtype, so losses are of that merge
         self._cand_losses: list[float] | None = None
         self._cache: dict[tuple[float, ...], float] = {}
 
@@ -81,7 +84,7 @@ class MergeProblem:
         return self.evaluator
 
     def mix(self, alpha: Sequence[float]) -> dict[str, torch.Tensor]:
-        return mix_states(self.states, alpha)
+        return mix_states(self.states, alpha, self.accumulate)
 
     def candidate_losses(self) -> list[float]:
         """Validation loss of each candidate on all batches (computed once)."""

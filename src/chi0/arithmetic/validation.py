@@ -53,7 +53,7 @@ def chi0_evaluator(checkpoint: str | os.PathLike[str], val_root: str | os.PathLi
 
 def build_problem(candidates: Sequence[str | os.PathLike[str] | Checkpoint], *,
                   val: str | os.PathLike[str] | None = None, evaluator=None, batch_size: int = 32,
-                  num_batches: int = 8, seed: int = 0) -> MergeProblem:
+                  num_batches: int = 8, seed: int = 0, accumulate: torch.dtype = torch.float64) -> MergeProblem:
     """A `MergeProblem` over `candidates`: states loaded, evaluator built from `val` (chi0 checkpoints)
     unless one is given."""
     ckpts = [c if isinstance(c, Checkpoint) else open_checkpoint(c) for c in candidates]
@@ -66,4 +66,4 @@ def build_problem(candidates: Sequence[str | os.PathLike[str] | Checkpoint], *,
     names = [Path(ck.path).name for ck in ckpts]
     if len(set(names)) < len(names):
         names = [str(ck.path) for ck in ckpts]
-    return MergeProblem(states, evaluator, names=names)
+    return MergeProblem(states, evaluator, names=names, accumulate=accumulate)
