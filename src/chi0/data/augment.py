@@ -479,29 +479,12 @@ def mirror_dataset(src_root: str | os.PathLike[str], out: str | os.PathLike[str]
         return out
 
     drop = ("observation.environment_state",) if env_mode == "drop" else ()
-    episodes = choose_episodes(src.num_episodes, cfg.ratio, cfg.seed)
-    _check_selection(src_root, episodes, cfg.merge)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{out.name}.", dir=out.parent))
-    aug_root = tmp / "mirrored"
-    try:
-        frames = _write_augmented(
-            src, aug_root, episodes,
-            transform=transform,
-            keep_fn=None,
-            info_fn=lambda e: {"augmentation": "mirror", "source_episode": int(e)},
-            desc="mirror", merge=cfg.merge, drop=drop,
-        )
-        _finish(aug_root, out, overwrite)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    result = AugmentResult(out, episodes, len(episodes) + (src.num_episodes if cfg.merge else 0),
-                           frames + (src.num_frames if cfg.merge else 0),
-                           {"signs": signs.tolist(), "robot": str(cfg.robot),
-                            "camera_map": {_short(k): _short(v) for k, v in camera_map.items()},
-                            "environment_state": env_mode if has_env else None})
-    _report("augment.mirror", src_root, result, cfg.merge, ratio=cfg.ratio)
-    return result
+    return _augment(src, src_root, out, overwrite, cfg.ratio, cfg.seed, cfg.merge, "augment.mirror",
+                    transform=transform, keep_fn=None,
+                    info_fn=lambda e: {"augmentation": "mirror", "source_episode": int(e)}, desc="mirror",
+                    drop=drop, extra={"signs": signs.tolist(), "robot": str(cfg.robot),
+                                      "camera_map": {_short(k): _short(v) for k, v in camera_map.items()},
+                                      "environment_state": env_mode if has_env else None})
 
 
 @dataclass
@@ -524,26 +507,32 @@ def time_scale_dataset(src_root: str | os.PathLike[str], out: str | os.PathLike[
     src_root, out = Path(src_root), Path(out)
     _check_out(out, overwrite)
     src = data.open_dataset(src_root)
-    episodes = choose_episodes(src.num_episodes, cfg.ratio, cfg.seed)
-    _check_selection(src_root, episodes, cfg.merge)
+    return _augment(src, src_root, out, overwrite, cfg.ratio, cfg.seed, cfg.merge, "augment.time_scale",
+                    transform=lambda f: f,
+                    keep_fn=lambda e: time_scale_indices(int(src.episode_lengths[e]), cfg.factor),
+                    info_fn=lambda e: {"augmentation": "time_scale", "source_episode": int(e),
+                                       "time_scale_factor": int(cfg.factor)},
+                    desc=f"time-scale x{cfg.factor}", extra={"factor": int(cfg.factor)})
+
+
+def _augment(src: Any, src_root: Path, out: Path, overwrite: bool, ratio: float, seed: int, merge: bool,
+             job: str, *, transform, keep_fn, info_fn, desc: str, extra: dict[str, Any],
+             drop: tuple[str, ...] = ()) -> AugmentResult:
+    """Augment a `ratio` of the episodes into a temporary sibling, move it to `out`, report."""
+    episodes = choose_episodes(src.num_episodes, ratio, seed)
+    _check_selection(src_root, episodes, merge)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{out.name}.", dir=out.parent))
-    aug_root = tmp / "time_scaled"
+    aug_root = tmp / "augmented"
     try:
-        frames = _write_augmented(
-            src, aug_root, episodes,
-            transform=lambda f: f,
-            keep_fn=lambda e: time_scale_indices(int(src.episode_lengths[e]), cfg.factor),
-            info_fn=lambda e: {"augmentation": "time_scale", "source_episode": int(e),
-                               "time_scale_factor": int(cfg.factor)},
-            desc=f"time-scale x{cfg.factor}", merge=cfg.merge,
-        )
+        frames = _write_augmented(src, aug_root, episodes, transform=transform, keep_fn=keep_fn, info_fn=info_fn,
+                                  desc=desc, merge=merge, drop=drop)
         _finish(aug_root, out, overwrite)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    result = AugmentResult(out, episodes, len(episodes) + (src.num_episodes if cfg.merge else 0),
-                           frames + (src.num_frames if cfg.merge else 0), {"factor": int(cfg.factor)})
-    _report("augment.time_scale", src_root, result, cfg.merge, ratio=cfg.ratio)
+    result = AugmentResult(out, episodes, len(episodes) + (src.num_episodes if merge else 0),
+                           frames + (src.num_frames if merge else 0), extra)
+    _report(job, src_root, result, merge, ratio=ratio)
     return result
 
 
