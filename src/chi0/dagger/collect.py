@@ -26,6 +26,7 @@ import numpy as np
 from chi0.dagger.detect import AdvantageFn, DetectorConfig, FailureDetector
 from chi0.dagger.recorder import EpisodeRecorder, features_from_observation
 from chi0.utils import get_logger, progress, summary_line, write_result
+from chi0.utils.spaces import action_bounds
 
 log = get_logger(__name__)
 
@@ -216,10 +217,7 @@ class InterruptibleRobot:
 
     @property
     def action_limits(self) -> tuple[np.ndarray, np.ndarray] | None:
-        space = getattr(self.env, "action_space", None)
-        if space is None:
-            return None
-        return np.asarray(space.low, np.float32), np.asarray(space.high, np.float32)
+        return action_bounds(self.env)
 
     @property
     def info(self) -> dict[str, Any]:

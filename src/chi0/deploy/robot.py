@@ -10,6 +10,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from chi0.utils.spaces import action_bounds
+
 __all__ = ["KinematicRobot", "Robot", "SimRobot", "make_robot"]
 
 
@@ -81,11 +83,7 @@ class SimRobot:
     @property
     def action_limits(self) -> tuple[np.ndarray, np.ndarray] | None:
         """Finite bounds of the env's action space, if it has them (used for the safety layer)."""
-        space = getattr(self.env, "action_space", None)
-        lo, hi = getattr(space, "low", None), getattr(space, "high", None)
-        if lo is None or hi is None or not (np.isfinite(lo).all() and np.isfinite(hi).all()):
-            return None
-        return np.asarray(lo, dtype=np.float32), np.asarray(hi, dtype=np.float32)
+        return action_bounds(self.env)
 
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None) -> dict[str, Any]:
         obs, info = self.env.reset(seed=self.seed if seed is None else seed, options=options)
