@@ -38,8 +38,11 @@ def _collect(args: argparse.Namespace) -> int:
                         image_size=args.image_size, cameras=tuple(args.cameras.split(",")),
                         max_steps=args.max_steps, workers=args.workers, only_success=args.only_success,
                         video_codec=args.video_codec, overwrite=args.overwrite,
-                        extra_steps_after_success=args.extra_steps)
+                        extra_steps_after_success=args.extra_steps, operators=args.operators,
+                        keep_failures=True if args.keep_failures else None)
     res = collect(args.out, cfg)
+    for name, row in res.get("operators", {}).items():
+        print(summary_line(f"operator {name}", **row))
     print(summary_line("sim collect", dataset=res["dataset"], episodes=res["episodes"],
                        written=res["episodes_written"], success_rate=res["success_rate"],
                        mean_score=res["mean_score"], seconds=res["seconds"]))
@@ -93,6 +96,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--extra-steps", type=int, default=10,
                    help="frames recorded after success (the expert keeps acting: release, retreat)")
     c.add_argument("--only-success", action="store_true", help="write only successful episodes")
+    c.add_argument("--operators", default=None,
+                   help="operator mixture instead of the flawless expert, e.g. better:0.3,okay:0.4,worse:0.3 "
+                        "(failed episodes are then dropped unless --keep-failures)")
+    c.add_argument("--keep-failures", action="store_true", help="write failed episodes too")
     c.add_argument("--video-codec", default="av1", choices=("av1", "h264"))
     c.add_argument("--overwrite", action="store_true")
     c.set_defaults(handler=_collect)

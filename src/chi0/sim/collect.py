@@ -19,12 +19,15 @@ from typing import Any
 import numpy as np
 
 from chi0.sim.env import make_env
-from chi0.sim.expert import make_expert
+from chi0.sim.expert import Expert, make_expert
 from chi0.sim.failures import FAILURE_STATES
 from chi0.sim.model import CONTROL_HZ
+from chi0.sim.operators import OPERATORS, Operator, assign_operators, parse_mixture
 from chi0.sim.perturb import as_perturbations
+from chi0.sim.stages import ground_truth_stages
 from chi0.sim.tasks import NUM_STAGES, TASK_PROMPTS, get_task
 
+OPERATOR_TIME_FACTOR = 2
 JOINT_NAMES = [f"{side}_{j}" for side in ("left", "right") for j in
                ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper")]
 
@@ -53,10 +56,15 @@ class CollectConfig:
     video_codec: str = "av1"
     extra_steps_after_success: int = 10
     overwrite: bool = False
+    operators: str | dict[str, float] | None = None
+    """Operator mixture, e.g. "better:0.3,okay:0.4,worse:0.3" (chi0.sim.operators); None: the flawless expert."""
+    keep_failures: bool | None = None
+    """Write failed episodes too. None: yes for the flawless expert (unless `only_success`), no with operators."""
     env_kwargs: dict[str, Any] = field(default_factory=dict)
 
     def validate(self) -> None:
         spec = get_task(self.task)
+        parse_mixture(self.operators)
         if self.episodes < 1:
             raise ValueError(f"episodes={self.episodes}: expected >= 1")
         if self.workers < 1:
@@ -88,6 +96,24 @@ def progress_labels(stages: np.ndarray, num_stages: int) -> tuple[np.ndarray, np
     return stage_progress, time
 
 
+def writes_failures(config: CollectConfig) -> bool:
+    if config.keep_failures is not None:
+        return bool(config.keep_failures)
+    return not config.only_success and not parse_mixture(config.operators)
+
+
+def episode_operator(config: CollectConfig, i: int) -> str | None:
+    mixture = parse_mixture(config.operators)
+    return assign_operators(mixture, config.episodes)[i] if mixture else None
+
+
+def episode_max_steps(config: CollectConfig) -> int | None:
+    """Operators are slower than the expert: without an explicit limit they get twice the task's."""
+    if config.max_steps is not None or not parse_mixture(config.operators):
+        return config.max_steps
+    return OPERATOR_TIME_FACTOR * get_task(config.task).max_steps
+
+
 def episode_failure(config: CollectConfig, i: int) -> str | None:
     if config.failure_state == "all":
         names = FAILURE_STATES[config.task]
@@ -98,16 +124,20 @@ def episode_failure(config: CollectConfig, i: int) -> str | None:
 def run_episode(config: CollectConfig, i: int) -> dict[str, Any]:
     """Simulate episode `i` (seed = config.seed + i) with the expert; return its arrays and metadata."""
     env = make_env(config.task, obs=config.obs, init=config.init, perturbations=config.perturbations,
-                   image_size=config.image_size, cameras=config.cameras, max_steps=config.max_steps,
+                   image_size=config.image_size, cameras=config.cameras, max_steps=episode_max_steps(config),
                    **config.env_kwargs)
     seed = config.seed + i
     failure = episode_failure(config, i)
     obs, info = env.reset(seed=seed, options={"failure_state": failure} if failure else None)
     initial = env.get_state()
-    expert = make_expert(env)
+    operator_name = episode_operator(config, i)
+    expert: Expert | Operator = make_expert(env)
+    if operator_name is not None:
+        expert = Operator(expert, operator_name, seed=seed)
     frames: dict[str, list[np.ndarray]] = {k: [] for k in obs}
     frames["action"] = []
     stages: list[int] = []
+    drops: list[tuple[int, str]] = []
     extra = 0
     while True:
         action = expert.act()
@@ -116,6 +146,7 @@ def run_episode(config: CollectConfig, i: int) -> dict[str, Any]:
         frames["action"].append(action)
         stages.append(expert.stage)
         obs, _, terminated, truncated, info = env.step(action)
+        drops.extend((len(stages) - 1, obj) for obj in info["drops"])
         if terminated and extra < config.extra_steps_after_success:
             extra += 1
             if env.step_count < env.max_steps:
@@ -123,24 +154,44 @@ def run_episode(config: CollectConfig, i: int) -> dict[str, Any]:
         if terminated or truncated:
             break
     env.close()
-    stage_prog, time_prog = progress_labels(np.array(stages), NUM_STAGES[config.task])
+    stage_index, segments = ground_truth_stages(stages, drops)
+    stage_prog, time_prog = progress_labels(stage_index, NUM_STAGES[config.task])
+    operator_info: dict[str, Any] = expert.log.to_info() if isinstance(expert, Operator) else {}
+    if operator_info:
+        frames["operator_index"] = [np.int64(OPERATORS.index(operator_name))] * len(stages)
     return {
         "index": i,
         "arrays": {k: np.stack(v) for k, v in frames.items()},
-        "stage_index": np.array(stages, dtype=np.int64),
+        "stage_index": stage_index,
         "stage_progress_gt": stage_prog,
         "progress_gt": time_prog,
         "info": {
             "success": bool(info["is_success"]), "score": int(info["score"]),
             "milestones": list(info["milestones"]), "retries": int(info["retries"]), "seed": int(seed),
+            "stage_segments": [seg.to_dict() for seg in segments],
+            "stage_regressions": sum(1 for seg in segments if seg.reason),
             "sim_task": config.task, "sim_init": config.init, "sim_failure_state": failure or "",
             "sim_perturbations": str(as_perturbations(config.perturbations).to_dict())
             if as_perturbations(config.perturbations).active else "",
             "sim_initial_qpos": initial["qpos"].tolist(), "sim_initial_qvel": initial["qvel"].tolist(),
             "sim_initial_ctrl": initial["ctrl"].tolist(),
             "sim_initial_qacc_warmstart": initial["qacc_warmstart"].tolist(),
+            "seconds": len(stages) / CONTROL_HZ, **operator_info,
         },
     }
+
+
+def operator_table(results: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
+    """Per operator profile: episodes, success rate, mean episode seconds, retries, drops."""
+    table: dict[str, dict[str, float]] = {}
+    for name in OPERATORS:
+        rows = [r for r in results if r.get("operator") == name]
+        if rows:
+            table[name] = {"episodes": len(rows), "success_rate": float(np.mean([r["success"] for r in rows])),
+                           "mean_seconds": float(np.mean([r["seconds"] for r in rows])),
+                           "mean_retries": float(np.mean([r["retries"] for r in rows])),
+                           "mean_drops": float(np.mean([r["operator_drops"] for r in rows]))}
+    return table
 
 
 def features_for(config: CollectConfig) -> dict[str, dict[str, Any]]:
@@ -154,6 +205,9 @@ def features_for(config: CollectConfig) -> dict[str, dict[str, Any]]:
         "stage_progress_gt": {"dtype": "float32", "shape": [1], "names": None},
         "progress_gt": {"dtype": "float32", "shape": [1], "names": None},
     }
+    if parse_mixture(config.operators):
+        # robomimic-style mask: which operator profile made the frame (index into OPERATORS)
+        feats["operator_index"] = {"dtype": "int64", "shape": [1], "names": None}
     if config.obs == "pixels":
         h, w = config.image_size
         for cam in config.cameras:
@@ -200,11 +254,12 @@ def collect(out: str | os.PathLike[str], config: CollectConfig) -> dict[str, Any
     prompt = TASK_PROMPTS[config.task]
     results = []
     kept = 0
+    write_failures = writes_failures(config)
     try:
         for ep in progress(iter_episodes(config), desc=f"collect {config.task}", total=config.episodes,
                            unit="episode"):
             results.append(ep["info"])
-            if config.only_success and not ep["info"]["success"]:
+            if not ep["info"]["success"] and not write_failures:
                 continue
             arrays = ep["arrays"]
             for t in range(len(arrays["action"])):
@@ -217,7 +272,8 @@ def collect(out: str | os.PathLike[str], config: CollectConfig) -> dict[str, Any
             writer.save_episode(ep["info"])
             kept += 1
         if kept == 0:
-            raise ValueError(f"{out}: no episode to write (all {len(results)} failed and only_success is set)")
+            raise ValueError(f"{out}: no episode to write (all {len(results)} failed and failed episodes are not "
+                             "kept; pass keep_failures / --keep-failures)")
         root = writer.finalize()
     except BaseException:
         writer.abort()
@@ -231,5 +287,7 @@ def collect(out: str | os.PathLike[str], config: CollectConfig) -> dict[str, Any
         "mean_retries": float(np.mean([r["retries"] for r in results])),
         "seconds": elapsed, "config": {k: v for k, v in asdict(config).items() if k != "env_kwargs"},
     }
+    if parse_mixture(config.operators):
+        summary["operators"] = operator_table(results)
     write_result(root / "meta" / "chi0_collect.json", "sim.collect", summary)
     return summary

@@ -294,7 +294,7 @@ class AlohaSimEnv(gym.Env):
         t = self.tracker
         return {"is_success": bool(self._done_success), "score": t.score, "stage": t.stage,
                 "stage_progress": float(t.stage_progress), "milestones": list(t.reached),
-                "retries": t.retries, "step": self.step_count}
+                "retries": t.retries, "step": self.step_count, "drops": list(t.drops)}
 
     def render_camera(self, camera: str, size: tuple[int, int] | None = None) -> np.ndarray:
         from chi0.utils.gl import ensure_headless_gl

@@ -13,6 +13,7 @@ expert may take over mid-episode (DAgger corrections, failure-state starts).
 from __future__ import annotations
 
 import abc
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -99,14 +100,15 @@ class ArmController:
     def measured(self) -> tuple[np.ndarray, np.ndarray]:
         return tcp_pose(self.env.data, self.arm)
 
-    def step(self, plan: ArmPlan) -> np.ndarray:
+    def step(self, plan: ArmPlan, speed_scale: float = 1.0) -> np.ndarray:
+        """One control step toward `plan`; `speed_scale` stretches the plan in time (an operator's pace)."""
         dp = plan.pos - self.ref_pos
         n = float(np.linalg.norm(dp))
-        max_d = plan.speed * DT
+        max_d = plan.speed * speed_scale * DT
         self.ref_pos = self.ref_pos + (dp if n <= max_d else dp * (max_d / n))
         er = rot_error(plan.rot, self.ref_rot)
         th = float(np.linalg.norm(er))
-        max_a = plan.ang_speed * DT
+        max_a = plan.ang_speed * speed_scale * DT
         if th > max_a:
             er = er * (max_a / th)
         self.ref_rot = axis_angle_mat(er) @ self.ref_rot
@@ -126,7 +128,7 @@ class ArmController:
         self.q_cmd = self.ik.solve(self.q_cmd, self.ref_pos + self.bias, cmd_rot)
         g = float(np.clip(plan.gripper, 0.0, 1.0))
         # Grippers move at a bounded rate like the real ones (full stroke in ~0.3 s).
-        step = 0.07
+        step = 0.07 * speed_scale
         self.gripper += float(np.clip(g - self.gripper, -step, step))
         return np.r_[self.q_cmd, self.gripper]
 
@@ -142,6 +144,10 @@ class Expert(abc.ABC):
         self.stage = 0
         self._stage_steps = 0
         self.phase = "start"
+        # Operator hooks (chi0.sim.operators): the pace of the plan, and a callable giving the
+        # horizontal error of each new grasp approach. The flawless expert keeps 1.0 and none.
+        self.speed_scale = 1.0
+        self.approach_error: Callable[[str], np.ndarray] | None = None
         self.reset()
 
     def reset(self) -> None:
@@ -149,6 +155,8 @@ class Expert(abc.ABC):
         for c in self.ctl.values():
             c.sync()
         self.closing = {side: 0 for side in ARM_SIDES}
+        self.approach_offset = {side: np.zeros(2) for side in ARM_SIDES}
+        self._approaching = {side: False for side in ARM_SIDES}
         self.stage = 0
         self._stage_steps = 0
         self._t = 0
@@ -216,7 +224,14 @@ class Expert(abc.ABC):
         f = self.facts()
         pos, _ = self.obj_pose(obj)
         rot = self.pick_rot(side, obj, period, pitch)
-        grasp_pt = pos + np.array([0.0, 0.0, grasp_dz])
+        if self.closing[side] == 0 and not self._approaching[side]:  # a new approach begins
+            self._approaching[side] = True
+            err = self.approach_error(side) if self.approach_error is not None else None
+            self.approach_offset[side] = np.zeros(2) if err is None else np.asarray(err, dtype=np.float64)
+        elif self.closing[side] != 0:
+            self._approaching[side] = False
+        off = self.approach_offset[side]
+        grasp_pt = pos + np.array([off[0], off[1], grasp_dz])
         hover_pt = grasp_pt + np.array([0.0, 0.0, hover])
         tcp, _ = c.measured()
         horiz = float(np.linalg.norm((tcp - grasp_pt)[:2]))
@@ -245,7 +260,8 @@ class Expert(abc.ABC):
     def act(self) -> np.ndarray:
         self._t += 1
         plans = self.plan()
-        a = np.concatenate([self.ctl[side].step(plans[side]) for side in ARM_SIDES]).astype(np.float32)
+        a = np.concatenate([self.ctl[side].step(plans[side], self.speed_scale) for side in ARM_SIDES]
+                           ).astype(np.float32)
         lo, hi = self.env.action_space.low, self.env.action_space.high
         return np.clip(a, lo, hi)  # IK already clamps to joint limits; keep float32 rounding inside
 

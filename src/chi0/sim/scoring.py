@@ -185,6 +185,8 @@ class Tracker:
     attempts: dict[tuple[str, str], int] = field(default_factory=dict)
     observed: set[str] = field(default_factory=set)  # milestones whose condition actually held at some step
     succeeded: bool = False  # the goal held (with its prerequisites seen) at the last update
+    airborne: set[str] = field(default_factory=set)  # objects lifted since they last rested on the table
+    drops: list[str] = field(default_factory=list)  # objects that landed on the table at the last update
     _gripper_open: dict[str, bool] = field(default_factory=dict)
 
     @property
@@ -214,6 +216,15 @@ class Tracker:
                     if earlier not in self.reached:
                         self.reached.append(earlier)
         self.reached.sort(key=names.index)
+        self.drops = []
+        for obj, up in f.lifted.items():
+            if up:
+                self.airborne.add(obj)
+            elif obj in self.airborne and f.on_table[obj]:
+                # A lifted object is back on the table: a drop (the only thing that explains a
+                # return to an earlier stage in the post-hoc labels, chi0.sim.stages).
+                self.airborne.discard(obj)
+                self.drops.append(obj)
         st = stage_of(self.spec, f)
         if st == self.stage:
             self.steps_in_stage += 1

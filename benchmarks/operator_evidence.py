@@ -1,0 +1,92 @@
+"""Evidence that the operator profiles differ in quality: success, duration and retries per profile.
+
+Runs `--episodes` state-mode episodes per profile (seeds 0..N-1, the same initial states for
+every profile) through `chi0.sim.collect.run_episode`, appending one JSON line per episode to
+`--out` (resumable: finished (task, profile, seed) rows are skipped on a rerun). Prints a
+markdown table and ONE JSON line of figures at the end.
+
+    nohup .venv/bin/python benchmarks/operator_evidence.py --task transfer_cube --episodes 100 \\
+        --out runs/operators_tc.jsonl > runs/operators_tc.log 2>&1 &
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def _done(path: Path) -> set[tuple[str, str, int]]:
+    if not path.exists():
+        return set()
+    out = set()
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue  # a line cut by an interrupted run: redone
+        out.add((row["task"], row["operator"], int(row["seed"])))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", default="transfer_cube")
+    p.add_argument("--episodes", type=int, default=100, help="episodes per profile")
+    p.add_argument("--out", required=True, help="JSON-lines file (appended, resumable)")
+    args = p.parse_args(argv)
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from chi0.sim.collect import CollectConfig, run_episode
+    from chi0.sim.operators import OPERATORS
+    from chi0.utils import progress
+
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    done = _done(out)
+    todo = [(name, i) for name in OPERATORS for i in range(args.episodes)
+            if (args.task, name, i) not in done]
+    with out.open("a") as fh:
+        for name, i in progress(todo, desc=f"operators {args.task}", unit="episode"):
+            cfg = CollectConfig(task=args.task, episodes=args.episodes, operators={name: 1.0}, seed=0)
+            info = run_episode(cfg, i)["info"]
+            row = {"task": args.task, "operator": name, "seed": info["seed"], "success": info["success"],
+                   "seconds": info["seconds"], "retries": info["retries"], "score": info["score"],
+                   "drops": info["operator_drops"], "pauses": info["operator_pauses"],
+                   "approach_errors": info["operator_approach_errors"], "speed": info["operator_speed"],
+                   "stage_regressions": info["stage_regressions"]}
+            fh.write(json.dumps(row) + "\n")
+            fh.flush()
+
+    rows = [json.loads(line) for line in out.read_text().splitlines() if line.strip()]
+    rows = [r for r in rows if r["task"] == args.task and r["seed"] < args.episodes]
+    table = {}
+    print(f"| {args.task} profile | episodes | success | seconds (mean ± SE) | retries | drops |")
+    print("|---|---|---|---|---|---|")
+    for name in OPERATORS:
+        sel = [r for r in rows if r["operator"] == name]
+        if not sel:
+            continue
+        sr = np.array([r["success"] for r in sel], dtype=float)
+        sec = np.array([r["seconds"] for r in sel])
+        ret = np.array([r["retries"] for r in sel], dtype=float)
+        drops = np.array([r["drops"] for r in sel], dtype=float)
+        se = lambda x: float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else 0.0  # noqa: E731
+        table[name] = {"episodes": len(sel), "success_rate": float(sr.mean()), "success_se": se(sr),
+                       "seconds": float(sec.mean()), "seconds_se": se(sec), "retries": float(ret.mean()),
+                       "retries_se": se(ret), "drops": float(drops.mean())}
+        print(f"| {name} | {len(sel)} | {100 * sr.mean():.0f} ± {100 * se(sr):.0f} % | {sec.mean():.1f} ± "
+              f"{se(sec):.1f} | {ret.mean():.2f} ± {se(ret):.2f} | {drops.mean():.2f} |")
+    ordered = all(table[a]["success_rate"] >= table[b]["success_rate"] and table[a]["seconds"] < table[b]["seconds"]
+                  for a, b in itertools.pairwise(OPERATORS) if a in table and b in table)
+    print(json.dumps({"task": args.task, "obs": "state", "operators": table, "ordered": ordered}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

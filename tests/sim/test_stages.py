@@ -1,0 +1,80 @@
+"""Post-hoc ground-truth stages: debounced, non-decreasing, regressions only with a reason."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from chi0.sim.collect import CollectConfig, run_episode
+from chi0.sim.stages import StageSegment, check_segments, debounce, ground_truth_stages
+
+
+def test_one_frame_flicker_is_absorbed() -> None:
+    raw = np.array([0] * 30 + [1, 1, 1, 0, 1, 1] + [1] * 20)
+    labels, segs = ground_truth_stages(raw)
+    assert [(s.stage, s.start, s.end) for s in segs] == [(0, 0, 30), (1, 30, 56)]
+    assert np.all(np.diff(labels) >= 0)
+    # a forward blip before the real transition too
+    raw = np.array([0] * 10 + [1] + [0] * 10 + [1] * 10)
+    assert [(s.stage, s.start, s.end) for s in debounce(raw)] == [(0, 0, 21), (1, 21, 31)]
+
+
+def test_long_unexplained_regression_is_raised_explained_one_is_its_own_segment() -> None:
+    raw = np.array([0] * 20 + [1] * 20 + [0] * 15 + [1] * 20)
+    labels, segs = ground_truth_stages(raw)  # no drop: a detector artefact
+    assert np.all(np.diff(labels) >= 0) and len(segs) == 2
+    labels, segs = ground_truth_stages(raw, drops=[(44, "box")])
+    assert [(s.stage, s.start, s.end) for s in segs] == [(0, 0, 20), (1, 20, 40), (0, 40, 55), (1, 55, 75)]
+    assert segs[2].reason == "box dropped at frame 44" and not segs[3].reason
+    check_segments(segs, len(raw))
+    # a drop long before the regression does not explain it
+    _, segs = ground_truth_stages(raw, drops=[(5, "box")])
+    assert len(segs) == 2
+
+
+def test_check_segments_rejects_gaps_and_unexplained_regressions() -> None:
+    with pytest.raises(ValueError, match="without a reason"):
+        check_segments([StageSegment(1, 0, 5), StageSegment(0, 5, 9)], 9)
+    with pytest.raises(ValueError, match="continue at frame"):
+        check_segments([StageSegment(0, 0, 5), StageSegment(1, 6, 9)], 9)
+    with pytest.raises(ValueError, match="episode has"):
+        check_segments([StageSegment(0, 0, 5)], 9)
+
+
+def _assert_labels_clean(ep: dict) -> None:
+    stages = ep["stage_index"]
+    segs = [StageSegment(**d) for d in ep["info"]["stage_segments"]]
+    check_segments(segs, len(stages))
+    for seg in segs:
+        assert np.all(stages[seg.start:seg.end] == seg.stage)
+        assert seg.reason or seg.start == 0 or seg.length >= 5
+    # progress falls only at explained regressions
+    falls = np.flatnonzero(np.diff(ep["stage_progress_gt"]) < 0) + 1
+    starts = {s.start for s in segs if s.reason}
+    assert set(falls.tolist()) <= starts
+
+
+def test_transfer_cube_seed_5_has_no_flicker() -> None:
+    """The reported defect: seed 5's stage_index read 1,1,1,0,1,1 around frame 154."""
+    ep = run_episode(CollectConfig(task="transfer_cube", seed=5), 0)
+    assert np.all(np.diff(ep["stage_index"]) >= 0) and ep["info"]["stage_regressions"] == 0
+    assert np.all(np.diff(ep["stage_progress_gt"]) > 0)
+    _assert_labels_clean(ep)
+
+
+def test_a_real_drop_is_recorded_as_a_regression_with_its_reason() -> None:
+    ep = run_episode(CollectConfig(task="transfer_cube", operators="worse:1", max_steps=800, seed=1), 0)
+    _assert_labels_clean(ep)
+    regressions = [d for d in ep["info"]["stage_segments"] if d["reason"]]
+    assert ep["info"]["operator_drops"] >= 1 and regressions
+    assert "box dropped" in regressions[0]["reason"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", ["transfer_cube", "insertion", "transfer_cube_mirrored", "insertion_mirrored"])
+def test_stage_labels_clean_over_200_seeds(task: str) -> None:
+    """≥ 200 seeds per task (state mode, no rendering); half of them with uneven operators, whose
+    drops exercise the regression path."""
+    for i in range(200):
+        cfg = CollectConfig(task=task, episodes=200, seed=0, operators="okay:0.5,worse:0.5" if i % 2 else None)
+        _assert_labels_clean(run_episode(cfg, i))
