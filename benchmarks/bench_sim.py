@@ -31,6 +31,7 @@ def _steps_per_s(fn, seconds: float = 2.0) -> float:
 
 
 def _expert_actions(task: str = "transfer_cube", n: int = 150) -> list[np.ndarray]:
+    """The expert's first `n` actions of seed 0 (replayed by the speed measurements)."""
     from chi0.sim import make_env, make_expert
 
     env = make_env(task)
@@ -46,14 +47,14 @@ def _expert_actions(task: str = "transfer_cube", n: int = 150) -> list[np.ndarra
     return actions
 
 
-def raw_mujoco_rate(seconds: float, actions: list[np.ndarray]) -> float:
+def raw_mujoco_rate(seconds: float, actions: list[np.ndarray], task: str = "transfer_cube") -> float:
     """The physics floor: the same expert trajectory written straight into ctrl, 10 substeps each."""
     import mujoco
 
     from chi0.sim import make_env
     from chi0.sim.model import N_SUBSTEPS
 
-    env = make_env("transfer_cube")
+    env = make_env(task)
     env.reset(seed=0)
     m, d = env.model, env.data
     start = env.get_state()
@@ -70,11 +71,12 @@ def raw_mujoco_rate(seconds: float, actions: list[np.ndarray]) -> float:
     return _steps_per_s(one, seconds)
 
 
-def env_rate(obs: str, seconds: float, actions: list[np.ndarray], with_expert: bool = False) -> float:
+def env_rate(obs: str, seconds: float, actions: list[np.ndarray], with_expert: bool = False,
+             task: str = "transfer_cube") -> float:
     """Env steps/s replaying the expert trajectory (or with the expert computing each action)."""
     from chi0.sim import make_env, make_expert
 
-    env = make_env("transfer_cube", obs=obs, cameras=("top",), image_size=(96, 128))
+    env = make_env(task, obs=obs, cameras=("top",), image_size=(96, 128))
     env.reset(seed=0)
     expert = make_expert(env)
     state = {"i": 0}
@@ -124,6 +126,10 @@ def main() -> int:
     state_expert = env_rate("state", args.seconds, actions, with_expert=True)
     pixels = env_rate("pixels", args.seconds, actions)
     ref = gym_aloha_rate(args.seconds)
+    # the long-horizon task: three cubes and a bin (more contacts), its own expert trajectory
+    bin_actions = _expert_actions("handover_bin", 600)
+    bin_raw = raw_mujoco_rate(args.seconds, bin_actions, task="handover_bin")
+    bin_state = env_rate("state", args.seconds, bin_actions, task="handover_bin")
     fig.update({
         "raw_mujoco_steps_per_s": round(raw, 1),
         "state_steps_per_s": round(state, 1), "state_vs_raw_mujoco": round(state / raw, 3),
@@ -131,19 +137,26 @@ def main() -> int:
         "pixels_96x128_steps_per_s": round(pixels, 1),
         "gym_aloha_pixels_96x128_steps_per_s": None if ref is None else round(ref, 1),
         "pixels_speedup_vs_gym_aloha": None if ref is None else round(pixels / ref, 2),
-        "targets_met": {"state_ge_500": state >= 500, "pixels_ge_40": pixels >= 40},
+        "handover_bin_state_steps_per_s": round(bin_state, 1),
+        "handover_bin_raw_mujoco_steps_per_s": round(bin_raw, 1),
+        "handover_bin_state_vs_raw_mujoco": round(bin_state / bin_raw, 3),
+        "handover_bin_state_vs_transfer_cube_state": round(bin_state / state, 3),
+        "targets_met": {"state_ge_500": state >= 500, "pixels_ge_40": pixels >= 40,
+                        "handover_bin_state_ge_500": bin_state >= 500},
     })
     t0 = time.perf_counter()
-    success, recovery, retries = {}, {}, {}
+    success, recovery, retries, seconds = {}, {}, {}, {}
     total = 0
-    for task in ("transfer_cube", "insertion", "transfer_cube_mirrored", "insertion_mirrored"):
+    for task in ("transfer_cube", "insertion", "handover_bin", "transfer_cube_mirrored", "insertion_mirrored",
+                 "handover_bin_mirrored"):
         if args.episodes <= 0:
             break
         n = args.episodes if not task.endswith("_mirrored") else max(1, args.episodes // 4)
         res = expert_rollouts(task, range(10_000, 10_000 + n), num_workers=args.workers)
         success[task] = round(float(np.mean([r.success for r in res])), 4)
+        seconds[task] = round(float(np.mean([r.steps for r in res])) / 50.0, 2)
         total += n
-    for task in ("transfer_cube", "insertion"):
+    for task in ("transfer_cube", "insertion", "handover_bin"):
         recovery[task], retries[task] = {}, {}
         for name in FAILURE_STATES[task] if args.recovery_episodes > 0 else ():
             res = expert_rollouts(task, range(20_000, 20_000 + args.recovery_episodes), num_workers=args.workers,
@@ -151,7 +164,7 @@ def main() -> int:
             recovery[task][name] = round(float(np.mean([r.success for r in res])), 4)
             retries[task][name] = round(float(np.mean([r.retries for r in res])), 3)
             total += args.recovery_episodes
-    fig.update({"expert_success": success, "expert_recovery": recovery, "recovery_mean_retries": retries,
+    fig.update({"expert_success": success, "expert_mean_episode_seconds": seconds, "expert_recovery": recovery, "recovery_mean_retries": retries,
                 "episodes": total, "episode_seconds": round(time.perf_counter() - t0, 1),
                 "min_success_default": min(success.values(), default=None),
                 "min_recovery": min((v for r in recovery.values() for v in r.values()), default=None)})

@@ -79,7 +79,7 @@ class AlohaSimEnv(gym.Env):
             raise ValueError(f"max_steps={self.max_steps}: expected >= 1")
         self.render_mode = "rgb_array"
 
-        self.model = load_model(self.spec_task.base)
+        self.model = load_model(self.spec_task.base, self.spec_task.mirrored)
         self.data = mujoco.MjData(self.model)
         self.arms = {side: arm_index(self.model, side) for side in ARM_SIDES}
         self.objects = {name: object_index(self.model, name) for name in self.spec_task.objects}

@@ -22,7 +22,7 @@ from chi0.sim.env import ARM_SIDES, AlohaSimEnv
 from chi0.sim.ik import ArmIK, rot_error
 from chi0.sim.model import CONTROL_HZ, ArmIndex, normalize_gripper, tcp_pose
 from chi0.sim.scoring import Facts, peg_alignment
-from chi0.sim.tasks import PEG_HALF
+from chi0.sim.tasks import BIN_HALF, PEG_HALF
 
 DT = 1.0 / CONTROL_HZ
 OPEN, CLOSED = 1.0, 0.0
@@ -31,6 +31,12 @@ LOW_PITCH = np.deg2rad(80.0)  # near-vertical for the flat peg and socket
 STEEP_PITCH = np.deg2rad(85.0)  # for objects rotated away from the arm's heading
 MEET = np.array([0.0, 0.5, 0.25])
 INSERT_MEET = np.array([0.0, 0.5, 0.16])
+BIN_CARRY_Z = 0.14  # the cube's height when carried over the bin
+BIN_DROP_Z = 0.075  # and when the receiver lets go (its bottom just above the walls)
+BIN_LOWER_SPEED = 0.04  # m/s: lowered in gently
+# where the 1st, 2nd, 3rd cube go in the bin: (toward the picker, along y) from its centre, ~9 cm apart
+BIN_DROP_SPOTS = ((-0.01, -0.045), (-0.01, 0.045), (0.045, 0.0))
+BIN_CARRY_SPEED = 0.15  # m/s: a cube held by its sides swings if carried faster
 
 
 def rot_z(a: float) -> np.ndarray:
@@ -274,30 +280,54 @@ class TransferCubeExpert(Expert):
     """Picker grasps the cube from above, brings it to the meeting point; the receiver grasps it
     (fingers closing vertically) and the picker lets go."""
 
+    def current_object(self) -> str:
+        """The cube this hand-over is about."""
+        return "box"
+
+    def stage_offset(self) -> int:
+        return 0
+
+    def receiver_holds(self, obj: str) -> bool:
+        return self.facts().grasp[(self.spec.roles["receiver"], obj)]
+
+    def after_handover(self, obj: str) -> dict[str, ArmPlan]:
+        """The receiver holds the cube alone: the picker backs off, the receiver keeps it."""
+        p, r = self.spec.roles["picker"], self.spec.roles["receiver"]
+        s = self.spec.x_sign
+        self._set_stage(1)
+        self.phase = "retreat"
+        return {p: ArmPlan(MEET + np.array([s * 0.15, 0.0, 0.05]), self.picker_rot(), OPEN),
+                r: ArmPlan(self.ctl[r].ref_pos.copy(), self.receiver_rot(), CLOSED)}
+
+    def picker_rot(self) -> np.ndarray:
+        """The picker's hand-over pose: heading toward the receiver, pitched down."""
+        return rot_z(np.pi if self.spec.x_sign > 0 else 0.0) @ rot_y(PICK_PITCH)
+
+    def receiver_rot(self) -> np.ndarray:
+        """The receiver's: heading toward the picker, fingers closing vertically."""
+        return rot_z(0.0 if self.spec.x_sign > 0 else np.pi) @ rot_x(np.pi / 2)
+
+    def _set_stage(self, st: int) -> None:
+        super()._set_stage(self.stage_offset() + st)
+
     def plan(self) -> dict[str, ArmPlan]:
         f = self.facts()
         p, r = self.spec.roles["picker"], self.spec.roles["receiver"]
         s = self.spec.x_sign  # +1: picker on the right (x > 0)
-        cube, _ = self.obj_pose("box")
+        box = self.current_object()
+        cube, _ = self.obj_pose(box)
         meet = MEET.copy()
-        # picker's handover pose: heading toward the receiver, pitched down
-        p_rot = rot_z(np.pi if s > 0 else 0.0) @ rot_y(PICK_PITCH)
-        r_rot = rot_z(0.0 if s > 0 else np.pi) @ rot_x(np.pi / 2)
+        p_rot, r_rot = self.picker_rot(), self.receiver_rot()
         r_wait = meet + np.array([-s * 0.12, 0.0, -0.02])
         r_grasp_off = np.array([-s * 0.008, 0.0, 0.0])
 
-        in_air = f.lifted["box"]
+        in_air = f.lifted[box]
         # a closed gripper that still touches the lifted cube holds it (one pad may lose contact briefly)
-        picker_holds = self.holding(p, "box")
-        receiver_holds = f.grasp[(r, "box")]
+        picker_holds = self.holding(p, box)
+        receiver_holds = self.receiver_holds(box)
 
-        if receiver_holds and in_air and not f.touch[(p, "box")]:
-            # done: receiver keeps it, picker backs off
-            self._set_stage(1)
-            self.phase = "retreat"
-            hold = self.ctl[r].ref_pos.copy()
-            return {p: ArmPlan(meet + np.array([s * 0.15, 0.0, 0.05]), p_rot, OPEN),
-                    r: ArmPlan(hold, r_rot, CLOSED)}
+        if receiver_holds and in_air and not f.touch[(p, box)]:
+            return self.after_handover(box)
         if receiver_holds and in_air:
             self._set_stage(1)
             self.phase = "release"
@@ -338,9 +368,85 @@ class TransferCubeExpert(Expert):
         self.phase = "pick"
         self.closing[r] = 0
         r_plan = ArmPlan(r_wait, r_rot, OPEN)
-        if receiver_holds or f.touch[(r, "box")]:
+        if receiver_holds or f.touch[(r, box)]:
             r_plan = ArmPlan(self.ctl[r].ref_pos + np.array([-s * 0.05, 0, 0.03]), r_rot, OPEN)
-        return {p: self.pick(p, "box", np.pi / 2, grasp_dz=0.012), r: r_plan}
+        return {p: self.pick(p, box, np.pi / 2, grasp_dz=0.012), r: r_plan}
+
+
+class HandoverBinExpert(TransferCubeExpert):
+    """handover_bin: hand the cubes over one at a time (nearest the picker first) as in transfer_cube;
+    the receiver carries each to above the bin and lets go, then comes back for the next."""
+
+    def current_object(self) -> str:
+        f = self.facts()
+        return next((o for o in self.spec.objects if not f.in_bin[o]), self.spec.objects[-1])
+
+    def stage_offset(self) -> int:
+        return min(2 * self.facts().binned(), self.spec.num_stages - 2)
+
+    def receiver_holds(self, obj: str) -> bool:
+        """Carried to the bin, the cube may lose one pad's contact for a step: keep the phase."""
+        r = self.spec.roles["receiver"]
+        return self.facts().grasp[(r, obj)] or (self.phase in ("to_bin", "lower", "release_in_bin")
+                                                 and self.holding(r, obj))
+
+    def _bin_centre(self) -> np.ndarray:
+        return self.env.data.xpos[self.env.reader.bin_body].copy()
+
+    def _over_bin(self, obj: str) -> bool:
+        pos, _ = self.obj_pose(obj)
+        return bool(np.all(np.abs(pos[:2] - self._bin_centre()[:2]) < BIN_HALF - 0.015))
+
+    def plan(self) -> dict[str, ArmPlan]:
+        f = self.facts()
+        p, r = self.spec.roles["picker"], self.spec.roles["receiver"]
+        s = self.spec.x_sign
+        if f.binned() == len(self.spec.objects):
+            self._set_stage(1)
+            self.phase = "done"
+            return {p: ArmPlan(MEET + np.array([s * 0.15, 0.0, 0.05]), self.picker_rot(), OPEN),
+                    r: ArmPlan(MEET + np.array([-s * 0.15, 0.0, 0.05]), self.receiver_rot(), OPEN)}
+        obj = self.current_object()
+        if self._over_bin(obj) and not self.receiver_holds(obj) and not f.grasp[(p, obj)]:
+            # released over the bin: the receiver stays open where it is until the cube is clear of
+            # its fingers (moving off earlier drags the cube along), then goes back to wait
+            self._set_stage(1)
+            self.phase = "settle"
+            opened = normalize_gripper(self.env.data.qpos[self.ctl[r].arm.finger_qpos[0]]) > 0.85
+            r_plan = ArmPlan(self.ctl[r].ref_pos.copy(), self.ctl[r].ref_rot.copy(), OPEN)
+            if opened and not f.touch[(r, obj)]:
+                r_plan = ArmPlan(MEET + np.array([-s * 0.12, 0.0, -0.02]), self.receiver_rot(), OPEN)
+            return {p: ArmPlan(MEET + np.array([s * 0.15, 0.0, 0.05]), self.picker_rot(), OPEN), r: r_plan}
+        return super().plan()
+
+    def after_handover(self, obj: str) -> dict[str, ArmPlan]:
+        p, r = self.spec.roles["picker"], self.spec.roles["receiver"]
+        s = self.spec.x_sign
+        self._set_stage(1)
+        cr = self.ctl[r]
+        tcp, tcp_rot = cr.measured()
+        cube, _ = self.obj_pose(obj)
+        # each cube gets its own spot along the bin (no stacking); carried high, then lowered in
+        dx, dy = BIN_DROP_SPOTS[min(self.facts().binned(), len(BIN_DROP_SPOTS) - 1)]
+        above = self._bin_centre() + np.array([s * dx, dy, BIN_CARRY_Z])
+        low = self._bin_centre() + np.array([s * dx, dy, BIN_DROP_Z])
+        # Roll the hand so the fingers close horizontally: opened, they let the cube fall straight
+        # down instead of leaving it lying on the lower finger.
+        level = rot_z(0.0 if s > 0 else np.pi)
+        rolled = float(np.linalg.norm(rot_error(level, tcp_rot))) < 0.15
+        over = rolled and float(np.linalg.norm((cube - above)[:2])) < 0.015
+        if self.phase == "release_in_bin" or (self.phase == "lower" and abs(cube[2] - low[2]) < 0.008):
+            self.phase = "release_in_bin"  # once opening, keep opening
+            target, grip, speed = low, OPEN, 0.02
+        elif self.phase == "lower" or (over and abs(cube[2] - above[2]) < 0.02):
+            self.phase = "lower"
+            target, grip, speed = low, CLOSED, BIN_LOWER_SPEED
+        else:
+            self.phase = "to_bin"
+            target, grip, speed = above, CLOSED, BIN_CARRY_SPEED
+        goal = target - (cube - tcp)  # steer the cube, not the TCP
+        return {p: ArmPlan(MEET + np.array([s * 0.15, 0.0, 0.05]), self.picker_rot(), OPEN),
+                r: ArmPlan(goal, level, grip, speed=speed, ang_speed=1.0)}
 
 
 class InsertionExpert(Expert):
@@ -440,4 +546,6 @@ def make_expert(env: AlohaSimEnv) -> Expert:
         raise TypeError(f"make_expert: expected a chi0.sim env, got {type(inner).__name__}")
     if inner.spec_task.base == "transfer_cube":
         return TransferCubeExpert(inner)
+    if inner.spec_task.base == "handover_bin":
+        return HandoverBinExpert(inner)
     return InsertionExpert(inner)

@@ -16,17 +16,21 @@ import mujoco
 import numpy as np
 
 from chi0.sim.model import GRIPPER_POS_OPEN
-from chi0.sim.tasks import CUBE_REST_Z, PEG_REST_Z, SOCKET_REST_Z, yaw_quat
+from chi0.sim.tasks import REST_Z, yaw_quat
 
 FAILURE_STATES: dict[str, tuple[str, ...]] = {
     "transfer_cube": ("cube_dropped", "missed_grasp", "cube_rotated", "handover_dropped", "cube_pushed_away"),
     "insertion": ("peg_dropped", "socket_dropped", "peg_rotated", "socket_pushed_away", "misaligned_grasp"),
 }
+FAILURE_STATES["handover_bin"] = ("cube_dropped", "missed_grasp", "cube_rotated", "carry_dropped",
+                                  "second_cube_pushed")
 FAILURE_STATES["transfer_cube_mirrored"] = FAILURE_STATES["transfer_cube"]
 FAILURE_STATES["insertion_mirrored"] = FAILURE_STATES["insertion"]
+FAILURE_STATES["handover_bin_mirrored"] = FAILURE_STATES["handover_bin"]
 
-_REST = {"box": CUBE_REST_Z, "peg": PEG_REST_Z, "socket": SOCKET_REST_Z}
-_MAX_PREFIX = 300
+_REST = REST_Z
+_CLEAR = 0.07  # handover_bin: a displaced cube is put at least this far from the other cubes
+_MAX_PREFIX = 400
 
 
 def _place(env, obj: str, xy: np.ndarray, yaw: float) -> None:
@@ -115,6 +119,47 @@ def _cube_pushed_away(env, rng) -> None:
     _place(env, "box", _far_xy(rng, env.spec_task.x_sign, (0.21, 0.26)), rng.uniform(-0.3, 0.3))
 
 
+# ----------------------------------------------------------------------------- handover_bin
+def _clear_xy(env, obj: str, draw: Callable[[], np.ndarray]) -> np.ndarray:
+    """A spot from `draw()` at least _CLEAR from every other cube (the first of 50 draws that is)."""
+    others = [env.data.xpos[ob.body][:2].copy() for name, ob in env.objects.items() if name != obj]
+    for _ in range(50):
+        xy = draw()
+        if all(np.linalg.norm(xy - o) >= _CLEAR for o in others):
+            return xy
+    raise RuntimeError(f"{env.task}: no free spot for {obj} in the failure state")
+
+
+def _bin_cube_dropped(env, rng) -> None:
+    p = env.spec_task.roles["picker"]
+    s = env.spec_task.x_sign
+    _run_expert_until(env, lambda ex: ex.holding(p, "box") and env.data.xpos[env.objects["box"].body][2] > 0.09)
+    _open_gripper(env, p)
+    start = env.data.xpos[env.objects["box"].body][:2].copy()
+
+    def draw() -> np.ndarray:
+        xy = start + _ring(rng, 0.03, 0.07)
+        xy[0] = np.clip(xy[0] * s, 0.0, 0.24) * s
+        return xy
+    _place(env, "box", _clear_xy(env, "box", draw), rng.uniform(-np.pi / 4, np.pi / 4))
+
+
+def _carry_dropped(env, rng) -> None:
+    """The receiver lost the cube on the way to the bin: it lies near the middle of the table."""
+    r = env.spec_task.roles["receiver"]
+    s = env.spec_task.x_sign
+    _run_expert_until(env, lambda ex: ex.phase == "to_bin")
+    _open_gripper(env, r)
+    xy = _clear_xy(env, "box", lambda: np.array([s * rng.uniform(0.0, 0.07), 0.5 + rng.uniform(-0.03, 0.03)]))
+    _place(env, "box", xy, rng.uniform(-np.pi / 4, np.pi / 4))
+
+
+def _second_cube_pushed(env, rng) -> None:
+    s = env.spec_task.x_sign
+    xy = _clear_xy(env, "box2", lambda: np.array([s * rng.uniform(0.0, 0.12), rng.uniform(0.3, 0.34)]))
+    _place(env, "box2", xy, rng.uniform(-0.3, 0.3))
+
+
 # ----------------------------------------------------------------------------- insertion
 def _obj_dropped(obj: str) -> Callable:
     def apply(env, rng) -> None:
@@ -155,6 +200,9 @@ def _misaligned_grasp(env, rng) -> None:
 _APPLY: dict[str, dict[str, Callable]] = {
     "transfer_cube": {"cube_dropped": _cube_dropped, "missed_grasp": _missed_grasp, "cube_rotated": _cube_rotated,
                       "handover_dropped": _handover_dropped, "cube_pushed_away": _cube_pushed_away},
+    "handover_bin": {"cube_dropped": _bin_cube_dropped, "missed_grasp": _missed_grasp,
+                     "cube_rotated": _cube_rotated, "carry_dropped": _carry_dropped,
+                     "second_cube_pushed": _second_cube_pushed},
     "insertion": {"peg_dropped": _obj_dropped("peg"), "socket_dropped": _obj_dropped("socket"),
                   "peg_rotated": _peg_rotated, "socket_pushed_away": _socket_pushed_away,
                   "misaligned_grasp": _misaligned_grasp},

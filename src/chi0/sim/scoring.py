@@ -13,9 +13,9 @@ import mujoco
 import numpy as np
 
 from chi0.sim.model import ArmIndex, ObjectIndex, tcp_pose
-from chi0.sim.tasks import CUBE_REST_Z, LIFT_MARGIN, PEG_HALF, PEG_REST_Z, SOCKET_REST_Z, TaskSpec
+from chi0.sim.tasks import BIN_FLOOR_T, BIN_HALF, BIN_WALL_T, LIFT_MARGIN, PEG_HALF, REST_Z, TaskSpec
 
-_REST = {"box": CUBE_REST_Z, "peg": PEG_REST_Z, "socket": SOCKET_REST_Z}
+_REST = REST_Z
 ALIGN_MAX_ANGLE = np.deg2rad(10.0)
 ALIGN_MAX_LATERAL = 0.008
 ALIGN_MAX_GAP = 0.03
@@ -30,6 +30,10 @@ class Facts:
     lifted: dict[str, bool]
     pin: bool = False  # peg touches the socket's pin
     aligned: bool = False  # peg in line with the socket, close to its entrance
+    in_bin: dict[str, bool] = field(default_factory=dict)  # handover_bin: cube rests inside the bin, untouched
+
+    def binned(self) -> int:
+        return sum(self.in_bin.values())
 
     def held(self, side: str, obj: str) -> bool:
         return self.grasp[(side, obj)] and self.lifted[obj]
@@ -54,6 +58,7 @@ class SceneReader:
             for f, g in enumerate(arms[side].finger_geoms):
                 self.labels[g] = 100 + 2 * s + f
         self.peg_label = -1
+        self.bin_body = model.body("bin").id if spec.base == "handover_bin" else -1
         if "socket" in objects:
             self.labels[model.geom("pin").id] = 50
             self.peg_label = 10 + self.obj_names.index("peg")
@@ -86,6 +91,12 @@ class SceneReader:
         facts = Facts(touch=touch, grasp=grasp, on_table=on_table, lifted=lifted, pin=pin)
         if self.spec.base == "insertion":
             facts.aligned = self._aligned(data, facts)
+        if self.spec.base == "handover_bin":
+            centre = data.xpos[self.bin_body][:2]
+            for o in self.obj_names:
+                pos = data.xpos[self.objects[o].body]
+                inside = bool(np.all(np.abs(pos[:2] - centre) < BIN_HALF + BIN_WALL_T) and pos[2] < BIN_FLOOR_T + 0.05)  # resting, or leaning on a wall
+                facts.in_bin[o] = inside and not any(touch[(s, o)] for s in self.side_names)
         return facts
 
     def _aligned(self, data: mujoco.MjData, facts: Facts) -> bool:
@@ -127,6 +138,8 @@ def milestone_conditions(spec: TaskSpec, f: Facts) -> dict[str, bool]:
             "handover": receiver_holds and f.touch[(p, "box")],
             "release": receiver_holds and not f.touch[(p, "box")] and f.lifted["box"],
         }
+    if spec.base == "handover_bin":
+        return _bin_conditions(spec, f)
     pa, sa = spec.roles["peg"], spec.roles["socket"]
     both_off = not f.on_table["peg"] and not f.on_table["socket"]
     return {
@@ -138,12 +151,38 @@ def milestone_conditions(spec: TaskSpec, f: Facts) -> dict[str, bool]:
     }
 
 
+def _bin_conditions(spec: TaskSpec, f: Facts) -> dict[str, bool]:
+    """Per cube k = 1..3, counted by how many cubes are already in the bin (n): grasp_k / handover_k
+    happen while n == k - 1; binned_k holds once n >= k."""
+    p, r = spec.roles["picker"], spec.roles["receiver"]
+    n = f.binned()
+    loose = [o for o in spec.objects if not f.in_bin[o]]
+    picker_grasps = any(f.grasp[(p, o)] for o in loose)
+    handing = any(f.grasp[(r, o)] and not f.on_table[o] and f.touch[(p, o)] for o in loose)
+    cond = {}
+    for k in range(1, len(spec.objects) + 1):
+        cond[f"grasp_{k}"] = n == k - 1 and picker_grasps
+        cond[f"handover_{k}"] = n == k - 1 and handing
+        cond[f"binned_{k}"] = n >= k
+    return cond
+
+
+def bin_stage(spec: TaskSpec, f: Facts) -> int:
+    """handover_bin: 2n while the next cube is picked and handed over, 2n+1 while the receiver
+    alone carries it to the bin (n cubes already binned); the last stage once all are in."""
+    p, r = spec.roles["picker"], spec.roles["receiver"]
+    n = f.binned()
+    carrying = any(f.grasp[(r, o)] and f.lifted[o] and not f.touch[(p, o)] for o in spec.objects if not f.in_bin[o])
+    return min(2 * n + int(carrying), spec.num_stages - 1)
+
+
 # Milestones that count only once another has actually been seen (not merely implied by the
 # cumulative rubric): the receiver holding the cube is a hand-over only if the picker held it
 # together with the receiver first. Without this, a receiver that grabs the cube by itself — an
 # un-mirrored policy's right arm reaching the cube in the mirrored task does — scored a success.
-PREREQUISITES: dict[str, dict[str, str]] = {"transfer_cube": {"release": "handover"}}
-GOAL = {"transfer_cube": "release", "insertion": "insert"}
+PREREQUISITES: dict[str, dict[str, str]] = {"transfer_cube": {"release": "handover"},
+                                            "handover_bin": {f"binned_{k}": f"handover_{k}" for k in (1, 2, 3)}}
+GOAL = {"transfer_cube": "release", "insertion": "insert", "handover_bin": "binned_3"}
 
 
 def success(spec: TaskSpec, f: Facts, observed: frozenset[str] | set[str] = frozenset()) -> bool:
@@ -166,6 +205,8 @@ def stage_of(spec: TaskSpec, f: Facts) -> int:
         p, r = spec.roles["picker"], spec.roles["receiver"]
         in_air = f.lifted["box"]
         return 1 if in_air and (f.grasp[(p, "box")] or f.touch[(r, "box")] or f.grasp[(r, "box")]) else 0
+    if spec.base == "handover_bin":
+        return bin_stage(spec, f)
     pa, sa = spec.roles["peg"], spec.roles["socket"]
     if f.pin:
         return 2

@@ -9,6 +9,9 @@ Stages (ground truth for Stage Advantage):
 - transfer_cube: 0 pick (reach, grasp, lift), 1 hand over (meet, receiver grasps, picker releases).
 - insertion: 0 grasp (both arms reach and grasp), 1 lift-and-align (both lifted, peg brought in
   line with the socket), 2 insert (peg pushed along the socket axis onto the pin).
+- handover_bin (long horizon): three cubes, each picked by the picker, handed over, and dropped by
+  the receiver into a bin on its side. Per cube k (0, 1, 2): stage 2k pick and hand over, stage
+  2k+1 carry to the bin and release (6 stages).
 """
 
 from __future__ import annotations
@@ -24,6 +27,13 @@ SOCKET_REST_Z = 0.022  # the socket's bottom plate is 0.022 below its body origi
 PEG_REST_Z = 0.01
 CUBE_REST_Z = 0.02
 LIFT_MARGIN = 0.02  # an object counts as lifted when this far above its resting height
+# handover_bin's bin (receiver side, ORIGINAL frame: x < 0): inner half sizes, wall height/thickness
+BIN_CENTER = np.array([-0.19, 0.5])
+BIN_HALF = np.array([0.075, 0.09])
+BIN_WALL_H = 0.04
+BIN_WALL_T = 0.008
+BIN_FLOOR_T = 0.004
+BIN_CUBES = ("box", "box2", "box3")  # in the order the expert bins them
 
 INITS = ("default", "wide", "ood")
 
@@ -31,7 +41,7 @@ INITS = ("default", "wide", "ood")
 @dataclass(frozen=True)
 class TaskSpec:
     name: str
-    base: str  # "transfer_cube" | "insertion"
+    base: str  # "transfer_cube" | "insertion" | "handover_bin"
     mirrored: bool
     objects: tuple[str, ...]  # body names, in environment_state order
     roles: dict[str, str]  # role -> arm side
@@ -48,6 +58,9 @@ class TaskSpec:
 
 _TRANSFER_MILESTONES = {"grasp": 20, "lift": 20, "handover": 30, "release": 30}
 _INSERTION_MILESTONES = {"grasp_peg": 15, "grasp_socket": 15, "lift": 20, "align": 20, "insert": 30}
+# per cube k = 1..3 (counted in binning order): the picker grasps it, hands it over, it lies in the bin
+_BIN_MILESTONES = {"grasp_1": 10, "handover_1": 10, "binned_1": 13, "grasp_2": 10, "handover_2": 10,
+                   "binned_2": 13, "grasp_3": 10, "handover_3": 10, "binned_3": 14}
 
 
 def _spec(name: str) -> TaskSpec:
@@ -57,6 +70,9 @@ def _spec(name: str) -> TaskSpec:
     if base == "transfer_cube":
         return TaskSpec(name, base, mirrored, ("box",), {"picker": a, "receiver": b},
                         dict(_TRANSFER_MILESTONES), 2, 400, (60, 90))
+    if base == "handover_bin":
+        return TaskSpec(name, base, mirrored, BIN_CUBES, {"picker": a, "receiver": b},
+                        dict(_BIN_MILESTONES), 6, 1500, (90, 90, 110, 90, 110, 90))
     return TaskSpec(name, base, mirrored, ("peg", "socket"), {"peg": a, "socket": b},
                     dict(_INSERTION_MILESTONES), 3, 500, (80, 60, 50))
 
@@ -67,9 +83,12 @@ TASK_PROMPTS: dict[str, str] = {
     "transfer_cube_mirrored": "Pick up the cube with the left arm and hand it over to the right arm.",
     "insertion": "Grasp the peg with the right arm and the socket with the left arm, then insert the peg.",
     "insertion_mirrored": "Grasp the peg with the left arm and the socket with the right arm, then insert the peg.",
+    "handover_bin": "Pick up each cube with the right arm, hand it over to the left arm, and drop it in the bin.",
+    "handover_bin_mirrored": "Pick up each cube with the left arm, hand it over to the right arm, and drop it in the bin.",
 }
 
-TASKS: tuple[str, ...] = ("transfer_cube", "insertion", "transfer_cube_mirrored", "insertion_mirrored")
+TASKS: tuple[str, ...] = ("transfer_cube", "insertion", "transfer_cube_mirrored", "insertion_mirrored",
+                          "handover_bin", "handover_bin_mirrored")
 TASK_SPECS: dict[str, TaskSpec] = {t: _spec(t) for t in TASKS}
 MILESTONES: dict[str, dict[str, int]] = {t: s.milestones for t, s in TASK_SPECS.items()}
 NUM_STAGES: dict[str, int] = {t: s.num_stages for t, s in TASK_SPECS.items()}
@@ -99,10 +118,20 @@ _REGIONS = {
                           "ood": (0.05, 0.25, 0.34, 0.66)},
                   "socket": {"default": (-0.2, -0.1, 0.4, 0.6), "wide": (-0.23, -0.07, 0.37, 0.63),
                              "ood": (-0.25, -0.05, 0.34, 0.66)}},
+    # three cubes in a triangle >= 10 cm apart; the one nearest the picker is binned first
+    "handover_bin": {"box": {"default": (0.15, 0.21, 0.47, 0.53), "wide": (0.13, 0.23, 0.45, 0.55),
+                             "ood": (0.11, 0.25, 0.43, 0.57)},
+                     "box2": {"default": (0.02, 0.08, 0.36, 0.42), "wide": (0.0, 0.1, 0.34, 0.44),
+                              "ood": (-0.02, 0.12, 0.32, 0.46)},
+                     "box3": {"default": (0.02, 0.08, 0.58, 0.64), "wide": (0.0, 0.1, 0.56, 0.66),
+                              "ood": (-0.02, 0.12, 0.54, 0.68)}},
 }
+MIN_OBJECT_GAP = 0.08  # centres of sampled objects at least this far apart (resampled otherwise)
 _MAX_YAW = {"default": 0.0, "wide": np.deg2rad(20), "ood": np.deg2rad(35)}
 _ARM_NOISE = {"default": 0.0, "wide": 0.04, "ood": 0.1}
-_REST_Z = {"box": CUBE_REST_Z, "peg": PEG_REST_Z, "socket": SOCKET_REST_Z}
+_REST_Z = {"box": CUBE_REST_Z, "box2": CUBE_REST_Z, "box3": CUBE_REST_Z, "peg": PEG_REST_Z,
+           "socket": SOCKET_REST_Z}
+REST_Z = _REST_Z
 
 
 def sample_object_poses(spec: TaskSpec, init: str, rng: np.random.Generator) -> dict[str, np.ndarray]:
@@ -113,6 +142,16 @@ def sample_object_poses(spec: TaskSpec, init: str, rng: np.random.Generator) -> 
     its support is disjoint from what default/wide demonstrations cover.
     """
     check_init(init)
+    for _ in range(100):
+        poses = _sample_once(spec, init, rng)
+        xy = np.array([p[:2] for p in poses.values()])
+        gaps = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.eye(len(xy))
+        if gaps.min() >= MIN_OBJECT_GAP or spec.base != "handover_bin":
+            return poses
+    raise RuntimeError(f"{spec.name}: could not place the objects {MIN_OBJECT_GAP} m apart")
+
+
+def _sample_once(spec: TaskSpec, init: str, rng: np.random.Generator) -> dict[str, np.ndarray]:
     poses = {}
     for obj, regions in _REGIONS[spec.base].items():
         if init == "ood":
