@@ -85,3 +85,16 @@ def test_cli_collect_and_replay(tmp_path: Path, capsys: pytest.CaptureFixture[st
     assert "succeeded=1" in capsys.readouterr().out
     assert main(["sim", "collect", "--failure-state", "nope", "--out", str(tmp_path / "x")]) == 1
     assert "unknown failure state" in capsys.readouterr().err
+
+
+def test_pixel_dataset_records_whether_it_is_privileged(tmp_path: Path) -> None:
+    base = dict(task="transfer_cube", episodes=1, obs="pixels", image_size=(24, 32), max_steps=20,
+                video_codec="h264")
+    plain = collect(tmp_path / "plain", CollectConfig(**base))
+    ds = data.open_dataset(plain["dataset"])
+    assert "observation.environment_state" not in ds.features
+    assert ds.episode_info(0)["sim_privileged"] is False and plain["privileged"] is False
+    priv = collect(tmp_path / "priv", CollectConfig(**base, privileged=True))
+    ds = data.open_dataset(priv["dataset"])
+    assert "observation.environment_state" in ds.features
+    assert ds.episode_info(0)["sim_privileged"] is True and priv["privileged"] is True

@@ -175,3 +175,18 @@ def test_push_and_noise_perturbations() -> None:
     cube_still = out["still"]["observation.environment_state"][:2]
     assert np.linalg.norm(out["pushed"]["observation.environment_state"][:2] - cube_still) > 0.01
     assert np.abs(out["noisy"]["observation.state"] - out["still"]["observation.state"]).max() > 1e-3
+
+
+def test_pixels_are_honest_unless_privileged() -> None:
+    """obs='pixels' gives cameras and joints only; object poses need privileged=True."""
+    plain = make_env("transfer_cube", obs="pixels", image_size=(24, 32))
+    obs, _ = plain.reset(seed=0)
+    assert set(obs) == {"observation.state", "observation.images.top"}
+    assert set(plain.observation_space.spaces) == set(obs)
+    priv = make_env("transfer_cube", obs="pixels", image_size=(24, 32), privileged=True)
+    obs_p, _ = priv.reset(seed=0)
+    np.testing.assert_array_equal(obs_p["observation.environment_state"],
+                                  make_env("transfer_cube").reset(seed=0)[0]["observation.environment_state"])
+    assert "observation.environment_state" in make_env("transfer_cube").reset(seed=0)[0]  # state mode: low_dim
+    plain.close()
+    priv.close()

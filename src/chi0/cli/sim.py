@@ -39,7 +39,7 @@ def _collect(args: argparse.Namespace) -> int:
                         max_steps=args.max_steps, workers=args.workers, only_success=args.only_success,
                         video_codec=args.video_codec, overwrite=args.overwrite,
                         extra_steps_after_success=args.extra_steps, operators=args.operators,
-                        keep_failures=True if args.keep_failures else None)
+                        keep_failures=True if args.keep_failures else None, privileged=args.privileged)
     res = collect(args.out, cfg)
     for name, row in res.get("operators", {}).items():
         print(summary_line(f"operator {name}", **row))
@@ -100,6 +100,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="operator mixture instead of the flawless expert, e.g. better:0.3,okay:0.4,worse:0.3 "
                         "(failed episodes are then dropped unless --keep-failures)")
     c.add_argument("--keep-failures", action="store_true", help="write failed episodes too")
+    c.add_argument("--privileged", action="store_true",
+                   help="--obs pixels: also record observation.environment_state (simulator object poses); "
+                        "off by default, so pixel policies see only cameras, joints and the prompt")
     c.add_argument("--video-codec", default="av1", choices=("av1", "h264"))
     c.add_argument("--overwrite", action="store_true")
     c.set_defaults(handler=_collect)

@@ -48,6 +48,8 @@ def env_kwargs_for(policy: Any) -> dict[str, Any]:
     if not meta.cameras:
         return {"obs": "state"}
     kw: dict[str, Any] = {"obs": "pixels", "cameras": tuple(meta.cameras)}
+    if int((meta.extra or {}).get("env_state_dim") or 0) > 0:
+        kw["privileged"] = True  # trained on privileged pixels+poses data: it needs the poses too
     shape = (meta.extra or {}).get("image_shape")
     if shape and len(shape) == 3:
         kw["image_size"] = (int(shape[1]), int(shape[2]))

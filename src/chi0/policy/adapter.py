@@ -52,6 +52,7 @@ class FlowPolicyAdapter:
             cameras=tuple(c.removeprefix(IMAGE_PREFIX) for c in cfg.cameras),
             extra={"policy_type": "flow_matching", "image_keys": list(cfg.cameras),
                    "image_shape": list(cfg.image_shape), "env_state_dim": cfg.env_state_dim,
+                   "privileged_state": bool(cfg.cameras) and cfg.env_state_dim > 0,
                    "advantage_conditioned": cfg.advantage_conditioned,
                    "train_rtc_max_delay": cfg.train_rtc_max_delay, "action_mode": cfg.action_mode,
                    "num_steps": num_steps or cfg.num_steps, "tasks": list(cfg.tasks), "checkpoint": source},

@@ -56,6 +56,8 @@ class CollectConfig:
     video_codec: str = "av1"
     extra_steps_after_success: int = 10
     overwrite: bool = False
+    privileged: bool = False
+    """obs="pixels": also record observation.environment_state (simulator-only object poses)."""
     operators: str | dict[str, float] | None = None
     """Operator mixture, e.g. "better:0.3,okay:0.4,worse:0.3" (chi0.sim.operators); None: the flawless expert."""
     keep_failures: bool | None = None
@@ -125,7 +127,7 @@ def run_episode(config: CollectConfig, i: int) -> dict[str, Any]:
     """Simulate episode `i` (seed = config.seed + i) with the expert; return its arrays and metadata."""
     env = make_env(config.task, obs=config.obs, init=config.init, perturbations=config.perturbations,
                    image_size=config.image_size, cameras=config.cameras, max_steps=episode_max_steps(config),
-                   **config.env_kwargs)
+                   privileged=config.privileged, **config.env_kwargs)
     seed = config.seed + i
     failure = episode_failure(config, i)
     obs, info = env.reset(seed=seed, options={"failure_state": failure} if failure else None)
@@ -171,6 +173,7 @@ def run_episode(config: CollectConfig, i: int) -> dict[str, Any]:
             "stage_segments": [seg.to_dict() for seg in segments],
             "stage_regressions": sum(1 for seg in segments if seg.reason),
             "sim_task": config.task, "sim_init": config.init, "sim_failure_state": failure or "",
+            "sim_obs": config.obs, "sim_privileged": bool(env.exposes_environment_state and config.obs == "pixels"),
             "sim_perturbations": str(as_perturbations(config.perturbations).to_dict())
             if as_perturbations(config.perturbations).active else "",
             "sim_initial_qpos": initial["qpos"].tolist(), "sim_initial_qvel": initial["qvel"].tolist(),
@@ -205,6 +208,8 @@ def features_for(config: CollectConfig) -> dict[str, dict[str, Any]]:
         "stage_progress_gt": {"dtype": "float32", "shape": [1], "names": None},
         "progress_gt": {"dtype": "float32", "shape": [1], "names": None},
     }
+    if config.obs == "pixels" and not config.privileged:
+        del feats["observation.environment_state"]  # honest pixels: cameras, joints, prompt
     if parse_mixture(config.operators):
         # robomimic-style mask: which operator profile made the frame (index into OPERATORS)
         feats["operator_index"] = {"dtype": "int64", "shape": [1], "names": None}
@@ -285,6 +290,7 @@ def collect(out: str | os.PathLike[str], config: CollectConfig) -> dict[str, Any
         "success_rate": sum(r["success"] for r in results) / n,
         "mean_score": float(np.mean([r["score"] for r in results])),
         "mean_retries": float(np.mean([r["retries"] for r in results])),
+        "obs": config.obs, "privileged": bool(config.privileged and config.obs == "pixels"),
         "seconds": elapsed, "config": {k: v for k, v in asdict(config).items() if k != "env_kwargs"},
     }
     if parse_mixture(config.operators):

@@ -55,7 +55,7 @@ class AlohaSimEnv(gym.Env):
     def __init__(self, task: str, *, obs: str = "state", init: str = "default",
                  perturbations: Perturbations | dict[str, Any] | None = None, seed: int | None = None,
                  image_size: tuple[int, int] = (96, 128), cameras: tuple[str, ...] | list[str] = ("top",),
-                 max_steps: int | None = None, out_of_range: str = "error") -> None:
+                 max_steps: int | None = None, out_of_range: str = "error", privileged: bool = False) -> None:
         super().__init__()
         self.spec_task: TaskSpec = get_task(task)
         if obs not in ("state", "pixels"):
@@ -64,6 +64,10 @@ class AlohaSimEnv(gym.Env):
             raise ValueError(f"out_of_range={out_of_range!r}: expected one of {OUT_OF_RANGE}")
         self.task = task
         self.obs_mode = obs
+        self.privileged = bool(privileged)
+        # Pixel observations are honest by default: cameras, joints (and the prompt) only. Simulator
+        # state (object poses) is the low-dimensional state mode's observation, or an explicit opt-in.
+        self.exposes_environment_state = obs == "state" or self.privileged
         self.init = check_init(init)
         self.perturbations = as_perturbations(perturbations)
         self.out_of_range = out_of_range
@@ -93,9 +97,9 @@ class AlohaSimEnv(gym.Env):
         self.action_space = spaces.Box(lo, hi, dtype=np.float32)
         env_dim = 7 * len(self.objects)
         obs_spaces: dict[str, spaces.Space] = {
-            "observation.state": spaces.Box(-np.inf, np.inf, (ACTION_DIM,), np.float32),
-            "observation.environment_state": spaces.Box(-np.inf, np.inf, (env_dim,), np.float32),
-        }
+            "observation.state": spaces.Box(-np.inf, np.inf, (ACTION_DIM,), np.float32)}
+        if self.exposes_environment_state:
+            obs_spaces["observation.environment_state"] = spaces.Box(-np.inf, np.inf, (env_dim,), np.float32)
         if obs == "pixels":
             h, w = self.image_size
             for cam in self.cameras:
@@ -283,8 +287,9 @@ class AlohaSimEnv(gym.Env):
                               ).astype(np.float32)
 
     def _observation(self) -> dict[str, np.ndarray]:
-        obs = {"observation.state": self.joint_state(),
-               "observation.environment_state": self.environment_state()}
+        obs = {"observation.state": self.joint_state()}
+        if self.exposes_environment_state:
+            obs["observation.environment_state"] = self.environment_state()
         if self.obs_mode == "pixels":
             for cam in self.cameras:
                 obs[f"observation.images.{cam}"] = self.render_camera(cam)
@@ -325,11 +330,15 @@ class AlohaSimEnv(gym.Env):
 def make_env(task: str, *, obs: str = "state", init: str = "default",
              perturbations: Perturbations | dict[str, Any] | None = None, seed: int | None = None,
              image_size: tuple[int, int] = (96, 128), cameras: tuple[str, ...] | list[str] = ("top",),
-             max_steps: int | None = None, out_of_range: str = "error") -> AlohaSimEnv:
+             max_steps: int | None = None, out_of_range: str = "error", privileged: bool = False) -> AlohaSimEnv:
     """A gym-aloha task as a gymnasium env (see docs/sim.md).
 
     `out_of_range`: what to do with an action outside `action_space` (joint limits, grippers
     in [0, 1]): "error" (default; never a silent clip) or "clip" (explicit opt-in).
+    `privileged`: with obs="pixels", also give `observation.environment_state` (simulator-only
+    object poses). Off by default: a pixel policy sees cameras and joints, as on a robot. State
+    mode always gives it (the low-dimensional benchmark, like robomimic's low_dim).
     """
     return AlohaSimEnv(task, obs=obs, init=init, perturbations=perturbations, seed=seed,
-                       image_size=image_size, cameras=cameras, max_steps=max_steps, out_of_range=out_of_range)
+                       image_size=image_size, cameras=cameras, max_steps=max_steps, out_of_range=out_of_range,
+                       privileged=privileged)

@@ -167,7 +167,9 @@ def train_policy(dataset_root: str | os.PathLike[str], out_dir: str | os.PathLik
              model.config.image_encoder if model.config.cameras else "state", dataset_root, info["num_train_items"],
              info["num_val_items"], model.config.advantage_conditioned)
     extra = {"dataset": info["dataset"], "train_episodes": info["train_episodes"],
-             "val_episodes": info["val_episodes"], "train_config": cfg.to_json()}
+             "val_episodes": info["val_episodes"], "train_config": cfg.to_json(),
+             # a camera policy that also reads simulator object poses saw what a robot cannot
+             "privileged_state": bool(model.config.cameras) and model.config.env_state_dim > 0}
 
     def save(m: Any, folder: Path) -> Any:
         return m.save_checkpoint(folder, extra=extra)
