@@ -71,10 +71,21 @@ def test_a_real_drop_is_recorded_as_a_regression_with_its_reason() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("task", ["transfer_cube", "insertion", "transfer_cube_mirrored", "insertion_mirrored"])
+@pytest.mark.parametrize("task", ["transfer_cube", "insertion", "handover_bin", "transfer_cube_mirrored",
+                                  "insertion_mirrored", "handover_bin_mirrored"])
 def test_stage_labels_clean_over_200_seeds(task: str) -> None:
-    """≥ 200 seeds per task (state mode, no rendering); half of them with uneven operators, whose
-    drops exercise the regression path."""
+    """200 seeds per task (state mode, no rendering, ≈ 1.5 min per short task and ≈ 9 min per
+    handover_bin task on one core). The flawless expert's successful episodes must have no
+    regression at all and visit the stages in order; every fourth seed runs a worse operator,
+    whose drops exercise the explained-regression path."""
+    regressions = 0
     for i in range(200):
-        cfg = CollectConfig(task=task, episodes=200, seed=0, operators="okay:0.5,worse:0.5" if i % 2 else None)
-        _assert_labels_clean(run_episode(cfg, i))
+        worse = i % 4 == 3
+        ep = run_episode(CollectConfig(task=task, episodes=200, seed=0, operators="worse:1" if worse else None,
+                                       extra_steps_after_success=0), i)
+        _assert_labels_clean(ep)
+        regressions += ep["info"]["stage_regressions"]
+        if not worse and ep["info"]["success"]:
+            assert ep["info"]["stage_regressions"] == 0, f"seed {i}: {ep['info']['stage_segments']}"
+            assert np.all(np.diff(ep["stage_index"]) >= 0) and np.all(np.diff(ep["stage_progress_gt"]) > 0)
+    assert regressions > 0  # the operators' drops did send some episodes back, with reasons
