@@ -59,3 +59,16 @@ def test_failed_operator_episodes_are_dropped_unless_kept(tmp_path: Path) -> Non
         collect(tmp_path / "none", cfg)
     res = collect(tmp_path / "kept", CollectConfig(**{**cfg.__dict__, "keep_failures": True}))
     assert res["episodes_written"] == 2 and res["success_rate"] == 0.0
+
+
+def test_cli_operators(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from chi0.cli.main import main
+
+    out = tmp_path / "cli_ops"
+    assert main(["sim", "collect", "--task", "transfer_cube", "--episodes", "1", "--workers", "1",
+                 "--operators", "better:1", "--keep-failures", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "operator better:" in printed and "sim collect:" in printed
+    assert data.open_dataset(out).episode_info(0)["operator"] == "better"
+    assert main(["sim", "collect", "--operators", "expert:1", "--out", str(tmp_path / "bad")]) == 1
+    assert "unknown profile 'expert'" in capsys.readouterr().err
