@@ -89,3 +89,23 @@ def test_stage_labels_clean_over_200_seeds(task: str) -> None:
             assert ep["info"]["stage_regressions"] == 0, f"seed {i}: {ep['info']['stage_segments']}"
             assert np.all(np.diff(ep["stage_index"]) >= 0) and np.all(np.diff(ep["stage_progress_gt"]) > 0)
     assert regressions > 0  # the operators' drops did send some episodes back, with reasons
+
+
+def test_dagger_labels_use_the_same_cleaning() -> None:
+    """Heuristic/standard DAgger records the scene's stage; its labels are cleaned the same way."""
+    from types import SimpleNamespace
+
+    from chi0.dagger.collect import _label_progress
+
+    class Recorder:
+        def __init__(self) -> None:
+            self.features = {"stage_index": {}, "stage_progress_gt": {}, "progress_gt": {}}
+            self.columns: dict[str, np.ndarray] = {}
+
+        def set_column(self, name: str, values: np.ndarray) -> None:
+            self.columns[name] = np.asarray(values)
+
+    ep = SimpleNamespace(stages=[0] * 20 + [1, 1, 0, 1] + [1] * 20, drops=[], recorder=Recorder())
+    _label_progress(ep, "transfer_cube")
+    assert np.all(np.diff(ep.recorder.columns["stage_index"]) >= 0)
+    assert np.all(np.diff(ep.recorder.columns["stage_progress_gt"]) > 0)

@@ -129,8 +129,13 @@ _STAGE_FEATURES = {
 def _label_progress(ep: _Episode, task: str) -> None:
     """Progress ground truth for the whole episode, with the simulator's own formula."""
     from chi0.sim.collect import progress_labels
+    from chi0.sim.stages import ground_truth_stages
 
-    within, prog = progress_labels(np.asarray(ep.stages, dtype=np.int64), int(_sim().NUM_STAGES[task]))
+    # the scene's stage flickers with contacts: debounce it, keep only drop-explained regressions
+    stages, _ = ground_truth_stages(ep.stages, ep.drops)
+    if "stage_index" in ep.recorder.features:
+        ep.recorder.set_column("stage_index", stages)
+    within, prog = progress_labels(stages, int(_sim().NUM_STAGES[task]))
     ep.recorder.set_column("stage_progress_gt", within)
     ep.recorder.set_column("progress_gt", prog)
 
@@ -165,6 +170,7 @@ class _Episode:
         self.terminated = self.truncated = False
         self.counts = {0: 0, 1: 0}
         self.stages: list[int] = []
+        self.drops: list[tuple[int, str]] = []  # (frame, object) landings reported by the env
 
     def reset(self, seed: int, options: dict[str, Any] | None = None) -> None:
         obs, info = self.env.reset(seed=seed, options=options)
@@ -181,6 +187,7 @@ class _Episode:
         self.recorder.add_frame(frame)
         self.counts[intervention] += 1
         obs, _, terminated, truncated, info = self.env.step(action)
+        self.drops.extend((len(self.stages) - 1, obj) for obj in info.get("drops", ()))
         self.obs, self.info = dict(obs), dict(info)
         self.terminated, self.truncated = bool(terminated), bool(truncated)
 
