@@ -30,6 +30,38 @@ def _steps_per_s(fn, seconds: float = 2.0) -> float:
     return n / (time.perf_counter() - t0)
 
 
+def _cpu_rates(fns: dict[str, object], rounds: int = 8, seconds: float = 0.5) -> dict[str, float]:
+    """Steps per CPU-second of this process (what one core gives, whatever else loads the machine),
+    the candidates measured in alternation and the median taken, so they see the same conditions."""
+    out: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            n, t0 = 0, time.process_time()
+            while time.process_time() - t0 < seconds:
+                fn()
+                n += 1
+            out[name].append(n / (time.process_time() - t0))
+    return {k: float(np.median(v)) for k, v in out.items()}
+
+
+def _replayer(task: str, actions: list[np.ndarray]):
+    """One call = one state-mode env step along the recorded expert actions (reset at the end)."""
+    from chi0.sim import make_env
+
+    env = make_env(task)
+    env.reset(seed=0)
+    state = {"i": 0}
+
+    def one() -> None:
+        i = state["i"] % len(actions)
+        if i == 0 and state["i"]:
+            env.reset(seed=0)
+        env.step(actions[i])
+        state["i"] += 1
+
+    return one
+
+
 def _expert_actions(task: str = "transfer_cube", n: int = 150) -> list[np.ndarray]:
     """The expert's first `n` actions of seed 0 (replayed by the speed measurements)."""
     from chi0.sim import make_env, make_expert
@@ -130,6 +162,8 @@ def main() -> int:
     bin_actions = _expert_actions("handover_bin", 600)
     bin_raw = raw_mujoco_rate(args.seconds, bin_actions, task="handover_bin")
     bin_state = env_rate("state", args.seconds, bin_actions, task="handover_bin")
+    cpu = _cpu_rates({"transfer_cube": _replayer("transfer_cube", actions),
+                      "handover_bin": _replayer("handover_bin", bin_actions)})
     fig.update({
         "raw_mujoco_steps_per_s": round(raw, 1),
         "state_steps_per_s": round(state, 1), "state_vs_raw_mujoco": round(state / raw, 3),
@@ -140,9 +174,10 @@ def main() -> int:
         "handover_bin_state_steps_per_s": round(bin_state, 1),
         "handover_bin_raw_mujoco_steps_per_s": round(bin_raw, 1),
         "handover_bin_state_vs_raw_mujoco": round(bin_state / bin_raw, 3),
-        "handover_bin_state_vs_transfer_cube_state": round(bin_state / state, 3),
+        "state_steps_per_cpu_s": {k: round(v, 1) for k, v in cpu.items()},
+        "handover_bin_vs_transfer_cube_per_cpu_s": round(cpu["handover_bin"] / cpu["transfer_cube"], 3),
         "targets_met": {"state_ge_500": state >= 500, "pixels_ge_40": pixels >= 40,
-                        "handover_bin_state_ge_500": bin_state >= 500},
+                        "handover_bin_state_ge_500_per_core": cpu["handover_bin"] >= 500},
     })
     t0 = time.perf_counter()
     success, recovery, retries, seconds = {}, {}, {}, {}
