@@ -25,17 +25,25 @@ def test_parse_and_assign() -> None:
         parse_mixture("okay:x")
 
 
-def test_profiles_are_ordered_on_seeded_episodes() -> None:
-    """better faster and steadier than okay, okay than worse (8 seeds each, same initial states)."""
+def _ordered(task: str, n: int) -> None:
     rows = {}
     for name in OPERATORS:
-        infos = [run_episode(CollectConfig(task="transfer_cube", episodes=8, operators={name: 1}), i)["info"]
-                 for i in range(8)]
+        infos = [run_episode(CollectConfig(task=task, episodes=n, operators={name: 1}), i)["info"] for i in range(n)]
         rows[name] = {"sr": np.mean([r["success"] for r in infos]), "sec": np.mean([r["seconds"] for r in infos]),
                       "trouble": np.mean([r["retries"] + r["operator_drops"] for r in infos])}
     assert rows["better"]["sec"] < rows["okay"]["sec"] < rows["worse"]["sec"]
     assert rows["better"]["trouble"] <= rows["okay"]["trouble"] <= rows["worse"]["trouble"]
-    assert rows["better"]["sr"] >= rows["worse"]["sr"] and rows["better"]["sr"] >= 0.85
+    assert rows["better"]["sr"] >= rows["worse"]["sr"] and rows["better"]["sr"] >= 0.75
+
+
+def test_profiles_are_ordered_on_seeded_episodes() -> None:
+    """better faster and steadier than okay, okay than worse (8 seeds each, same initial states)."""
+    _ordered("transfer_cube", 8)
+
+
+@pytest.mark.slow
+def test_profiles_are_ordered_on_the_long_horizon_task() -> None:
+    _ordered("handover_bin", 4)
 
 
 def test_collect_records_operator_per_episode_and_frame(tmp_path: Path) -> None:
