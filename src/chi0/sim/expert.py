@@ -34,8 +34,8 @@ INSERT_MEET = np.array([0.0, 0.5, 0.16])
 BIN_CARRY_Z = 0.14  # the cube's height when carried over the bin
 BIN_DROP_Z = 0.075  # and when the receiver lets go (its bottom just above the walls)
 BIN_LOWER_SPEED = 0.04  # m/s: lowered in gently
-# where the 1st, 2nd, 3rd cube go in the bin: (toward the picker, along y) from its centre, ~9 cm apart
-BIN_DROP_SPOTS = ((-0.01, -0.045), (-0.01, 0.045), (0.045, 0.0))
+# where the 1st, 2nd, 3rd cube go in the bin: (toward the picker, along y) from its centre, 7.5 cm apart
+BIN_DROP_SPOTS = ((0.0, -0.075), (0.0, 0.075), (0.0, 0.0))
 BIN_CARRY_SPEED = 0.15  # m/s: a cube held by its sides swings if carried faster
 
 
@@ -284,6 +284,9 @@ class TransferCubeExpert(Expert):
         """The cube this hand-over is about."""
         return "box"
 
+    # transfer_cube's stage 1 (hand over) starts with the first hold in the air
+    handover_stage = 1
+
     def stage_offset(self) -> int:
         return 0
 
@@ -329,7 +332,7 @@ class TransferCubeExpert(Expert):
         if receiver_holds and in_air and not f.touch[(p, box)]:
             return self.after_handover(box)
         if receiver_holds and in_air:
-            self._set_stage(1)
+            self._set_stage(self.handover_stage)
             self.phase = "release"
             self.closing[r] += 1
             let_go = self.closing[r] > 10
@@ -338,7 +341,7 @@ class TransferCubeExpert(Expert):
             return {p: ArmPlan(hold_p, p_rot, OPEN if let_go else CLOSED, speed=0.05),
                     r: ArmPlan(hold_r, r_rot, CLOSED, speed=0.05)}
         if picker_holds and in_air:
-            self._set_stage(1)
+            self._set_stage(self.handover_stage)
             # bring the cube to the meeting point, then the receiver comes in
             target_p = meet + np.array([s * 0.0, 0.0, 0.0])
             cp = self.ctl[p]
@@ -381,6 +384,9 @@ class HandoverBinExpert(TransferCubeExpert):
         f = self.facts()
         return next((o for o in self.spec.objects if not f.in_bin[o]), self.spec.objects[-1])
 
+    # per cube: stage 2n is picking AND handing over; 2n+1 starts when the receiver holds it alone
+    handover_stage = 0
+
     def stage_offset(self) -> int:
         return min(2 * self.facts().binned(), self.spec.num_stages - 2)
 
@@ -416,6 +422,10 @@ class HandoverBinExpert(TransferCubeExpert):
             r_plan = ArmPlan(self.ctl[r].ref_pos.copy(), self.ctl[r].ref_rot.copy(), OPEN)
             if opened and not f.touch[(r, obj)]:
                 r_plan = ArmPlan(MEET + np.array([-s * 0.12, 0.0, -0.02]), self.receiver_rot(), OPEN)
+                # Lowering a cube onto the bin floor blocks the arm and winds the sag integral up to
+                # its limit; cleared, it re-learns the sag on the way back (else the next hand-over
+                # approach stalls ~3 cm short, outside the integral's capture range).
+                self.ctl[r].bias = np.zeros(3)
             return {p: ArmPlan(MEET + np.array([s * 0.15, 0.0, 0.05]), self.picker_rot(), OPEN), r: r_plan}
         return super().plan()
 

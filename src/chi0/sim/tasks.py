@@ -29,7 +29,7 @@ CUBE_REST_Z = 0.02
 LIFT_MARGIN = 0.02  # an object counts as lifted when this far above its resting height
 # handover_bin's bin (receiver side, ORIGINAL frame: x < 0): inner half sizes, wall height/thickness
 BIN_CENTER = np.array([-0.19, 0.5])
-BIN_HALF = np.array([0.075, 0.09])
+BIN_HALF = np.array([0.075, 0.12])
 BIN_WALL_H = 0.04
 BIN_WALL_T = 0.008
 BIN_FLOOR_T = 0.004
@@ -72,7 +72,7 @@ def _spec(name: str) -> TaskSpec:
                         dict(_TRANSFER_MILESTONES), 2, 400, (60, 90))
     if base == "handover_bin":
         return TaskSpec(name, base, mirrored, BIN_CUBES, {"picker": a, "receiver": b},
-                        dict(_BIN_MILESTONES), 6, 1500, (90, 90, 110, 90, 110, 90))
+                        dict(_BIN_MILESTONES), 6, 1500, (150, 160, 250, 160, 250, 160))
     return TaskSpec(name, base, mirrored, ("peg", "socket"), {"peg": a, "socket": b},
                     dict(_INSERTION_MILESTONES), 3, 500, (80, 60, 50))
 
