@@ -8,13 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from chi0.advantage.stages import (
-    episode_stage_columns,
-    read_boundaries,
-    stage_index_from_boundaries,
-    stage_progress,
-    time_progress,
-)
+from chi0.advantage.stages import episode_stage_columns, read_boundaries
 
 
 def test_progress_matches_formula_frame_by_frame() -> None:
@@ -28,18 +22,6 @@ def test_progress_matches_formula_frame_by_frame() -> None:
         assert cols["stage_progress_gt"][t] == pytest.approx(expected, abs=1e-6)
         assert cols["progress_gt"][t] == pytest.approx(t / (length - 1), abs=1e-6)
     assert cols["stage_index"].dtype == np.int64 and cols["stage_progress_gt"].dtype == np.float32
-
-
-def test_progress_is_increasing_and_below_one() -> None:
-    idx = stage_index_from_boundaries(50, [10, 11, 30])
-    p = stage_progress(idx, 4)
-    assert np.all(np.diff(p) > 0) and p[0] == 0.0 and p[-1] < 1.0
-    assert time_progress(1).tolist() == [0.0]
-
-
-def test_stage_progress_rejects_out_of_range_index() -> None:
-    with pytest.raises(ValueError, match=r"\[0, 1\]"):
-        stage_progress(np.array([0, 1, 2]), 2)
 
 
 def _write(path: Path, text: str) -> Path:

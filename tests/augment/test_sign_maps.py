@@ -46,7 +46,7 @@ def test_aloha_preset_matches_joint_axes_of_the_mjcf():
     np.testing.assert_array_equal(np.asarray(ALOHA_SIGN_MAP[:6]), expected)
 
 
-def test_pose_mirror_equals_simulator_and_is_the_reflected_rotation():
+def test_pose_mirror_is_the_reflected_rotation():
     from scipy.spatial.transform import Rotation
 
     from chi0.data.augment import mirror_poses
@@ -63,10 +63,5 @@ def test_pose_mirror_equals_simulator_and_is_the_reflected_rotation():
         np.testing.assert_allclose(q[:3], m @ p[:3])
         r = Rotation.from_quat(p[3:], scalar_first=True).as_matrix()
         np.testing.assert_allclose(Rotation.from_quat(q[3:], scalar_first=True).as_matrix(), m @ r @ m, atol=1e-12)
-    try:
-        from chi0.sim.mirror import mirror_poses as sim_mirror_poses
-    except ModuleNotFoundError:
-        pytest.skip("chi0.sim.mirror not built yet")
-    np.testing.assert_allclose(out, sim_mirror_poses(poses))
     with pytest.raises(ValueError, match="7 per object"):
         mirror_poses(np.zeros(6))

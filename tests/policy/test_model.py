@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from chi0.policy import FlowMatchingPolicy, split_task
+from chi0.keys import split_task
+from chi0.policy import FlowMatchingPolicy
 from chi0.policy.model import task_bucket
 from chi0.policy.synthetic import SyntheticChunkDataset
 

@@ -8,20 +8,9 @@ import numpy as np
 import pytest
 
 from chi0.sim import NUM_STAGES, replay_dataset
-from chi0.sim.collect import CollectConfig, collect, progress_labels
+from chi0.sim.collect import CollectConfig, collect
 
 data = pytest.importorskip("chi0.data")
-
-
-def test_progress_labels_follow_design_formula() -> None:
-    stages = np.array([0, 0, 0, 0, 1, 1, 0, 0, 1, 1, 1, 1])
-    stage_prog, time_prog = progress_labels(stages, 2)
-    np.testing.assert_allclose(stage_prog[:4], 0.5 * np.array([0, 0.25, 0.5, 0.75]))
-    np.testing.assert_allclose(stage_prog[4:6], 0.5 + 0.5 * np.array([0, 0.5]))
-    np.testing.assert_allclose(stage_prog[6:8], [0, 0.25])  # a drop sends progress back
-    np.testing.assert_allclose(stage_prog[8:], 0.5 + 0.5 * np.array([0, 0.25, 0.5, 0.75]))
-    np.testing.assert_allclose(time_prog, np.arange(12) / 11, rtol=1e-6)
-    assert progress_labels(np.array([0]), 2)[1].tolist() == [0.0]
 
 
 def test_collect_state_dataset_opens_and_replays(tmp_path: Path) -> None:

@@ -6,9 +6,10 @@ import mujoco
 import numpy as np
 import pytest
 
+from chi0.data.augment import mirror_arms, mirror_poses
 from chi0.sim import aloha_mirror_sign_map, mirror_episode
 from chi0.sim.collect import CollectConfig, run_episode
-from chi0.sim.mirror import mirror_joint_array, mirror_poses, mirrored_task
+from chi0.sim.mirror import mirrored_task
 from chi0.sim.model import arm_index, load_model
 from chi0.sim.replay import initial_state_of, replay_actions
 
@@ -39,22 +40,23 @@ def test_sign_map_mirrors_forward_kinematics_of_random_poses() -> None:
         q[:6] = rng.uniform(-0.8, 0.8, 6)
         q[7:13] = rng.uniform(-0.8, 0.8, 6)
         frames = _gripper_frames(model, data, q)
-        mirrored = _gripper_frames(model, data, mirror_joint_array(q.astype(np.float32), signs).astype(float))
+        mirrored = _gripper_frames(model, data, mirror_arms(q.astype(np.float32), signs).astype(float))
         # the mirrored right arm is the reflection of the original left arm, and vice versa
         np.testing.assert_allclose(mirrored[1], frames[0] * reflect, atol=2e-4)
         np.testing.assert_allclose(mirrored[0], frames[1] * reflect, atol=2e-4)
-        swapped = _gripper_frames(model, data, mirror_joint_array(q.astype(np.float32), np.ones(14)).astype(float))
+        swapped = _gripper_frames(model, data, mirror_arms(q.astype(np.float32), np.ones(14)).astype(float))
         assert np.abs(swapped[1] - frames[0] * reflect).max() > 0.01  # swapping alone is not a mirror
 
 
 def test_mirror_is_an_involution() -> None:
     rng = np.random.default_rng(1)
     x = rng.normal(size=(5, 14)).astype(np.float32)
-    np.testing.assert_array_equal(mirror_joint_array(mirror_joint_array(x)), x)
+    signs = aloha_mirror_sign_map()
+    np.testing.assert_array_equal(mirror_arms(mirror_arms(x, signs), signs), x)
     poses = rng.normal(size=(5, 14))
     np.testing.assert_array_equal(mirror_poses(mirror_poses(poses)), poses)
     with pytest.raises(ValueError, match="14"):
-        mirror_joint_array(np.zeros((3, 12)))
+        mirror_arms(np.zeros((3, 12)), signs)
 
 
 @pytest.mark.parametrize("task", ["transfer_cube", "insertion"])

@@ -29,7 +29,6 @@ from chi0.advantage.stages import (
     annotate_dataset,
     episode_stage_columns,
     read_boundaries,
-    stage_progress,
     validate_boundaries,
 )
 from chi0.advantage.synthetic import synthetic_episodes
@@ -64,7 +63,6 @@ __all__ = [
     "save_estimator",
     "sfr",
     "signal_metrics",
-    "stage_progress",
     "synthetic_episodes",
     "top_fraction_indicator",
     "train_estimator",

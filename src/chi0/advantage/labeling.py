@@ -14,7 +14,6 @@ order. Policies are conditioned on it through the task prompt
 from __future__ import annotations
 
 import os
-import re
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -25,17 +24,15 @@ import torch
 
 from chi0.advantage.model import AdvantageEstimator, load_estimator
 from chi0.advantage.table import EpisodeTable, load_table
+from chi0.keys import with_indicator
 from chi0.utils import get_logger, progress, summary_line, write_result
 
 log = get_logger(__name__)
 
-PROMPT_SUFFIX = ", Advantage: {}"
-_SUFFIX_RE = re.compile(r", Advantage: (positive|negative)$")
-
 
 def advantage_prompt(task: str, positive: bool) -> str:
     """"<task>, Advantage: positive|negative" (an existing suffix is replaced, not stacked)."""
-    return _SUFFIX_RE.sub("", task) + PROMPT_SUFFIX.format("positive" if positive else "negative")
+    return with_indicator(task, "positive" if positive else "negative")
 
 
 def check_top(top: float) -> float:

@@ -26,9 +26,9 @@ from typing import Any, Literal
 
 import numpy as np
 
-Unit = Literal["frames", "seconds"]
+from chi0.data.progress import STAGE_COLUMNS, stage_column_specs, stage_progress, time_progress
 
-STAGE_COLUMNS = ("stage_index", "stage_progress_gt", "progress_gt")
+Unit = Literal["frames", "seconds"]
 
 
 @dataclass(frozen=True)
@@ -48,36 +48,6 @@ def stage_index_from_boundaries(length: int, boundaries: Sequence[int]) -> np.nd
     """Per-frame stage index (int64 [T]) from the start frames of stages 1..S-1."""
     t = np.arange(length)
     return np.searchsorted(np.asarray(boundaries, dtype=np.int64), t, side="right").astype(np.int64)
-
-
-def stage_progress(stage_index: np.ndarray, num_stages: int) -> np.ndarray:
-    """k/S + (1/S)·pos_in_stage/stage_len per frame (float32 [T]) from a per-frame stage index.
-
-    Stages must appear as contiguous runs; pos_in_stage counts from the run's first frame
-    and stage_len is the run's length, so the value rises linearly within each stage.
-    """
-    stage_index = np.asarray(stage_index, dtype=np.int64).reshape(-1)
-    out = np.zeros(stage_index.shape[0], dtype=np.float64)
-    if stage_index.size == 0:
-        return out.astype(np.float32)
-    if stage_index.min() < 0 or stage_index.max() >= num_stages:
-        raise ValueError(f"stage_index must lie in [0, {num_stages - 1}], got values "
-                         f"{int(stage_index.min())}..{int(stage_index.max())}")
-    change = np.flatnonzero(np.diff(stage_index)) + 1
-    starts = np.concatenate([[0], change])
-    ends = np.concatenate([change, [stage_index.size]])
-    for s, e in zip(starts, ends):
-        k = int(stage_index[s])
-        n = e - s
-        out[s:e] = k / num_stages + (np.arange(n) / n) / num_stages
-    return out.astype(np.float32)
-
-
-def time_progress(length: int) -> np.ndarray:
-    """frame_index/(T-1) (float32 [T]); 0 for a one-frame episode."""
-    if length <= 1:
-        return np.zeros(length, dtype=np.float32)
-    return (np.arange(length, dtype=np.float64) / (length - 1)).astype(np.float32)
 
 
 def episode_stage_columns(length: int, boundaries: Sequence[int], num_stages: int) -> dict[str, np.ndarray]:
@@ -245,15 +215,6 @@ def validate_boundaries(bounds: Sequence[int], length: int, num_stages: int, *, 
 
 
 # ----------------------------------------------------------------------------- dataset job
-
-
-def stage_column_specs() -> dict[str, dict[str, Any]]:
-    """LeRobot feature specs of the stage columns (scalars are shape [1])."""
-    return {
-        "stage_index": {"dtype": "int64", "shape": [1], "names": None},
-        "stage_progress_gt": {"dtype": "float32", "shape": [1], "names": None},
-        "progress_gt": {"dtype": "float32", "shape": [1], "names": None},
-    }
 
 
 def annotate_dataset(root: str | os.PathLike[str], boundaries: str | os.PathLike[str],

@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from chi0.advantage.stages import stage_index_from_boundaries, stage_progress
+from chi0.advantage.stages import stage_index_from_boundaries
 from chi0.advantage.table import EpisodeTable
+from chi0.data.progress import stage_progress
 
 
 def synthetic_episodes(n_episodes: int = 12, *, num_stages: int = 3, min_stage_len: int = 40,

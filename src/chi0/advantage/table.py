@@ -18,6 +18,9 @@ from typing import Any
 
 import numpy as np
 
+from chi0.data.progress import stage_progress, time_progress
+from chi0.keys import ENV_KEY, STATE_KEY
+
 ANNOTATION_FILE = "chi0_stage_annotation.json"
 STAGE_FORMULA = "stage_formula"
 """Progress computed here from `stage_index` with the k/S + (1/S)·pos/len formula (per contiguous run).
@@ -25,7 +28,7 @@ STAGE_FORMULA = "stage_formula"
 It is the default whenever a dataset has stages, so the estimator does not depend on how a
 writer named its progress columns (the simulator and annotation agree on `stage_index`)."""
 
-DEFAULT_STATE_KEYS = ("observation.state", "observation.environment_state")
+DEFAULT_STATE_KEYS = (STATE_KEY, ENV_KEY)
 
 
 @dataclass
@@ -45,7 +48,7 @@ class EpisodeTable:
     images: list[dict[str, np.ndarray]] = field(default_factory=list)
     episode_index: list[int] = field(default_factory=list)
     tasks: list[str] = field(default_factory=list)
-    state_keys: tuple[str, ...] = ("observation.state",)
+    state_keys: tuple[str, ...] = (STATE_KEY,)
     progress_key: str = STAGE_FORMULA
 
     def __post_init__(self) -> None:
@@ -170,8 +173,6 @@ def load_table(dataset: Any, *, episodes: Sequence[int] | None = None,
     progress ("time"); any other column name is read as is. Images (only for `camera_keys`)
     are read frame by frame and resized to `image_size`.
     """
-    from chi0.advantage.stages import stage_progress, time_progress
-
     if isinstance(dataset, str | os.PathLike):
         from chi0.data import open_dataset
 

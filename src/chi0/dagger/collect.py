@@ -25,6 +25,8 @@ import numpy as np
 
 from chi0.dagger.detect import AdvantageFn, DetectorConfig, FailureDetector
 from chi0.dagger.recorder import EpisodeRecorder, features_from_observation
+from chi0.data.progress import STAGE_COLUMNS, progress_labels, stage_column_specs
+from chi0.keys import camera_name
 from chi0.utils import get_logger, progress, summary_line, write_result
 from chi0.utils.spaces import action_bounds
 
@@ -118,18 +120,10 @@ def make_sim_env(cfg: CollectConfig, cameras: tuple[str, ...] | None = None) -> 
                         max_steps=policy_steps + expert_steps)
 
 
-_STAGE_COLUMNS = ("stage_index", "stage_progress_gt", "progress_gt")
-_STAGE_FEATURES = {
-    "stage_index": {"dtype": "int64", "shape": [1], "names": None},
-    "stage_progress_gt": {"dtype": "float32", "shape": [1], "names": None},
-    "progress_gt": {"dtype": "float32", "shape": [1], "names": None},
-}
 
 
 def _label_progress(ep: _Episode, task: str) -> None:
     """Progress ground truth for the whole episode, with the simulator's own formula."""
-    from chi0.sim.collect import progress_labels
-
     within, prog = progress_labels(np.asarray(ep.stages, dtype=np.int64), int(_sim().NUM_STAGES[task]))
     ep.recorder.set_column("stage_progress_gt", within)
     ep.recorder.set_column("progress_gt", prog)
@@ -175,7 +169,7 @@ class _Episode:
         frame = _frame(self.obs, action, intervention, self.prompt, self.keys)
         stage = int(self.info.get("stage", 0) or 0)
         self.stages.append(stage)
-        for name in _STAGE_COLUMNS:
+        for name in STAGE_COLUMNS:
             if name in self.recorder.features:
                 frame[name] = stage if name == "stage_index" else 0.0  # progress filled in at save time
         self.recorder.add_frame(frame)
@@ -257,7 +251,7 @@ def check_policy_matches(policy: Any, env: Any, task: str) -> None:
 
 def _policy_cameras(policy: Any, cfg: CollectConfig) -> tuple[str, ...]:
     cams = tuple(getattr(getattr(policy, "metadata", None), "cameras", ()) or ())
-    short = tuple(c.removeprefix("observation.images.") for c in cams)
+    short = tuple(camera_name(c) for c in cams)
     return tuple(dict.fromkeys(short + tuple(cfg.cameras)))
 
 
@@ -297,7 +291,7 @@ def collect(out: str | os.PathLike[str], config: CollectConfig | None = None, *,
     prompt = cfg.prompt or _default_prompt(cfg.task)
     first_obs, _ = env.reset(seed=cfg.seed)
     features = features_from_observation(first_obs, int(env.action_space.shape[0]), image_dtype=cfg.image_dtype,
-                                         extra=_STAGE_FEATURES if cfg.label_stages else None)
+                                         extra=stage_column_specs() if cfg.label_stages else None)
     fps = round(float(env.metadata.get("render_fps", 50)))
     recorder = EpisodeRecorder(out, fps=fps, features=features, robot_type="aloha", video_codec=cfg.video_codec)
     result = CollectResult(out=out, mode=cfg.mode)

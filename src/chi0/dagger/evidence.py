@@ -26,6 +26,7 @@ import numpy as np
 
 from chi0.dagger.collect import CollectConfig, PolicyRunner, collect
 from chi0.dagger.detect import DetectorConfig
+from chi0.keys import camera_name
 from chi0.utils import atomic_write_text, get_logger, summary_line, write_result
 from chi0.utils.figures import metric_bars
 from chi0.utils.stats import trial_table
@@ -72,7 +73,7 @@ def _data():
 
 def collect_config_for(demos: Any, cfg: EvidenceConfig, mode: str, episodes: int, seed: int) -> CollectConfig:
     """A DAgger collection that records exactly the observations the demonstrations hold."""
-    cams = [k.removeprefix("observation.images.") for k in demos.camera_keys]
+    cams = [camera_name(k) for k in demos.camera_keys]
     kwargs: dict[str, Any] = {"obs": "pixels" if cams else "state"}
     if cams:
         spec = demos.features[demos.camera_keys[0]]

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from chi0.keys import IMAGE_PREFIX
 from chi0.utils import get_logger
 
 log = get_logger(__name__)
@@ -41,7 +42,7 @@ def features_from_observation(observation: Mapping[str, Any], action_dim: int, *
         if key == "task" or not key.startswith("observation."):
             continue
         arr = np.asarray(value)
-        if key.startswith("observation.images."):
+        if key.startswith(IMAGE_PREFIX):
             if arr.dtype != np.uint8 or arr.ndim != 3:
                 raise ValueError(f"observation {key!r}: expected a uint8 HWC image, got {arr.dtype} {arr.shape}")
             feats[key] = {"dtype": image_dtype, "shape": list(arr.shape), "names": ["height", "width", "channels"]}

@@ -34,6 +34,9 @@ from typing import Any
 
 import numpy as np
 
+from chi0.data.dataset import open_dataset
+from chi0.data.writer import append_dataset, create_dataset
+from chi0.keys import camera_name
 from chi0.utils import get_logger, progress, summary_line, write_result
 
 log = get_logger(__name__)
@@ -169,10 +172,6 @@ def flip_images(images: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(images[..., ::-1, :])
 
 
-def _short(key: str) -> str:
-    return key.removeprefix("observation.images.")
-
-
 def resolve_camera_map(camera_keys: Sequence[str], mapping: Mapping[str, str] | None = None) -> dict[str, str]:
     """Full camera -> camera map (an involution) for the dataset's cameras.
 
@@ -182,7 +181,7 @@ def resolve_camera_map(camera_keys: Sequence[str], mapping: Mapping[str, str] | 
     or short names; it is made symmetric, and cameras it does not name keep the default rule.
     """
     keys = list(camera_keys)
-    by_short = {_short(k): k for k in keys}
+    by_short = {camera_name(k): k for k in keys}
 
     def full(name: str, where: str) -> str:
         if name in keys:
@@ -196,13 +195,13 @@ def resolve_camera_map(camera_keys: Sequence[str], mapping: Mapping[str, str] | 
         a, b = full(src, "camera map"), full(dst, "camera map")
         for x, y in ((a, b), (b, a)):
             if out.get(x, y) != y:
-                raise ValueError(f"camera map: {_short(x)!r} is mapped to both {_short(out[x])!r} and "
-                                 f"{_short(y)!r}; a mirror pairs each camera with exactly one")
+                raise ValueError(f"camera map: {camera_name(x)!r} is mapped to both {camera_name(out[x])!r} and "
+                                 f"{camera_name(y)!r}; a mirror pairs each camera with exactly one")
             out[x] = y
     for key in keys:
         if key in out:
             continue
-        short = _short(key)
+        short = camera_name(key)
         if not _LEFT_RIGHT.search(short):
             out[key] = key
             continue
@@ -319,13 +318,6 @@ class AugmentResult:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-def _data():
-    # Imported lazily: chi0.data may re-export this module, so a top-level import would cycle.
-    import chi0.data as data
-
-    return data
-
-
 def _writer_kwargs(ds: Any) -> dict[str, Any]:
     kwargs: dict[str, Any] = {}
     for spec in ds.features.values():
@@ -378,14 +370,13 @@ def _copy_frames(ds: Any, writer: Any, episode: int, transform, keep: np.ndarray
 def _write_augmented(src: Any, aug_root: Path, episodes: list[int], transform, keep_fn, info_fn,
                      desc: str, merge: bool, drop: tuple[str, ...] = ()) -> int:
     """Write the augmented episodes to `aug_root` (after a copy of every original when `merge`)."""
-    data = _data()
     if merge and src.version == "v3.0":
         # Copy the original as it is (videos stay bit-identical), then append the augmented episodes.
         shutil.copytree(src.root, aug_root)
-        writer = data.append_dataset(aug_root)
+        writer = append_dataset(aug_root)
     else:
         features = {k: v for k, v in _user_features(src).items() if k not in drop}
-        writer = data.create_dataset(aug_root, fps=src.fps, features=features, **_writer_kwargs(src))
+        writer = create_dataset(aug_root, fps=src.fps, features=features, **_writer_kwargs(src))
         if merge:  # older format: re-write the originals through the writer first
             for e in progress(range(src.num_episodes), desc="copy originals", unit="episode"):
                 _copy_frames(src, writer, e, lambda f: f)
@@ -438,10 +429,9 @@ def mirror_dataset(src_root: str | os.PathLike[str], out: str | os.PathLike[str]
     """Write the mirrored copy of a fraction `config.ratio` of the episodes of `src_root` to `out`
     (with `config.merge`, after every original episode). Statistics are recomputed by the writer."""
     cfg = config or MirrorConfig()
-    data = _data()
     src_root, out = Path(src_root), Path(out)
     _check_out(out, overwrite)
-    src = data.open_dataset(src_root)
+    src = open_dataset(src_root)
     state_spec = src.features.get("observation.state") or src.features.get("action")
     if state_spec is None:
         raise KeyError(f"{src_root}: dataset has neither 'observation.state' nor 'action'; nothing to mirror")
@@ -483,7 +473,7 @@ def mirror_dataset(src_root: str | os.PathLike[str], out: str | os.PathLike[str]
                     transform=transform, keep_fn=None,
                     info_fn=lambda e: {"augmentation": "mirror", "source_episode": int(e)}, desc="mirror",
                     drop=drop, extra={"signs": signs.tolist(), "robot": str(cfg.robot),
-                                      "camera_map": {_short(k): _short(v) for k, v in camera_map.items()},
+                                      "camera_map": {camera_name(k): camera_name(v) for k, v in camera_map.items()},
                                       "environment_state": env_mode if has_env else None})
 
 
@@ -503,10 +493,9 @@ def time_scale_dataset(src_root: str | os.PathLike[str], out: str | os.PathLike[
     `ratio` of the episodes of `src_root` to `out`; with `merge`, after every original episode."""
     cfg = config or TimeScaleConfig()
     check_factor(cfg.factor)
-    data = _data()
     src_root, out = Path(src_root), Path(out)
     _check_out(out, overwrite)
-    src = data.open_dataset(src_root)
+    src = open_dataset(src_root)
     return _augment(src, src_root, out, overwrite, cfg.ratio, cfg.seed, cfg.merge, "augment.time_scale",
                     transform=lambda f: f,
                     keep_fn=lambda e: time_scale_indices(int(src.episode_lengths[e]), cfg.factor),

@@ -16,6 +16,7 @@ from websockets.sync.client import ClientConnection, connect
 
 from chi0.deploy.codec import DecodeError, packb, unpackb
 from chi0.deploy.runtime import PolicyUnavailable
+from chi0.keys import IMAGE_PREFIX, STATE_KEY, TASK_KEY, with_indicator
 from chi0.policy.protocol import Indicator, Observation, PolicyMetadata
 
 __all__ = ["ServerError", "WebsocketPolicy"]
@@ -130,15 +131,15 @@ class WebsocketPolicy:
         if self.obs_format == "openpi":
             msg = {"images": {}}
             for key, value in obs.items():
-                if key == "observation.state":
+                if key == STATE_KEY:
                     msg["state"] = np.asarray(value)
-                elif key.startswith("observation.images."):
+                elif key.startswith(IMAGE_PREFIX):
                     img = np.asarray(value)
                     msg["images"][key.rsplit(".", 1)[1]] = np.ascontiguousarray(img.transpose(2, 0, 1))
-                elif key == "task":
+                elif key == TASK_KEY:
                     msg["prompt"] = value
             if indicator is not None:
-                msg["prompt"] = f"{msg.get('prompt', '')}, Advantage: {indicator}"
+                msg["prompt"] = with_indicator(msg.get("prompt", ""), indicator)
         else:
             msg = {k: (np.asarray(v) if isinstance(v, list) else v) for k, v in obs.items()}
             if self.server_metadata.get("accepts_prefix"):
@@ -147,7 +148,7 @@ class WebsocketPolicy:
                 msg["delay"] = int(delay)
                 msg["indicator"] = indicator
             elif indicator is not None:
-                msg["task"] = f"{msg.get('task', '')}, Advantage: {indicator}"
+                msg["task"] = with_indicator(msg.get("task", ""), indicator)
         return msg
 
     def predict_chunk(

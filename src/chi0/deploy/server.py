@@ -35,6 +35,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
 from chi0.deploy.codec import DecodeError, packb, unpackb
+from chi0.keys import IMAGE_PREFIX, camera_key
 from chi0.utils import get_logger
 
 __all__ = ["PolicyServer", "RequestError", "ServerConfig", "normalize_observation"]
@@ -90,7 +91,7 @@ def normalize_observation(msg: Any, metadata: Any) -> tuple[dict[str, Any], dict
             if not isinstance(value, Mapping):
                 raise RequestError(f"images: expected a map camera -> array, got {type(value).__name__}")
             for cam, img in value.items():
-                obs[f"observation.images.{cam}"] = img
+                obs[camera_key(cam)] = img
         elif key.startswith("observation/"):  # openpi's flat LIBERO/DROID style
             obs["observation." + key.split("/", 1)[1].replace("/", ".")] = value
         else:
@@ -110,7 +111,7 @@ def normalize_observation(msg: Any, metadata: Any) -> tuple[dict[str, Any], dict
     if "observation.environment_state" in obs:
         es = _as_array(obs["observation.environment_state"], "observation.environment_state", kinds="biuf", ndim=1)
         obs["observation.environment_state"] = es.astype(np.float32)
-    for key in [k for k in obs if k.startswith("observation.images.")]:
+    for key in [k for k in obs if k.startswith(IMAGE_PREFIX)]:
         img = _as_array(obs[key], key, kinds="u", ndim=3)
         if img.dtype != np.uint8:
             raise RequestError(f"{key}: expected uint8, got {img.dtype}")
@@ -120,7 +121,7 @@ def normalize_observation(msg: Any, metadata: Any) -> tuple[dict[str, Any], dict
             raise RequestError(f"{key}: expected [H, W, 3] or [3, H, W], got {list(img.shape)}")
         obs[key] = img
     for cam in getattr(metadata, "cameras", ()) or ():
-        if f"observation.images.{cam}" not in obs:
+        if camera_key(cam) not in obs:
             raise RequestError(f"observation.images.{cam}: missing (the policy uses camera {cam!r})")
     task = obs.get("task", "")
     if not isinstance(task, str):

@@ -12,7 +12,7 @@ from chi0.policy.checkpoint import (
     write_safetensors,
 )
 from chi0.policy.config import PolicyConfig
-from chi0.policy.model import FlowMatchingPolicy, split_task
+from chi0.policy.model import FlowMatchingPolicy
 from chi0.policy.protocol import Indicator, Observation, Policy, PolicyMetadata
 from chi0.policy.rtc import guidance_weight, prefix_weights
 
@@ -36,6 +36,5 @@ __all__ = [
     "save_backbone",
     "save_checkpoint",
     "save_stats",
-    "split_task",
     "write_safetensors",
 ]

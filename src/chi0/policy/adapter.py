@@ -14,11 +14,10 @@ from typing import Any
 import numpy as np
 import torch
 
+from chi0.keys import ENV_KEY, STATE_KEY, camera_name
 from chi0.policy.checkpoint import load_checkpoint
-from chi0.policy.model import ENV_KEY, STATE_KEY, FlowMatchingPolicy
+from chi0.policy.model import FlowMatchingPolicy
 from chi0.policy.protocol import Indicator, Observation, PolicyMetadata
-
-IMAGE_PREFIX = "observation.images."
 
 
 class FlowPolicyAdapter:
@@ -49,7 +48,7 @@ class FlowPolicyAdapter:
         self._metadata = PolicyMetadata(
             action_dim=cfg.action_dim, chunk_length=cfg.chunk_length, control_rate_hz=cfg.control_rate_hz,
             state_dim=cfg.state_dim,
-            cameras=tuple(c.removeprefix(IMAGE_PREFIX) for c in cfg.cameras),
+            cameras=tuple(camera_name(c) for c in cfg.cameras),
             extra={"policy_type": "flow_matching", "image_keys": list(cfg.cameras),
                    "image_shape": list(cfg.image_shape), "env_state_dim": cfg.env_state_dim,
                    "advantage_conditioned": cfg.advantage_conditioned,

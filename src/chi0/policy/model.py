@@ -14,7 +14,6 @@ statistics held as non-persistent buffers and stored in `stats.safetensors`.
 from __future__ import annotations
 
 import math
-import re
 import zlib
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -23,25 +22,13 @@ import numpy as np
 import torch
 from torch import nn
 
+from chi0.keys import ACTION_KEY, ENV_KEY, INDICATOR_KEY, STATE_KEY, split_task
 from chi0.policy.backbone import SmallCNN, build_backbone, load_backbone
 from chi0.policy.config import PolicyConfig
 from chi0.policy.normalize import Normalizer
 from chi0.policy.rtc import guidance_weight, prefix_weights
 
-STATE_KEY = "observation.state"
-ENV_KEY = "observation.environment_state"
-ACTION_KEY = "action"
-INDICATOR_KEY = "advantage_indicator"
 INDICATOR_IDS = {None: 0, "none": 0, "positive": 1, "negative": 2}
-_SUFFIX = re.compile(r",\s*Advantage:\s*(positive|negative)\s*$", re.IGNORECASE)
-
-
-def split_task(task: str) -> tuple[str, str | None]:
-    """'<task>, Advantage: positive' -> ('<task>', 'positive'); plain tasks -> (task, None)."""
-    m = _SUFFIX.search(task)
-    if m is None:
-        return task, None
-    return task[: m.start()], m.group(1).lower()
 
 
 def task_bucket(task: str, buckets: int) -> int:

@@ -18,6 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from chi0.data.progress import progress_labels, stage_column_specs
+from chi0.keys import camera_key
 from chi0.sim.env import make_env
 from chi0.sim.expert import make_expert
 from chi0.sim.failures import FAILURE_STATES
@@ -65,27 +67,6 @@ class CollectConfig:
             raise KeyError(f"unknown failure state {self.failure_state!r} for task {self.task}; expected "
                            f"'all' or one of {', '.join(FAILURE_STATES[spec.name])}")
         as_perturbations(self.perturbations)
-
-
-def progress_labels(stages: np.ndarray, num_stages: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per-frame (stage_progress_gt, progress_gt), with the meanings chi0.advantage gives them.
-
-    stage_progress_gt = k/S + (1/S)·(pos_in_stage / stage_len), DESIGN.md's formula, per contiguous
-    run of one stage (a drop that sends the expert back to an earlier stage starts a new run, so
-    the label falls with it); progress_gt = frame_index/(T-1), plain time progress.
-    """
-    stages = np.asarray(stages, dtype=np.int64)
-    within = np.zeros(len(stages), dtype=np.float64)
-    start = 0
-    for i in range(1, len(stages) + 1):
-        if i == len(stages) or stages[i] != stages[start]:
-            n = i - start
-            within[start:i] = np.arange(n, dtype=np.float64) / n
-            start = i
-    stage_progress = ((stages + within) / float(num_stages)).astype(np.float32)
-    n = len(stages)
-    time = (np.arange(n, dtype=np.float64) / (n - 1)).astype(np.float32) if n > 1 else np.zeros(n, np.float32)
-    return stage_progress, time
 
 
 def episode_failure(config: CollectConfig, i: int) -> str | None:
@@ -150,14 +131,12 @@ def features_for(config: CollectConfig) -> dict[str, dict[str, Any]]:
         "observation.state": {"dtype": "float32", "shape": [14], "names": JOINT_NAMES},
         "observation.environment_state": {"dtype": "float32", "shape": [len(env_names)], "names": env_names},
         "action": {"dtype": "float32", "shape": [14], "names": JOINT_NAMES},
-        "stage_index": {"dtype": "int64", "shape": [1], "names": None},
-        "stage_progress_gt": {"dtype": "float32", "shape": [1], "names": None},
-        "progress_gt": {"dtype": "float32", "shape": [1], "names": None},
+        **stage_column_specs(),
     }
     if config.obs == "pixels":
         h, w = config.image_size
         for cam in config.cameras:
-            feats[f"observation.images.{cam}"] = {"dtype": "video", "shape": [h, w, 3],
+            feats[camera_key(cam)] = {"dtype": "video", "shape": [h, w, 3],
                                                   "names": ["height", "width", "channels"]}
     return feats
 

@@ -16,6 +16,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
+from chi0.keys import camera_key
 from chi0.sim.model import (
     ARM_SIDES,
     N_SUBSTEPS,
@@ -99,7 +100,7 @@ class AlohaSimEnv(gym.Env):
         if obs == "pixels":
             h, w = self.image_size
             for cam in self.cameras:
-                obs_spaces[f"observation.images.{cam}"] = spaces.Box(0, 255, (h, w, 3), np.uint8)
+                obs_spaces[camera_key(cam)] = spaces.Box(0, 255, (h, w, 3), np.uint8)
         self.observation_space = spaces.Dict(obs_spaces)
 
         self._rng = np.random.default_rng(seed)
@@ -287,7 +288,7 @@ class AlohaSimEnv(gym.Env):
                "observation.environment_state": self.environment_state()}
         if self.obs_mode == "pixels":
             for cam in self.cameras:
-                obs[f"observation.images.{cam}"] = self.render_camera(cam)
+                obs[camera_key(cam)] = self.render_camera(cam)
         return obs
 
     def _info(self) -> dict[str, Any]:

@@ -1,5 +1,9 @@
 """Mirror kinematics of the ALOHA model: the per-joint sign map and episode mirroring.
 
+The array maths (swap the arm blocks and apply signs, reflect object poses) is the data layer's
+(`chi0.data.augment`), shared with `chi0 augment mirror`; this module adds what only the
+simulator knows: the sign map measured on the MuJoCo model and the physics-state layout.
+
 Mirroring an episode through the plane x = 0 swaps the arms, and each swapped joint value
 must be multiplied by the sign with which that joint maps onto its mirror image (a reflection
 turns a rotation by θ about an axis into a rotation by −θ about the reflected axis, so joints
@@ -20,6 +24,8 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from chi0.data.augment import mirror_arms, mirror_poses
+from chi0.keys import ACTION_KEY, ENV_KEY, STATE_KEY
 from chi0.sim.model import START_ARM_QPOS, arm_index, load_model
 
 _PROBE_LOCAL = np.array([[0.0, 0.0, 0.0], [0.13, 0.0, 0.0], [0.1, 0.0, 0.05]])  # in the arm's symmetry plane
@@ -60,28 +66,6 @@ def aloha_mirror_sign_map() -> np.ndarray:
     return np.array(_sign_map_cached(), dtype=np.float32)
 
 
-def mirror_joint_array(x: np.ndarray, signs: np.ndarray | None = None) -> np.ndarray:
-    """Mirror `[..., 14]` joint-layout arrays (state or action): swap arm blocks, apply signs."""
-    x = np.asarray(x)
-    if x.shape[-1] != 14:
-        raise ValueError(f"mirror: last dimension {x.shape[-1]}, expected 14 (ALOHA joint layout)")
-    s = aloha_mirror_sign_map() if signs is None else np.asarray(signs, dtype=np.float32)
-    swapped = np.concatenate([x[..., 7:], x[..., :7]], axis=-1)
-    return (swapped * s).astype(x.dtype)
-
-
-def mirror_poses(x: np.ndarray) -> np.ndarray:
-    """Mirror `[..., 7k]` object poses (pos, wxyz quat) through x = 0."""
-    x = np.array(x, copy=True)
-    if x.shape[-1] % 7:
-        raise ValueError(f"mirror: environment_state dimension {x.shape[-1]} is not a multiple of 7 (pos+quat)")
-    for k in range(x.shape[-1] // 7):
-        x[..., 7 * k] *= -1  # x
-        x[..., 7 * k + 5] *= -1  # quat y
-        x[..., 7 * k + 6] *= -1  # quat z
-    return x
-
-
 def mirror_physics_state(state: dict[str, Any], signs: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Mirror a recorded `{qpos, qvel, ctrl}` of gym-aloha's model (layout: left 8, right 8, objects)."""
     s = aloha_mirror_sign_map() if signs is None else np.asarray(signs, dtype=np.float64)
@@ -107,11 +91,12 @@ def mirror_episode(episode: dict[str, Any], signs: np.ndarray | None = None) -> 
     `signs=np.ones(14)` gives the reference's swap-only mirror (for comparison).
     """
     out = dict(episode)
-    for key in ("observation.state", "action"):
+    arm_signs = aloha_mirror_sign_map() if signs is None else np.asarray(signs, dtype=np.float32)
+    for key in (STATE_KEY, ACTION_KEY):
         if key in episode:
-            out[key] = mirror_joint_array(np.asarray(episode[key]), signs)
-    if "observation.environment_state" in episode:
-        out["observation.environment_state"] = mirror_poses(np.asarray(episode["observation.environment_state"]))
+            out[key] = mirror_arms(np.asarray(episode[key]), arm_signs)
+    if ENV_KEY in episode:
+        out[ENV_KEY] = mirror_poses(np.asarray(episode[ENV_KEY]))
     if "initial_state" in episode and episode["initial_state"] is not None:
         out["initial_state"] = mirror_physics_state(episode["initial_state"], signs)
     return out

@@ -18,7 +18,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from chi0.policy.model import ACTION_KEY, ENV_KEY, INDICATOR_KEY, STATE_KEY, FlowMatchingPolicy, split_task
+from chi0.keys import ACTION_KEY, ENV_KEY, INDICATOR_KEY, STATE_KEY, camera_key, split_task
+from chi0.policy.model import FlowMatchingPolicy
 from chi0.train.config import TrainConfig
 from chi0.train.fit import FitResult, fit
 from chi0.utils import get_logger
@@ -113,7 +114,7 @@ def build_policy_for_dataset(dataset_root: str | os.PathLike[str], config: Train
     pcfg.env_state_dim = _feature_dim(feats, ENV_KEY, root) if (config.use_environment_state and ENV_KEY in feats) \
         else 0
     cams = list(ds.camera_keys) if config.cameras is None else [
-        c if c.startswith("observation.images.") else f"observation.images.{c}" for c in config.cameras]
+        camera_key(c) for c in config.cameras]
     missing = [c for c in cams if c not in ds.camera_keys]
     if missing:
         raise KeyError(f"{root}: cameras {missing} not in the dataset (cameras: {ds.camera_keys})")
