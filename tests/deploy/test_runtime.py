@@ -9,12 +9,12 @@ import pytest
 
 from chi0.deploy import (
     AsyncRuntime,
+    EpisodeConfig,
     KinematicRobot,
     LatencyEstimator,
     ReplayPolicy,
     SafetyConfig,
     SafetyLayer,
-    SimRunConfig,
     TrajectoryPolicy,
     make_buffer,
     run_simulated,
@@ -61,7 +61,7 @@ def test_simulated_delay_is_deterministic_and_aligned(delay):
     for _ in range(2):
         robot = KinematicRobot(traj[0])
         res = run_simulated(TrajectoryPolicy(traj, 20), robot, make_buffer("naive_async"),
-                            config=SimRunConfig(delay=delay, max_steps=120), safety=SafetyLayer(SafetyConfig(max_delta=None)))
+                            config=EpisodeConfig(delay=delay, max_steps=120), safety=SafetyLayer(SafetyConfig(max_delta=None)))
         runs.append(res)
     np.testing.assert_array_equal(runs[0].actions, runs[1].actions)
     res = runs[0]
@@ -78,7 +78,7 @@ def test_smoothing_reduces_boundary_jumps_of_inconsistent_chunks():
     for name in ("naive_async", "smoothing"):
         policy = TrajectoryPolicy(traj, 50, chunk_noise=0.05, seed=1)
         res = run_simulated(policy, KinematicRobot(traj[0]), make_buffer(name),
-                            config=SimRunConfig(delay=8, max_steps=300), safety=SafetyLayer(SafetyConfig(max_delta=None)))
+                            config=EpisodeConfig(delay=8, max_steps=300), safety=SafetyLayer(SafetyConfig(max_delta=None)))
         jumps[name] = smoothness(res.actions, res.boundaries, 0.02)["boundary_jump"]
     assert jumps["smoothing"] < 0.5 * jumps["naive_async"], jumps
 
@@ -86,7 +86,7 @@ def test_smoothing_reduces_boundary_jumps_of_inconsistent_chunks():
 def test_sync_waits_during_inference():
     traj = _sine()
     res = run_simulated(TrajectoryPolicy(traj, 10), KinematicRobot(traj[0]), make_buffer("sync"),
-                        config=SimRunConfig(delay=5, max_steps=60), safety=SafetyLayer(SafetyConfig(max_delta=None)))
+                        config=EpisodeConfig(delay=5, max_steps=60), safety=SafetyLayer(SafetyConfig(max_delta=None)))
     # pattern: 5 held ticks, 10 executed, repeated
     assert res.held.tolist() == ([True] * 5 + [False] * 10) * 4
 
@@ -95,7 +95,7 @@ def test_rtc_buffers_send_pending_prefix_and_delay():
     chunks = np.cumsum(np.ones((6, 10, 2), np.float32), axis=1)
     policy = ReplayPolicy(chunks)
     run_simulated(policy, KinematicRobot(np.zeros(2)), make_buffer("smoothing+rtc"),
-                  config=SimRunConfig(delay=3, max_steps=30))
+                  config=EpisodeConfig(delay=3, max_steps=30))
     assert policy.calls[0]["prefix"] is None and policy.calls[0]["delay"] == 3  # nothing pending yet
     later = [c for c in policy.calls[1:] if c["prefix"] is not None]
     assert later and all(c["delay"] == 3 for c in later)
@@ -107,7 +107,7 @@ def test_nan_chunk_is_dropped_and_last_safe_action_held():
     bad[2, 1] = np.nan
     policy = ReplayPolicy(np.stack([good] + [bad] * 20))
     res = run_simulated(policy, KinematicRobot(np.zeros(2)), make_buffer("naive_async"),
-                        config=SimRunConfig(delay=0, max_steps=12))
+                        config=EpisodeConfig(delay=0, max_steps=12))
     assert np.isfinite(res.actions).all()
     assert res.safety["chunks_rejected"] >= 1
     np.testing.assert_allclose(res.actions[5:], 0.3)  # ran out the good chunk, then held its last action
@@ -129,7 +129,7 @@ def test_server_loss_holds_then_recovers_in_simulated_time():
     client = WebsocketPolicy(f"ws://127.0.0.1:{port}", timeout_s=5)
     try:
         res = run_simulated(client, KinematicRobot(np.zeros(14)), make_buffer("smoothing"),
-                            config=SimRunConfig(delay=2, max_steps=70, retry_after=4), on_tick=on_tick,
+                            config=EpisodeConfig(delay=2, max_steps=70, retry_after=4), on_tick=on_tick,
                             safety=SafetyLayer(SafetyConfig(max_delta=0.05)))
     finally:
         client.close()

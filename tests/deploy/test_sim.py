@@ -10,15 +10,14 @@ pytestmark = pytest.mark.sim
 
 
 def test_oracle_chunks_solve_transfer_cube_through_smoothing_with_latency():
-    from chi0.deploy import SimRobot, SimRunConfig, make_buffer, run_simulated
-    from chi0.deploy.jobs import robot_safety
+    from chi0.deploy import EpisodeConfig, SimRobot, make_buffer, robot_safety, run_simulated
     from chi0.deploy.oracle import ExpertChunkPolicy
 
     robot = SimRobot("transfer_cube", seed=0)
     robot.reset(seed=0)
     policy = ExpertChunkPolicy(robot, chunk_length=50, seed=0)
     res = run_simulated(policy, robot, make_buffer("smoothing"), safety=robot_safety(robot, 14, 0.2),
-                        config=SimRunConfig(delay=8, max_steps=300))
+                        config=EpisodeConfig(delay=8, max_steps=300))
     robot.close()
     assert res.info["is_success"] and res.info["score"] == 100
     assert res.held[:8].all() and not res.held[8:].any()

@@ -10,13 +10,8 @@ import pytest
 
 from chi0.eval.records import read_records
 from chi0.eval.report import report_from_files
-from chi0.eval.sim import MissingPart, SimTrialConfig, _need, run_sim_trials
+from chi0.eval.sim import SimTrialConfig, run_sim_trials
 from chi0.policy.protocol import PolicyMetadata
-
-
-def test_missing_parts_are_named() -> None:
-    with pytest.raises(MissingPart, match=r"needs the frobnicator \(chi0\.no_such_part\.thing\)"):
-        _need("chi0.no_such_part", ("thing",), "the frobnicator")
 
 
 def test_bad_config_is_rejected_before_running(tmp_path: Path) -> None:

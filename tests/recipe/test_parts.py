@@ -7,7 +7,8 @@ from pathlib import Path
 import pytest
 
 from chi0.eval.records import TrialRecord, append_records
-from chi0.recipe.parts import pool_evidence_runs, summarise_records
+from chi0.eval.summary import summarise_records
+from chi0.recipe.parts import pool_evidence_runs
 
 
 def _records(path: Path, successes: list[bool], duration: float = 10.0) -> str:

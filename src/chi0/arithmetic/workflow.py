@@ -8,11 +8,10 @@
    recovery data) — every strategy chooses α on that set and the merge is written
    (`run_merge`); the full-data baseline and the single best candidate are scored with the same
    evaluator (same batches, same noise and time), so every loss in the report is comparable.
-4. Optionally every model (single best, full data, every merge) runs simulated trials
-   (`chi0.eval.sim.run_sim_trials`): success rate, throughput, retry cost and score.
-
-Layers used here (data, train, eval/sim) are imported when called, so the merge itself works
-without them.
+4. Optionally (`sim_task`) every model (single best, full data, every merge) is evaluated by the
+   `eval_fn(checkpoint, records_path) -> summary` the caller passes — simulated trials built by
+   `chi0.recipe.parts.sim_eval_fn` for `chi0 merge workflow` and the recipe: success rate,
+   throughput, retry cost and score. The pillar itself never imports evaluation.
 """
 
 from __future__ import annotations
@@ -84,43 +83,22 @@ def _train(dataset: Path, out: Path, cfg: Any) -> Path:
     return Path(result.checkpoint)
 
 
-def _sim(checkpoint: Path, out: Path, cfg: WorkflowConfig) -> dict[str, Any]:
-    from chi0.eval.metrics import average_score, retry_cost, success_rate, throughput
-    from chi0.eval.records import read_records
-    from chi0.eval.sim import SimTrialConfig, run_sim_trials
-
-    out.mkdir(parents=True, exist_ok=True)
-    records_path = out / f"{checkpoint.name}.jsonl"
-    if records_path.exists():
-        records_path.unlink()  # a rerun starts the trials afresh
-    run_sim_trials(checkpoint, records_path, SimTrialConfig(task=cfg.sim_task, trials=cfg.sim_episodes,
-                                                           seed=cfg.sim_seed, buffer=cfg.sim_buffer,
-                                                           latency=cfg.sim_latency,
-                                                           max_steps=cfg.sim_max_steps))
-    recs = read_records(records_path)
-    scores = [r.score for r in recs if r.score is not None]
-    return {
-        "success_rate": success_rate([r.success for r in recs]).to_dict(),
-        "throughput": throughput([r.success for r in recs], [r.duration_s for r in recs]).to_dict(),
-        "retry_cost": retry_cost([r.retries for r in recs]).to_dict(),
-        "average_score": average_score(scores).to_dict() if scores else None,
-        "records": str(records_path),
-    }
-
-
 def run_model_arithmetic(dataset_root: str | os.PathLike[str], out_dir: str | os.PathLike[str],
                          config: WorkflowConfig | None = None, *,
                          ood_val: str | os.PathLike[str] | None = None,
-                         train_many: Callable[[list[tuple[Path, Path, Any]]], list[Path]] | None = None
-                         ) -> dict[str, Any]:
+                         train_many: Callable[[list[tuple[Path, Path, Any]]], list[Path]] | None = None,
+                         eval_fn: Callable[[Path, Path], dict[str, Any]] | None = None) -> dict[str, Any]:
     """Run the whole pillar on `dataset_root` into `out_dir`; returns the report (also written to
     `out_dir/model_arithmetic_report.json`). Finished training runs are reused on a rerun.
 
     `train_many(jobs)` trains `(dataset, out, TrainConfig)` jobs and returns their checkpoints
-    (e.g. in parallel processes); by default they are trained one after another here."""
+    (e.g. in parallel processes); by default they are trained one after another here.
+    `eval_fn(checkpoint, records_path)` evaluates one model (needed when `config.sim_task` is set)."""
     from chi0.data import merge_datasets, split_dataset
 
     cfg = config or WorkflowConfig()
+    if cfg.sim_task and eval_fn is None:
+        raise ValueError("model arithmetic: sim_task needs an eval_fn (chi0.recipe.parts.sim_eval_fn builds one)")
     t0 = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -186,8 +164,9 @@ def run_model_arithmetic(dataset_root: str | os.PathLike[str], out_dir: str | os
             for model, row in ev_rec["models"].items():
                 ck = row["checkpoint"]
                 if ck not in seen:
-                    seen[ck] = _sim(Path(ck), sim_dir / vname if model not in ("single_best", "full_data")
-                                    else sim_dir, cfg) if Path(ck).exists() else None
+                    where = sim_dir / vname if model not in ("single_best", "full_data") else sim_dir
+                    where.mkdir(parents=True, exist_ok=True)
+                    seen[ck] = eval_fn(Path(ck), where / f"{Path(ck).name}.jsonl") if Path(ck).exists() else None
                 sim[f"{vname}/{model}"] = seen[ck]
     report = {
         "dataset": str(dataset_root),

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 
 
 def _bool(text: str) -> bool:
@@ -81,17 +80,13 @@ def _perturbations(text: str | None) -> dict | None:
 
 
 def _run_sim(args: argparse.Namespace) -> int:
-    from chi0.eval.sim import MissingPart, SimTrialConfig, run_sim_trials
+    from chi0.eval.sim import SimTrialConfig, run_sim_trials
 
     config = SimTrialConfig(task=args.task, buffer=args.buffer, latency=args.latency, trials=args.trials,
                             seed=args.seed, variant=args.variant, init=args.init, obs=args.obs,
                             max_delta=args.max_delta, perturbations=_perturbations(args.perturbations),
                             max_steps=args.max_steps, failure_state=args.failure_state)
-    try:
-        result = run_sim_trials(args.policy, args.out, config)
-    except MissingPart as exc:
-        print(f"chi0: error: {exc}", file=sys.stderr)
-        return 1
+    result = run_sim_trials(args.policy, args.out, config)
     print(result["summary"])
     return 0
 

@@ -88,6 +88,7 @@ def _merge(args: argparse.Namespace) -> int:
 
 def _workflow(args: argparse.Namespace) -> int:
     from chi0.arithmetic.workflow import WorkflowConfig, run_model_arithmetic
+    from chi0.recipe.parts import sim_eval_fn
 
     train_overrides = json.loads(args.train_config) if args.train_config else {}
     if args.steps is not None:
@@ -96,5 +97,7 @@ def _workflow(args: argparse.Namespace) -> int:
                          strategies=_strategies(args.strategy), train_overrides=train_overrides,
                          sim_task=args.sim_task, sim_episodes=args.sim_episodes, sim_max_steps=args.sim_max_steps,
                          full_baseline=not args.no_full_baseline, overwrite=args.overwrite)
-    run_model_arithmetic(args.dataset, args.out, cfg, ood_val=args.ood_val)
+    eval_fn = sim_eval_fn(cfg.sim_task, trials=cfg.sim_episodes, seed=cfg.sim_seed, buffer=cfg.sim_buffer,
+                          latency=cfg.sim_latency, max_steps=cfg.sim_max_steps) if cfg.sim_task else None
+    run_model_arithmetic(args.dataset, args.out, cfg, ood_val=args.ood_val, eval_fn=eval_fn)
     return 0

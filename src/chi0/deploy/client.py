@@ -15,7 +15,7 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidSta
 from websockets.sync.client import ClientConnection, connect
 
 from chi0.deploy.codec import DecodeError, packb, unpackb
-from chi0.deploy.runtime import PolicyUnavailable
+from chi0.deploy.episode import PolicyUnavailable
 from chi0.keys import IMAGE_PREFIX, STATE_KEY, TASK_KEY, with_indicator
 from chi0.policy.protocol import Indicator, Observation, PolicyMetadata
 

@@ -15,9 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from chi0.deploy.buffers import make_buffer
-from chi0.deploy.jobs import env_kwargs_for, robot_safety
-from chi0.deploy.runtime import SimRunConfig, run_simulated
+from chi0.deploy.episode import EpisodeConfig, env_kwargs_for, run_episode
+from chi0.deploy.robot import SimRobot
 from chi0.utils import progress, summary_line, write_result
 from chi0.utils.stats import mean_and_se
 
@@ -27,8 +26,6 @@ DEFAULT_BUFFERS: tuple[str, ...] = (
     "sync", "naive_async", "temporal_ensembling", "aggregate", "smoothing", "rtc", "smoothing+rtc",
 )
 DEFAULT_DELAYS: tuple[int, ...] = (0, 4, 8, 12)
-
-
 
 
 def compare_buffers(
@@ -53,8 +50,6 @@ def compare_buffers(
     `ExpertChunkPolicy` need the robot). `robot_factory(seed)` overrides the simulated robot
     (default: `SimRobot(task)` with the observations the policy needs).
     """
-    from chi0.deploy.robot import SimRobot
-
     fixed = hasattr(policy, "predict_chunk")
 
     def get_robot(s: int) -> Any:
@@ -76,9 +71,8 @@ def compare_buffers(
                 if hasattr(robot, "reset"):
                     robot.reset(seed=s)
                 pol = policy if fixed else policy(robot, s)
-                safety = robot_safety(robot, pol.metadata.action_dim or None, max_delta)
-                res = run_simulated(pol, robot, make_buffer(name), safety=safety,
-                                    config=SimRunConfig(delay=int(delay), max_steps=max_steps))
+                res = run_episode(pol, robot, EpisodeConfig(buffer=name, delay=int(delay), max_steps=max_steps,
+                                                            max_delta=max_delta))
             finally:
                 if not fixed and pol is not None and hasattr(pol, "close"):
                     pol.close()

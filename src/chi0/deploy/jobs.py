@@ -10,12 +10,19 @@ from typing import Any
 import numpy as np
 
 from chi0.deploy.buffers import make_buffer
+from chi0.deploy.episode import (
+    EpisodeConfig,
+    RunResult,
+    env_kwargs_for,
+    policy_action_dim,
+    robot_safety,
+    run_episode,
+)
 from chi0.deploy.robot import SimRobot, make_robot
-from chi0.deploy.runtime import AsyncRuntime, RunResult, SimRunConfig, run_simulated
-from chi0.deploy.safety import SafetyConfig, SafetyLayer
+from chi0.deploy.runtime import AsyncRuntime
 from chi0.utils import get_logger, summary_line, write_result
 
-__all__ = ["DeployConfig", "load_any_policy", "robot_safety", "run_deploy"]
+__all__ = ["DeployConfig", "load_any_policy", "run_deploy"]
 
 log = get_logger(__name__)
 
@@ -33,25 +40,6 @@ def load_any_policy(spec: str, *, api_key: str | None = None, obs_format: str = 
     from chi0.policy import load_policy
 
     return load_policy(path, seed=seed, **policy_kwargs)
-
-
-def robot_safety(robot: Any, action_dim: int | None, max_delta: float | None) -> SafetyLayer:
-    """Safety limits from the robot's action bounds (when it has them) and a max change per tick."""
-    limits = getattr(robot, "action_limits", None)
-    lo, hi = (None, None) if limits is None else (limits[0].tolist(), limits[1].tolist())
-    return SafetyLayer(SafetyConfig(lower=lo, upper=hi, max_delta=max_delta, action_dim=action_dim))
-
-
-def env_kwargs_for(policy: Any) -> dict[str, Any]:
-    """Ask the simulator for what the policy consumes: pixels for its cameras at its image size."""
-    meta = policy.metadata
-    if not meta.cameras:
-        return {"obs": "state"}
-    kw: dict[str, Any] = {"obs": "pixels", "cameras": tuple(meta.cameras)}
-    shape = (meta.extra or {}).get("image_shape")
-    if shape and len(shape) == 3:
-        kw["image_size"] = (int(shape[1]), int(shape[2]))
-    return kw
 
 
 @dataclass
@@ -74,6 +62,11 @@ class DeployConfig:
     realtime_priority: int | None = None
     out: str | None = None
 
+    def episode(self) -> EpisodeConfig:
+        """How each episode runs (the simulated clock reads `delay`; the wall clock ignores it)."""
+        return EpisodeConfig(buffer=self.buffer, buffer_params=dict(self.buffer_params), delay=self.latency or 0,
+                             max_steps=self.steps, indicator=self.indicator, max_delta=self.max_delta)
+
 
 def run_deploy(cfg: DeployConfig) -> dict[str, Any]:
     """Run `cfg.episodes` episodes and return (and optionally write) the result summary."""
@@ -85,13 +78,12 @@ def run_deploy(cfg: DeployConfig) -> dict[str, Any]:
         robot = make_robot(cfg.robot, seed=cfg.seed + e, **kw)
         try:
             robot.reset(seed=cfg.seed + e)
-            safety = robot_safety(robot, policy.metadata.action_dim or None, cfg.max_delta)
-            buffer = make_buffer(cfg.buffer, **cfg.buffer_params)
             res: RunResult
             if cfg.latency is not None:
-                res = run_simulated(policy, robot, buffer, safety=safety, config=SimRunConfig(
-                    delay=cfg.latency, max_steps=cfg.steps, indicator=cfg.indicator))
+                res = run_episode(policy, robot, cfg.episode())
             else:
+                safety = robot_safety(robot, policy_action_dim(policy), cfg.max_delta)
+                buffer = make_buffer(cfg.buffer, **cfg.buffer_params)
                 res = AsyncRuntime(policy, robot, buffer, safety=safety, rate_hz=cfg.rate,
                                    inference_rate_hz=cfg.inference_rate, indicator=cfg.indicator,
                                    realtime_priority=cfg.realtime_priority).run(

@@ -1,271 +1,32 @@
-"""The deployment runtime: a control loop that never waits on inference, and an inference worker.
+"""The wall-clock runtime for real robots: a control loop that never waits on inference.
 
-Two clocks, one logic:
-
-- `run_simulated` — simulated time for deterministic comparisons. A request made at tick s
-  is answered at tick s + d (the injected delay): the environment advances d control steps with
-  the buffered (or held) actions "while the policy computes", exactly as on a robot with d ticks of
-  latency, but the result depends only on seeds, never on the machine's speed.
-- `AsyncRuntime` — wall-clock time for real robots: the control loop ticks at a fixed rate on
-  absolute deadlines; a worker thread requests chunks back-to-back (or at its own rate), measures
-  the round trip, and sets the RTC delay from the median of recent latencies.
-
-Both apply the safety layer to every chunk and action, and on loss of the policy (any request that
-raises) run out the buffer, then hold the last safe action, then resume when requests succeed.
+The control loop ticks at a fixed rate on absolute deadlines; a worker thread requests chunks
+back-to-back (or at its own rate), measures the round trip, and sets the RTC delay from the
+median of recent latencies. Each tick's body (land a chunk, execute one action, record) is
+`chi0.deploy.episode.TickStep`, the same step the simulated-time loop `run_simulated` runs, so
+both clocks execute by the same rules.
 """
 
 from __future__ import annotations
 
 import math
 import os
-import statistics
 import sys
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from chi0.deploy.buffers import ActionBuffer
+from chi0.deploy.episode import LOSS_ERRORS, LatencyEstimator, RunResult, TickStep
 from chi0.deploy.safety import SafetyLayer
 from chi0.utils import get_logger
 
-__all__ = [
-    "AsyncRuntime",
-    "LatencyEstimator",
-    "PolicyUnavailable",
-    "RunResult",
-    "SimRunConfig",
-    "jitter_stats",
-    "run_simulated",
-    "smoothness",
-]
+__all__ = ["AsyncRuntime"]
 
 log = get_logger(__name__)
-
-
-class PolicyUnavailable(ConnectionError):
-    """The policy cannot be reached (server down, connection lost); the loop holds and retries."""
-
-
-_LOSS_ERRORS: tuple[type[BaseException], ...] = (ConnectionError, OSError, TimeoutError, EOFError)
-
-
-class LatencyEstimator:
-    """Median of the last `window` round trips; converts to a delay in control ticks."""
-
-    def __init__(self, window: int = 10) -> None:
-        self._samples: deque[float] = deque(maxlen=window)
-
-    def add(self, seconds: float) -> None:
-        self._samples.append(float(seconds))
-
-    @property
-    def median_s(self) -> float | None:
-        return statistics.median(self._samples) if self._samples else None
-
-    def delay_steps(self, period_s: float) -> int:
-        """Ticks that execute while a request is in flight: ceil(median latency / period), 0 if unknown."""
-        m = self.median_s
-        return 0 if m is None else max(0, math.ceil(m / period_s - 1e-9))
-
-
-@dataclass
-class RunResult:
-    """What one run executed and what happened; `summary()` is the JSON-able part."""
-
-    actions: np.ndarray  # [T, A] executed (after safety)
-    held: np.ndarray  # [T] bool: the tick held the last safe action (buffer empty)
-    boundaries: list[int]  # ticks whose action is the first after a chunk was integrated
-    requests: int = 0
-    failures: int = 0
-    chunks_integrated: int = 0
-    chunks_ignored: int = 0
-    safety: dict[str, int] = field(default_factory=dict)
-    info: dict[str, Any] = field(default_factory=dict)
-    control_period: float = 0.02
-    tick_times: np.ndarray | None = None  # wall-clock mode: perf_counter at each tick
-    latencies_s: list[float] = field(default_factory=list)
-
-    @property
-    def steps(self) -> int:
-        return int(self.actions.shape[0])
-
-    def summary(self) -> dict[str, Any]:
-        out: dict[str, Any] = {
-            "steps": self.steps,
-            "requests": self.requests,
-            "failures": self.failures,
-            "chunks_integrated": self.chunks_integrated,
-            "chunks_ignored": self.chunks_ignored,
-            "held_ticks": int(self.held.sum()),
-            **self.safety,
-            **smoothness(self.actions, self.boundaries, self.control_period),
-        }
-        for key in ("is_success", "score", "retries"):
-            if key in self.info:
-                out[key] = self.info[key]
-        if self.tick_times is not None and len(self.tick_times) > 2:
-            out.update(jitter_stats(self.tick_times, self.control_period))
-        if self.latencies_s:
-            out["latency_median_ms"] = 1000 * statistics.median(self.latencies_s)
-        return out
-
-
-def smoothness(actions: np.ndarray, boundaries: list[int], period: float) -> dict[str, float]:
-    """Mean absolute jerk (|Δ³a|/dt³ averaged over ticks and joints, units/s³), the mean L2 jump
-    between consecutive actions at chunk boundaries and over all ticks (units/tick)."""
-    a = np.asarray(actions, dtype=np.float64)
-    out = {"mean_abs_jerk": float("nan"), "boundary_jump": float("nan"), "step_change": float("nan")}
-    if a.shape[0] >= 4:
-        out["mean_abs_jerk"] = float(np.abs(np.diff(a, n=3, axis=0)).mean() / period**3)
-    if a.shape[0] >= 2:
-        steps = np.linalg.norm(np.diff(a, axis=0), axis=1)  # steps[i] = |a[i+1] - a[i]|
-        out["step_change"] = float(steps.mean())
-        b = [i - 1 for i in boundaries if 1 <= i < a.shape[0]]
-        if b:
-            out["boundary_jump"] = float(steps[b].mean())
-    return out
-
-
-def jitter_stats(tick_times: np.ndarray, period: float) -> dict[str, float]:
-    """Period jitter |Δt − period| at p50/p99/max in milliseconds, and the mean achieved rate."""
-    dt = np.diff(np.asarray(tick_times, dtype=np.float64))
-    jit = np.abs(dt - period) * 1000
-    return {
-        "jitter_p50_ms": float(np.percentile(jit, 50)),
-        "jitter_p99_ms": float(np.percentile(jit, 99)),
-        "jitter_max_ms": float(jit.max()),
-        "rate_hz": float(1.0 / dt.mean()),
-    }
-
-
-def _hold_action(robot: Any, safety: SafetyLayer, action_dim: int | None) -> np.ndarray | None:
-    """With nothing ever executed, holding means commanding the robot's current joint state."""
-    held = safety.filter(None)
-    if held is not None:
-        return held
-    obs = robot.observe()
-    state = obs.get("observation.state")
-    if state is None:
-        return None
-    state = np.asarray(state, dtype=np.float32)
-    if action_dim is not None and state.shape != (action_dim,):
-        return None
-    return safety.filter(state)
-
-
-@dataclass
-class SimRunConfig:
-    """Simulated-time run settings. `delay` is the injected latency in control ticks."""
-
-    delay: int = 0
-    max_steps: int = 400
-    request_every: int | None = None
-    """Ticks between requests (the inference rate); None = back-to-back, as soon as one returns."""
-    retry_after: int = 5
-    """Ticks to wait after a failed request before trying again."""
-    indicator: str | None = None
-    stop_on_done: bool = True
-
-
-def run_simulated(
-    policy: Any,
-    robot: Any,
-    buffer: ActionBuffer,
-    *,
-    config: SimRunConfig | None = None,
-    safety: SafetyLayer | None = None,
-    on_tick: Callable[[int], None] | None = None,
-) -> RunResult:
-    """Drive `robot` with `policy` through `buffer` in simulated time (deterministic).
-
-    At tick t: a chunk due now is checked and integrated; if none is in flight and the buffer wants
-    one, the policy is asked (with the pending prefix and the estimated delay when the buffer uses
-    RTC) and its answer is due at t + delay; then one action is popped, passed through the safety
-    layer (or the last safe action held) and executed. `on_tick(t)` runs first each tick (tests use
-    it to kill and restart a server).
-    """
-    cfg = config or SimRunConfig()
-    if cfg.delay < 0:
-        raise ValueError(f"delay: must be >= 0 ticks, got {cfg.delay}")
-    safety = safety or SafetyLayer()
-    action_dim = getattr(getattr(policy, "metadata", None), "action_dim", None)
-    est = LatencyEstimator()
-    in_flight: tuple[int, int, np.ndarray] | None = None  # (due tick, observed tick, chunk)
-    next_request = 0
-    actions: list[np.ndarray] = []
-    held: list[bool] = []
-    boundaries: list[int] = []
-    requests = failures = 0
-    fresh = False
-    period = float(getattr(robot, "control_period", 0.02))
-
-    def land(chunk: np.ndarray, obs_step: int) -> bool:
-        ok = safety.check_chunk(chunk)
-        if ok is None:
-            log.warning("tick %d: chunk dropped by the safety layer (non-finite or wrong shape)", buffer.t)
-            return False
-        before = buffer.integrated
-        buffer.integrate(ok, obs_step=obs_step)
-        return buffer.integrated > before
-
-    for t in range(cfg.max_steps):
-        if on_tick is not None:
-            on_tick(t)
-        if in_flight is not None and in_flight[0] <= t:
-            fresh |= land(in_flight[2], in_flight[1])
-            in_flight = None
-        if in_flight is None and t >= next_request and buffer.needs_chunk():
-            obs = robot.observe()
-            prefix = buffer.pending() if buffer.uses_prefix and len(buffer) else None
-            delay_est = est.delay_steps(1.0) if est.median_s is not None else cfg.delay
-            requests += 1
-            try:
-                chunk = policy.predict_chunk(obs, prefix=prefix, delay=delay_est, indicator=cfg.indicator)
-            except _LOSS_ERRORS as exc:
-                failures += 1
-                next_request = t + max(1, cfg.retry_after)
-                log.info("tick %d: policy unavailable (%s); holding and retrying", t, exc)
-            else:
-                est.add(cfg.delay)  # simulated round trip, in ticks
-                if cfg.request_every:
-                    next_request = t + cfg.request_every
-                if cfg.delay == 0:
-                    fresh |= land(chunk, buffer.t)
-                else:
-                    in_flight = (t + cfg.delay, buffer.t, np.asarray(chunk))
-        action = buffer.pop()
-        safe = safety.filter(action)
-        is_held = action is None
-        if safe is None:
-            safe = _hold_action(robot, safety, action_dim)
-            is_held = True
-        if safe is None:
-            raise RuntimeError("no action to hold: the robot's observation has no usable 'observation.state'")
-        if fresh and not is_held:
-            boundaries.append(len(actions))
-            fresh = False
-        robot.act(safe)
-        actions.append(safe)
-        held.append(is_held)
-        if cfg.stop_on_done and getattr(robot, "done", False):
-            break
-    return RunResult(
-        actions=np.stack(actions) if actions else np.zeros((0, action_dim or 0), np.float32),
-        held=np.asarray(held, dtype=bool),
-        boundaries=boundaries,
-        requests=requests,
-        failures=failures,
-        chunks_integrated=buffer.integrated,
-        chunks_ignored=buffer.ignored,
-        safety=safety.stats(),
-        info=dict(getattr(robot, "info", {}) or {}),
-        control_period=period,
-    )
 
 
 def _sleep_until(deadline: float, spin_s: float = 0.0003) -> None:
@@ -347,7 +108,7 @@ class AsyncRuntime:
             t0 = time.perf_counter()
             try:
                 chunk = self.policy.predict_chunk(obs, prefix=prefix, delay=delay, indicator=self.indicator)
-            except _LOSS_ERRORS as exc:
+            except LOSS_ERRORS as exc:
                 self.failures += 1
                 log.info("policy unavailable (%s); holding, retrying in %.2fs", exc, self.retry_s)
                 self._stop.wait(self.retry_s)
@@ -359,12 +120,8 @@ class AsyncRuntime:
             rt = time.perf_counter() - t0
             self.latency.add(rt)
             self.latencies_s.append(rt)
-            ok = self.safety.check_chunk(chunk)
-            if ok is not None:
-                with self._lock:
-                    before = self.buffer.integrated
-                    self.buffer.integrate(ok, obs_step=obs_tick)
-                    self._fresh |= self.buffer.integrated > before
+            with self._lock:
+                self._fresh |= self._step.land(chunk, obs_tick)
             if self.inference_period:
                 next_slot += self.inference_period
                 self._stop.wait(max(0.0, next_slot - time.perf_counter()))
@@ -389,12 +146,11 @@ class AsyncRuntime:
         if self.switch_interval_s:
             sys.setswitchinterval(self.switch_interval_s)
         action_dim = getattr(getattr(self.policy, "metadata", None), "action_dim", None)
+        self._step = step = TickStep(self.robot, self.buffer, self.safety, action_dim, require_action=False)
         worker = threading.Thread(target=self._worker, name="chi0-inference", daemon=True)
-        actions: list[np.ndarray] = []
-        held: list[bool] = []
-        boundaries: list[int] = []
         ticks = np.zeros(max_steps, dtype=np.float64)
         n = 0
+        fresh = False
         self._stop.clear()
         restore_sched = self._enter_realtime()
         worker.start()
@@ -405,18 +161,9 @@ class AsyncRuntime:
                 ticks[n] = time.perf_counter()
                 with self._lock:
                     action = self.buffer.pop()
-                    fresh, self._fresh = self._fresh, False
-                safe = self.safety.filter(action)
-                is_held = action is None
-                if safe is None:
-                    safe = _hold_action(self.robot, self.safety, action_dim)
-                    is_held = True
-                if safe is not None:
-                    self.robot.act(safe)
-                    if fresh and not is_held:
-                        boundaries.append(len(actions))
-                    actions.append(safe)
-                    held.append(is_held)
+                    fresh |= self._fresh
+                    self._fresh = False
+                fresh = step.act(action, fresh)
                 deadline += self.period
                 now = time.perf_counter()
                 if now > deadline:  # overrun: skip missed ticks rather than bursting to catch up
@@ -434,17 +181,5 @@ class AsyncRuntime:
                 restore_sched()
         if self.worker_error is not None:
             raise RuntimeError(f"inference worker failed: {self.worker_error!r}") from self.worker_error
-        return RunResult(
-            actions=np.stack(actions) if actions else np.zeros((0, action_dim or 0), np.float32),
-            held=np.asarray(held, dtype=bool),
-            boundaries=boundaries,
-            requests=self.requests,
-            failures=self.failures,
-            chunks_integrated=self.buffer.integrated,
-            chunks_ignored=self.buffer.ignored,
-            safety=self.safety.stats(),
-            info=dict(getattr(self.robot, "info", {}) or {}),
-            control_period=self.period,
-            tick_times=ticks[:n],
-            latencies_s=list(self.latencies_s),
-        )
+        return step.result(requests=self.requests, failures=self.failures, control_period=self.period,
+                           tick_times=ticks[:n], latencies_s=list(self.latencies_s))

@@ -24,6 +24,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from chi0.utils.stats import mean_and_se
+
 SECONDS_PER_HOUR = 3600.0
 
 
@@ -58,9 +60,8 @@ def _as_array(values: Sequence[float] | np.ndarray, name: str) -> np.ndarray:
 def mean_se(values: Sequence[float] | np.ndarray, *, name: str = "metric") -> Estimate:
     """Mean and standard error s/√n (s with ddof=1) of per-trial values."""
     arr = _as_array(values, name)
-    n = arr.size
-    se = float(arr.std(ddof=1) / math.sqrt(n)) if n > 1 else math.nan
-    return Estimate(float(arr.mean()), se, n)
+    mean, se = mean_and_se(arr.tolist())
+    return Estimate(mean, se, int(arr.size))
 
 
 def success_rate(successes: Sequence[bool] | np.ndarray) -> Estimate:

@@ -1,33 +1,33 @@
 """Simulated trials: run a policy on the benchmark through a deploy buffer and write trial records.
 
-Each trial resets the benchmark env with seed `seed + i`, drives it in simulated time with
-`chi0.deploy`'s runtime (the env advances `latency` control steps while the policy computes),
-and appends one `TrialRecord` as soon as it ends, so an interrupted run keeps its finished
-trials. `duration_s` is simulated time: executed control steps / control rate.
+Each trial resets the benchmark env with seed `seed + i`, runs one `chi0.deploy.episode` episode
+in simulated time (the env advances `latency` control steps while the policy computes), and
+appends one `TrialRecord` as soon as it ends, so an interrupted run keeps its finished trials.
+`duration_s` is simulated time: executed control steps / control rate.
 
-This module composes three layers written elsewhere — `chi0.sim.make_env`,
-`chi0.policy.load_policy` and the deploy runtime — and imports them only when called, so
-`chi0 eval` works (log, report) even where those parts are absent; a missing part gives an
-error naming it.
+Evaluation sits above deploy and sim in the layers (docs/DESIGN.md): it composes the simulator
+(`chi0.sim.make_env`), the policy loader and the deploy episode. A pillar that needs evaluation
+(Model Arithmetic's simulated check, DAgger evidence) is handed an `eval_fn` built from this by
+the recipe or the CLI, so it never imports evaluation itself.
 """
 
 from __future__ import annotations
 
-import importlib
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from chi0.deploy.buffers import make_buffer
+from chi0.deploy.episode import EpisodeConfig, env_kwargs_for, run_episode
+from chi0.deploy.jobs import load_any_policy
+from chi0.deploy.robot import SimRobot
 from chi0.eval.records import TrialRecord, append_record
 from chi0.eval.rubrics import find_rubric
+from chi0.sim import MILESTONES, make_env
 from chi0.utils import get_logger, progress, summary_line, write_result
 
 log = get_logger(__name__)
-
-
-class MissingPart(RuntimeError):
-    """A layer `chi0 eval sim` composes (sim, policy loader, deploy runtime) is not installed/built."""
 
 
 @dataclass
@@ -55,34 +55,16 @@ class SimTrialConfig:
     def label(self) -> str:
         return self.variant or f"{self.buffer}-d{self.latency}"
 
-
-def _need(module: str, names: tuple[str, ...], part: str) -> tuple[Any, ...]:
-    """Import `names` from `module`, or fail with a message that names the missing part."""
-    try:
-        mod = importlib.import_module(module)
-        return tuple(getattr(mod, n) for n in names)
-    except (ImportError, AttributeError) as exc:
-        raise MissingPart(f"chi0 eval sim needs {part} ({module}.{'/'.join(names)}), which is not "
-                           f"available in this install: {exc}") from None
-
-
-def _deploy_parts() -> tuple[Any, Any, Any, Any]:
-    try:
-        return _need("chi0.deploy", ("make_buffer", "SimRobot", "run_simulated", "SimRunConfig"),
-                     "the deploy runtime")
-    except MissingPart:
-        (make_buffer,) = _need("chi0.deploy.buffers", ("make_buffer",), "the deploy buffers")
-        (sim_robot,) = _need("chi0.deploy.robot", ("SimRobot",), "the deploy simulated robot")
-        run_simulated, cfg = _need("chi0.deploy.runtime", ("run_simulated", "SimRunConfig"),
-                                   "the deploy runtime")
-        return make_buffer, sim_robot, run_simulated, cfg
+    def episode(self, max_steps: int) -> EpisodeConfig:
+        """How each trial runs in the deploy episode loop."""
+        return EpisodeConfig(buffer=self.buffer, delay=self.latency, max_steps=max_steps, indicator=self.indicator,
+                             request_every=self.request_every, max_delta=self.max_delta)
 
 
 def open_policy(spec: str | os.PathLike[str] | Any, *, seed: int | None = None) -> Any:
     """A `Policy` from a checkpoint folder, a `ws://` server URL, or an object that already is one."""
     if hasattr(spec, "predict_chunk"):
         return spec
-    (load_any_policy,) = _need("chi0.deploy.jobs", ("load_any_policy",), "the deploy policy loader")
     return load_any_policy(str(spec), seed=seed)
 
 
@@ -99,13 +81,10 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
         raise ValueError(f"trials: must be >= 1, got {cfg.trials}")
     if cfg.latency < 0:
         raise ValueError(f"latency: must be >= 0 control steps, got {cfg.latency}")
-    make_buffer, sim_robot, run_simulated, run_config = _deploy_parts()
     make_buffer(cfg.buffer)  # unknown buffer names fail before any env is built
     pol = open_policy(policy, seed=cfg.seed)
     _check_rubric(cfg.task)
 
-    robot_safety, env_kwargs_for = _need("chi0.deploy.jobs", ("robot_safety", "env_kwargs_for"),
-                                         "the deploy job helpers")
     env_kwargs: dict[str, Any] = dict(env_kwargs_for(pol))
     if cfg.obs is not None:
         env_kwargs["obs"] = cfg.obs
@@ -116,24 +95,19 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
         env_kwargs["max_steps"] = cfg.max_steps
     own_env = env is None
     if own_env:
-        (make_env,) = _need("chi0.sim", ("make_env",), "the simulated benchmark")
         env = make_env(cfg.task, **env_kwargs)
-    robot = sim_robot(cfg.task, env=env, seed=cfg.seed)
-    action_dim = getattr(getattr(pol, "metadata", None), "action_dim", None) or None
+    robot = SimRobot(cfg.task, env=env, seed=cfg.seed)
     step_bound = cfg.max_steps or _env_step_limit(env) or 2000
     out = Path(out)
     policy_name = type(policy).__name__ if hasattr(policy, "predict_chunk") else str(policy)
     records: list[TrialRecord] = []
+    episode = cfg.episode(step_bound)
     try:
         for i in progress(range(cfg.trials), desc=f"eval sim {cfg.task} {cfg.label}", unit="trial"):
             seed = cfg.seed + i
             options = {"failure_state": cfg.failure_state} if cfg.failure_state else None
             robot.reset(seed=seed, options=options)
-            buffer = make_buffer(cfg.buffer)
-            safety = robot_safety(robot, action_dim, cfg.max_delta)  # fresh per trial: no held action
-            result = run_simulated(pol, robot, buffer, safety=safety, config=run_config(
-                delay=cfg.latency, max_steps=step_bound, indicator=cfg.indicator,
-                request_every=cfg.request_every))
+            result = run_episode(pol, robot, episode)  # fresh buffer and safety layer per trial
             info = dict(result.info)
             summary = result.summary()
             extra = {"buffer": cfg.buffer, "latency": cfg.latency, "steps": result.steps, "init": cfg.init,
@@ -176,10 +150,7 @@ def _env_step_limit(env: Any) -> int | None:
 def _check_rubric(task: str) -> None:
     """Warn when the simulator's milestones and the shipped rubric disagree (scores would differ)."""
     rubric = find_rubric(task)
-    try:
-        sim_ms = importlib.import_module("chi0.sim").MILESTONES.get(task)
-    except (ImportError, AttributeError):
-        return
+    sim_ms = MILESTONES.get(task)
     if rubric is not None and sim_ms is not None and dict(sim_ms) != dict(rubric.milestones):
         log.warning("rubric %r (%s) differs from chi0.sim.MILESTONES[%r] = %s; reports score with the rubric",
                     rubric.name, rubric.origin, task, dict(sim_ms))

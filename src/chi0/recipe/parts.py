@@ -1,69 +1,66 @@
 """How the pillars are wired together: training, simulated evaluation and the deploy runner.
 
 Pillars never import one another; jobs that need several of them (the recipe, DAgger
-evidence, standard DAgger collection) get these composed parts from here.
+evidence, standard DAgger collection, Model Arithmetic's simulated check) get these composed
+parts from here: a `train_fn`, an `eval_fn`, a `runner`.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from chi0.dagger.evidence import run_dagger_evidence, write_evidence_report
+from chi0.deploy.episode import EpisodeConfig, run_episode
+from chi0.deploy.jobs import load_any_policy
+from chi0.eval.records import read_records
+from chi0.eval.sim import SimTrialConfig, run_sim_trials
+from chi0.eval.summary import summarise_records
+from chi0.train import TrainConfig, train_policy
+from chi0.utils import summary_line, write_result
+
 
 def make_deploy_runner(buffer: str = "smoothing", delay: int = 0, max_delta: float | None = 0.2,
                        request_every: int | None = None) -> Callable[[Any, Any, int], Any]:
-    """The deploy runtime as a DAgger `PolicyRunner`: `(policy, robot, max_steps) -> RunResult`.
+    """The deploy episode as a DAgger `PolicyRunner`: `(policy, robot, max_steps) -> RunResult`.
 
     `request_every`: control ticks between policy requests (None = back-to-back, as `chi0 deploy`).
     """
-    from chi0.deploy.buffers import make_buffer
-    from chi0.deploy.jobs import robot_safety
-    from chi0.deploy.runtime import SimRunConfig, run_simulated
-
     def run(policy: Any, robot: Any, max_steps: int) -> Any:
-        safety = robot_safety(robot, policy.metadata.action_dim, max_delta)
-        return run_simulated(policy, robot, make_buffer(buffer),
-                             config=SimRunConfig(delay=delay, max_steps=max_steps, request_every=request_every),
-                             safety=safety)
+        return run_episode(policy, robot, EpisodeConfig(buffer=buffer, delay=delay, max_steps=max_steps,
+                                                        request_every=request_every, max_delta=max_delta))
 
     return run
 
 
-def summarise_records(records_path: str | Path | list[str | Path]) -> dict[str, Any]:
-    """SR / throughput / retry cost / score (mean ± SE) of one trial-record file, or of the
-    trials of several files pooled."""
-    from chi0.eval.metrics import average_score, retry_cost, success_rate, throughput
-    from chi0.eval.records import read_records
-
-    paths = records_path if isinstance(records_path, list) else [records_path]
-    recs = [r for p in paths for r in read_records(p)]
-    scores = [r.score if r.score is not None else 0.0 for r in recs]
-    return {"success_rate": success_rate([r.success for r in recs]).to_dict(),
-            "throughput": throughput([r.success for r in recs], [r.duration_s for r in recs]).to_dict(),
-            "retry_cost": retry_cost([r.retries for r in recs]).to_dict(),
-            "average_score": average_score(scores).to_dict(), "trials": len(recs),
-            "records": str(records_path) if not isinstance(records_path, list) else [str(p) for p in paths]}
-
-
 def train_checkpoint(dataset: str | Path, out: str | Path, config: Any) -> Path:
     """Train the built-in policy unless `out` already holds a finished checkpoint (resume)."""
-    from chi0.train import train_policy
-
     out = Path(out)
     if (out / "config.json").is_file() and (out / "model.safetensors").is_file():
         return out
     return Path(train_policy(dataset, out, config).checkpoint)
 
 
+def sim_eval_fn(task: str, *, trials: int, seed: int, buffer: str = "smoothing", latency: int = 0,
+                max_steps: int | None = None) -> Callable[[Path, Path], dict[str, Any]]:
+    """Simulated trials of a checkpoint as Model Arithmetic's `eval_fn(checkpoint, records) -> summary`.
+
+    A rerun starts the trials afresh (the records file is replaced)."""
+    def eval_fn(checkpoint: Path, records: Path) -> dict[str, Any]:
+        if records.exists():
+            records.unlink()
+        run_sim_trials(checkpoint, records, SimTrialConfig(task=task, trials=trials, seed=seed, buffer=buffer,
+                                                           latency=latency, max_steps=max_steps))
+        return summarise_records(records)
+
+    return eval_fn
+
+
 def default_evidence_parts(*, train_steps: int = 2000, trials: int = 10, buffer: str = "smoothing",
                            seed: int = 0, request_every: int | None = 10) -> dict[str, Any]:
     """The built-in trainer, the simulated evaluation and the deploy runtime, as DAgger evidence needs them."""
-    from chi0.deploy.jobs import load_any_policy
-    from chi0.eval.records import read_records
-    from chi0.eval.sim import SimTrialConfig, run_sim_trials
-    from chi0.train import TrainConfig
-
     def train_fn(dataset: Path, out: Path) -> Path:
         return train_checkpoint(dataset, out, TrainConfig(steps=train_steps, seed=seed))
 
@@ -90,11 +87,6 @@ def run_dagger_evidence_seeds(demos: str | Path, work: str | Path, seeds: list[i
     from seed `config.seed + 100000·s`, in `work/seed_<s>` (a single seed: in `work`); the pooled table (`work/dagger_evidence.*`) sums
     the trials of all seeds, so its standard errors cover training-seed and trial variation.
     """
-    import dataclasses
-
-    from chi0.dagger.evidence import run_dagger_evidence, write_evidence_report
-    from chi0.utils import summary_line, write_result
-
     work = Path(work)
     if len(seeds) == 1:
         cfg = dataclasses.replace(config, seed=config.seed + 100_000 * seeds[0])

@@ -14,9 +14,10 @@ from typing import Any
 
 import numpy as np
 
+from chi0.eval.summary import summarise_records
 from chi0.recipe.config import VARIANTS, RecipeConfig
 from chi0.recipe.parallel import run_parallel
-from chi0.recipe.parts import make_deploy_runner, summarise_records, train_checkpoint
+from chi0.recipe.parts import make_deploy_runner, train_checkpoint
 from chi0.recipe.runner import Step
 from chi0.utils import get_logger
 

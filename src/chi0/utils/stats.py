@@ -1,4 +1,8 @@
-"""Mean and standard error of the mean, the one summary every report in chi0 uses."""
+"""Mean and standard error of the mean, the one summary every report in chi0 uses.
+
+One rule everywhere (`chi0.eval.metrics` builds on it): SE = sample std (ddof=1) / √n, undefined
+(NaN, null in JSON) below two values — one trial says nothing about the spread.
+"""
 
 from __future__ import annotations
 
@@ -9,11 +13,11 @@ import numpy as np
 
 
 def mean_and_se(values: Iterable[float | None]) -> tuple[float, float]:
-    """(mean, sample std / √n) over the finite values; (nan, nan) when there are none, SE 0 for one."""
+    """(mean, sample std / √n) over the finite values (None and NaN are skipped); NaN SE below two."""
     v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=np.float64)
     if v.size == 0:
         return float("nan"), float("nan")
-    se = float(v.std(ddof=1) / math.sqrt(v.size)) if v.size > 1 else 0.0
+    se = float(v.std(ddof=1) / math.sqrt(v.size)) if v.size > 1 else math.nan
     return float(v.mean()), se
 
 

@@ -1,0 +1,350 @@
+"""One deployment episode: its config, the per-tick step both clocks share, and the simulated loop.
+
+Every job that runs a policy on a robot — `chi0 deploy`, the buffer × delay comparison, the
+simulated evaluation trials, DAgger's policy runner — runs the same episode: a buffer built by
+name, a safety layer sized from the robot's action bounds, then ticks. Writing that once is what
+keeps evaluation, evidence and deployment executing identical actions for identical seeds.
+
+Two clocks drive the same `TickStep`:
+
+- `run_simulated` (here) — simulated time for deterministic comparisons. A request made at tick
+  s is answered at tick s + d (the injected delay): the environment advances d control steps with
+  the buffered (or held) actions "while the policy computes", exactly as on a robot with d ticks
+  of latency, but the result depends only on seeds, never on the machine's speed.
+- `chi0.deploy.runtime.AsyncRuntime` — wall-clock time for real robots (a control thread and an
+  inference worker).
+
+Both apply the safety layer to every chunk and action, and on loss of the policy (any request
+that raises a connection error) run out the buffer, then hold the last safe action, then resume
+when requests succeed.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from chi0.deploy.buffers import ActionBuffer, make_buffer
+from chi0.deploy.safety import SafetyConfig, SafetyLayer
+from chi0.keys import STATE_KEY
+from chi0.utils import get_logger
+
+__all__ = [
+    "LOSS_ERRORS",
+    "EpisodeConfig",
+    "LatencyEstimator",
+    "PolicyUnavailable",
+    "RunResult",
+    "TickStep",
+    "env_kwargs_for",
+    "jitter_stats",
+    "robot_safety",
+    "run_episode",
+    "run_simulated",
+    "smoothness",
+]
+
+log = get_logger(__name__)
+
+
+class PolicyUnavailable(ConnectionError):
+    """The policy cannot be reached (server down, connection lost); the loop holds and retries."""
+
+
+LOSS_ERRORS: tuple[type[BaseException], ...] = (ConnectionError, OSError, TimeoutError, EOFError)
+"""Exceptions of `predict_chunk` that mean "the policy is unreachable": hold and retry, don't crash."""
+
+
+@dataclass
+class EpisodeConfig:
+    """How one episode runs: the buffer strategy, the safety limit, the clock's settings.
+
+    `delay` is the injected latency in control ticks (simulated time). Job configs
+    (`DeployConfig`, `chi0.eval.sim.SimTrialConfig`, the recipe) describe *which* episodes to run;
+    this describes how each one runs, so they all build one of these.
+    """
+
+    buffer: str = "smoothing"
+    buffer_params: dict[str, Any] = field(default_factory=dict)
+    delay: int = 0
+    max_steps: int = 400
+    request_every: int | None = None
+    """Ticks between requests (the inference rate); None = back-to-back, as soon as one returns."""
+    retry_after: int = 5
+    """Ticks to wait after a failed request before trying again."""
+    indicator: str | None = None
+    stop_on_done: bool = True
+    max_delta: float | None = 0.2
+    """Safety layer: largest joint change per control tick; None disables the limit."""
+
+
+class LatencyEstimator:
+    """Median of the last `window` round trips; converts to a delay in control ticks."""
+
+    def __init__(self, window: int = 10) -> None:
+        self._samples: deque[float] = deque(maxlen=window)
+
+    def add(self, seconds: float) -> None:
+        self._samples.append(float(seconds))
+
+    @property
+    def median_s(self) -> float | None:
+        return statistics.median(self._samples) if self._samples else None
+
+    def delay_steps(self, period_s: float) -> int:
+        """Ticks that execute while a request is in flight: ceil(median latency / period), 0 if unknown."""
+        m = self.median_s
+        return 0 if m is None else max(0, math.ceil(m / period_s - 1e-9))
+
+
+@dataclass
+class RunResult:
+    """What one run executed and what happened; `summary()` is the JSON-able part."""
+
+    actions: np.ndarray  # [T, A] executed (after safety)
+    held: np.ndarray  # [T] bool: the tick held the last safe action (buffer empty)
+    boundaries: list[int]  # ticks whose action is the first after a chunk was integrated
+    requests: int = 0
+    failures: int = 0
+    chunks_integrated: int = 0
+    chunks_ignored: int = 0
+    safety: dict[str, int] = field(default_factory=dict)
+    info: dict[str, Any] = field(default_factory=dict)
+    control_period: float = 0.02
+    tick_times: np.ndarray | None = None  # wall-clock mode: perf_counter at each tick
+    latencies_s: list[float] = field(default_factory=list)
+
+    @property
+    def steps(self) -> int:
+        return int(self.actions.shape[0])
+
+    def summary(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "steps": self.steps,
+            "requests": self.requests,
+            "failures": self.failures,
+            "chunks_integrated": self.chunks_integrated,
+            "chunks_ignored": self.chunks_ignored,
+            "held_ticks": int(self.held.sum()),
+            **self.safety,
+            **smoothness(self.actions, self.boundaries, self.control_period),
+        }
+        for key in ("is_success", "score", "retries"):
+            if key in self.info:
+                out[key] = self.info[key]
+        if self.tick_times is not None and len(self.tick_times) > 2:
+            out.update(jitter_stats(self.tick_times, self.control_period))
+        if self.latencies_s:
+            out["latency_median_ms"] = 1000 * statistics.median(self.latencies_s)
+        return out
+
+
+def smoothness(actions: np.ndarray, boundaries: list[int], period: float) -> dict[str, float]:
+    """Mean absolute jerk (|Δ³a|/dt³ averaged over ticks and joints, units/s³), the mean L2 jump
+    between consecutive actions at chunk boundaries and over all ticks (units/tick)."""
+    a = np.asarray(actions, dtype=np.float64)
+    out = {"mean_abs_jerk": float("nan"), "boundary_jump": float("nan"), "step_change": float("nan")}
+    if a.shape[0] >= 4:
+        out["mean_abs_jerk"] = float(np.abs(np.diff(a, n=3, axis=0)).mean() / period**3)
+    if a.shape[0] >= 2:
+        steps = np.linalg.norm(np.diff(a, axis=0), axis=1)  # steps[i] = |a[i+1] - a[i]|
+        out["step_change"] = float(steps.mean())
+        b = [i - 1 for i in boundaries if 1 <= i < a.shape[0]]
+        if b:
+            out["boundary_jump"] = float(steps[b].mean())
+    return out
+
+
+def jitter_stats(tick_times: np.ndarray, period: float) -> dict[str, float]:
+    """Period jitter |Δt − period| at p50/p99/max in milliseconds, and the mean achieved rate."""
+    dt = np.diff(np.asarray(tick_times, dtype=np.float64))
+    jit = np.abs(dt - period) * 1000
+    return {
+        "jitter_p50_ms": float(np.percentile(jit, 50)),
+        "jitter_p99_ms": float(np.percentile(jit, 99)),
+        "jitter_max_ms": float(jit.max()),
+        "rate_hz": float(1.0 / dt.mean()),
+    }
+
+
+def robot_safety(robot: Any, action_dim: int | None, max_delta: float | None) -> SafetyLayer:
+    """Safety limits from the robot's action bounds (when it has them) and a max change per tick."""
+    limits = getattr(robot, "action_limits", None)
+    lo, hi = (None, None) if limits is None else (limits[0].tolist(), limits[1].tolist())
+    return SafetyLayer(SafetyConfig(lower=lo, upper=hi, max_delta=max_delta, action_dim=action_dim))
+
+
+def env_kwargs_for(policy: Any) -> dict[str, Any]:
+    """Ask the simulator for what the policy consumes: pixels for its cameras at its image size."""
+    meta = policy.metadata
+    if not meta.cameras:
+        return {"obs": "state"}
+    kw: dict[str, Any] = {"obs": "pixels", "cameras": tuple(meta.cameras)}
+    shape = (meta.extra or {}).get("image_shape")
+    if shape and len(shape) == 3:
+        kw["image_size"] = (int(shape[1]), int(shape[2]))
+    return kw
+
+
+def policy_action_dim(policy: Any) -> int | None:
+    """The policy's action dimension when its metadata states one (0 and missing mean "unknown")."""
+    return getattr(getattr(policy, "metadata", None), "action_dim", None) or None
+
+
+class TickStep:
+    """The per-tick body both clocks share: land a chunk, execute one action, record the run.
+
+    `land` checks a chunk with the safety layer and integrates it into the buffer (True when the
+    buffer took it as a new chunk); `act` filters the popped action (or holds the last safe one,
+    or — before anything was executed — the robot's current joint state), commands the robot and
+    records it, marking the first executed action after a new chunk as a chunk boundary. The
+    caller owns the clock and any locking around the buffer.
+    """
+
+    def __init__(self, robot: Any, buffer: ActionBuffer, safety: SafetyLayer, action_dim: int | None, *,
+                 require_action: bool = True) -> None:
+        self.robot = robot
+        self.buffer = buffer
+        self.safety = safety
+        self.action_dim = action_dim
+        self.require_action = require_action
+        """True: a tick with nothing to execute or hold is an error (simulated time); False: skip it."""
+        self.actions: list[np.ndarray] = []
+        self.held: list[bool] = []
+        self.boundaries: list[int] = []
+
+    def land(self, chunk: Any, obs_step: int) -> bool:
+        ok = self.safety.check_chunk(chunk)
+        if ok is None:
+            log.warning("tick %d: chunk dropped by the safety layer (non-finite or wrong shape)", self.buffer.t)
+            return False
+        before = self.buffer.integrated
+        self.buffer.integrate(ok, obs_step=obs_step)
+        return self.buffer.integrated > before
+
+    def _hold_action(self) -> np.ndarray | None:
+        """With nothing ever executed, holding means commanding the robot's current joint state."""
+        held = self.safety.filter(None)
+        if held is not None:
+            return held
+        state = self.robot.observe().get(STATE_KEY)
+        if state is None:
+            return None
+        state = np.asarray(state, dtype=np.float32)
+        if self.action_dim is not None and state.shape != (self.action_dim,):
+            return None
+        return self.safety.filter(state)
+
+    def act(self, action: np.ndarray | None, fresh: bool) -> bool:
+        """Execute `action` (popped from the buffer; None = empty). Returns whether `fresh` (a new
+        chunk landed) is still to be marked, i.e. this tick only held."""
+        safe = self.safety.filter(action)
+        is_held = action is None
+        if safe is None:
+            safe = self._hold_action()
+            is_held = True
+        if safe is None:
+            if self.require_action:
+                raise RuntimeError("no action to hold: the robot's observation has no usable 'observation.state'")
+            return fresh
+        self.robot.act(safe)
+        if fresh and not is_held:
+            self.boundaries.append(len(self.actions))
+            fresh = False
+        self.actions.append(safe)
+        self.held.append(is_held)
+        return fresh
+
+    def result(self, *, requests: int, failures: int, control_period: float, **extra: Any) -> RunResult:
+        return RunResult(
+            actions=np.stack(self.actions) if self.actions else np.zeros((0, self.action_dim or 0), np.float32),
+            held=np.asarray(self.held, dtype=bool),
+            boundaries=self.boundaries,
+            requests=requests,
+            failures=failures,
+            chunks_integrated=self.buffer.integrated,
+            chunks_ignored=self.buffer.ignored,
+            safety=self.safety.stats(),
+            info=dict(getattr(self.robot, "info", {}) or {}),
+            control_period=control_period,
+            **extra,
+        )
+
+
+def run_simulated(
+    policy: Any,
+    robot: Any,
+    buffer: ActionBuffer,
+    *,
+    config: EpisodeConfig | None = None,
+    safety: SafetyLayer | None = None,
+    on_tick: Callable[[int], None] | None = None,
+) -> RunResult:
+    """Drive `robot` with `policy` through `buffer` in simulated time (deterministic).
+
+    At tick t: a chunk due now is checked and integrated; if none is in flight and the buffer wants
+    one, the policy is asked (with the pending prefix and the estimated delay when the buffer uses
+    RTC) and its answer is due at t + delay; then one action is popped, passed through the safety
+    layer (or the last safe action held) and executed. `on_tick(t)` runs first each tick (tests use
+    it to kill and restart a server). `config.buffer` and `config.max_delta` are not read here:
+    the caller passes the built `buffer` and `safety` (`run_episode` builds them from the config).
+    """
+    cfg = config or EpisodeConfig()
+    if cfg.delay < 0:
+        raise ValueError(f"delay: must be >= 0 ticks, got {cfg.delay}")
+    safety = safety or SafetyLayer()
+    step = TickStep(robot, buffer, safety, getattr(getattr(policy, "metadata", None), "action_dim", None))
+    est = LatencyEstimator()
+    in_flight: tuple[int, int, np.ndarray] | None = None  # (due tick, observed tick, chunk)
+    next_request = 0
+    requests = failures = 0
+    fresh = False
+    for t in range(cfg.max_steps):
+        if on_tick is not None:
+            on_tick(t)
+        if in_flight is not None and in_flight[0] <= t:
+            fresh |= step.land(in_flight[2], in_flight[1])
+            in_flight = None
+        if in_flight is None and t >= next_request and buffer.needs_chunk():
+            obs = robot.observe()
+            prefix = buffer.pending() if buffer.uses_prefix and len(buffer) else None
+            delay_est = est.delay_steps(1.0) if est.median_s is not None else cfg.delay
+            requests += 1
+            try:
+                chunk = policy.predict_chunk(obs, prefix=prefix, delay=delay_est, indicator=cfg.indicator)
+            except LOSS_ERRORS as exc:
+                failures += 1
+                next_request = t + max(1, cfg.retry_after)
+                log.info("tick %d: policy unavailable (%s); holding and retrying", t, exc)
+            else:
+                est.add(cfg.delay)  # simulated round trip, in ticks
+                if cfg.request_every:
+                    next_request = t + cfg.request_every
+                if cfg.delay == 0:
+                    fresh |= step.land(chunk, buffer.t)
+                else:
+                    in_flight = (t + cfg.delay, buffer.t, np.asarray(chunk))
+        fresh = step.act(buffer.pop(), fresh)
+        if cfg.stop_on_done and getattr(robot, "done", False):
+            break
+    return step.result(requests=requests, failures=failures,
+                       control_period=float(getattr(robot, "control_period", 0.02)))
+
+
+def run_episode(policy: Any, robot: Any, config: EpisodeConfig | None = None, *,
+                on_tick: Callable[[int], None] | None = None) -> RunResult:
+    """One simulated-time episode of `policy` on an already reset `robot`, as `config` says.
+
+    A fresh buffer and a fresh safety layer (no held action from an earlier episode) are built
+    for every episode, so episodes with the same seeds execute the same actions in every job.
+    """
+    cfg = config or EpisodeConfig()
+    buffer = make_buffer(cfg.buffer, **cfg.buffer_params)
+    safety = robot_safety(robot, policy_action_dim(policy), cfg.max_delta)
+    return run_simulated(policy, robot, buffer, config=cfg, safety=safety, on_tick=on_tick)
