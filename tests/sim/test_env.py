@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from chi0.sim import FAILURE_STATES, MILESTONES, NUM_STAGES, TASKS, advance, make_env, step_with_latency
+from chi0.sim import FAILURE_STATES, MILESTONES, NUM_STAGES, TASKS, make_env
 from chi0.sim.tasks import _REGIONS, INITS, TASK_SPECS
 
 
@@ -101,36 +101,6 @@ def test_bad_input_errors() -> None:
     clip_env.reset(seed=0)
     clip_env.step(far)  # explicit opt-in clips instead
     assert clip_env.last_action[6] == pytest.approx(1.0)
-
-
-def test_latency_advances_exactly_d_steps() -> None:
-    env = make_env("transfer_cube")
-    obs, info = env.reset(seed=0)
-    hold = env.current_action()
-    calls = []
-
-    def next_action() -> np.ndarray:
-        calls.append(1)
-        return hold
-
-    for d in (0, 1, 7):
-        before = env.step_count
-        res = advance(env, next_action, d, observation=obs, info=info)
-        assert env.step_count - before == d == res.steps == len(res.actions)
-        obs = res.observation
-    assert len(calls) == 8
-    seen = []
-    out, res = step_with_latency(env, obs, lambda o: seen.append(o["observation.state"].copy()) or "chunk",
-                                 next_action, 3)
-    assert out == "chunk" and res.steps == 3
-    np.testing.assert_array_equal(seen[0], obs["observation.state"])  # the policy saw the pre-delay obs
-    with pytest.raises(ValueError, match="delay"):
-        advance(env, next_action, -1)
-    # the episode end stops the advance early and is reported
-    short = make_env("transfer_cube", max_steps=4)
-    short.reset(seed=0)
-    res = advance(short, lambda: short.current_action(), 10)
-    assert res.steps == 4 and res.truncated and res.done
 
 
 def test_state_roundtrip_is_deterministic() -> None:

@@ -20,7 +20,6 @@ if "mujoco" not in _sys.modules and not _os.environ.get("MUJOCO_GL"):
 from chi0.sim.env import ACTION_DIM, CAMERAS, AlohaSimEnv, make_env
 from chi0.sim.expert import Expert, make_expert
 from chi0.sim.failures import FAILURE_STATES
-from chi0.sim.latency import advance, step_with_latency
 from chi0.sim.mirror import aloha_mirror_sign_map, mirror_episode
 from chi0.sim.perturb import Perturbations
 from chi0.sim.tasks import INITS, MILESTONES, NUM_STAGES, TASK_PROMPTS, TASKS
@@ -37,13 +36,11 @@ __all__ = [
     "AlohaSimEnv",
     "Expert",
     "Perturbations",
-    "advance",
     "aloha_mirror_sign_map",
     "make_env",
     "make_expert",
     "mirror_episode",
     "replay_dataset",
-    "step_with_latency",
 ]
 
 
