@@ -24,6 +24,8 @@ import torch
 
 from chi0.advantage.model import AdvantageEstimator, load_estimator
 from chi0.advantage.table import EpisodeTable, load_table
+from chi0.data import open_dataset, with_columns
+from chi0.data.tools import check_destination
 from chi0.keys import with_indicator
 from chi0.utils import get_logger, progress, summary_line, write_result
 
@@ -164,22 +166,6 @@ def label_table(model: AdvantageEstimator, table: EpisodeTable, *, interval: int
     return adv, flags, figures
 
 
-def check_destination(out: str | os.PathLike[str] | None, in_place: bool) -> None:
-    if in_place == (out is not None):
-        raise ValueError("give exactly one of --out DATASET2 or --in-place")
-
-
-def write_columns(root: Path, out: str | os.PathLike[str] | None, columns: dict[str, Any], *,
-                  task_fn: Any = None, in_place: bool = False, overwrite: bool = False) -> Path:
-    """`chi0.data.with_columns` into `out`, or in place (the new dataset replaces `root` once complete)."""
-    from chi0.data import with_columns
-
-    check_destination(out, in_place)
-    if in_place:
-        return Path(with_columns(root, root, columns, task_fn=task_fn, overwrite=True))
-    return Path(with_columns(root, out, columns, task_fn=task_fn, overwrite=overwrite))
-
-
 def label_dataset(root: str | os.PathLike[str], estimator: str | os.PathLike[str] | AdvantageEstimator,
                   out: str | os.PathLike[str] | None = None, *, interval: int = 50, top: float = 0.3,
                   per_stage: bool = False, in_place: bool = False, overwrite: bool = False,
@@ -190,8 +176,6 @@ def label_dataset(root: str | os.PathLike[str], estimator: str | os.PathLike[str
     layer's `with_columns`); with `in_place` the source folder is replaced by the labelled one
     only once that is complete.
     """
-    from chi0.data import open_dataset
-
     check_top(top)
     root = Path(root)
     check_destination(out, in_place)
@@ -214,7 +198,7 @@ def label_dataset(root: str | os.PathLike[str], estimator: str | os.PathLike[str
     def task_fn(task: str, episode_index: int, frame_index: int) -> str:
         return advantage_prompt(task, bool(flags[episode_index][frame_index]))
 
-    written = write_columns(root, out, columns, task_fn=task_fn, in_place=in_place, overwrite=overwrite)
+    written = with_columns(root, out, columns, task_fn=task_fn, in_place=in_place, overwrite=overwrite)
     result = {"dataset": str(root), "out": str(written), "estimator": str(estimator) if not isinstance(
         estimator, AdvantageEstimator) else "in-memory", "variant": cfg.variant, **figures,
         "wall_s": time.perf_counter() - t0}

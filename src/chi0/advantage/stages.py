@@ -26,7 +26,11 @@ from typing import Any, Literal
 
 import numpy as np
 
+from chi0.advantage.table import ANNOTATION_FILE
+from chi0.data import open_dataset, with_columns
 from chi0.data.progress import STAGE_COLUMNS, stage_column_specs, stage_progress, time_progress
+from chi0.data.tools import check_destination
+from chi0.utils import write_result
 
 Unit = Literal["frames", "seconds"]
 
@@ -225,21 +229,15 @@ def annotate_dataset(root: str | os.PathLike[str], boundaries: str | os.PathLike
     Returns the job's result dict (also written to `<out>/meta/chi0_stage_annotation.json`,
     which records `num_stages` for later jobs).
     """
-    from chi0.advantage.labeling import check_destination, write_columns
-    from chi0.advantage.table import ANNOTATION_FILE
-    from chi0.data import open_dataset
-
     check_destination(out, in_place)
     root = Path(root)
-    from chi0.utils import write_result
-
     ds = open_dataset(root)
     lengths = list(ds.episode_lengths)
     sb = read_boundaries(boundaries, episode_lengths=lengths, fps=float(ds.fps), num_stages=num_stages, unit=unit)
     per_ep = [episode_stage_columns(n, sb.for_episode(e), sb.num_stages) for e, n in enumerate(lengths)]
     specs = stage_column_specs()
     columns = {name: (specs[name], [cols[name] for cols in per_ep]) for name in STAGE_COLUMNS}
-    out_path = write_columns(root, out, columns, in_place=in_place, overwrite=overwrite)
+    out_path = with_columns(root, out, columns, in_place=in_place, overwrite=overwrite)
     stage_frames = np.bincount(np.concatenate([c["stage_index"] for c in per_ep]), minlength=sb.num_stages)
     result = {"dataset": str(root), "out": str(out_path), "num_stages": sb.num_stages,
               "episodes": len(lengths), "frames": int(sum(lengths)), "frames_per_stage": stage_frames.tolist()}

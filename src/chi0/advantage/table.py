@@ -17,7 +17,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+import torch.nn.functional as F
 
+from chi0.data import open_dataset
 from chi0.data.progress import stage_progress, time_progress
 from chi0.keys import ENV_KEY, STATE_KEY
 
@@ -120,9 +123,6 @@ def _resize_images(frames: np.ndarray, size: tuple[int, int] | None) -> np.ndarr
     """uint8 [T, H, W, 3] -> uint8 [T, h, w, 3] (area interpolation) unless already that size."""
     if size is None or tuple(frames.shape[1:3]) == tuple(size):
         return frames
-    import torch
-    import torch.nn.functional as F
-
     x = torch.from_numpy(frames).permute(0, 3, 1, 2).float()
     y = F.interpolate(x, size=tuple(size), mode="area")
     return y.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).numpy()
@@ -174,8 +174,6 @@ def load_table(dataset: Any, *, episodes: Sequence[int] | None = None,
     are read frame by frame and resized to `image_size`.
     """
     if isinstance(dataset, str | os.PathLike):
-        from chi0.data import open_dataset
-
         dataset = open_dataset(dataset)
     features = dataset.features
     root = getattr(dataset, "root", "dataset")

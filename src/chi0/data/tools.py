@@ -151,16 +151,29 @@ def merge_datasets(roots: Sequence[Dataset | PathLike], out: PathLike, *, overwr
                          desc="merge")
 
 
-def with_columns(src_root: Dataset | PathLike, out_root: PathLike,
+def check_destination(out_root: PathLike | None, in_place: bool) -> None:
+    """A job that writes a dataset either to a new folder or in place, never both or neither."""
+    if in_place == (out_root is not None):
+        raise ValueError("give exactly one of --out DATASET2 or --in-place")
+
+
+def with_columns(src_root: Dataset | PathLike, out_root: PathLike | None,
                  columns: dict[str, tuple[dict[str, Any], Sequence[np.ndarray]]], *,
-                 task_fn: Callable[[str, int, int], str] | None = None, overwrite: bool = False) -> Path:
+                 task_fn: Callable[[str, int, int], str] | None = None, overwrite: bool = False,
+                 in_place: bool = False) -> Path:
     """A new v3.0 dataset equal to the source plus extra/replaced per-frame columns.
 
     `columns`: name -> (feature spec {"dtype", "shape", "names"}, one [T, ...] array per episode).
     `task_fn(task, episode_index, frame_index) -> str` rewrites each frame's task (e.g. appending
     ", Advantage: positive"). Stats are recomputed; videos are copied, not re-encoded. `out_root` may equal
-    the source when `overwrite=True` (the new dataset replaces it only once complete).
+    the source when `overwrite=True`; `in_place=True` (with `out_root=None`) replaces the source. Either way
+    the new dataset replaces the old one only once complete.
     """
+    if in_place:
+        check_destination(out_root, in_place)
+        out_root, overwrite = _as_dataset(src_root).root, True
+    elif out_root is None:
+        check_destination(out_root, in_place)
     ds = _as_dataset(src_root)
     feats = _user_features(ds)
     for name, (spec, per_episode) in columns.items():
@@ -187,4 +200,4 @@ def with_columns(src_root: Dataset | PathLike, out_root: PathLike,
                          columns=cols, task_fn=task_fn, desc="with_columns")
 
 
-__all__ = ["copy_episodes", "merge_datasets", "select_episodes", "split_dataset", "with_columns"]
+__all__ = ["check_destination", "copy_episodes", "merge_datasets", "select_episodes", "split_dataset", "with_columns"]
