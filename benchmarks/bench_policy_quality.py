@@ -90,10 +90,10 @@ def main() -> int:
         collect(data, CollectConfig(task=args.task, episodes=args.demos, seed=0, obs="state"))
     collect_s = time.perf_counter() - t0
     if args.eval_only:
-        from chi0.train.fit import RESULT_FILE
+        from chi0.policy.folder import TRAIN_RESULT_FILE
         from chi0.utils import read_json
 
-        r = read_json(work / "policy" / RESULT_FILE)
+        r = read_json(work / "policy" / TRAIN_RESULT_FILE)
         result = argparse.Namespace(train_time_s=r["train_time_s"], steps=r["steps"], final_loss=r["final_loss"],
                                     val_loss=r["val_loss"], samples_per_s=r["samples_per_s"],
                                     stopped_early=r["stopped_early"])

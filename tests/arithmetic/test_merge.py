@@ -50,6 +50,18 @@ def test_output_keeps_first_candidate_layout_and_copies_files(chi0_candidates, t
     assert res.copied_tensors == 2 and res.mixed_tensors == 7 + 8  # weights' floats + 8 stats
 
 
+def test_merge_writes_its_own_provenance_not_a_candidates_training_files(chi0_candidates, tmp_path):
+    for name in ("train_result.json", "loss_curve.png", "train_log.jsonl"):
+        (chi0_candidates[0] / name).write_text("candidate 0's training run\n")
+    res = merge_checkpoints(chi0_candidates, [1, 1, 2], tmp_path / "m")
+    out = tmp_path / "m"
+    assert not any((out / n).exists() for n in ("train_result.json", "loss_curve.png", "train_log.jsonl"))
+    prov = json.loads((out / "merge_result.json").read_text())
+    assert prov["candidates"] == [str(c) for c in chi0_candidates]
+    assert prov["alpha"] == pytest.approx([0.25, 0.25, 0.5]) and prov["method"] == "linear"
+    assert "merge_result.json" in res.files and "notes.txt" in res.copied_files
+
+
 def test_streaming_equals_naive_exactly(chi0_candidates, tmp_path):
     weights = [0.2, 0.5, 0.3]
     stream = merge_checkpoints(chi0_candidates, weights, tmp_path / "s", chunk_elements=25).out

@@ -22,6 +22,10 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from chi0.policy.backbone import build_backbone, load_backbone
+from chi0.policy.folder import CONFIG_FILE, MODEL_FILE, read_safetensors, write_safetensors
+from chi0.utils import read_json, write_json
+
 Variant = Literal["stage", "direct", "value"]
 VARIANTS: tuple[str, ...] = ("stage", "direct", "value")
 CHECKPOINT_TAG = "chi0_advantage_estimator"
@@ -102,8 +106,6 @@ def _pretrained_encoder(cfg: EstimatorConfig) -> nn.Module:
     When building for training the weights come from `backbone_path`; a saved estimator
     rebuilds the architecture from `backbone_config` and gets every weight from its own file.
     """
-    from chi0.policy.backbone import build_backbone, load_backbone
-
     if cfg.backbone_config is None:
         backbone, arch = load_backbone(cfg.backbone_path)  # type: ignore[arg-type]
         cfg.backbone_config = dict(arch)
@@ -228,27 +230,18 @@ class EstimatorCheckpoint:
 def save_estimator(model: AdvantageEstimator, out_dir: str | os.PathLike[str],
                    training: dict[str, Any] | None = None) -> Path:
     """Write `config.json` + `model.safetensors` (atomically, each file) into `out_dir`."""
-    from safetensors.torch import save
-
-    from chi0.utils import atomic_write_bytes, write_json
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    atomic_write_bytes(out / "model.safetensors", save(tensors))
+    write_safetensors(out / MODEL_FILE, model.state_dict())
     cfg = asdict(model.config)
-    write_json(out / "config.json", {CHECKPOINT_TAG: 1, "config": cfg, "training": training or {}})
+    write_json(out / CONFIG_FILE, {CHECKPOINT_TAG: 1, "config": cfg, "training": training or {}})
     return out
 
 
 def load_estimator(path: str | os.PathLike[str], device: str | torch.device = "cpu") -> AdvantageEstimator:
     """Load an estimator folder written by `save_estimator` (or by `chi0 advantage train`)."""
-    from safetensors.torch import load_file
-
-    from chi0.utils import read_json
-
     path = Path(path)
-    cfg_path = path / "config.json"
+    cfg_path = path / CONFIG_FILE
     if not cfg_path.is_file():
         raise FileNotFoundError(f"{cfg_path}: estimator config not found (is {path} an estimator folder?)")
     meta = read_json(cfg_path)
@@ -257,10 +250,10 @@ def load_estimator(path: str | os.PathLike[str], device: str | torch.device = "c
     known = set(EstimatorConfig.__dataclass_fields__)
     cfg = EstimatorConfig(**{k: v for k, v in meta["config"].items() if k in known})
     model = AdvantageEstimator(cfg)
-    weights = path / "model.safetensors"
+    weights = path / MODEL_FILE
     if not weights.is_file():
         raise FileNotFoundError(f"{weights}: estimator weights not found")
-    state = load_file(str(weights))
+    state = read_safetensors(weights)
     missing, unexpected = model.load_state_dict(state, strict=False)
     if missing or unexpected:
         raise KeyError(f"{weights}: weights do not match config (missing {missing[:5]}, unexpected {unexpected[:5]})")

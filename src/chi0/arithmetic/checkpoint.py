@@ -11,7 +11,9 @@ Three layouts are understood, and a merge keeps the layout of its inputs:
   `model.safetensors` or a sharded index, as openpi's PyTorch port writes them.
 
 Weight tensors are merged with the chosen method; statistics files are always mixed
-linearly with the same α; every other top-level file is copied from the first candidate.
+linearly with the same α; every other top-level file is copied from the first candidate, except
+a chi0 candidate's training provenance (log, loss curve, train result): a merge was not trained,
+so it writes its own provenance (`merge_result.json`) instead.
 """
 
 from __future__ import annotations
@@ -22,10 +24,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from chi0.arithmetic.safetensors_io import SafetensorsFile
+from chi0.policy.folder import (
+    CHECKPOINT_TAG,
+    CONFIG_FILE,
+    MODEL_FILE,
+    MODEL_INDEX_FILE,
+    STATS_FILE,
+    TRAINING_FILES,
+)
 
-INDEX_NAME = "model.safetensors.index.json"
-WEIGHTS_NAME = "model.safetensors"
-CHI0_STATS_NAME = "stats.safetensors"
 COPIED_DIRS = ("assets",)  # openpi keeps norm stats / assets here; copied from the first candidate
 
 
@@ -61,11 +68,11 @@ class Checkpoint:
             declared = self.index.get("weight_map", {})
             for key, fname in declared.items():
                 if mapping.get(key) != fname:
-                    raise ValueError(f"{self.root / INDEX_NAME}: tensor {key!r} is listed in {fname} "
+                    raise ValueError(f"{self.root / MODEL_INDEX_FILE}: tensor {key!r} is listed in {fname} "
                                      f"but found in {mapping.get(key)}")
             extra = set(mapping) - set(declared)
             if extra:
-                raise ValueError(f"{self.root / INDEX_NAME}: tensor {sorted(extra)[0]!r} is in "
+                raise ValueError(f"{self.root / MODEL_INDEX_FILE}: tensor {sorted(extra)[0]!r} is in "
                                  f"{self.root / mapping[sorted(extra)[0]]} but not in the index")
         return mapping
 
@@ -73,10 +80,12 @@ class Checkpoint:
         """Top-level files (and `assets/`) that are copied, not merged, into the output."""
         if self.single_file:
             return []
-        tensor_files = set(self.weight_files) | set(self.stats_files) | {INDEX_NAME}
+        not_copied = set(self.weight_files) | set(self.stats_files) | {MODEL_INDEX_FILE}
+        if self.format == "chi0":
+            not_copied |= set(TRAINING_FILES)  # a merge writes its own provenance instead
         names = []
         for p in sorted(self.root.iterdir()):
-            if p.name.startswith(".tmp-") or p.name in tensor_files:
+            if p.name.startswith(".tmp-") or p.name in not_copied:
                 continue
             if p.is_file() or (p.is_dir() and p.name in COPIED_DIRS):
                 names.append(p.name)
@@ -96,7 +105,7 @@ def _read_json(path: Path) -> dict:
 
 
 def _weight_files(root: Path) -> tuple[list[str], dict | None]:
-    index_path = root / INDEX_NAME
+    index_path = root / MODEL_INDEX_FILE
     if index_path.is_file():
         index = _read_json(index_path)
         if "weight_map" not in index:
@@ -106,9 +115,9 @@ def _weight_files(root: Path) -> tuple[list[str], dict | None]:
             if not (root / name).is_file():
                 raise FileNotFoundError(f"{root / name}: shard listed in {index_path} not found")
         return files, index
-    if (root / WEIGHTS_NAME).is_file():
-        return [WEIGHTS_NAME], None
-    raise FileNotFoundError(f"{root}: no {WEIGHTS_NAME} or {INDEX_NAME}")
+    if (root / MODEL_FILE).is_file():
+        return [MODEL_FILE], None
+    raise FileNotFoundError(f"{root}: no {MODEL_FILE} or {MODEL_INDEX_FILE}")
 
 
 def _lerobot_stats_files(root: Path) -> list[str]:
@@ -135,10 +144,10 @@ def open_checkpoint(path: str | os.PathLike[str]) -> Checkpoint:
     if not path.is_dir():
         raise FileNotFoundError(f"{path}: checkpoint not found")
     weights, index = _weight_files(path)
-    config_path = path / "config.json"
+    config_path = path / CONFIG_FILE
     config = _read_json(config_path) if config_path.is_file() else {}
-    if config.get("chi0_checkpoint"):
-        stats = [CHI0_STATS_NAME] if (path / CHI0_STATS_NAME).is_file() else []
+    if config.get(CHECKPOINT_TAG):
+        stats = [STATS_FILE] if (path / STATS_FILE).is_file() else []
         return Checkpoint(path=path, format="chi0", root=path, weight_files=weights, index=index,
                           stats_files=stats)
     lerobot_stats = _lerobot_stats_files(path)

@@ -35,7 +35,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from chi0.arithmetic.checkpoint import INDEX_NAME, WEIGHTS_NAME, Checkpoint, open_checkpoint
+from chi0.arithmetic.checkpoint import Checkpoint, open_checkpoint
 from chi0.arithmetic.safetensors_io import (
     DTYPE_SIZES,
     DTYPES,
@@ -47,7 +47,8 @@ from chi0.arithmetic.safetensors_io import (
     is_float,
     pread_exact,
 )
-from chi0.utils import atomic_dir, get_logger, progress, write_json
+from chi0.policy.folder import MERGE_RESULT_FILE, MODEL_FILE, MODEL_INDEX_FILE
+from chi0.utils import atomic_dir, get_logger, progress, write_json, write_result
 
 log = get_logger(__name__)
 
@@ -268,7 +269,7 @@ class MergeResult:
 
 
 def _output_layout(ref: Checkpoint, ref_map: dict[str, str], max_shard_bytes: int | None,
-                   single_name: str = WEIGHTS_NAME) -> dict[str, list[str]]:
+                   single_name: str = MODEL_FILE) -> dict[str, list[str]]:
     """Output weight file -> keys. Default: the first candidate's sharding; else re-shard by size."""
     if max_shard_bytes is None:
         layout: dict[str, list[str]] = {}
@@ -286,7 +287,7 @@ def _output_layout(ref: Checkpoint, ref_map: dict[str, str], max_shard_bytes: in
         shards[-1].append(k)
         size += nb
     if len(shards) == 1:
-        return {WEIGHTS_NAME: shards[0]}
+        return {MODEL_FILE: shards[0]}
     n = len(shards)
     return {f"model-{i + 1:05d}-of-{n:05d}.safetensors": keys for i, keys in enumerate(shards)}
 
@@ -549,7 +550,7 @@ def write_merged(candidates: Sequence[str | os.PathLike[str] | Checkpoint], weig
         _check_same_tensors([ckpts[0], base_ck], [maps[0], base_map], "base weights")
     stats = _stats_maps(ckpts)
     ref = ckpts[0]
-    layout = _output_layout(ref, maps[0], max_shard_bytes, single_file_name or WEIGHTS_NAME)
+    layout = _output_layout(ref, maps[0], max_shard_bytes, single_file_name or MODEL_FILE)
     merger = _Merger(ckpts, alpha, method, base_ck, scale, density, chunk_elements, acc_dtype)
     files = [(target / out_name, keys, maps, base_map, method) for out_name, keys in layout.items()]
     files += [(target / name, list(smaps[0]), smaps, None, "linear") for name, smaps in zip(ref.stats_files, stats)]
@@ -576,8 +577,8 @@ def write_merged(candidates: Sequence[str | os.PathLike[str] | Checkpoint], weig
         weight_map = {k: fname for fname, keys in layout.items() for k in keys}
         meta = dict((ref.index or {}).get("metadata", {}))
         meta["total_size"] = sum(ref.file(maps[0][k]).tensors[k].nbytes for k in weight_map)
-        write_json(target / INDEX_NAME, {"metadata": meta, "weight_map": weight_map})
-        result.files.append(INDEX_NAME)
+        write_json(target / MODEL_INDEX_FILE, {"metadata": meta, "weight_map": weight_map})
+        result.files.append(MODEL_INDEX_FILE)
     for name in ref.copied_files():
         src = ref.root / name
         if src.is_dir():
@@ -590,6 +591,13 @@ def write_merged(candidates: Sequence[str | os.PathLike[str] | Checkpoint], weig
     result.num_tensors = merger.mixed + merger.copied
     result.mixed_tensors, result.copied_tensors = merger.mixed, merger.copied
     result.seconds = time.perf_counter() - t0
+    if ref.format == "chi0" and single_file_name is None:
+        # The merge's own provenance, in place of the candidates' training logs it does not copy.
+        write_result(target / MERGE_RESULT_FILE, "merge.checkpoint", {
+            "candidates": [str(ck.path) for ck in ckpts], "alpha": result.alpha, "method": method,
+            "base": None if base is None else str(base), "accumulate": accumulate,
+            "mixed_tensors": result.mixed_tensors, "copied_tensors": result.copied_tensors})
+        result.files.append(MERGE_RESULT_FILE)
     return result
 
 
@@ -661,5 +669,5 @@ def merge_naive(candidates: Sequence[str | os.PathLike[str]], weights: Sequence[
         wmap = ref.weight_map() if files is ref.weight_files else {k: files[0] for k in merged}
         for fname in files:
             part = {k: merged[k] for k, f in wmap.items() if f == fname and k in merged}
-            save_file(part, str(out / (WEIGHTS_NAME if ref.single_file else fname)))
+            save_file(part, str(out / (MODEL_FILE if ref.single_file else fname)))
     return out

@@ -9,9 +9,9 @@ from chi0.policy.checkpoint import (
     read_checkpoint_config,
     save_checkpoint,
     save_stats,
-    write_safetensors,
 )
 from chi0.policy.config import PolicyConfig
+from chi0.policy.folder import read_safetensors, write_safetensors
 from chi0.policy.model import FlowMatchingPolicy
 from chi0.policy.protocol import Indicator, Observation, Policy, PolicyMetadata
 from chi0.policy.rtc import guidance_weight, prefix_weights
@@ -33,6 +33,7 @@ __all__ = [
     "load_stats",
     "prefix_weights",
     "read_checkpoint_config",
+    "read_safetensors",
     "save_backbone",
     "save_checkpoint",
     "save_stats",

@@ -14,9 +14,9 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors.torch import load_file, save_file
 from torch import nn
 
+from chi0.policy.folder import CONFIG_FILE, MODEL_FILE, read_safetensors, write_safetensors
 from chi0.utils import atomic_dir, read_json, write_json
 
 ARCHITECTURES = ("chi0_resnet",)
@@ -109,9 +109,9 @@ def read_backbone_config(folder: str | os.PathLike[str]) -> dict[str, Any]:
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"backbone folder {folder}: not found")
-    cfg = read_json(folder / "config.json")
+    cfg = read_json(folder / CONFIG_FILE)
     if not isinstance(cfg, dict):
-        raise ValueError(f"{folder / 'config.json'}: expected a JSON object")
+        raise ValueError(f"{folder / CONFIG_FILE}: expected a JSON object")
     return cfg
 
 
@@ -120,10 +120,10 @@ def load_backbone(folder: str | os.PathLike[str]) -> tuple[ResNetBackbone, dict[
     folder = Path(folder)
     cfg = read_backbone_config(folder)
     module = build_backbone(cfg)
-    weights = folder / "model.safetensors"
+    weights = folder / MODEL_FILE
     if not weights.is_file():
-        raise FileNotFoundError(f"backbone folder {folder}: missing model.safetensors")
-    state = load_file(str(weights))
+        raise FileNotFoundError(f"backbone folder {folder}: missing {MODEL_FILE}")
+    state = read_safetensors(weights)
     expected = module.state_dict()
     missing = sorted(set(expected) - set(state))
     unexpected = sorted(set(state) - set(expected))
@@ -141,7 +141,6 @@ def save_backbone(folder: str | os.PathLike[str], module: ResNetBackbone, config
                   *, overwrite: bool = False) -> Path:
     """Write a backbone folder (config.json + model.safetensors) atomically."""
     with atomic_dir(folder, overwrite=overwrite) as tmp:
-        write_json(tmp / "config.json", config)
-        save_file({k: v.detach().contiguous() for k, v in module.state_dict().items()},
-                  str(tmp / "model.safetensors"))
+        write_json(tmp / CONFIG_FILE, config)
+        write_safetensors(tmp / MODEL_FILE, module.state_dict())
     return Path(folder)

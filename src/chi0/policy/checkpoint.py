@@ -1,4 +1,5 @@
-"""Checkpoint folders: `config.json`, `model.safetensors` (or shards + index), `stats.safetensors`.
+"""Policy checkpoint folders (layout: `chi0.policy.folder`): `config.json`, `model.safetensors`
+(or shards + index), `stats.safetensors`.
 
 No pickle anywhere: tensors go to safetensors, metadata to JSON, each file written
 atomically; `config.json` is written last so its presence marks a complete checkpoint.
@@ -15,35 +16,20 @@ from typing import Any
 
 import numpy as np
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load as st_load
-from safetensors.torch import save as st_save
 
 from chi0.policy.config import POLICY_TYPE, PolicyConfig
-from chi0.utils import atomic_write_bytes, read_json, write_json
-
-CHECKPOINT_VERSION = 1
-CONFIG_FILE = "config.json"
-MODEL_FILE = "model.safetensors"
-MODEL_INDEX_FILE = "model.safetensors.index.json"
-STATS_FILE = "stats.safetensors"
-
-
-def _read_safetensors(path: Path) -> dict[str, torch.Tensor]:
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: file not found")
-    try:
-        return st_load(path.read_bytes())
-    except (SafetensorError, ValueError) as exc:
-        raise ValueError(f"{path}: not a valid safetensors file ({exc})") from None
-
-
-def write_safetensors(path: str | os.PathLike[str], tensors: Mapping[str, torch.Tensor],
-                      metadata: dict[str, str] | None = None) -> Path:
-    """Write tensors to a safetensors file atomically (contiguous CPU copies)."""
-    data = {k: v.detach().to("cpu").contiguous() for k, v in tensors.items()}
-    atomic_write_bytes(path, st_save(data, metadata=metadata))
-    return Path(path)
+from chi0.policy.folder import (
+    CHECKPOINT_TAG,
+    CHECKPOINT_VERSION,
+    CONFIG_FILE,
+    MODEL_FILE,
+    MODEL_INDEX_FILE,
+    STATS_FILE,
+    checkpoint_config,
+    read_safetensors,
+    write_safetensors,
+)
+from chi0.utils import read_json, write_json
 
 
 def save_stats(path: str | os.PathLike[str], stats: Mapping[str, Mapping[str, Any]]) -> Path:
@@ -56,7 +42,7 @@ def save_stats(path: str | os.PathLike[str], stats: Mapping[str, Mapping[str, An
 def load_stats(path: str | os.PathLike[str]) -> dict[str, dict[str, np.ndarray]]:
     """Inverse of `save_stats` (the stat name is after the last '/')."""
     out: dict[str, dict[str, np.ndarray]] = {}
-    for key, t in _read_safetensors(Path(path)).items():
+    for key, t in read_safetensors(Path(path)).items():
         if "/" not in key:
             raise ValueError(f"{path}: key {key!r} is not '<feature>/<stat>'")
         feat, name = key.rsplit("/", 1)
@@ -69,7 +55,7 @@ def load_state_dict(folder: str | os.PathLike[str]) -> dict[str, torch.Tensor]:
     folder = Path(folder)
     single, index = folder / MODEL_FILE, folder / MODEL_INDEX_FILE
     if single.is_file():
-        return _read_safetensors(single)
+        return read_safetensors(single)
     if index.is_file():
         idx = read_json(index)
         weight_map = idx.get("weight_map") if isinstance(idx, dict) else None
@@ -77,7 +63,7 @@ def load_state_dict(folder: str | os.PathLike[str]) -> dict[str, torch.Tensor]:
             raise ValueError(f"{index}: expected a 'weight_map' object")
         state: dict[str, torch.Tensor] = {}
         for shard in sorted(set(weight_map.values())):
-            state.update(_read_safetensors(folder / shard))
+            state.update(read_safetensors(folder / shard))
         missing = sorted(set(weight_map) - set(state))
         if missing:
             raise KeyError(f"{index}: tensors {missing[:5]} listed but absent from their shards")
@@ -93,8 +79,8 @@ def read_checkpoint_config(folder: str | os.PathLike[str]) -> dict[str, Any]:
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint folder {folder}: missing {CONFIG_FILE}")
     cfg = read_json(path)
-    if not isinstance(cfg, dict) or cfg.get("chi0_checkpoint") != CHECKPOINT_VERSION:
-        raise ValueError(f"{path}: not a chi0 checkpoint (expected \"chi0_checkpoint\": {CHECKPOINT_VERSION})")
+    if not isinstance(cfg, dict) or cfg.get(CHECKPOINT_TAG) != CHECKPOINT_VERSION:
+        raise ValueError(f"{path}: not a chi0 checkpoint (expected \"{CHECKPOINT_TAG}\": {CHECKPOINT_VERSION})")
     if "policy_type" not in cfg:
         raise KeyError(f"{path}: missing 'policy_type'")
     return cfg
@@ -111,8 +97,7 @@ def save_checkpoint(model: torch.nn.Module, folder: str | os.PathLike[str], *,
     folder.mkdir(parents=True, exist_ok=True)
     write_safetensors(folder / MODEL_FILE, model.state_dict())
     save_stats(folder / STATS_FILE, model.get_stats())
-    write_json(folder / CONFIG_FILE, {"chi0_checkpoint": CHECKPOINT_VERSION, "policy_type": POLICY_TYPE,
-                                      "policy": model.config.to_json(), "extra": extra or {}})
+    write_json(folder / CONFIG_FILE, checkpoint_config(POLICY_TYPE, policy=model.config.to_json(), extra=extra or {}))
     return folder
 
 

@@ -30,15 +30,29 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
+from chi0.policy.folder import (
+    CONFIG_FILE,
+    LOSS_CURVE_FILE,
+    MODEL_FILE,
+    TRAIN_LOG_FILE,
+    TRAIN_RESULT_FILE,
+    checkpoint_config,
+    write_safetensors,
+)
 from chi0.train.config import TrainConfig
 from chi0.train.state import has_training_state, load_training_state, save_training_state
-from chi0.utils import atomic_write_bytes, atomic_write_text, get_logger, progress, summary_line, write_result
+from chi0.utils import (
+    atomic_write_bytes,
+    atomic_write_text,
+    get_logger,
+    progress,
+    summary_line,
+    write_json,
+    write_result,
+)
 
 log = get_logger(__name__)
 
-LOG_FILE = "train_log.jsonl"
-PLOT_FILE = "loss_curve.png"
-RESULT_FILE = "train_result.json"
 VAL_SEED_OFFSET = 12345  # validation noise/time come from torch.manual_seed(config.seed + this)
 
 SaveFn = Callable[[nn.Module, Path], Any]
@@ -78,12 +92,9 @@ def default_save(model: nn.Module, folder: Path) -> Any:
     """`model.save_checkpoint(folder)` when the model has one, else bare weights + a minimal config."""
     if hasattr(model, "save_checkpoint"):
         return model.save_checkpoint(folder)
-    from chi0.policy.checkpoint import write_safetensors
-    from chi0.utils import write_json
-
     folder.mkdir(parents=True, exist_ok=True)
-    write_safetensors(folder / "model.safetensors", model.state_dict())
-    write_json(folder / "config.json", {"chi0_checkpoint": 1, "policy_type": type(model).__name__})
+    write_safetensors(folder / MODEL_FILE, model.state_dict())
+    write_json(folder / CONFIG_FILE, checkpoint_config(type(model).__name__))
     return folder
 
 
@@ -258,7 +269,7 @@ def fit(model: nn.Module, train_data: Dataset, *, config: TrainConfig | None = N
         step, epoch = int(meta["step"]), int(meta["epoch"])
         records = [r for r in meta.get("log", []) if r.get("step", 0) <= step]
         log.info("resumed from %s at step %d", out / "training_state", step)
-    log_path, plot_path, result_path = out / LOG_FILE, out / PLOT_FILE, out / RESULT_FILE
+    log_path, plot_path, result_path = out / TRAIN_LOG_FILE, out / LOSS_CURVE_FILE, out / TRAIN_RESULT_FILE
 
     def saved_model() -> nn.Module:
         return ema.module if ema is not None else core  # type: ignore[return-value]

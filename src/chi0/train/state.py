@@ -14,7 +14,7 @@ from typing import Any
 
 import torch
 
-from chi0.policy.checkpoint import _read_safetensors, write_safetensors
+from chi0.policy.folder import MODEL_FILE, read_safetensors, write_safetensors
 from chi0.utils import atomic_dir, read_json, write_json
 
 STATE_DIR = "training_state"
@@ -44,7 +44,7 @@ def save_training_state(out_dir: str | os.PathLike[str], *, model: torch.nn.Modu
                         ema: torch.nn.Module | None, log: list[dict[str, Any]]) -> Path:
     folder = Path(out_dir) / STATE_DIR
     with atomic_dir(folder, overwrite=True) as tmp:
-        write_safetensors(tmp / "model.safetensors", model.state_dict())
+        write_safetensors(tmp / MODEL_FILE, model.state_dict())
         if ema is not None:
             write_safetensors(tmp / "ema.safetensors", ema.state_dict())
         flat, groups = _optimizer_to_flat(optimizer)
@@ -69,7 +69,7 @@ def load_training_state(out_dir: str | os.PathLike[str], *, model: torch.nn.Modu
     """Restore everything saved by `save_training_state`; returns state.json (step, epoch, log)."""
     folder = Path(out_dir) / STATE_DIR
     meta = read_json(folder / "state.json")
-    state = _read_safetensors(folder / "model.safetensors")
+    state = read_safetensors(folder / MODEL_FILE)
     try:
         model.load_state_dict(state, strict=True)
     except RuntimeError as exc:
@@ -77,13 +77,13 @@ def load_training_state(out_dir: str | os.PathLike[str], *, model: torch.nn.Modu
     if ema is not None:
         ema_path = folder / "ema.safetensors"
         if ema_path.is_file():
-            ema.load_state_dict(_read_safetensors(ema_path), strict=True)
+            ema.load_state_dict(read_safetensors(ema_path), strict=True)
         else:  # EMA switched on at resume: start it from the current weights
             ema.module.load_state_dict(model.state_dict())  # type: ignore[attr-defined]
-    optimizer.load_state_dict(_optimizer_from_flat(_read_safetensors(folder / "optimizer.safetensors"),
+    optimizer.load_state_dict(_optimizer_from_flat(read_safetensors(folder / "optimizer.safetensors"),
                                                    meta["param_groups"]))
     scheduler.load_state_dict(meta["scheduler"])
-    rng = _read_safetensors(folder / "rng.safetensors")
+    rng = read_safetensors(folder / "rng.safetensors")
     torch.set_rng_state(rng["torch_cpu"])
     if torch.cuda.is_available():
         states = [rng[k] for k in sorted(rng) if k.startswith("torch_cuda_")]
