@@ -22,6 +22,7 @@ import torch
 from chi0.data.dataset import Dataset, EpisodeIndexError, open_dataset
 from chi0.data.format import DEFAULT_FEATURES, is_scalar
 from chi0.data.stats import Stats
+from chi0.utils.images import image_to_tensor
 
 SKIP_EXTRA = set(DEFAULT_FEATURES) | {"observation.state", "observation.environment_state", "action"}
 
@@ -210,7 +211,7 @@ class ChunkDataset(torch.utils.data.Dataset):
         item[f"{self.action_key}_is_pad"] = torch.from_numpy(q > end)
         for key in self.camera_keys:
             img = self._camera_frame(key, g)
-            item[key] = torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1))).float().div_(255.0)
+            item[key] = image_to_tensor(img)
         for key in ("timestamp", "frame_index", "episode_index", "index", "task_index", *self.extra_keys):
             item[key] = torch.as_tensor(np.array(self._cols[key][g]))
         task = self.dataset.tasks[int(self._cols["task_index"][g])]

@@ -36,6 +36,7 @@ from websockets.http11 import Request, Response
 
 from chi0.deploy.codec import DecodeError, packb, unpackb
 from chi0.keys import IMAGE_PREFIX, camera_key
+from chi0.policy.protocol import check_delay, check_indicator, check_prefix
 from chi0.utils import get_logger
 
 __all__ = ["PolicyServer", "RequestError", "ServerConfig", "normalize_observation"]
@@ -128,27 +129,19 @@ def normalize_observation(msg: Any, metadata: Any) -> tuple[dict[str, Any], dict
         raise RequestError(f"task: expected a string, got {type(task).__name__}")
     obs["task"] = task
     action_dim = getattr(metadata, "action_dim", None)
-    if obs.get("prefix") is not None:
-        pre = _as_array(obs.pop("prefix"), "prefix", kinds="biuf", ndim=2).astype(np.float32)
-        if action_dim and pre.shape[1] != action_dim:
-            raise RequestError(f"prefix: expected shape [P, {action_dim}], got {list(pre.shape)}")
-        if not np.isfinite(pre).all():
-            raise RequestError("prefix: contains NaN or inf")
-        kwargs["prefix"] = pre
-    else:
-        obs.pop("prefix", None)
-    if "delay" in obs:
-        delay = obs.pop("delay")
-        if isinstance(delay, np.integer):
-            delay = int(delay)
-        if not isinstance(delay, int) or isinstance(delay, bool) or delay < 0 or delay > 10_000:
-            raise RequestError(f"delay: expected a non-negative integer, got {delay!r}")
-        kwargs["delay"] = delay
-    if "indicator" in obs:
-        ind = obs.pop("indicator")
-        if ind not in (None, "positive", "negative"):
-            raise RequestError(f"indicator: expected 'positive', 'negative' or None, got {ind!r}")
-        kwargs["indicator"] = ind
+    try:  # the policy layer's own checks: what the server accepts, the policy accepts
+        if obs.get("prefix") is not None:
+            kwargs["prefix"] = check_prefix(_as_array(obs.pop("prefix"), "prefix", kinds="biuf", ndim=2), action_dim)
+        else:
+            obs.pop("prefix", None)
+        if "delay" in obs:
+            kwargs["delay"] = check_delay(obs.pop("delay"))
+        if "indicator" in obs:
+            kwargs["indicator"] = check_indicator(obs.pop("indicator"))
+    except RequestError:
+        raise
+    except ValueError as exc:
+        raise RequestError(str(exc)) from None
     return obs, kwargs
 
 

@@ -17,7 +17,15 @@ import torch
 from chi0.keys import ENV_KEY, STATE_KEY, camera_name
 from chi0.policy.checkpoint import load_checkpoint
 from chi0.policy.model import FlowMatchingPolicy
-from chi0.policy.protocol import Indicator, Observation, PolicyMetadata
+from chi0.policy.protocol import (
+    Indicator,
+    Observation,
+    PolicyMetadata,
+    check_delay,
+    check_indicator,
+    check_prefix,
+)
+from chi0.utils.images import image_to_tensor
 
 
 class FlowPolicyAdapter:
@@ -86,9 +94,7 @@ class FlowPolicyAdapter:
             c, h, w = cfg.image_shape
             if img.shape != (h, w, c):
                 raise ValueError(f"observation {cam!r}: expected uint8 HWC shape {(h, w, c)}, got {img.shape}")
-            t = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)
-            t = t.float() / 255.0 if img.dtype == np.uint8 else t.float()
-            batch[cam] = t[None]
+            batch[cam] = image_to_tensor(img)[None]
         task = observation.get("task", "")
         batch["task"] = [str(task)]
         return batch
@@ -97,19 +103,11 @@ class FlowPolicyAdapter:
                       indicator: Indicator = None) -> np.ndarray:
         cfg = self.model.config
         batch = self.to_batch(observation)
-        if indicator is None:
-            indicator = self.default_indicator
-        if indicator not in (None, "positive", "negative"):
-            raise ValueError(f"indicator: expected 'positive', 'negative' or None, got {indicator!r}")
-        pre = None
-        if prefix is not None:
-            pre = np.asarray(prefix, dtype=np.float32)
-            if pre.ndim != 2 or pre.shape[1] != cfg.action_dim:
-                raise ValueError(f"prefix: expected shape [P, {cfg.action_dim}], got {pre.shape}")
-            if len(pre) == 0:
-                pre = None
-        if delay < 0:
-            raise ValueError(f"delay: expected >= 0, got {delay}")
+        indicator = check_indicator(self.default_indicator if indicator is None else indicator)
+        pre = None if prefix is None else check_prefix(prefix, cfg.action_dim)
+        if pre is not None and len(pre) == 0:
+            pre = None
+        delay = check_delay(delay)
         noise = torch.randn((1, cfg.chunk_length, cfg.action_dim), generator=self._gen) * self.noise_scale
         chunk = self.model.sample(batch, noise=noise, num_steps=self.num_steps, indicator=indicator,
                                   cfg_scale=self.cfg_scale if indicator is not None else None,

@@ -21,6 +21,38 @@ Indicator = Literal["positive", "negative"] | None
 
 Observation = Mapping[str, Any]
 
+INDICATOR_VALUES = (None, "positive", "negative")
+MAX_DELAY = 10_000
+
+
+def check_indicator(indicator: Any) -> Indicator:
+    """The indicator of a request, or ValueError naming what came instead."""
+    if indicator not in INDICATOR_VALUES:
+        raise ValueError(f"indicator: expected 'positive', 'negative' or None, got {indicator!r}")
+    return indicator
+
+
+def check_prefix(prefix: Any, action_dim: int | None) -> np.ndarray:
+    """The RTC prefix of a request as float32 `[P, A]` (P may be 0), or ValueError naming the problem.
+
+    One check for every entry point (the policy server's requests and in-process calls), so a
+    request the server accepts is one the policy accepts."""
+    pre = np.asarray(prefix, dtype=np.float32)
+    if pre.ndim != 2 or (action_dim and pre.shape[1] != action_dim):
+        raise ValueError(f"prefix: expected shape [P, {action_dim}], got {list(pre.shape)}")
+    if not np.isfinite(pre).all():
+        raise ValueError("prefix: contains NaN or inf")
+    return pre
+
+
+def check_delay(delay: Any) -> int:
+    """The RTC delay of a request in control ticks (0..MAX_DELAY), or ValueError."""
+    if isinstance(delay, np.integer):
+        delay = int(delay)
+    if not isinstance(delay, int) or isinstance(delay, bool) or delay < 0 or delay > MAX_DELAY:
+        raise ValueError(f"delay: expected a non-negative integer, got {delay!r}")
+    return delay
+
 
 @dataclass(frozen=True)
 class PolicyMetadata:
