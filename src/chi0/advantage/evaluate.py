@@ -21,8 +21,10 @@ import numpy as np
 from chi0.advantage.labeling import compute_advantages, progress_advantage, top_fraction_indicator
 from chi0.advantage.metrics import DEFAULT_SFR_DELTA, cumulative_value, signal_metrics
 from chi0.advantage.model import VARIANTS, AdvantageEstimator, load_estimator
+from chi0.advantage.plots import plot_episode
 from chi0.advantage.table import EpisodeTable, load_table
 from chi0.advantage.training import AdvantageTrainConfig, train_estimator
+from chi0.data import open_dataset
 from chi0.utils import atomic_write_text, get_logger, summary_line, write_result
 from chi0.utils.stats import mean_and_se
 
@@ -95,8 +97,6 @@ def evaluate_estimator(estimator: AdvantageEstimator | str | os.PathLike[str],
 
 def plot_episode_row(path: Path, adv: np.ndarray, flags: np.ndarray, table: EpisodeTable, row: int,
                      interval: int, scale: float, title: str) -> Path:
-    from chi0.advantage.plots import plot_episode
-
     return plot_episode(path, cumulative_value(adv, interval, scale), flags, gt_progress=table.progress[row],
                         stage_index=None if table.stage_index is None else table.stage_index[row], title=title)
 
@@ -126,8 +126,6 @@ def comparison_markdown(rows: dict[str, dict[str, Any]], *, title: str = "") -> 
 
 
 def _num_episodes(root: str | os.PathLike[str]) -> int:
-    from chi0.data import open_dataset
-
     return open_dataset(root).num_episodes
 
 

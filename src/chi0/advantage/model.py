@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from chi0.policy.backbone import build_backbone, load_backbone
+from chi0.policy.backbone import SmallCNN, build_backbone, load_backbone
 from chi0.policy.folder import CONFIG_FILE, MODEL_FILE, read_safetensors, write_safetensors
 from chi0.utils import read_json, write_json
 
@@ -128,7 +128,6 @@ class ObservationEncoder(nn.Module):
             self.cnn = _pretrained_encoder(cfg)
             in_dim += cfg.hidden_dim * len(cfg.camera_keys)
         elif cfg.camera_keys:
-            from chi0.policy.backbone import SmallCNN  # the policy's image encoder, shared by all cameras
 
             c = cfg.image_channels
             self.cnn = SmallCNN([c, c, 2 * c, 2 * c], cfg.hidden_dim)

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from chi0.utils import atomic_write
+
 
 def plot_episode(path: str | os.PathLike[str], cumulative: np.ndarray, indicator: np.ndarray, *,
                  gt_progress: np.ndarray | None = None, stage_index: np.ndarray | None = None,
@@ -17,8 +19,6 @@ def plot_episode(path: str | os.PathLike[str], cumulative: np.ndarray, indicator
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.collections import LineCollection
-
-    from chi0.utils import atomic_write
 
     c = np.asarray(cumulative, dtype=np.float64)
     ind = np.asarray(indicator, dtype=bool)

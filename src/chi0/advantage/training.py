@@ -23,6 +23,7 @@ import torch
 from chi0.advantage.model import VARIANTS, AdvantageEstimator, EstimatorConfig, save_estimator
 from chi0.advantage.pairs import PairDataset, PairSampling, collate_pairs
 from chi0.advantage.table import EpisodeTable, load_table
+from chi0.train import TrainConfig, fit
 from chi0.utils import get_logger, progress, summary_line, write_result
 
 log = get_logger(__name__)
@@ -74,14 +75,6 @@ def build_estimator(table: EpisodeTable, cfg: AdvantageTrainConfig) -> Advantage
     allstate = np.concatenate(table.state, axis=0)
     model.set_normalization(allstate.mean(axis=0), allstate.std(axis=0))
     return model
-
-
-def _shared_fit() -> tuple[Any, Any] | None:
-    try:
-        from chi0.train import TrainConfig, fit
-    except ImportError:
-        return None
-    return fit, TrainConfig
 
 
 def _shared_config(TrainConfig: Any, cfg: AdvantageTrainConfig) -> Any:
@@ -139,10 +132,8 @@ def fit_estimator(model: AdvantageEstimator, data: PairDataset, cfg: AdvantageTr
     With the shared trainer, `out_dir` receives its log, loss curve and `train_result.json`
     beside the estimator files (it saves through `save_estimator`).
     """
-    shared = _shared_fit() if cfg.use_shared_trainer else None
-    if shared is None:
+    if not cfg.use_shared_trainer:
         return plain_fit(model, data, cfg)
-    fit, TrainConfig = shared
     tcfg = _shared_config(TrainConfig, cfg)
     with tempfile.TemporaryDirectory(prefix="chi0-advantage-") as tmp:
         run_dir = out_dir if out_dir is not None else Path(tmp)

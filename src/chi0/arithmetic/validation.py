@@ -17,6 +17,8 @@ import torch
 from chi0.arithmetic.checkpoint import Checkpoint, open_checkpoint
 from chi0.arithmetic.evaluator import STATS_PREFIX, TorchLossEvaluator, fixed_batches
 from chi0.arithmetic.strategies import MergeProblem
+from chi0.data import ChunkDataset
+from chi0.policy import load_checkpoint
 
 
 def load_candidate_state(ck: Checkpoint | str | os.PathLike[str]) -> dict[str, torch.Tensor]:
@@ -39,9 +41,6 @@ def chi0_evaluator(checkpoint: str | os.PathLike[str], val_root: str | os.PathLi
     The model architecture comes from `checkpoint` (any candidate: they share it); batches are
     the first `num_batches` of a loader shuffled with `seed`.
     """
-    from chi0.data import ChunkDataset
-    from chi0.policy import load_checkpoint
-
     model = load_checkpoint(checkpoint)
     cfg = model.config
     ds = ChunkDataset(val_root, chunk_length=cfg.chunk_length, camera_keys=list(cfg.cameras))

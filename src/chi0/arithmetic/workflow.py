@@ -29,6 +29,8 @@ from chi0.arithmetic.api import MergeConfig, run_merge
 from chi0.arithmetic.report import plot_workflow
 from chi0.arithmetic.strategies import STRATEGIES
 from chi0.arithmetic.validation import chi0_evaluator, load_candidate_state
+from chi0.data import merge_datasets, split_dataset
+from chi0.train import TrainConfig, train_policy
 from chi0.utils import get_logger, read_json, summary_line, write_result
 
 log = get_logger(__name__)
@@ -62,8 +64,6 @@ class WorkflowConfig:
 
 
 def _train_config(overrides: dict[str, Any], val_dir: Path | None) -> Any:
-    from chi0.train import TrainConfig
-
     base = TrainConfig().to_json()
     # The candidates' own validation loss is on the held-out episodes, not on a slice of their subset.
     if val_dir is not None:
@@ -74,8 +74,6 @@ def _train_config(overrides: dict[str, Any], val_dir: Path | None) -> Any:
 
 
 def _train(dataset: Path, out: Path, cfg: Any) -> Path:
-    from chi0.train import train_policy
-
     if (out / "config.json").is_file() and (out / "model.safetensors").is_file():
         log.info("reusing trained checkpoint %s", out)
         return out
@@ -94,8 +92,6 @@ def run_model_arithmetic(dataset_root: str | os.PathLike[str], out_dir: str | os
     `train_many(jobs)` trains `(dataset, out, TrainConfig)` jobs and returns their checkpoints
     (e.g. in parallel processes); by default they are trained one after another here.
     `eval_fn(checkpoint, records_path)` evaluates one model (needed when `config.sim_task` is set)."""
-    from chi0.data import merge_datasets, split_dataset
-
     cfg = config or WorkflowConfig()
     if cfg.sim_task and eval_fn is None:
         raise ValueError("model arithmetic: sim_task needs an eval_fn (chi0.recipe.parts.sim_eval_fn builds one)")

@@ -5,6 +5,18 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from chi0.advantage import (
+    AdvantageTrainConfig,
+    annotate_dataset,
+    compare_estimators,
+    label_dataset,
+    synthetic_episodes,
+    train_estimator,
+)
+from chi0.advantage.evaluate import evaluate_many
+from chi0.advantage.metrics import DEFAULT_SFR_DELTA
+from chi0.utils import summary_line
+
 
 def parse_episodes(text: str | None) -> list[int] | None:
     """'0:40' (half-open range), '1,2,5' or a mix '0:10,15' -> sorted episode indices; None passes through."""
@@ -26,8 +38,6 @@ def parse_episodes(text: str | None) -> list[int] | None:
 
 
 def _train_config(args: argparse.Namespace, variant: str):
-    from chi0.advantage import AdvantageTrainConfig
-
     if args.threads:
         import torch
 
@@ -41,9 +51,6 @@ def _train_config(args: argparse.Namespace, variant: str):
 
 
 def _annotate(args: argparse.Namespace) -> int:
-    from chi0.advantage import annotate_dataset
-    from chi0.utils import summary_line
-
     res = annotate_dataset(args.dataset, args.boundaries, args.out, num_stages=args.num_stages, unit=args.unit,
                            in_place=args.in_place, overwrite=args.overwrite)
     print(summary_line("advantage.annotate", out=res["out"], stages=res["num_stages"], episodes=res["episodes"],
@@ -52,9 +59,6 @@ def _annotate(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from chi0.advantage import train_estimator
-    from chi0.utils import summary_line
-
     _, res = train_estimator(args.dataset, args.out, _train_config(args, args.variant),
                              episodes=parse_episodes(args.episodes))
     print(summary_line("advantage.train", variant=res["variant"], steps=res.get("steps"),
@@ -63,9 +67,6 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _label(args: argparse.Namespace) -> int:
-    from chi0.advantage import label_dataset
-    from chi0.utils import summary_line
-
     res = label_dataset(args.dataset, args.estimator, args.out, interval=args.interval, top=args.top,
                         per_stage=args.per_stage, in_place=args.in_place, overwrite=args.overwrite,
                         batch_size=args.batch_size, device=args.device)
@@ -75,9 +76,6 @@ def _label(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from chi0.advantage.evaluate import evaluate_many
-    from chi0.utils import summary_line
-
     res = evaluate_many(args.dataset, args.estimator, args.out, episodes=parse_episodes(args.episodes),
                         interval=args.interval, top=args.top, per_stage=args.per_stage, delta=args.delta,
                         max_plots=args.plots, group=args.group)
@@ -87,9 +85,6 @@ def _evaluate(args: argparse.Namespace) -> int:
 
 
 def _compare(args: argparse.Namespace) -> int:
-    from chi0.advantage import compare_estimators, synthetic_episodes
-    from chi0.utils import summary_line
-
     seeds = [int(s) for s in args.seeds.split(",") if s]
     variants = [v for v in args.variants.split(",") if v]
     if args.dataset == "synthetic":
@@ -127,8 +122,6 @@ def _add_train_args(p: argparse.ArgumentParser) -> None:
 
 
 def _add_label_args(p: argparse.ArgumentParser, *, metrics: bool = True) -> None:
-    from chi0.advantage.metrics import DEFAULT_SFR_DELTA
-
     p.add_argument("--interval", type=int, default=50, help="Δ in frames (the chunk length)")
     p.add_argument("--top", type=float, default=0.3, help="fraction ε labelled positive, in (0, 1)")
     p.add_argument("--per-stage", action="store_true", help="take the top ε within each stage")

@@ -8,6 +8,8 @@ from __future__ import annotations
 import argparse
 import json
 
+from chi0.data.augment import MirrorConfig, TimeScaleConfig, mirror_dataset, time_scale_dataset
+
 
 def _camera_map(text: str | None) -> dict[str, str] | None:
     if not text:
@@ -30,8 +32,6 @@ def _camera_map(text: str | None) -> dict[str, str] | None:
 
 
 def _mirror(args: argparse.Namespace) -> int:
-    from chi0.data.augment import MirrorConfig, mirror_dataset
-
     signs = [float(v) for v in args.signs.split(",")] if args.signs else None
     cfg = MirrorConfig(robot=args.robot, signs=signs, camera_map=_camera_map(args.camera_map), ratio=args.ratio,
                        merge=args.merge, seed=args.seed, environment_state=args.env_state,
@@ -41,8 +41,6 @@ def _mirror(args: argparse.Namespace) -> int:
 
 
 def _time_scale(args: argparse.Namespace) -> int:
-    from chi0.data.augment import TimeScaleConfig, time_scale_dataset
-
     cfg = TimeScaleConfig(factor=args.factor, ratio=args.ratio, merge=args.merge, seed=args.seed)
     time_scale_dataset(args.dataset, args.out, config=cfg, overwrite=args.overwrite)
     return 0

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import argparse
 
+from chi0.dagger import CollectConfig, DetectorConfig, collect
+from chi0.dagger.evidence import EvidenceConfig
+from chi0.deploy.jobs import load_any_policy
+from chi0.recipe.parts import make_deploy_runner, run_dagger_evidence_seeds
+
 
 def _evidence(args: argparse.Namespace) -> int:
-    from chi0.dagger.evidence import EvidenceConfig
-    from chi0.recipe.parts import run_dagger_evidence_seeds
-
     cfg = EvidenceConfig(task=args.task, arms=tuple(a for a in args.arms.split(",") if a), slip_prob=args.slip_prob,
                          heuristic_episodes=args.heuristic_episodes)
     seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
@@ -18,8 +20,6 @@ def _evidence(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from chi0.dagger import CollectConfig, DetectorConfig, collect
-
     perturbations = None
     if args.slip_prob is not None:
         perturbations = {"slip_prob": args.slip_prob}
@@ -36,10 +36,8 @@ def _run(args: argparse.Namespace) -> int:
     if args.mode == "standard":
         if not args.policy:
             raise ValueError("--mode standard needs --policy CKPT (a chi0 checkpoint folder or ws://HOST:PORT)")
-        from chi0.deploy.jobs import load_any_policy
 
         policy = load_any_policy(args.policy, seed=args.seed)
-        from chi0.recipe.parts import make_deploy_runner
 
         runner = make_deploy_runner(args.buffer, args.latency, args.max_delta, args.request_every or None)
     elif args.policy:

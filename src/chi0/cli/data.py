@@ -9,6 +9,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+from chi0.cli.augment import add_commands
+from chi0.data import merge_datasets, open_dataset, select_episodes, split_dataset
+from chi0.utils import summary_line, write_result
+
 
 def _episode_list(text: str) -> list[int]:
     """`0,2,5-7` -> [0, 2, 5, 6, 7]."""
@@ -29,8 +33,6 @@ def _episode_list(text: str) -> list[int]:
 
 
 def dataset_summary(root: str | Path) -> dict[str, Any]:
-    from chi0.data import open_dataset
-
     ds = open_dataset(root)
     lengths = ds.episode_lengths
     return {
@@ -66,8 +68,6 @@ def _info(args: argparse.Namespace) -> int:
 
 
 def _finish(job: str, out: Path, result: dict[str, Any], t0: float) -> int:
-    from chi0.utils import summary_line, write_result
-
     result["seconds"] = round(time.perf_counter() - t0, 3)
     write_result(out.parent / f"{out.name}.result.json", job, result)
     print(summary_line(job, **{k: v for k, v in result.items() if not isinstance(v, list | dict)}))
@@ -75,8 +75,6 @@ def _finish(job: str, out: Path, result: dict[str, Any], t0: float) -> int:
 
 
 def _split(args: argparse.Namespace) -> int:
-    from chi0.data import split_dataset
-
     t0 = time.perf_counter()
     rec = split_dataset(args.path, args.subsets, args.seed, args.out, val_episodes=args.val_episodes,
                         overwrite=args.overwrite)
@@ -87,8 +85,6 @@ def _split(args: argparse.Namespace) -> int:
 
 
 def _select(args: argparse.Namespace) -> int:
-    from chi0.data import open_dataset, select_episodes
-
     t0 = time.perf_counter()
     out = select_episodes(args.path, args.episodes, args.out, task=args.task, overwrite=args.overwrite)
     ds = open_dataset(out)
@@ -97,8 +93,6 @@ def _select(args: argparse.Namespace) -> int:
 
 
 def _merge(args: argparse.Namespace) -> int:
-    from chi0.data import merge_datasets, open_dataset
-
     t0 = time.perf_counter()
     out = merge_datasets(args.paths, args.out, overwrite=args.overwrite)
     ds = open_dataset(out)
@@ -108,11 +102,10 @@ def _merge(args: argparse.Namespace) -> int:
 
 def _replay(args: argparse.Namespace) -> int:
     try:
-        from chi0.sim.replay import replay_dataset
+        from chi0.sim.replay import replay_dataset  # optional [sim] extra: the error below says so
     except ImportError as exc:
         print(f"chi0: error: `chi0 data replay` needs the simulator (chi0.sim.replay): {exc}", file=sys.stderr)
         return 1
-    from chi0.utils import summary_line, write_result
 
     res = replay_dataset(args.dataset, task=args.task, episodes=args.episodes)
     if args.json_out:
@@ -163,7 +156,5 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--episodes", type=_episode_list, default=None, help="episode indices, e.g. 0-4")
     r.add_argument("--json-out", default=None, help="write the result JSON here")
     r.set_defaults(handler=_replay)
-
-    from chi0.cli.augment import add_commands
 
     add_commands(dsub)  # mirror, time-scale

@@ -6,14 +6,13 @@ import argparse
 import dataclasses
 
 from chi0.recipe.config import RecipeConfig
+from chi0.recipe.demo import run_demo
 
 _SCALE_FLAGS = ("task", "obs", "seed", "demo_episodes", "heuristic_episodes", "standard_episodes", "train_steps",
                 "batch_size", "estimator_steps", "trials", "latency", "buffer_trials", "slip_prob", "workers")
 
 
 def _run(args: argparse.Namespace) -> int:
-    from chi0.recipe.demo import run_demo
-
     overrides = {k: getattr(args, k) for k in _SCALE_FLAGS if getattr(args, k) is not None}
     cfg = RecipeConfig.quick(**overrides) if args.quick else RecipeConfig(**overrides).validate()
     out = args.out or ("runs/demo-quick" if args.quick else "runs/demo")

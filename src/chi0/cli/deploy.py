@@ -5,6 +5,9 @@ from __future__ import annotations
 import argparse
 import json
 
+from chi0.deploy.evidence import compare_buffers, format_table
+from chi0.deploy.jobs import DeployConfig, load_any_policy, run_deploy
+
 
 def _params(items: list[str]) -> dict:
     out = {}
@@ -21,9 +24,6 @@ def _params(items: list[str]) -> dict:
 
 def _run(args: argparse.Namespace) -> int:
     if args.compare:
-        from chi0.deploy.evidence import compare_buffers, format_table
-        from chi0.deploy.jobs import load_any_policy
-
         kind, _, task = args.robot.partition(":")
         if kind != "sim" or not task:
             raise ValueError(f"--robot: --compare needs sim:<task>, got {args.robot!r}")
@@ -34,7 +34,6 @@ def _run(args: argparse.Namespace) -> int:
             max_steps=args.steps, out=args.out)
         print(format_table(result))
         return 0
-    from chi0.deploy.jobs import DeployConfig, run_deploy
 
     run_deploy(DeployConfig(
         policy=args.policy, robot=args.robot, buffer=args.buffer, buffer_params=_params(args.buffer_param),

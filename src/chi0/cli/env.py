@@ -9,6 +9,9 @@ import platform
 import sys
 from typing import Any
 
+from chi0 import __version__
+from chi0.utils.gl import CANDIDATES, probe_backend
+
 OPTIONAL = {
     "gym_aloha": "sim (gym-aloha MuJoCo benchmark)",
     "mujoco": "sim (MuJoCo physics)",
@@ -19,8 +22,6 @@ OPTIONAL = {
 
 
 def collect_env() -> dict[str, Any]:
-    from chi0 import __version__
-
     facts: dict[str, Any] = {
         "chi0": __version__,
         "python": platform.python_version(),
@@ -44,8 +45,6 @@ def collect_env() -> dict[str, Any]:
             facts[mod] = f"unavailable ({exc})"
     facts["optional"] = {name: importlib.util.find_spec(name) is not None for name in OPTIONAL}
     if facts["optional"]["mujoco"]:
-        from chi0.utils.gl import CANDIDATES, probe_backend
-
         try:
             import mujoco
 

@@ -5,6 +5,12 @@ from __future__ import annotations
 import argparse
 import json
 
+from chi0.eval.records import log_trial
+from chi0.eval.report import report_from_files
+from chi0.eval.rubrics import RubricSet, builtin_rubrics, load_rubric
+from chi0.eval.sim import SimTrialConfig, run_sim_trials
+from chi0.utils import read_json
+
 
 def _bool(text: str) -> bool:
     value = text.strip().lower()
@@ -23,9 +29,6 @@ def _milestones(values: list[str] | None) -> list[str]:
 
 
 def _run_log(args: argparse.Namespace) -> int:
-    from chi0.eval.records import log_trial
-    from chi0.eval.rubrics import RubricSet
-
     milestones = _milestones(args.milestone)
     rubrics = RubricSet.from_files(args.rubric or [])
     rubric = rubrics.get(args.task)
@@ -44,8 +47,6 @@ def _run_log(args: argparse.Namespace) -> int:
 
 
 def _run_report(args: argparse.Namespace) -> int:
-    from chi0.eval.report import report_from_files
-
     variants = [v.strip() for v in args.variants.split(",") if v.strip()] if args.variants else None
     result = report_from_files(args.records, args.out, rubric_files=args.rubric or [], variants=variants,
                                plots=not args.no_plots)
@@ -54,8 +55,6 @@ def _run_report(args: argparse.Namespace) -> int:
 
 
 def _run_rubrics(args: argparse.Namespace) -> int:
-    from chi0.eval.rubrics import builtin_rubrics, load_rubric
-
     rubrics = [load_rubric(p) for p in args.files] if args.files else list(builtin_rubrics().values())
     for r in rubrics:
         alias = f" (also {', '.join(r.aliases)})" if r.aliases else ""
@@ -71,8 +70,6 @@ def _perturbations(text: str | None) -> dict | None:
         return None
     from pathlib import Path
 
-    from chi0.utils import read_json
-
     data = json.loads(text) if text.lstrip().startswith("{") else read_json(Path(text))
     if not isinstance(data, dict):
         raise ValueError(f"--perturbations: expected a JSON object of perturbation fields, got {text!r}")
@@ -80,8 +77,6 @@ def _perturbations(text: str | None) -> dict | None:
 
 
 def _run_sim(args: argparse.Namespace) -> int:
-    from chi0.eval.sim import SimTrialConfig, run_sim_trials
-
     config = SimTrialConfig(task=args.task, buffer=args.buffer, latency=args.latency, trials=args.trials,
                             seed=args.seed, variant=args.variant, init=args.init, obs=args.obs,
                             max_delta=args.max_delta, perturbations=_perturbations(args.perturbations),

@@ -12,6 +12,7 @@ import sys
 from collections.abc import Sequence
 
 from chi0 import __version__
+from chi0.utils import setup_logging
 
 # Order is the order `chi0 --help` lists them.
 GROUPS = ("env", "data", "sim", "train", "merge", "advantage", "serve", "deploy", "dagger", "eval", "demo")
@@ -37,8 +38,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from chi0.utils import setup_logging
-
     setup_logging()
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -5,6 +5,10 @@ from __future__ import annotations
 import argparse
 import json
 
+from chi0.arithmetic.api import ALL_STRATEGIES, MergeConfig, run_merge
+from chi0.arithmetic.workflow import WorkflowConfig, run_model_arithmetic
+from chi0.recipe.parts import sim_eval_fn
+
 
 def _size(text: str) -> int:
     """'500MB', '2GB', '123' (bytes) -> bytes."""
@@ -16,8 +20,6 @@ def _size(text: str) -> int:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from chi0.arithmetic.api import ALL_STRATEGIES
-
     p = subparsers.add_parser(
         "merge", help="merge candidate checkpoints: θ = Σ αᵢθᵢ with α chosen by a strategy",
         description="Merge checkpoints (chi0, LeRobot policy folders, plain safetensors) streaming tensor by "
@@ -67,16 +69,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _strategies(names: list[str]) -> list[str]:
-    from chi0.arithmetic.api import ALL_STRATEGIES
-
     if names == ["all"]:
         return [s for s in ALL_STRATEGIES if s not in ("manual", "task_arithmetic", "ties")]
     return names
 
 
 def _merge(args: argparse.Namespace) -> int:
-    from chi0.arithmetic.api import MergeConfig, run_merge
-
     cfg = MergeConfig(strategies=_strategies(args.strategy), weights=args.weights, base=args.base,
                       scale=args.scale, density=args.density, batch_size=args.batch_size,
                       num_batches=args.num_batches, seed=args.seed, gd_iterations=args.iterations,
@@ -87,9 +85,6 @@ def _merge(args: argparse.Namespace) -> int:
 
 
 def _workflow(args: argparse.Namespace) -> int:
-    from chi0.arithmetic.workflow import WorkflowConfig, run_model_arithmetic
-    from chi0.recipe.parts import sim_eval_fn
-
     train_overrides = json.loads(args.train_config) if args.train_config else {}
     if args.steps is not None:
         train_overrides["steps"] = args.steps

@@ -8,6 +8,9 @@ import ipaddress
 import os
 import sys
 
+from chi0.deploy.jobs import load_any_policy
+from chi0.deploy.server import PolicyServer, ServerConfig
+
 
 def _is_loopback(host: str) -> bool:
     if host == "localhost":
@@ -19,9 +22,6 @@ def _is_loopback(host: str) -> bool:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from chi0.deploy.jobs import load_any_policy
-    from chi0.deploy.server import PolicyServer, ServerConfig
-
     api_key = args.api_key or os.environ.get("CHI0_API_KEY") or None
     if not _is_loopback(args.host) and not api_key:
         print(f"chi0 serve: warning: listening on {args.host} without an API key (set --api-key or "

@@ -7,6 +7,12 @@ import json
 import os
 from typing import Any
 
+from chi0.sim import FAILURE_STATES, MILESTONES, NUM_STAGES, TASKS, aloha_mirror_sign_map
+from chi0.sim.collect import CollectConfig, collect
+from chi0.sim.replay import replay_dataset
+from chi0.sim.tasks import INITS
+from chi0.utils import summary_line, write_result
+
 
 def _parse_perturb(text: str | None) -> dict[str, Any] | None:
     """`slip_prob=0.01,push_prob=0.002` -> dict (numbers parsed)."""
@@ -30,9 +36,6 @@ def _size(text: str) -> tuple[int, int]:
 
 
 def _collect(args: argparse.Namespace) -> int:
-    from chi0.sim.collect import CollectConfig, collect
-    from chi0.utils import summary_line
-
     cfg = CollectConfig(task=args.task, episodes=args.episodes, obs=args.obs, init=args.init, seed=args.seed,
                         failure_state=args.failure_state, perturbations=_parse_perturb(args.perturb),
                         image_size=args.image_size, cameras=tuple(args.cameras.split(",")),
@@ -47,9 +50,6 @@ def _collect(args: argparse.Namespace) -> int:
 
 
 def _replay(args: argparse.Namespace) -> int:
-    from chi0.sim.replay import replay_dataset
-    from chi0.utils import summary_line, write_result
-
     eps = [int(e) for e in args.episodes.split(",")] if args.episodes else None
     res = replay_dataset(args.dataset, task=args.task, episodes=eps)
     if args.json_out:
@@ -61,8 +61,6 @@ def _replay(args: argparse.Namespace) -> int:
 
 
 def _info(args: argparse.Namespace) -> int:
-    from chi0.sim import FAILURE_STATES, MILESTONES, NUM_STAGES, TASKS, aloha_mirror_sign_map
-
     facts = {t: {"num_stages": NUM_STAGES[t], "milestones": MILESTONES[t], "failure_states": FAILURE_STATES[t]}
              for t in TASKS}
     facts["mirror_sign_map"] = aloha_mirror_sign_map().tolist()  # type: ignore[assignment]
@@ -71,8 +69,6 @@ def _info(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from chi0.sim.tasks import INITS, TASKS
-
     p = sub.add_parser("sim", help="simulated ALOHA benchmark: collect expert data, replay datasets")
     g = p.add_subparsers(dest="sim_command", metavar="SIM_COMMAND")
 

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import argparse
 
+from chi0.train import TrainConfig, apply_overrides, train_policy
+from chi0.utils import read_json, summary_line
+
 EPILOG = """overrides are key=value pairs for chi0.train.TrainConfig fields, policy.* for PolicyConfig:
   chi0 train --dataset data/transfer_cube --out runs/p0 steps=2000 policy.dim=128
   chi0 train --dataset data/adv --out runs/p1 advantage=on policy.indicator_dropout=0.3
@@ -13,9 +16,6 @@ multi-process / GPU: accelerate launch --num_processes 2 -m chi0 train --dataset
 
 
 def _run(args: argparse.Namespace) -> int:
-    from chi0.train import TrainConfig, apply_overrides, train_policy
-    from chi0.utils import read_json, summary_line
-
     config = TrainConfig.from_json(read_json(args.config)) if args.config else TrainConfig()
     overrides = list(args.overrides)
     for flag, key in ((args.steps, "steps"), (args.batch_size, "batch_size"), (args.lr, "lr")):

@@ -97,18 +97,16 @@ class CollectResult:
 
 
 def _sim():
-    from chi0.utils.gl import ensure_headless_gl
-
-    ensure_headless_gl()  # MUJOCO_GL must be set before MuJoCo is first imported
-    import chi0.sim as sim  # the benchmark (dagger may depend on sim: it knows no policy)
+    """The benchmark, loaded on first use: it is the optional [sim] extra, and the detectors, recorder
+    and events of this pillar (real-robot DAgger) must import without it. chi0.sim picks a headless
+    GL backend itself before MuJoCo loads."""
+    import chi0.sim as sim  # optional [sim] extra (see docstring)
 
     return sim
 
 
 def _budgets(cfg: CollectConfig) -> tuple[int, int]:
-    from chi0.sim.tasks import get_task
-
-    default = int(get_task(cfg.task).max_steps)
+    default = int(_sim().get_task(cfg.task).max_steps)
     return (cfg.max_policy_steps or default), (cfg.max_expert_steps or default)
 
 
@@ -131,7 +129,7 @@ def _label_progress(ep: _Episode, task: str) -> None:
 
 def _default_prompt(task: str) -> str:
     try:
-        from chi0.sim.collect import TASK_PROMPTS
+        from chi0.sim.collect import TASK_PROMPTS  # optional [sim] extra: a plain task otherwise
     except ImportError:
         return task
     return TASK_PROMPTS.get(task, task)

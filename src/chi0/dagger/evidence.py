@@ -24,8 +24,10 @@ from typing import Any
 
 import numpy as np
 
+import chi0.data as data
 from chi0.dagger.collect import CollectConfig, PolicyRunner, collect
 from chi0.dagger.detect import DetectorConfig
+from chi0.data.augment import MirrorConfig, TimeScaleConfig, mirror_dataset, time_scale_dataset
 from chi0.keys import camera_name
 from chi0.utils import atomic_write_text, get_logger, summary_line, write_result
 from chi0.utils.figures import metric_bars
@@ -66,8 +68,6 @@ class EvidenceConfig:
 
 
 def _data():
-    import chi0.data as data
-
     return data
 
 
@@ -146,7 +146,6 @@ def run_dagger_evidence(demos_root: str | os.PathLike[str], work_dir: str | os.P
     if unknown:
         raise ValueError(f"evidence arms {unknown} unknown; expected some of {ARMS}")
     data = _data()
-    from chi0.data.augment import MirrorConfig, TimeScaleConfig, mirror_dataset, time_scale_dataset
 
     demos_root, work = Path(demos_root), Path(work_dir)
     work.mkdir(parents=True, exist_ok=True)

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+import chi0.data as data
 from chi0.keys import IMAGE_PREFIX
 from chi0.utils import get_logger
 
@@ -99,8 +100,6 @@ class EpisodeRecorder:
             self._check_resume()
 
     def _check_resume(self) -> None:
-        import chi0.data as data
-
         ds = data.open_dataset(self.root)
         for name, spec in self.features.items():
             have = ds.features.get(name)
@@ -159,7 +158,6 @@ class EpisodeRecorder:
         """
         if not self._frames:
             return 0
-        import chi0.data as data
 
         if (self.root / "meta" / "info.json").is_file():
             writer = data.append_dataset(self.root)

@@ -21,6 +21,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from chi0.data.dataset import Dataset, open_dataset
 from chi0.data.format import (
     CODEBASE_VERSION,
     DATA_PATH,
@@ -135,8 +136,6 @@ class DatasetWriter:
 
     # ------------------------------------------------------------------ append
     def _init_append(self, ds: Any) -> None:
-        from chi0.data.dataset import Dataset
-
         assert isinstance(ds, Dataset)
         old_user = {k: v for k, v in ds.features.items() if k not in DEFAULT_FEATURES}
         mine = {k: v for k, v in self.features.items() if k not in DEFAULT_FEATURES}
@@ -565,8 +564,6 @@ def create_dataset(root: str | os.PathLike[str], fps: int, features: dict[str, d
 
 def append_dataset(root: str | os.PathLike[str], **kwargs: Any) -> DatasetWriter:
     """A writer that adds episodes to the existing v3.0 dataset at `root` (swapped in atomically on finalize)."""
-    from chi0.data.dataset import open_dataset
-
     ds = open_dataset(root)
     if ds.version != CODEBASE_VERSION:
         raise ValueError(f"{ds.root / 'meta' / 'info.json'}: can only append to {CODEBASE_VERSION} datasets, "

@@ -34,6 +34,7 @@ import numpy as np
 from chi0.deploy.episode import EpisodeConfig, env_kwargs_for, run_episode
 from chi0.deploy.robot import SimRobot
 from chi0.policy.protocol import Indicator, Observation, PolicyMetadata
+from chi0.policy.rtc import prefix_weights
 from chi0.utils import progress, summary_line, write_result
 from chi0.utils.stats import mean_and_se
 
@@ -169,7 +170,7 @@ class ExpertChunkPolicy:
 
     def __init__(self, robot: Any, *, chunk_length: int = 50, chunk_noise: float = 0.0, seed: int = 0,
                  rtc_schedule: str | None = "exp") -> None:
-        from chi0.sim import make_env
+        from chi0.sim import make_env  # optional [sim] extra: only the oracle needs the benchmark
 
         env = getattr(robot, "env", None)
         if env is None or not hasattr(env, "get_state"):
@@ -198,7 +199,7 @@ class ExpertChunkPolicy:
 
     def predict_chunk(self, observation: Observation, *, prefix: np.ndarray | None = None, delay: int = 0,
                       indicator: Indicator = None) -> np.ndarray:
-        from chi0.sim import make_expert
+        from chi0.sim import make_expert  # optional [sim] extra (as above)
 
         self.calls += 1
         plan = self.plan_env
@@ -231,8 +232,6 @@ class ExpertChunkPolicy:
     def _inpaint(self, chunk: np.ndarray, prefix: np.ndarray, delay: int) -> np.ndarray:
         """Idealised RTC: blend the chunk into the frozen prefix with RTC's soft mask W (1 for the first
         `delay` actions, decaying after) — the fixed point guided inpainting aims at."""
-        from chi0.policy.rtc import prefix_weights
-
         P = min(len(prefix), len(chunk))
         w = prefix_weights(len(chunk), P, delay, self.rtc_schedule).numpy()[:P, None]
         chunk = chunk.copy()

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from chi0.deploy.buffers import make_buffer
+from chi0.deploy.client import WebsocketPolicy
 from chi0.deploy.episode import (
     EpisodeConfig,
     RunResult,
@@ -20,6 +21,7 @@ from chi0.deploy.episode import (
 )
 from chi0.deploy.robot import SimRobot, make_robot
 from chi0.deploy.runtime import AsyncRuntime
+from chi0.policy import load_policy
 from chi0.utils import get_logger, summary_line, write_result
 
 __all__ = ["DeployConfig", "load_any_policy", "run_deploy"]
@@ -31,13 +33,10 @@ def load_any_policy(spec: str, *, api_key: str | None = None, obs_format: str = 
                     seed: int | None = 0, **policy_kwargs: Any) -> Any:
     """`ws://HOST:PORT` → a `WebsocketPolicy`; anything else → a chi0 checkpoint folder via `load_policy`."""
     if spec.startswith(("ws://", "wss://")):
-        from chi0.deploy.client import WebsocketPolicy
-
         return WebsocketPolicy(spec, api_key=api_key, obs_format=obs_format)  # type: ignore[arg-type]
     path = Path(spec)
     if not path.exists():
         raise FileNotFoundError(f"{path}: policy checkpoint folder not found (or pass ws://HOST:PORT)")
-    from chi0.policy import load_policy
 
     return load_policy(path, seed=seed, **policy_kwargs)
 

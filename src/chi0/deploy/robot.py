@@ -36,7 +36,7 @@ class Robot(Protocol):
 def _default_prompt(task: str) -> str:
     """The prompt the benchmark's datasets are recorded with (policies are conditioned on it)."""
     try:
-        from chi0.sim.collect import TASK_PROMPTS
+        from chi0.sim.collect import TASK_PROMPTS  # optional [sim] extra: real robots need no benchmark
     except ImportError:
         return task
     return TASK_PROMPTS.get(task, task)
@@ -60,7 +60,7 @@ class SimRobot:
         **env_kwargs: Any,
     ) -> None:
         if env is None:
-            from chi0.sim import make_env
+            from chi0.sim import make_env  # optional [sim] extra (as above)
 
             env = make_env(task, seed=seed, **env_kwargs)
         self.env = env

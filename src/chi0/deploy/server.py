@@ -34,6 +34,7 @@ from websockets.asyncio.server import Server, ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
+from chi0 import __version__
 from chi0.deploy.codec import DecodeError, packb, unpackb
 from chi0.keys import IMAGE_PREFIX, camera_key
 from chi0.policy.protocol import check_delay, check_indicator, check_prefix
@@ -147,8 +148,6 @@ def normalize_observation(msg: Any, metadata: Any) -> tuple[dict[str, Any], dict
 
 def metadata_dict(policy: Any) -> dict[str, Any]:
     """What the server sends on connect: the policy's metadata plus protocol facts."""
-    from chi0 import __version__
-
     meta = policy.metadata
     out = asdict(meta) if hasattr(meta, "__dataclass_fields__") else dict(meta)
     out["cameras"] = list(out.get("cameras") or ())

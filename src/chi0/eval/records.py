@@ -22,6 +22,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from chi0.eval.rubrics import find_rubric
 from chi0.utils import get_logger
 
 log = get_logger(__name__)
@@ -201,8 +202,6 @@ def log_trial(path: str | os.PathLike[str], *, task: str, variant: str, success:
                          retries=retries, milestones=list(milestones), notes=notes, seed=seed, score=score,
                          extra=dict(extra or {}))
     if check_rubric:
-        from chi0.eval.rubrics import find_rubric
-
         rubric = find_rubric(task)
         if rubric is not None:
             rubric.check_milestones(record.milestones, where=f"trial for task {task!r}")

@@ -29,6 +29,7 @@ from chi0.policy.folder import (
     read_safetensors,
     write_safetensors,
 )
+from chi0.policy.model import FlowMatchingPolicy
 from chi0.utils import read_json, write_json
 
 
@@ -89,8 +90,6 @@ def read_checkpoint_config(folder: str | os.PathLike[str]) -> dict[str, Any]:
 def save_checkpoint(model: torch.nn.Module, folder: str | os.PathLike[str], *,
                     extra: dict[str, Any] | None = None) -> Path:
     """Write `model` (a FlowMatchingPolicy) as a checkpoint folder; existing files are replaced atomically."""
-    from chi0.policy.model import FlowMatchingPolicy
-
     if not isinstance(model, FlowMatchingPolicy):
         raise TypeError(f"save_checkpoint: expected a FlowMatchingPolicy, got {type(model).__name__}")
     folder = Path(folder)
@@ -104,8 +103,6 @@ def save_checkpoint(model: torch.nn.Module, folder: str | os.PathLike[str], *,
 def load_checkpoint(folder: str | os.PathLike[str], *, map_location: str | torch.device = "cpu"
                     ) -> torch.nn.Module:
     """Rebuild the model in `folder` from its config, weights and stats (strict: every tensor must match)."""
-    from chi0.policy.model import FlowMatchingPolicy
-
     folder = Path(folder)
     cfg = read_checkpoint_config(folder)
     if cfg["policy_type"] != POLICY_TYPE:

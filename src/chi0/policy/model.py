@@ -369,6 +369,6 @@ class FlowMatchingPolicy(nn.Module):
     # ------------------------------------------------------------------ persistence
     def save_checkpoint(self, folder: Any, *, extra: dict[str, Any] | None = None) -> Any:
         """Write this model as a checkpoint folder (see `chi0.policy.checkpoint`)."""
-        from chi0.policy.checkpoint import save_checkpoint
+        from chi0.policy.checkpoint import save_checkpoint  # cycle: checkpoint imports this module
 
         return save_checkpoint(self, folder, extra=extra)

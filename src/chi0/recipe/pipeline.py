@@ -14,12 +14,23 @@ from typing import Any
 
 import numpy as np
 
+from chi0 import dagger
+from chi0.advantage import AdvantageTrainConfig, compare_estimators, label_dataset
+from chi0.arithmetic import WorkflowConfig, run_model_arithmetic
+from chi0.data import merge_datasets, open_dataset, select_episodes, with_columns
+from chi0.data.augment import MirrorConfig, TimeScaleConfig, mirror_dataset, time_scale_dataset
+from chi0.deploy.evidence import compare_buffers
+from chi0.deploy.jobs import load_any_policy
+from chi0.eval.sim import SimTrialConfig, run_sim_trials
 from chi0.eval.summary import summarise_records
-from chi0.recipe.config import VARIANTS, RecipeConfig
+from chi0.recipe.config import BUFFERS, VARIANTS, RecipeConfig
 from chi0.recipe.parallel import run_parallel
 from chi0.recipe.parts import make_deploy_runner, train_checkpoint
 from chi0.recipe.runner import Step
-from chi0.utils import get_logger
+from chi0.sim import TASKS
+from chi0.sim import collect as sim_collect
+from chi0.train import TrainConfig
+from chi0.utils import get_logger, write_result
 
 log = get_logger(__name__)
 
@@ -44,8 +55,6 @@ def _train_overrides(cfg: RecipeConfig, base: str | None, steps: int | None = No
 
 
 def _train_config(cfg: RecipeConfig, base: str | None) -> Any:
-    from chi0.train import TrainConfig
-
     return TrainConfig(**_train_overrides(cfg, base))
 
 
@@ -55,8 +64,6 @@ def _base(prev: dict[str, Any]) -> str | None:
 
 def _with_intervention(root: Path, out: Path, value: int) -> Path:
     """The same dataset with a constant per-frame `intervention` column, so it merges with DAgger data."""
-    from chi0.data import open_dataset, with_columns
-
     if (out / "meta" / "info.json").is_file():
         return out
     ds = open_dataset(root)
@@ -69,8 +76,6 @@ def _with_intervention(root: Path, out: Path, value: int) -> Path:
 
 def _ma(cfg: RecipeConfig, dataset: Path, out: Path, ood_val: Path, *, strategies: tuple[str, ...],
         full_baseline: bool, val_episodes: int, base: str | None) -> dict[str, Any]:
-    from chi0.arithmetic import WorkflowConfig, run_model_arithmetic
-
     wcfg = WorkflowConfig(n_subsets=cfg.n_subsets, seed=42, val_episodes=val_episodes, strategies=list(strategies),
                           train_overrides=_train_overrides(cfg, base),
                           full_baseline=full_baseline, batch_size=cfg.batch_size, num_batches=cfg.merge_val_batches,
@@ -91,16 +96,12 @@ def step_pretrain(cfg: RecipeConfig):
     """A base policy pretrained on a related task (the mirrored one: other arm, mirrored scene)."""
 
     def run(folder: Path, prev: dict[str, Any]) -> dict[str, Any]:
-        from chi0.sim import TASKS
-        from chi0.sim.collect import CollectConfig, collect
-        from chi0.train import TrainConfig
-
         related = cfg.pretrain_task or f"{cfg.task}_mirrored"
         if cfg.pretrain_steps <= 0 or related not in TASKS:
             return {"base": None, "task": None}
         data = folder / "pretrain_demos"
         if not (data / "meta" / "info.json").is_file():
-            collect(data, CollectConfig(task=related, episodes=cfg.pretrain_episodes, obs=cfg.obs,
+            sim_collect.collect(data, sim_collect.CollectConfig(task=related, episodes=cfg.pretrain_episodes, obs=cfg.obs,
                                         seed=cfg.seed + 50_000, workers=cfg.workers, overwrite=True))
         base = train_checkpoint(data, folder / "base",
                                 TrainConfig(**_train_overrides(cfg, None, steps=cfg.pretrain_steps)))
@@ -111,13 +112,10 @@ def step_pretrain(cfg: RecipeConfig):
 
 def step_demos(cfg: RecipeConfig):
     def run(folder: Path, prev: dict[str, Any]) -> dict[str, Any]:
-        from chi0.sim.collect import CollectConfig, collect
-
         out = folder / "demos"
         if not (out / "meta" / "info.json").is_file():
-            collect(out, CollectConfig(task=cfg.task, episodes=cfg.demo_episodes, obs=cfg.obs, seed=cfg.seed,
+            sim_collect.collect(out, sim_collect.CollectConfig(task=cfg.task, episodes=cfg.demo_episodes, obs=cfg.obs, seed=cfg.seed,
                                        workers=cfg.workers, overwrite=True))
-        from chi0.data import open_dataset
 
         ds = open_dataset(out)
         return {"demos": str(out), "episodes": ds.num_episodes, "frames": ds.num_frames}
@@ -127,12 +125,9 @@ def step_demos(cfg: RecipeConfig):
 
 def step_heuristic_dagger(cfg: RecipeConfig):
     def run(folder: Path, prev: dict[str, Any]) -> dict[str, Any]:
-        from chi0.dagger import CollectConfig, collect
-        from chi0.data import open_dataset, select_episodes
-
         raw = folder / "heuristic"
         if not (raw / "meta" / "info.json").is_file():
-            collect(raw, CollectConfig(task=cfg.task, mode="heuristic", episodes=cfg.heuristic_episodes,
+            dagger.collect(raw, dagger.CollectConfig(task=cfg.task, mode="heuristic", episodes=cfg.heuristic_episodes,
                                        seed=cfg.seed + 10_000, obs=cfg.obs))
         ds = open_dataset(raw)
         if ds.num_episodes < 2:
@@ -166,8 +161,6 @@ def step_model_arithmetic(cfg: RecipeConfig):
 
 def step_stage_advantage(cfg: RecipeConfig):
     def run(folder: Path, prev: dict[str, Any]) -> dict[str, Any]:
-        from chi0.advantage import AdvantageTrainConfig, compare_estimators, label_dataset
-
         ma = prev["model_arithmetic"]
         train_data, heldout = Path(ma["full_data"]), Path(ma["in_domain_val"])
         est_dir = folder / "estimators"
@@ -194,16 +187,11 @@ def step_stage_advantage(cfg: RecipeConfig):
 
 def step_tda_data(cfg: RecipeConfig):
     def run(folder: Path, prev: dict[str, Any]) -> dict[str, Any]:
-        from chi0.dagger import CollectConfig, collect
-        from chi0.data import merge_datasets, open_dataset
-        from chi0.data.augment import MirrorConfig, TimeScaleConfig, mirror_dataset, time_scale_dataset
-        from chi0.deploy.jobs import load_any_policy
-
         ma, hd = prev["model_arithmetic"], prev["heuristic_dagger"]
         baseline = ma["baseline"]
         standard = folder / "standard"
         if not (standard / "meta" / "info.json").is_file():
-            collect(standard, CollectConfig(task=cfg.task, mode="standard", episodes=cfg.standard_episodes,
+            dagger.collect(standard, dagger.CollectConfig(task=cfg.task, mode="standard", episodes=cfg.standard_episodes,
                                             seed=cfg.seed + 20_000, obs=cfg.obs, keep_failed=True),
                     policy=load_any_policy(baseline, seed=cfg.seed),
                     runner=make_deploy_runner(TDA_BUFFER, cfg.latency, request_every=cfg.request_every))
@@ -237,8 +225,6 @@ def step_tda_data(cfg: RecipeConfig):
 
 def step_combinations(cfg: RecipeConfig):
     def run(folder: Path, prev: dict[str, Any]) -> dict[str, Any]:
-        from chi0.advantage import label_dataset
-
         sa, tda, hd = prev["stage_advantage"], prev["tda_data"], prev["heuristic_dagger"]
         ood_val = Path(hd["ood_val"])
         tda_sa = folder / "tda_stage_labelled"
@@ -259,18 +245,12 @@ def step_combinations(cfg: RecipeConfig):
 
 def _buffer_cells(checkpoint: str, buffer: str, kwargs: dict[str, Any]) -> list[dict[str, Any]]:
     """One buffer's rows of the buffers × delays table (a worker-process job)."""
-    from chi0.deploy.evidence import compare_buffers
-    from chi0.deploy.jobs import load_any_policy
-
     table = compare_buffers(load_any_policy(checkpoint, seed=kwargs.pop("policy_seed")), buffers=[buffer], **kwargs)
     return table["cells"]
 
 
 def step_buffers(cfg: RecipeConfig):
     def run(folder: Path, prev: dict[str, Any]) -> dict[str, Any]:
-        from chi0.recipe.config import BUFFERS
-        from chi0.utils import write_result
-
         ckpt = prev["tda_data"]["policy_tda"]
         kwargs = {"task": cfg.task, "delays": list(cfg.buffer_delays), "episodes": cfg.buffer_trials,
                   "seed": cfg.seed + 30_000, "max_steps": cfg.max_steps or 400, "policy_seed": cfg.seed,
@@ -311,8 +291,6 @@ def grid_models(prev: dict[str, Any]) -> dict[str, dict[str, Any]]:
 
 def _trials_job(checkpoint: str, records: str, config: Any) -> str:
     """Run one model's simulated trials into `records` (a worker-process job; all or nothing)."""
-    from chi0.eval.sim import run_sim_trials
-
     final = Path(records)
     if not final.is_file():
         tmp = final.with_suffix(".partial")
@@ -324,8 +302,6 @@ def _trials_job(checkpoint: str, records: str, config: Any) -> str:
 
 def step_evaluate(cfg: RecipeConfig):
     def run(folder: Path, prev: dict[str, Any]) -> dict[str, Any]:
-        from chi0.eval.sim import SimTrialConfig
-
         specs = grid_models(prev)
         jobs: dict[tuple[str, str, str | None], tuple[str, str, Any]] = {}
         for name, spec in specs.items():

@@ -22,6 +22,7 @@ from chi0.sim.expert import Expert, make_expert
 from chi0.sim.failures import FAILURE_STATES
 from chi0.sim.mirror import aloha_mirror_sign_map, mirror_episode
 from chi0.sim.perturb import Perturbations
+from chi0.sim.replay import replay_dataset
 from chi0.sim.tasks import INITS, MILESTONES, NUM_STAGES, TASK_PROMPTS, TASKS
 
 __all__ = [
@@ -42,10 +43,3 @@ __all__ = [
     "mirror_episode",
     "replay_dataset",
 ]
-
-
-def replay_dataset(root, task=None, episodes=None):
-    """See `chi0.sim.replay.replay_dataset` (imported lazily: it needs chi0.data)."""
-    from chi0.sim.replay import replay_dataset as _replay
-
-    return _replay(root, task=task, episodes=episodes)

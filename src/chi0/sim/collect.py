@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from chi0.data import create_dataset
 from chi0.data.progress import progress_labels, stage_column_specs
 from chi0.keys import camera_key
 from chi0.sim.env import make_env
@@ -26,6 +27,8 @@ from chi0.sim.failures import FAILURE_STATES
 from chi0.sim.model import CONTROL_HZ
 from chi0.sim.perturb import as_perturbations
 from chi0.sim.tasks import NUM_STAGES, TASK_PROMPTS, get_task
+from chi0.utils import progress, write_result
+from chi0.utils.gl import ensure_headless_gl
 
 JOINT_NAMES = [f"{side}_{j}" for side in ("left", "right") for j in
                ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper")]
@@ -154,8 +157,6 @@ def iter_episodes(config: CollectConfig) -> Iterator[dict[str, Any]]:
             yield _worker(job)
         return
     if config.obs == "pixels":
-        from chi0.utils.gl import ensure_headless_gl
-
         ensure_headless_gl()  # children inherit the backend choice
     ctx = mp.get_context("spawn")  # MuJoCo/GL state must not be forked
     with ctx.Pool(config.workers) as pool:
@@ -168,9 +169,6 @@ def collect(out: str | os.PathLike[str], config: CollectConfig) -> dict[str, Any
     Returns (and writes to `<out>/meta/chi0_collect.json`) the job result: success rate, mean
     score, retries, frames, and the config.
     """
-    from chi0.data import create_dataset
-    from chi0.utils import progress, write_result
-
     config.validate()
     out = Path(out)
     t0 = time.perf_counter()

@@ -31,6 +31,7 @@ from chi0.sim.model import (
 from chi0.sim.perturb import Perturbations, as_perturbations
 from chi0.sim.scoring import Facts, SceneReader, Tracker
 from chi0.sim.tasks import TaskSpec, arm_start_noise, check_init, get_task, sample_object_poses
+from chi0.utils.gl import ensure_headless_gl
 
 _LIVE_ENVS: weakref.WeakSet[AlohaSimEnv] = weakref.WeakSet()
 _CLOSE_REGISTERED = False
@@ -178,7 +179,7 @@ class AlohaSimEnv(gym.Env):
             self._default_state()
             name = options.get("failure_state")
             if name is not None:
-                from chi0.sim.failures import apply_failure_state
+                from chi0.sim.failures import apply_failure_state  # cycle: failures -> expert -> env
 
                 apply_failure_state(self, name, self._rng)
         self.step_count = 0
@@ -298,8 +299,6 @@ class AlohaSimEnv(gym.Env):
                 "retries": t.retries, "step": self.step_count}
 
     def render_camera(self, camera: str, size: tuple[int, int] | None = None) -> np.ndarray:
-        from chi0.utils.gl import ensure_headless_gl
-
         h, w = size or self.image_size
         if self._renderer is None or (self._renderer.height, self._renderer.width) != (h, w):
             ensure_headless_gl()

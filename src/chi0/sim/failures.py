@@ -15,7 +15,9 @@ from collections.abc import Callable
 import mujoco
 import numpy as np
 
+from chi0.sim.expert import make_expert
 from chi0.sim.model import GRIPPER_POS_OPEN
+from chi0.sim.perturb import Perturbations
 from chi0.sim.tasks import CUBE_REST_Z, PEG_REST_Z, SOCKET_REST_Z, yaw_quat
 
 FAILURE_STATES: dict[str, tuple[str, ...]] = {
@@ -47,9 +49,6 @@ def _open_gripper(env, side: str) -> None:
 
 def _run_expert_until(env, done: Callable[[object], bool]) -> object:
     """Step the expert (no perturbations) until `done(expert)`; the steps are not part of the episode."""
-    from chi0.sim.expert import make_expert
-    from chi0.sim.perturb import Perturbations
-
     saved = env.perturbations
     env.perturbations = Perturbations()
     try:

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from chi0.data import open_dataset
 from chi0.sim.env import make_env
 from chi0.sim.tasks import TASKS
 
@@ -58,8 +59,6 @@ def replay_dataset(root: str | os.PathLike[str], task: str | None = None,
     task). Returns {"episodes": [{episode_index, task, success, recorded_success, score, steps}],
     "replayed", "succeeded", "success_rate", "failed_episodes"}.
     """
-    from chi0.data import open_dataset
-
     ds = open_dataset(root)
     if task is not None and task not in TASKS:
         raise KeyError(f"unknown sim task {task!r}; expected one of {', '.join(TASKS)}")

@@ -16,6 +16,11 @@ from typing import Any
 
 import numpy as np
 
+from chi0.sim.env import make_env
+from chi0.sim.expert import make_expert
+from chi0.sim.tasks import TASK_PROMPTS, get_task
+from chi0.utils.gl import ensure_headless_gl
+
 ActFn = Callable[[dict[str, np.ndarray], np.ndarray], np.ndarray]
 
 
@@ -35,9 +40,6 @@ class EpisodeResult:
 
 
 def _worker(conn: Any, env_kwargs: dict[str, Any]) -> None:
-    from chi0.sim.env import make_env
-    from chi0.sim.expert import make_expert
-
     env = make_env(**env_kwargs)
     expert = None
     try:
@@ -74,14 +76,10 @@ class _Local:
     """Same protocol as a worker, in this process (num_workers=0)."""
 
     def __init__(self, env_kwargs: dict[str, Any]) -> None:
-        from chi0.sim.env import make_env
-
         self.env = make_env(**env_kwargs)
         self._reply: Any = None
 
     def send(self, msg: tuple[str, Any]) -> None:
-        from chi0.sim.expert import make_expert
-
         cmd, arg = msg
         if cmd == "reset":
             self._reply = self.env.reset(seed=arg[0], options=arg[1])
@@ -109,7 +107,6 @@ class SimPool:
 
     def __init__(self, task: str, num_workers: int = 2, **env_kwargs: Any) -> None:
         kwargs = {"task": task, **env_kwargs}
-        from chi0.sim.env import make_env
 
         make_env(**kwargs).close()  # fail fast here on bad arguments, not inside a worker
         self.conns: list[Any] = []
@@ -118,8 +115,6 @@ class SimPool:
             self.conns = [_Local(kwargs)]
             return
         if kwargs.get("obs") == "pixels":
-            from chi0.utils.gl import ensure_headless_gl
-
             ensure_headless_gl()
         ctx = mp.get_context("spawn")
         for _ in range(num_workers):
@@ -173,8 +168,6 @@ def rollout(task: str, act_fn: ActFn, seeds: Sequence[int], *, num_workers: int 
     policy can keep per-slot state (e.g. an action-chunk buffer). `on_episode_start(slot,
     episode)` is called whenever a slot starts a new episode. Results come back in seed order.
     """
-    from chi0.sim.tasks import TASK_PROMPTS, get_task
-
     prompt = TASK_PROMPTS[get_task(task).name]
     seeds = [int(s) for s in seeds]
     failures = _failures(failure_state, len(seeds))
@@ -250,8 +243,6 @@ def expert_rollouts(task: str, seeds: Sequence[int], *, num_workers: int = 2,
 def make_vector_env(task: str, num_envs: int = 2, **env_kwargs: Any) -> Any:
     """A gymnasium `AsyncVectorEnv` of `num_envs` copies of the task (standard autoreset)."""
     import gymnasium as gym
-
-    from chi0.sim.env import make_env
 
     return gym.vector.AsyncVectorEnv([lambda: make_env(task, **env_kwargs) for _ in range(num_envs)],
                                      context="spawn")

@@ -18,7 +18,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from chi0.data import ChunkDataset, compute_stats, open_dataset
 from chi0.keys import ACTION_KEY, ENV_KEY, INDICATOR_KEY, STATE_KEY, camera_key, split_task
+from chi0.policy import load_state_dict
 from chi0.policy.model import FlowMatchingPolicy
 from chi0.train.config import TrainConfig
 from chi0.train.fit import FitResult, fit
@@ -48,8 +50,6 @@ def _feature_dim(features: dict[str, Any], key: str, root: Path) -> int:
 def policy_stats(chunks: Any, train_episodes: list[int], config: TrainConfig, keys: list[str]
                  ) -> dict[str, dict[str, np.ndarray]]:
     """Stats of state / env-state / action over the training frames (chunk deltas for delta actions)."""
-    from chi0.data import ChunkDataset, compute_stats
-
     ds = chunks.dataset
     cols = ds.columns()
     starts = ds.episode_from_index
@@ -81,8 +81,6 @@ def init_from_checkpoint(model: torch.nn.Module, folder: str | os.PathLike[str])
     initialisation and are logged. Fine-tunes of one base stay in one basin, which is what makes
     their weights mergeable (Model Arithmetic).
     """
-    from chi0.policy import load_state_dict
-
     base = load_state_dict(folder)
     own = model.state_dict()
     mismatched = [f"{k}: base {tuple(base[k].shape)} vs model {tuple(v.shape)}" for k, v in own.items()
@@ -103,8 +101,6 @@ def init_from_checkpoint(model: torch.nn.Module, folder: str | os.PathLike[str])
 def build_policy_for_dataset(dataset_root: str | os.PathLike[str], config: TrainConfig
                              ) -> tuple[FlowMatchingPolicy, Any, Any, dict[str, Any]]:
     """Size a policy for the dataset; returns (model, train ChunkDataset, val ChunkDataset | None, info)."""
-    from chi0.data import ChunkDataset, open_dataset
-
     root = Path(dataset_root)
     ds = open_dataset(root)
     feats = ds.features

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from chi0 import __version__
 from chi0.utils.atomic import atomic_write_text
 
 
@@ -51,8 +52,6 @@ def read_json(path: str | os.PathLike[str]) -> Any:
 
 def write_result(path: str | os.PathLike[str], job: str, result: dict[str, Any]) -> Path:
     """Write a job's result file with the fields every result shares (job, time, version)."""
-    from chi0 import __version__
-
     payload = {"job": job, "chi0_version": __version__, "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
     payload.update(result)
     return write_json(path, payload)
