@@ -106,7 +106,9 @@ def _sim():
 
 
 def _budgets(cfg: CollectConfig) -> tuple[int, int]:
-    default = int(_sim().get_task(cfg.task).max_steps)
+    from chi0.sim.tasks import get_task  # optional [sim] extra (see _sim)
+
+    default = int(get_task(cfg.task).max_steps)
     return (cfg.max_policy_steps or default), (cfg.max_expert_steps or default)
 
 
