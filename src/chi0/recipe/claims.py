@@ -125,8 +125,8 @@ def evaluate_claims(outputs: dict[str, Any]) -> list[dict[str, Any]]:
     at = {c["buffer"]: c for c in cells if delay is None or c["delay"] == delay} or {c["buffer"]: c for c in cells}
 
     def cell_sr(b: str) -> tuple[float, float]:
-        c = at[b]
-        return float(c["success_rate"]), float(c.get("success_rate_se") or 0.0)
+        c = at[b]  # an undefined SE (one episode: NaN in memory, null on disk) counts as 0, as in _est
+        return _est({"mean": c["success_rate"], "se": c.get("success_rate_se")})
 
     comps = []
     if {"smoothing", "temporal_ensembling", "rtc", "smoothing+rtc"} <= set(at):
