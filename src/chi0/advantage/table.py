@@ -17,6 +17,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+import torch.nn.functional as F
+
+from chi0.data import open_dataset
+from chi0.data.progress import stage_progress, time_progress
+from chi0.keys import ENV_KEY, STATE_KEY
 
 ANNOTATION_FILE = "chi0_stage_annotation.json"
 STAGE_FORMULA = "stage_formula"
@@ -25,7 +31,7 @@ STAGE_FORMULA = "stage_formula"
 It is the default whenever a dataset has stages, so the estimator does not depend on how a
 writer named its progress columns (the simulator and annotation agree on `stage_index`)."""
 
-DEFAULT_STATE_KEYS = ("observation.state", "observation.environment_state")
+DEFAULT_STATE_KEYS = (STATE_KEY, ENV_KEY)
 
 
 @dataclass
@@ -45,7 +51,7 @@ class EpisodeTable:
     images: list[dict[str, np.ndarray]] = field(default_factory=list)
     episode_index: list[int] = field(default_factory=list)
     tasks: list[str] = field(default_factory=list)
-    state_keys: tuple[str, ...] = ("observation.state",)
+    state_keys: tuple[str, ...] = (STATE_KEY,)
     progress_key: str = STAGE_FORMULA
 
     def __post_init__(self) -> None:
@@ -117,9 +123,6 @@ def _resize_images(frames: np.ndarray, size: tuple[int, int] | None) -> np.ndarr
     """uint8 [T, H, W, 3] -> uint8 [T, h, w, 3] (area interpolation) unless already that size."""
     if size is None or tuple(frames.shape[1:3]) == tuple(size):
         return frames
-    import torch
-    import torch.nn.functional as F
-
     x = torch.from_numpy(frames).permute(0, 3, 1, 2).float()
     y = F.interpolate(x, size=tuple(size), mode="area")
     return y.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).numpy()
@@ -170,11 +173,7 @@ def load_table(dataset: Any, *, episodes: Sequence[int] | None = None,
     progress ("time"); any other column name is read as is. Images (only for `camera_keys`)
     are read frame by frame and resized to `image_size`.
     """
-    from chi0.advantage.stages import stage_progress, time_progress
-
     if isinstance(dataset, str | os.PathLike):
-        from chi0.data import open_dataset
-
         dataset = open_dataset(dataset)
     features = dataset.features
     root = getattr(dataset, "root", "dataset")
