@@ -4,10 +4,14 @@ PY := $(VENV)/bin/python
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= $(MUJOCO_GL)
 
-.PHONY: setup demo demo-quick test test-fast lint bench clean
+.PHONY: setup lerobot-venv demo demo-quick test test-fast lint bench clean
 
 setup:
 	@bash scripts/setup.sh
+
+# Optional LeRobot 0.4.4 side venv (.venv-lerobot): LeRobot interoperability tests and the ACT loss hook.
+lerobot-venv:
+	@bash scripts/lerobot-venv.sh
 
 demo: setup
 	$(VENV)/bin/chi0 demo

@@ -114,4 +114,4 @@ def test_cli_errors_are_one_line(lerobot_fixtures, tmp_path, capsys):
     code = main(["merge", "--candidates", str(lerobot_fixtures / "act_tiny"), str(lerobot_fixtures / "act_tiny_b"),
                  "--strategy", "greedy", "--val", str(lerobot_fixtures / "v30_state_only"),
                  "--out", str(tmp_path / "y")])
-    assert code == 1 and "chi0 checkpoints only" in capsys.readouterr().err
+    assert code == 1 and "--loss MODULE:FUNCTION" in capsys.readouterr().err

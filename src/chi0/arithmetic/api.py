@@ -62,6 +62,8 @@ class MergeConfig:
     accumulate: str = DEFAULT_ACCUMULATE  # "float64" or "float32": dtype of the weighted sum
     workers: int | None = None  # merge threads (None: one per CPU core)
     overwrite: bool = False
+    loss: Any = None  # "module:function" (or a callable) scoring any format on the fixed batches (loss_hook)
+    chunk_length: int | None = None  # action chunk of the validation batches (default: the checkpoint's config)
 
     def check(self) -> MergeConfig:
         if not self.strategies:
@@ -75,6 +77,12 @@ class MergeConfig:
         if any(s in RELATIVE_METHODS for s in self.strategies) and self.base is None:
             raise ValueError("strategies task_arithmetic/ties need a base checkpoint (--base)")
         return self
+
+
+def _loss_name(loss: Any) -> str:
+    if loss is None:
+        return "chi0"
+    return loss if isinstance(loss, str) else f"{getattr(loss, '__module__', '?')}:{getattr(loss, '__qualname__', loss)}"
 
 
 def _strategy_options(name: str, cfg: MergeConfig) -> dict[str, Any]:
@@ -107,8 +115,8 @@ def run_merge(candidates: Sequence[str | os.PathLike[str]], out: str | os.PathLi
               evaluator: LossEvaluator | None = None, val_label: str | None = None) -> dict[str, Any]:
     """Choose α with every strategy in `config.strategies`, write the merge(s) and the report.
 
-    `val`: a LeRobot dataset for validation losses (chi0 checkpoints); or pass any `evaluator`
-    (`val_label` then names its data in the report).
+    `val`: a LeRobot dataset for validation losses (chi0 checkpoints, or any format with `config.loss`);
+    or pass any `evaluator` (`val_label` then names its data in the report).
     Returns the report dict (also written to `merge_report.json`).
     """
     cfg = (config or MergeConfig()).check()
@@ -126,7 +134,8 @@ def run_merge(candidates: Sequence[str | os.PathLike[str]], out: str | os.PathLi
     if val is not None or evaluator is not None:
         problem = build_problem(ckpts, val=val, evaluator=evaluator, batch_size=cfg.batch_size,
                                 num_batches=cfg.num_batches, seed=cfg.seed,
-                                accumulate=accumulate_dtype(cfg.accumulate))
+                                accumulate=accumulate_dtype(cfg.accumulate), loss=cfg.loss,
+                                chunk_length=cfg.chunk_length)
     cand_losses = problem.candidate_losses() if problem is not None else [None] * n
     results: list[tuple[StrategyResult, str]] = []
     for name in cfg.strategies:
@@ -166,11 +175,12 @@ def run_merge(candidates: Sequence[str | os.PathLike[str]], out: str | os.PathLi
             "validation": None if problem is None else {
                 "dataset": str(val) if val is not None else val_label, "batch_size": cfg.batch_size,
                 "num_batches": getattr(problem.evaluator, "num_batches", None), "seed": cfg.seed,
+                "loss": _loss_name(cfg.loss),
                 "evaluations": getattr(problem.evaluator, "calls", None)},
             "strategies": entries,
             "best_strategy": best,
             "baselines": baselines,
-            "config": asdict(cfg),
+            "config": {**asdict(cfg), "loss": None if cfg.loss is None else _loss_name(cfg.loss)},
             "seconds": time.perf_counter() - t0,
         }
         write_result(tmp / REPORT_NAME, "merge", report)

@@ -10,8 +10,10 @@ thread — never a whole candidate. Pieces are independent, so the work is sprea
 Accumulation is float64 by default (as the reference averages in float64; `accumulate=
 "float32"` halves the arithmetic's memory traffic) and the result is cast back to each
 tensor's own dtype. Integer and bool tensors (step counters, index buffers) are not averaged:
-they must be identical across candidates and are copied. Normalisation statistics files are
-mixed linearly with the same α whatever the weight method.
+they must be identical across candidates and are copied. Normalisation statistics files (small)
+are mixed in memory with the same α whatever the weight method, as the statistics of the
+α-mixture of the candidates' data (`chi0.arithmetic.stats_mix`), and so are openpi's
+`assets/<asset_id>/norm_stats.json`.
 
 Methods: `linear` (θ = Σ αᵢθᵢ), and, relative to a base checkpoint, `task_arithmetic`
 (θ = θ_b + λ Σ αᵢ(θᵢ − θ_b)) and `ties` (trim each task vector to its top-`density` magnitudes,
@@ -36,6 +38,7 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from chi0.arithmetic.checkpoint import INDEX_NAME, WEIGHTS_NAME, Checkpoint, open_checkpoint
+from chi0.arithmetic.stats_mix import mix_assets, mix_flat_stats, mix_stats_file
 from chi0.arithmetic.safetensors_io import (
     DTYPE_SIZES,
     DTYPES,
@@ -262,6 +265,7 @@ class MergeResult:
     seconds: float = 0.0
     files: list[str] = field(default_factory=list)
     copied_files: list[str] = field(default_factory=list)
+    mixed_files: list[str] = field(default_factory=list)  # e.g. openpi assets/<id>/norm_stats.json
 
     def to_dict(self) -> dict:
         return {k: (str(v) if isinstance(v, Path) else v) for k, v in self.__dict__.items()}
@@ -547,12 +551,11 @@ def write_merged(candidates: Sequence[str | os.PathLike[str] | Checkpoint], weig
         base_ck = open_checkpoint(base)
         base_map = base_ck.weight_map()
         _check_same_tensors([ckpts[0], base_ck], [maps[0], base_map], "base weights")
-    stats = _stats_maps(ckpts)
+    _stats_maps(ckpts)  # same statistics files, tensors and shapes everywhere
     ref = ckpts[0]
     layout = _output_layout(ref, maps[0], max_shard_bytes, single_file_name or WEIGHTS_NAME)
     merger = _Merger(ckpts, alpha, method, base_ck, scale, density, chunk_elements, acc_dtype)
     files = [(target / out_name, keys, maps, base_map, method) for out_name, keys in layout.items()]
-    files += [(target / name, list(smaps[0]), smaps, None, "linear") for name, smaps in zip(ref.stats_files, stats)]
     result = MergeResult(out=target, format=ref.format, method=method, alpha=alpha.tolist(), accumulate=accumulate)
     writers: list[PositionalWriter] = []
     jobs: list[_Job] = []
@@ -569,6 +572,9 @@ def write_merged(candidates: Sequence[str | os.PathLike[str] | Checkpoint], weig
     workers = max(1, min(len(jobs) or 1, workers if workers is not None else (os.cpu_count() or 1)))
     with progress(total=total, desc="merge", unit="B", unit_scale=True) as bar, _torch_threads(1 if workers > 1 else None):
         _Scheduler(merger, writers, jobs, workers, bar).run()
+    stats_tensors = sum(mix_stats_file([ck.root / name for ck in ckpts], alpha, target / name)
+                        for name in ref.stats_files)
+    files += [(target / name,) for name in ref.stats_files]
     result.files += [spec[0].name for spec in files]
     result.bytes_written = sum(spec[0].stat().st_size for spec in files)
     result.workers = workers
@@ -585,10 +591,11 @@ def write_merged(candidates: Sequence[str | os.PathLike[str] | Checkpoint], weig
         else:
             shutil.copy2(src, target / name)
         result.copied_files.append(name)
+    result.mixed_files = mix_assets([ck.root for ck in ckpts], alpha, target)
     for ck in [*ckpts, *([base_ck] if base_ck else [])]:
         ck.close()
-    result.num_tensors = merger.mixed + merger.copied
-    result.mixed_tensors, result.copied_tensors = merger.mixed, merger.copied
+    result.num_tensors = merger.mixed + merger.copied + stats_tensors
+    result.mixed_tensors, result.copied_tensors = merger.mixed + stats_tensors, merger.copied
     result.seconds = time.perf_counter() - t0
     return result
 
@@ -651,9 +658,13 @@ def merge_naive(candidates: Sequence[str | os.PathLike[str]], weights: Sequence[
     groups = [(ref.weight_files, True), *(([f], False) for f in ref.stats_files)]
     everything = [[load_tensors(ck, ck.weight_files if is_weights else files) for ck in ckpts]
                   for files, is_weights in groups]
-    for (files, _), states in zip(groups, everything):
+    for (files, is_weights), states in zip(groups, everything):
         merged = {}
+        if not is_weights:
+            merged = mix_flat_stats(states, alpha)
         for k, t in states[0].items():
+            if not is_weights:
+                break
             if t.is_floating_point():
                 merged[k] = mix_tensors([s[k] for s in states], alpha, t.dtype, acc_dtype)
             else:

@@ -23,8 +23,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from chi0.arithmetic.evaluator import LossEvaluator, State
+from chi0.arithmetic.evaluator import STATS_PREFIX, LossEvaluator, State
 from chi0.arithmetic.merge import mix_tensors, normalize_weights
+from chi0.arithmetic.stats_mix import mix_flat_stats
 
 STRATEGIES = ("average", "inverse_loss", "gradient_descent", "adaptive_gradient_descent", "greedy",
               "greedy_soup", "manual")
@@ -34,15 +35,20 @@ NEEDS_LOSS = frozenset({"inverse_loss", "gradient_descent", "adaptive_gradient_d
 
 def mix_states(states: Sequence[State], alpha: Sequence[float], accumulate: torch.dtype = torch.float64
                ) -> dict[str, torch.Tensor]:
-    """Σ αᵢ stateᵢ per floating tensor (own dtype out), integers from the first.
+    """Σ αᵢ stateᵢ per floating tensor (own dtype out), integers from the first; statistics
+    (`@stats/...` keys) as the α-mixture's statistics.
 
     The same arithmetic as the streaming merge (with the same `accumulate` dtype), so the loss of
     a mix is the loss of the file.
     """
     a = [float(x) for x in alpha]
     out: dict[str, torch.Tensor] = {}
+    stat_keys = [k for k in states[0] if k.startswith(STATS_PREFIX)]
+    stats = mix_flat_stats([{k: s[k] for k in stat_keys} for s in states], a) if stat_keys else {}
     for key, t in states[0].items():
-        if t.is_floating_point():
+        if key in stats:
+            out[key] = stats[key]
+        elif t.is_floating_point():
             out[key] = mix_tensors([s[key] for s in states], a, t.dtype, accumulate)
         else:
             out[key] = t
@@ -67,7 +73,7 @@ class MergeProblem:
                 if s[k].shape != t.shape or s[k].dtype != t.dtype:
                     raise ValueError(f"merge: tensor {k!r} is {t.dtype}{list(t.shape)} in {self.names[0]} but "
                                      f"{s[k].dtype}{list(s[k].shape)} in {name}")
-                if not t.is_floating_point() and not torch.equal(t, s[k]):
+                if not t.is_floating_point() and not k.startswith(STATS_PREFIX) and not torch.equal(t, s[k]):
                     raise ValueError(f"merge: {t.dtype} tensor {k!r} differs between {self.names[0]} and {name}")
         self.evaluator = evaluator
         self.accumulate = accumulate  # the final merge's accumulation dtype, so losses are of that merge

@@ -20,15 +20,16 @@ from chi0.arithmetic.strategies import MergeProblem
 
 
 def load_candidate_state(ck: Checkpoint | str | os.PathLike[str]) -> dict[str, torch.Tensor]:
-    """Every weight tensor (read-only, memory-mapped), plus chi0 statistics as `@stats/<feature>/<stat>`."""
+    """Every weight tensor (read-only, memory-mapped), plus statistics: chi0's as `@stats/<feature>/<stat>`,
+    LeRobot processor state files' as `@stats/<file name>/<key>`."""
     ck = ck if isinstance(ck, Checkpoint) else open_checkpoint(ck)
     state: dict[str, torch.Tensor] = {}
     for name in ck.weight_files:
         state.update(ck.file(name).mapped())
-    if ck.format == "chi0":
-        for name in ck.stats_files:
-            for key, t in ck.file(name).mapped().items():
-                state[f"{STATS_PREFIX}{key}"] = t
+    for name in ck.stats_files:
+        prefix = STATS_PREFIX if ck.format == "chi0" else f"{STATS_PREFIX}{name}/"
+        for key, t in ck.file(name).mapped().items():
+            state[f"{prefix}{key}"] = t
     return state
 
 
@@ -53,14 +54,23 @@ def chi0_evaluator(checkpoint: str | os.PathLike[str], val_root: str | os.PathLi
 
 def build_problem(candidates: Sequence[str | os.PathLike[str] | Checkpoint], *,
                   val: str | os.PathLike[str] | None = None, evaluator=None, batch_size: int = 32,
-                  num_batches: int = 8, seed: int = 0, accumulate: torch.dtype = torch.float64) -> MergeProblem:
-    """A `MergeProblem` over `candidates`: states loaded, evaluator built from `val` (chi0 checkpoints)
-    unless one is given."""
+                  num_batches: int = 8, seed: int = 0, accumulate: torch.dtype = torch.float64,
+                  loss=None, chunk_length: int | None = None) -> MergeProblem:
+    """A `MergeProblem` over `candidates`: states loaded, evaluator built from `val` unless one is given —
+    with the loss function `loss` (`module:function` or a callable, any format; see `loss_hook`), else
+    chi0's own loss (chi0 checkpoints)."""
     ckpts = [c if isinstance(c, Checkpoint) else open_checkpoint(c) for c in candidates]
-    if evaluator is None and val is not None:
+    if evaluator is None and val is not None and loss is not None:
+        from chi0.arithmetic.loss_hook import hook_evaluator
+
+        evaluator = hook_evaluator(loss, ckpts[0].path, val, format=ckpts[0].format, chunk_length=chunk_length,
+                                   batch_size=batch_size, num_batches=num_batches, seed=seed)
+    elif evaluator is None and val is not None:
         if ckpts[0].format != "chi0":
-            raise ValueError(f"{ckpts[0].path}: validation loss is computed for chi0 checkpoints only "
-                             f"(this is a {ckpts[0].format} checkpoint); use strategy average or manual")
+            raise ValueError(f"{ckpts[0].path}: chi0 computes validation loss for chi0 checkpoints itself; "
+                             f"for this {ckpts[0].format} checkpoint name a loss function with --loss "
+                             "MODULE:FUNCTION (LeRobot ACT: chi0.arithmetic.lerobot_act:act_loss), or use "
+                             "strategy average or manual")
         evaluator = chi0_evaluator(ckpts[0].path, val, batch_size=batch_size, num_batches=num_batches, seed=seed)
     states = [load_candidate_state(ck) for ck in ckpts]
     names = [Path(ck.path).name for ck in ckpts]

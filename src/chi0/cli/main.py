@@ -1,7 +1,8 @@
 """`chi0` entry point: collects subcommand groups from `chi0.cli.<group>` modules.
 
-Each group module defines `register(subparsers)`; a group whose module is absent is
-simply not offered, so `chi0 --help` lists only commands that exist.
+Each group module defines `register(subparsers)`; a group whose module (or an optional
+third-party dependency of it, e.g. mujoco for `sim`) is absent is simply not offered, so
+`chi0 --help` lists only commands that work in this install.
 """
 
 from __future__ import annotations
@@ -26,13 +27,17 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in GROUPS:
         module_name = f"chi0.cli.{name}"
+        before = (dict(sub._name_parser_map), list(sub._choices_actions))
         try:
-            module = importlib.import_module(module_name)
+            importlib.import_module(module_name).register(sub)
         except ModuleNotFoundError as exc:
-            if exc.name == module_name:
-                continue  # group not built (yet): do not advertise it
-            raise
-        module.register(sub)
+            if exc.name != module_name and not (exc.name and not exc.name.startswith("chi0")):
+                raise
+            # group not built (yet), or its optional dependency (e.g. mujoco for `sim`) is not
+            # installed here: do not advertise it (and drop what it registered before failing)
+            sub._name_parser_map.clear()
+            sub._name_parser_map.update(before[0])
+            sub._choices_actions[:] = before[1]
     return parser
 
 

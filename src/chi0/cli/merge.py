@@ -21,13 +21,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "merge", help="merge candidate checkpoints: θ = Σ αᵢθᵢ with α chosen by a strategy",
         description="Merge checkpoints (chi0, LeRobot policy folders, plain safetensors) streaming tensor by "
-                    "tensor. Strategies that need losses use --val (chi0 checkpoints). Writes the merged "
+                    "tensor. Strategies that need losses use --val, scored by chi0's own loss (chi0 checkpoints) or, "
+                    "for any format, by --loss MODULE:FUNCTION (LeRobot ACT: chi0.arithmetic.lerobot_act:act_loss). "
+                    "Writes the merged "
                     "checkpoint, merge_report.json and merge_report.png to --out.")
     p.add_argument("--candidates", nargs="+", required=True, metavar="CKPT", help="candidate checkpoints")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--strategy", nargs="+", default=["average"], metavar="NAME",
                    help=f"one or more of {', '.join(ALL_STRATEGIES)}, or 'all' (default: average)")
     p.add_argument("--val", default=None, metavar="DATASET", help="validation dataset (LeRobot format)")
+    p.add_argument("--loss", default=None, metavar="MODULE:FUNCTION",
+                   help="validation loss of any format: fn(state, batches, context) -> float "
+                        "(e.g. chi0.arithmetic.lerobot_act:act_loss; docs/arithmetic.md)")
+    p.add_argument("--chunk-length", type=int, default=None,
+                   help="action chunk of the validation batches (default: the checkpoint's config)")
     p.add_argument("--weights", nargs="+", type=float, default=None, help="weights for manual/task_arithmetic/ties")
     p.add_argument("--base", default=None, help="base checkpoint for task_arithmetic / ties")
     p.add_argument("--scale", type=float, default=1.0, help="λ for task_arithmetic / ties (default 1)")
@@ -81,7 +88,7 @@ def _merge(args: argparse.Namespace) -> int:
                       scale=args.scale, density=args.density, batch_size=args.batch_size,
                       num_batches=args.num_batches, seed=args.seed, gd_iterations=args.iterations,
                       gd_lr=args.lr, max_shard_bytes=args.max_shard_size, workers=args.workers,
-                      overwrite=args.overwrite, **({"accumulate": args.accumulate} if args.accumulate else {}))
+                      overwrite=args.overwrite, loss=args.loss, chunk_length=args.chunk_length, **({"accumulate": args.accumulate} if args.accumulate else {}))
     run_merge(args.candidates, args.out, cfg, val=args.val)
     return 0
 
