@@ -1,6 +1,5 @@
 """A loss hook for plain safetensors checkpoints holding one linear policy `w` [A, S]: action ≈ w·state."""
 
-import torch
 
 
 def linear_loss(state, batches, context):

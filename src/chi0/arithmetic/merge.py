@@ -38,7 +38,6 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from chi0.arithmetic.checkpoint import INDEX_NAME, WEIGHTS_NAME, Checkpoint, open_checkpoint
-from chi0.arithmetic.stats_mix import mix_assets, mix_flat_stats, mix_stats_file
 from chi0.arithmetic.safetensors_io import (
     DTYPE_SIZES,
     DTYPES,
@@ -50,6 +49,7 @@ from chi0.arithmetic.safetensors_io import (
     is_float,
     pread_exact,
 )
+from chi0.arithmetic.stats_mix import mix_assets, mix_flat_stats, mix_stats_file
 from chi0.utils import atomic_dir, get_logger, progress, write_json
 
 log = get_logger(__name__)

@@ -67,6 +67,25 @@ def _stats_columns(stats: Stats, features: dict[str, dict[str, Any]]) -> dict[st
     return out
 
 
+def _write_episode_files(new: pa.Table, path: Path, episodes_dir: Path) -> None:
+    """Write the new episodes' metadata file at `path`, giving it and every existing `meta/episodes` file
+    one schema: LeRobot loads them as one `datasets` table and refuses files whose columns differ (e.g.
+    appended sped-up copies carry `time_scale_factor`, the originals `sim_initial_qpos`). Missing columns
+    are null; an existing file is rewritten (as a new file, never through its hard link) only when its
+    schema changes."""
+    old = {p: pq.read_table(p) for p in sorted(episodes_dir.rglob("*.parquet")) if p != path}
+    tables = {**old, path: new}
+    schema = pa.unify_schemas([t.schema.remove_metadata() for t in tables.values()], promote_options="permissive")
+    for p, table in tables.items():
+        if p in old and table.schema.remove_metadata().equals(schema):
+            continue
+        cols = [table.column(f.name).cast(f.type) if f.name in table.column_names else pa.nulls(len(table), f.type)
+                for f in schema]
+        tmp = p.with_name(f".{p.name}.tmp")  # a fresh file: `p` may be a hard link into the appended dataset
+        pq.write_table(pa.Table.from_arrays(cols, schema=schema), tmp, compression="snappy")
+        os.replace(tmp, p)
+
+
 def _stats_arrow_type(name: str, stat: str, spec: dict[str, Any]) -> pa.DataType:
     if stat == "count":
         return pa.list_(pa.int64())
@@ -508,7 +527,7 @@ class DatasetWriter:
             if self._episode_rows:
                 path = self._tmp / EPISODES_PATH.format(chunk_index=self._meta_loc[0], file_index=self._meta_loc[1])
                 path.parent.mkdir(parents=True, exist_ok=True)
-                pq.write_table(self._episodes_table(), path, compression="snappy")
+                _write_episode_files(self._episodes_table(), path, meta / "episodes")
             pq.write_table(self._tasks_table(), meta / "tasks.parquet", compression="snappy")
             stats = aggregate_stats(self._episode_stats)
             (meta / "stats.json").write_text(json.dumps(stats_to_json(stats), indent=4))

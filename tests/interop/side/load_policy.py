@@ -7,10 +7,10 @@ dataset through preprocessor → `predict_action_chunk` → postprocessor. Print
 shape and finiteness, and the statistics LeRobot's normaliser/unnormaliser steps hold.
 """
 
-import _shim  # noqa: F401  (must come first)
 import json
 import sys
 
+import _shim  # noqa: F401  (must come first)
 import torch
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.act.modeling_act import ACTPolicy

@@ -10,10 +10,10 @@ so a basin, which is what makes merging them meaningful). Normalisation statisti
 Prints one JSON line: the last training losses.
 """
 
-import _shim  # noqa: F401  (must come first)
 import argparse
 import json
 
+import _shim  # noqa: F401  (must come first)
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
