@@ -123,6 +123,24 @@ def _replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def _view(args: argparse.Namespace) -> int:
+    from chi0.data.view import view_episode
+
+    t0 = time.perf_counter()
+    res = view_episode(args.path, args.episode, out=args.out, serve=args.serve, web_port=args.web_port)
+    if args.serve:
+        print(f"data view: serving episode {args.episode} of {args.path} at {res['serving']} "
+              f"(web viewer on port {args.web_port or 9090}); Ctrl-C to stop", flush=True)
+        try:
+            while True:
+                time.sleep(3600)
+        except KeyboardInterrupt:
+            return 0
+    return _finish("data view", Path(res["out"]), {**res, "cameras": len(res["cameras"]),
+                                                   "curves": ",".join(res["curves"]),
+                                                   "labels": ",".join(res["labels"]) or "none"}, t0)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("data", help="inspect, split, select, merge and replay LeRobot datasets")
     dsub = p.add_subparsers(dest="data_command", metavar="SUBCOMMAND")
@@ -163,6 +181,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--episodes", type=_episode_list, default=None, help="episode indices, e.g. 0-4")
     r.add_argument("--json-out", default=None, help="write the result JSON here")
     r.set_defaults(handler=_replay)
+
+    v = dsub.add_parser("view", help="one episode in the Rerun viewer: cameras, state/action curves, χ0 labels",
+                        description="Log an episode's camera streams, state and action curves and (where present) "
+                                    "stage, progress, advantage indicator and intervention columns with rerun-sdk "
+                                    "(pip install 'chi0[view]'). Writes an .rrd file (open with `rerun FILE`), "
+                                    "or serves the web viewer with --serve.")
+    v.add_argument("path", help="LeRobot dataset folder (v3.0 or v2.1)")
+    v.add_argument("--episode", type=int, default=0, help="episode index (default 0)")
+    v.add_argument("--out", default=None, help="recording file (default: <dataset>_episode_<N>.rrd beside it)")
+    v.add_argument("--serve", action="store_true", help="serve the web viewer instead of writing a file")
+    v.add_argument("--web-port", type=int, default=None, help="web viewer port with --serve (default 9090)")
+    v.set_defaults(handler=_view)
 
     from chi0.cli.augment import add_commands
 

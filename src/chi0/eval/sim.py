@@ -50,6 +50,10 @@ class SimTrialConfig:
     failure_state: str | None = None
     indicator: str | None = None
     request_every: int | None = None
+    cfg_scale: float | None = None
+    """Classifier-free guidance weight β for advantage-conditioned policies (None: plain conditioning)."""
+    video: int = 0
+    """Render the first `video` trials to MP4 files beside the records (chi0.eval.video)."""
 
     @property
     def label(self) -> str:
@@ -99,6 +103,8 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
         raise ValueError(f"trials: must be >= 1, got {cfg.trials}")
     if cfg.latency < 0:
         raise ValueError(f"latency: must be >= 0 control steps, got {cfg.latency}")
+    if cfg.video < 0:
+        raise ValueError(f"video: must be >= 0 trials, got {cfg.video}")
     make_buffer, sim_robot, run_simulated, run_config = _deploy_parts()
     make_buffer(cfg.buffer)  # unknown buffer names fail before any env is built
     pol = open_policy(policy, seed=cfg.seed)
@@ -128,12 +134,22 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
         for i in progress(range(cfg.trials), desc=f"eval sim {cfg.task} {cfg.label}", unit="trial"):
             seed = cfg.seed + i
             options = {"failure_state": cfg.failure_state} if cfg.failure_state else None
-            robot.reset(seed=seed, options=options)
+            trial_robot = robot
+            if i < cfg.video:
+                from chi0.eval.video import RecordingRobot, video_path
+
+                trial_robot = RecordingRobot(robot, video_path(out, cfg.label, seed))
+            trial_robot.reset(seed=seed, options=options)
             buffer = make_buffer(cfg.buffer)
             safety = robot_safety(robot, action_dim, cfg.max_delta)  # fresh per trial: no held action
-            result = run_simulated(pol, robot, buffer, safety=safety, config=run_config(
-                delay=cfg.latency, max_steps=step_bound, indicator=cfg.indicator,
-                request_every=cfg.request_every))
+            try:
+                result = run_simulated(pol, trial_robot, buffer, safety=safety, config=run_config(
+                    delay=cfg.latency, max_steps=step_bound, indicator=cfg.indicator,
+                    request_every=cfg.request_every))
+            except BaseException:
+                if trial_robot is not robot:
+                    trial_robot.abort()
+                raise
             info = dict(result.info)
             summary = result.summary()
             extra = {"buffer": cfg.buffer, "latency": cfg.latency, "steps": result.steps, "init": cfg.init,
@@ -143,6 +159,8 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
                     extra[key] = summary[key]
             if cfg.failure_state:
                 extra["failure_state"] = cfg.failure_state
+            if trial_robot is not robot:
+                extra["video"] = str(trial_robot.finish())
             score = info.get("score")
             record = TrialRecord(
                 task=cfg.task, variant=cfg.label, success=bool(info.get("is_success", False)),
