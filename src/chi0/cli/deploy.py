@@ -40,6 +40,7 @@ def _run(args: argparse.Namespace) -> int:
         policy=args.policy, robot=args.robot, buffer=args.buffer, buffer_params=_params(args.buffer_param),
         latency=args.latency, rate=args.rate, steps=args.steps, episodes=args.episodes, seed=args.seed,
         max_delta=args.max_delta, api_key=args.api_key, obs_format=args.obs_format, indicator=args.indicator,
+        cfg_scale=args.cfg_scale,
         inference_rate=args.inference_rate, realtime_priority=args.realtime_priority, out=args.out))
     return 0
 
@@ -65,7 +66,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--api-key", default=None, help="API key for a ws:// server (or CHI0_API_KEY)")
     p.add_argument("--obs-format", choices=("lerobot", "openpi"), default="lerobot",
                    help="observation keys sent to a ws:// server")
-    p.add_argument("--indicator", choices=("positive", "negative"), default=None)
+    p.add_argument("--indicator", choices=("positive", "negative", "none"), default=None,
+                   help="advantage indicator (default: positive for an advantage-conditioned checkpoint, else none)")
+    p.add_argument("--cfg-scale", type=float, default=None, metavar="W",
+                   help="classifier-free guidance weight for an advantage-conditioned checkpoint (default: none)")
     p.add_argument("--out", default=None, help="folder for the JSON result")
     p.add_argument("--compare", action="store_true",
                    help="run every --buffers × --delays in simulated time instead (evidence table)")

@@ -86,7 +86,8 @@ def _run_sim(args: argparse.Namespace) -> int:
     config = SimTrialConfig(task=args.task, buffer=args.buffer, latency=args.latency, trials=args.trials,
                             seed=args.seed, variant=args.variant, init=args.init, obs=args.obs,
                             max_delta=args.max_delta, perturbations=_perturbations(args.perturbations),
-                            max_steps=args.max_steps, failure_state=args.failure_state, video=args.video)
+                            max_steps=args.max_steps, failure_state=args.failure_state, video=args.video,
+                            indicator=args.indicator, cfg_scale=args.cfg_scale)
     try:
         result = run_sim_trials(args.policy, args.out, config)
     except MissingPart as exc:
@@ -146,6 +147,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     sm.add_argument("--perturbations", default=None, help="JSON object (or file) of perturbation fields, e.g. '{\"slip_prob\": 0.01}' (docs/sim.md)")
     sm.add_argument("--failure-state", default=None, help="start every trial in this designed failure state")
     sm.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the task's)")
+    sm.add_argument("--indicator", choices=("positive", "negative", "none"), default=None,
+                    help="advantage indicator (default: positive for an advantage-conditioned checkpoint, else none)")
+    sm.add_argument("--cfg-scale", type=float, default=None, metavar="W",
+                    help="classifier-free guidance weight for an advantage-conditioned checkpoint (default: none)")
     sm.add_argument("--video", type=int, default=0, metavar="K",
                     help="render the first K trials to MP4 files beside --out (default 0: none)")
     sm.set_defaults(handler=_run_sim)

@@ -26,8 +26,14 @@ def _run(args: argparse.Namespace) -> int:
     if not _is_loopback(args.host) and not api_key:
         print(f"chi0 serve: warning: listening on {args.host} without an API key (set --api-key or "
               "CHI0_API_KEY)", file=sys.stderr)
-    policy = load_any_policy(args.policy, seed=args.seed, num_steps=args.num_steps,
-                             default_indicator=args.indicator)
+    from chi0.deploy.indicator import check_cfg_scale, resolve_indicator
+
+    check_cfg_scale(args.policy, args.cfg_scale)
+    policy = load_any_policy(args.policy, seed=args.seed, num_steps=args.num_steps, cfg_scale=args.cfg_scale)
+    indicator, note = resolve_indicator(policy, args.indicator)
+    if hasattr(policy, "default_indicator"):
+        policy.default_indicator = indicator  # used when a request names none
+    print(f"chi0 serve: {note} (requests may name their own)", flush=True)
     server = PolicyServer(policy, ServerConfig(host=args.host, port=args.port, api_key=api_key,
                                                max_message_bytes=int(args.max_message_mb * 1024 * 1024)))
     print(f"chi0 serve: {args.policy} on ws://{args.host}:{args.port} (health: /healthz)", flush=True)
@@ -43,7 +49,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--api-key", default=None, help="require 'Authorization: Api-Key KEY' (or set CHI0_API_KEY)")
     p.add_argument("--max-message-mb", type=float, default=32.0, help="largest accepted request (MiB)")
     p.add_argument("--num-steps", type=int, default=None, help="flow sampling steps (default: checkpoint's)")
-    p.add_argument("--indicator", choices=("positive", "negative"), default=None,
-                   help="advantage indicator used when a request gives none")
+    p.add_argument("--indicator", choices=("positive", "negative", "none"), default=None,
+                   help="advantage indicator used when a request gives none (default: positive for an "
+                        "advantage-conditioned checkpoint, else none)")
+    p.add_argument("--cfg-scale", type=float, default=None, metavar="W",
+                   help="classifier-free guidance weight for an advantage-conditioned checkpoint (default: none)")
     p.add_argument("--seed", type=int, default=0, help="sampling noise seed")
     p.set_defaults(handler=_run)

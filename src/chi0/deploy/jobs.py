@@ -70,6 +70,9 @@ class DeployConfig:
     api_key: str | None = None
     obs_format: str = "lerobot"
     indicator: str | None = None
+    """positive | negative | none; None: positive for an advantage-conditioned checkpoint, else none."""
+    cfg_scale: float | None = None
+    """Classifier-free guidance weight β (checkpoints; None: plain conditioning)."""
     inference_rate: float | None = None
     realtime_priority: int | None = None
     out: str | None = None
@@ -77,8 +80,14 @@ class DeployConfig:
 
 def run_deploy(cfg: DeployConfig) -> dict[str, Any]:
     """Run `cfg.episodes` episodes and return (and optionally write) the result summary."""
+    from chi0.deploy.indicator import check_cfg_scale, resolve_indicator
+
     api_key = cfg.api_key or os.environ.get("CHI0_API_KEY")
-    policy = load_any_policy(cfg.policy, api_key=api_key, obs_format=cfg.obs_format, seed=cfg.seed)
+    check_cfg_scale(cfg.policy, cfg.cfg_scale)
+    extra_kw = {"cfg_scale": cfg.cfg_scale} if cfg.cfg_scale is not None else {}
+    policy = load_any_policy(cfg.policy, api_key=api_key, obs_format=cfg.obs_format, seed=cfg.seed, **extra_kw)
+    indicator, note = resolve_indicator(policy, cfg.indicator)
+    print(f"deploy: {note}", flush=True)
     episodes: list[dict[str, Any]] = []
     for e in range(cfg.episodes):
         kw = env_kwargs_for(policy) if cfg.robot.startswith("sim:") else {}
@@ -90,10 +99,10 @@ def run_deploy(cfg: DeployConfig) -> dict[str, Any]:
             res: RunResult
             if cfg.latency is not None:
                 res = run_simulated(policy, robot, buffer, safety=safety, config=SimRunConfig(
-                    delay=cfg.latency, max_steps=cfg.steps, indicator=cfg.indicator))
+                    delay=cfg.latency, max_steps=cfg.steps, indicator=indicator))
             else:
                 res = AsyncRuntime(policy, robot, buffer, safety=safety, rate_hz=cfg.rate,
-                                   inference_rate_hz=cfg.inference_rate, indicator=cfg.indicator,
+                                   inference_rate_hz=cfg.inference_rate, indicator=indicator,
                                    realtime_priority=cfg.realtime_priority).run(
                     max_steps=cfg.steps)
             episodes.append({"episode": e, "seed": cfg.seed + e, **res.summary()})
@@ -105,6 +114,7 @@ def run_deploy(cfg: DeployConfig) -> dict[str, Any]:
     result: dict[str, Any] = {
         "config": {k: v for k, v in asdict(cfg).items() if k != "api_key"},
         "clock": "simulated" if cfg.latency is not None else "wall",
+        "indicator": indicator or "none",
         "episodes": episodes,
         "success_rate": float(np.mean([bool(ep.get("is_success", False)) for ep in episodes])),
         "mean_score": float(np.mean([float(ep.get("score", 0.0)) for ep in episodes])),

@@ -82,12 +82,15 @@ def _deploy_parts() -> tuple[Any, Any, Any, Any]:
         return make_buffer, sim_robot, run_simulated, cfg
 
 
-def open_policy(spec: str | os.PathLike[str] | Any, *, seed: int | None = None) -> Any:
+def open_policy(spec: str | os.PathLike[str] | Any, *, seed: int | None = None, cfg_scale: float | None = None
+                ) -> Any:
     """A `Policy` from a checkpoint folder, a `ws://` server URL, or an object that already is one."""
     if hasattr(spec, "predict_chunk"):
         return spec
     (load_any_policy,) = _need("chi0.deploy.jobs", ("load_any_policy",), "the deploy policy loader")
-    return load_any_policy(str(spec), seed=seed)
+    (check_cfg_scale,) = _need("chi0.deploy.indicator", ("check_cfg_scale",), "the deploy indicator helpers")
+    check_cfg_scale(str(spec), cfg_scale)
+    return load_any_policy(str(spec), seed=seed, **({"cfg_scale": cfg_scale} if cfg_scale is not None else {}))
 
 
 def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[str],
@@ -107,7 +110,10 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
         raise ValueError(f"video: must be >= 0 trials, got {cfg.video}")
     make_buffer, sim_robot, run_simulated, run_config = _deploy_parts()
     make_buffer(cfg.buffer)  # unknown buffer names fail before any env is built
-    pol = open_policy(policy, seed=cfg.seed)
+    pol = open_policy(policy, seed=cfg.seed, cfg_scale=cfg.cfg_scale)
+    (resolve_indicator,) = _need("chi0.deploy.indicator", ("resolve_indicator",), "the deploy indicator helpers")
+    indicator, note = resolve_indicator(pol, cfg.indicator)
+    print(f"eval sim: {note}", flush=True)
     _check_rubric(cfg.task)
 
     robot_safety, env_kwargs_for = _need("chi0.deploy.jobs", ("robot_safety", "env_kwargs_for"),
@@ -144,7 +150,7 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
             safety = robot_safety(robot, action_dim, cfg.max_delta)  # fresh per trial: no held action
             try:
                 result = run_simulated(pol, trial_robot, buffer, safety=safety, config=run_config(
-                    delay=cfg.latency, max_steps=step_bound, indicator=cfg.indicator,
+                    delay=cfg.latency, max_steps=step_bound, indicator=indicator,
                     request_every=cfg.request_every))
             except BaseException:
                 if trial_robot is not robot:
@@ -153,6 +159,7 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
             info = dict(result.info)
             summary = result.summary()
             extra = {"buffer": cfg.buffer, "latency": cfg.latency, "steps": result.steps, "init": cfg.init,
+                     "indicator": indicator or "none",
                      "obs": env_kwargs.get("obs"), "policy": policy_name}
             for key in ("mean_abs_jerk", "boundary_jump", "held_ticks", "requests"):
                 if key in summary and summary[key] == summary[key]:  # drop NaN
