@@ -29,13 +29,23 @@ def _camera_map(text: str | None) -> dict[str, str] | None:
     return out
 
 
+def _sim_info_mirror():
+    """The simulator's episode-metadata mirror (initial state, task) when the simulator is installed: the
+    mirrored episodes of `chi0 sim collect` data then replay with `chi0 data replay`."""
+    try:
+        from chi0.sim.mirror import mirror_sim_info
+    except ImportError:
+        return None
+    return mirror_sim_info
+
+
 def _mirror(args: argparse.Namespace) -> int:
     from chi0.data.augment import MirrorConfig, mirror_dataset
 
     signs = [float(v) for v in args.signs.split(",")] if args.signs else None
     cfg = MirrorConfig(robot=args.robot, signs=signs, camera_map=_camera_map(args.camera_map), ratio=args.ratio,
                        merge=args.merge, seed=args.seed, environment_state=args.env_state,
-                       swap_task_words=not args.keep_task)
+                       swap_task_words=not args.keep_task, episode_info=_sim_info_mirror())
     mirror_dataset(args.dataset, args.out, config=cfg, overwrite=args.overwrite)
     return 0
 

@@ -27,7 +27,7 @@ import os
 import re
 import shutil
 import tempfile
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -244,6 +244,10 @@ class MirrorConfig:
     ratio: float = 1.0
     merge: bool = False
     seed: int = 0
+    episode_info: Callable[[dict[str, Any], np.ndarray], dict[str, Any]] | None = None
+    """Mirror of a source episode's metadata (given it and the sign map), merged into the mirrored
+    episode's: e.g. `chi0.sim.mirror.mirror_sim_info` writes the mirrored simulator initial state and
+    task, so the mirrored episodes replay in the simulator (`chi0 data mirror` uses it on sim data)."""
 
 
 def mirror_frame(frame: Mapping[str, Any], signs: np.ndarray, camera_map: Mapping[str, str],
@@ -481,7 +485,8 @@ def mirror_dataset(src_root: str | os.PathLike[str], out: str | os.PathLike[str]
     drop = ("observation.environment_state",) if env_mode == "drop" else ()
     return _augment(src, src_root, out, overwrite, cfg.ratio, cfg.seed, cfg.merge, "augment.mirror",
                     transform=transform, keep_fn=None,
-                    info_fn=lambda e: {"augmentation": "mirror", "source_episode": int(e)}, desc="mirror",
+                    info_fn=lambda e: {**(cfg.episode_info(src.episode_info(e), signs) if cfg.episode_info else {}),
+                                       "augmentation": "mirror", "source_episode": int(e)}, desc="mirror",
                     drop=drop, extra={"signs": signs.tolist(), "robot": str(cfg.robot),
                                       "camera_map": {_short(k): _short(v) for k, v in camera_map.items()},
                                       "environment_state": env_mode if has_env else None})

@@ -117,6 +117,26 @@ def mirror_episode(episode: dict[str, Any], signs: np.ndarray | None = None) -> 
     return out
 
 
+SIM_STATE_INFO = {"qpos": "sim_initial_qpos", "qvel": "sim_initial_qvel", "ctrl": "sim_initial_ctrl"}
+
+
+def mirror_sim_info(info: dict[str, Any], signs: np.ndarray | None = None) -> dict[str, Any]:
+    """The simulator metadata of a mirrored episode, from its source episode's (`chi0 sim collect` fields):
+    `sim_task` → its mirrored task, `sim_initial_qpos/qvel/ctrl` → the mirrored physics state (the warm-start
+    accelerations are not mirrored: dropped, the solver starts cold). Empty for non-simulator episodes, so
+    the mirrored-replay check of docs/augment.md can be run on mirrored data."""
+    if not info.get("sim_task") or any(info.get(k) is None for k in SIM_STATE_INFO.values()):
+        return {}
+    state = {k: np.asarray(info[v], dtype=np.float64) for k, v in SIM_STATE_INFO.items()}
+    mirrored = mirror_physics_state(state, None if signs is None else np.asarray(signs, dtype=np.float64))
+    out: dict[str, Any] = {"sim_task": mirrored_task(str(info["sim_task"]))}
+    out.update({SIM_STATE_INFO[k]: v.tolist() for k, v in mirrored.items()})
+    for key in ("sim_init", "seed"):
+        if info.get(key) is not None:
+            out[key] = info[key]
+    return out
+
+
 def mirrored_task(task: str) -> str:
     """The task whose episodes are the mirror images of `task`'s."""
     return task.removesuffix("_mirrored") if task.endswith("_mirrored") else f"{task}_mirrored"

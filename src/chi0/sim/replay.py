@@ -71,7 +71,8 @@ def replay_dataset(root: str | os.PathLike[str], task: str | None = None,
         info = ds.episode_info(e)
         ep_task = task or info.get("sim_task")
         if not ep_task:
-            raise KeyError(f"{ds.root}: episode {e} has no 'sim_task' metadata; pass task=")
+            raise KeyError(f"{ds.root}: episode {e} has no 'sim_task' metadata (not recorded by chi0 sim "
+                           f"collect); name the task with --task (task= in Python)")
         state = initial_state_of(info, f"{ds.root} episode {e}")
         actions = ds.episode(e)["action"]
         res = replay_actions(ep_task, state, actions)
