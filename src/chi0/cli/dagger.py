@@ -4,6 +4,13 @@ from __future__ import annotations
 
 import argparse
 
+from chi0.cli.perturb import add_perturb, parse_perturb
+
+
+class _SlipProb(argparse.Action):
+    def __call__(self, parser, namespace, values, option_string=None):
+        namespace.perturb = f"slip_prob={values}"
+
 
 def _evidence(args: argparse.Namespace) -> int:
     from chi0.dagger.evidence import EvidenceConfig
@@ -20,9 +27,7 @@ def _evidence(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     from chi0.dagger import CollectConfig, DetectorConfig, collect
 
-    perturbations = None
-    if args.slip_prob is not None:
-        perturbations = {"slip_prob": args.slip_prob}
+    perturbations = parse_perturb(args.perturb)
     cfg = CollectConfig(
         task=args.task, mode=args.mode, episodes=args.episodes, seed=args.seed, prompt=args.prompt,
         obs="state" if args.no_images else "pixels",
@@ -62,7 +67,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--cameras", default="top", help="comma-separated sim cameras to record")
     c.add_argument("--no-images", action="store_true", help="record state only (no cameras)")
     c.add_argument("--image-format", choices=("video", "image"), default="video")
-    c.add_argument("--slip-prob", type=float, default=None, help="slip perturbation probability per held tick")
+    add_perturb(c)
+    c.add_argument("--slip-prob", type=float, dest="perturb", default=None, help=argparse.SUPPRESS,
+                   action=_SlipProb)  # the older spelling of --perturb slip_prob=P
     c.add_argument("--failure-states", default=None, help="heuristic: comma-separated subset of the library")
     c.add_argument("--max-policy-steps", type=int, default=None, help="default: the task's episode length")
     c.add_argument("--max-expert-steps", type=int, default=None, help="default: the task's episode length")

@@ -6,6 +6,8 @@ import argparse
 import json
 import sys
 
+from chi0.cli.perturb import add_perturb, parse_perturb
+
 
 def _bool(text: str) -> bool:
     value = text.strip().lower()
@@ -66,26 +68,12 @@ def _run_rubrics(args: argparse.Namespace) -> int:
     return 0
 
 
-def _perturbations(text: str | None) -> dict | None:
-    """`--perturbations`: a JSON object, or a path to a JSON file holding one."""
-    if not text:
-        return None
-    from pathlib import Path
-
-    from chi0.utils import read_json
-
-    data = json.loads(text) if text.lstrip().startswith("{") else read_json(Path(text))
-    if not isinstance(data, dict):
-        raise ValueError(f"--perturbations: expected a JSON object of perturbation fields, got {text!r}")
-    return data
-
-
 def _run_sim(args: argparse.Namespace) -> int:
     from chi0.eval.sim import MissingPart, SimTrialConfig, run_sim_trials
 
     config = SimTrialConfig(task=args.task, buffer=args.buffer, latency=args.latency, trials=args.trials,
                             seed=args.seed, variant=args.variant, init=args.init, obs=args.obs,
-                            max_delta=args.max_delta, perturbations=_perturbations(args.perturbations),
+                            max_delta=args.max_delta, perturbations=parse_perturb(args.perturb),
                             max_steps=args.max_steps, failure_state=args.failure_state, video=args.video,
                             indicator=args.indicator, cfg_scale=args.cfg_scale)
     try:
@@ -144,7 +132,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="observation mode (default: what the policy consumes)")
     sm.add_argument("--max-delta", type=float, default=0.2,
                     help="safety: largest joint change per control tick (as chi0 deploy)")
-    sm.add_argument("--perturbations", default=None, help="JSON object (or file) of perturbation fields, e.g. '{\"slip_prob\": 0.01}' (docs/sim.md)")
+    add_perturb(sm, "--perturbations")
     sm.add_argument("--failure-state", default=None, help="start every trial in this designed failure state")
     sm.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the task's)")
     sm.add_argument("--indicator", choices=("positive", "negative", "none"), default=None,

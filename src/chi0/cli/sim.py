@@ -5,20 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
-from typing import Any
 
-
-def _parse_perturb(text: str | None) -> dict[str, Any] | None:
-    """`slip_prob=0.01,push_prob=0.002` -> dict (numbers parsed)."""
-    if not text:
-        return None
-    out: dict[str, Any] = {}
-    for item in text.split(","):
-        if "=" not in item:
-            raise ValueError(f"--perturb: {item!r} is not NAME=VALUE")
-        k, v = item.split("=", 1)
-        out[k.strip()] = int(v) if k.strip() == "slip_steps" else float(v)
-    return out
+from chi0.cli.perturb import add_perturb, parse_perturb
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -34,7 +22,7 @@ def _collect(args: argparse.Namespace) -> int:
     from chi0.utils import summary_line
 
     cfg = CollectConfig(task=args.task, episodes=args.episodes, obs=args.obs, init=args.init, seed=args.seed,
-                        failure_state=args.failure_state, perturbations=_parse_perturb(args.perturb),
+                        failure_state=args.failure_state, perturbations=parse_perturb(args.perturb),
                         image_size=args.image_size, cameras=tuple(args.cameras.split(",")),
                         max_steps=args.max_steps, workers=args.workers, only_success=args.only_success,
                         video_codec=args.video_codec, overwrite=args.overwrite,
@@ -84,7 +72,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--init", default="default", choices=INITS, help="initial-state distribution")
     c.add_argument("--seed", type=int, default=0, help="episode i uses seed SEED+i")
     c.add_argument("--failure-state", default=None, help="start every episode in this failure state ('all' cycles)")
-    c.add_argument("--perturb", default=None, help="perturbations, e.g. slip_prob=0.01,action_noise=0.01")
+    add_perturb(c)
     c.add_argument("--image-size", type=_size, default=(96, 128), help="HxW for pixel observations")
     c.add_argument("--cameras", default="top", help="comma-separated cameras (top,left_wrist,right_wrist)")
     c.add_argument("--max-steps", type=int, default=None, help="episode time limit (control steps at 50 Hz)")
