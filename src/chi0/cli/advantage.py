@@ -112,12 +112,14 @@ def _compare(args: argparse.Namespace) -> int:
 
 
 def _add_train_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--steps", type=int, default=2000, help="optimiser steps (the same for every variant)")
-    p.add_argument("--batch-size", type=int, default=128)
-    p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--hidden-dim", type=int, default=256)
-    p.add_argument("--max-delta", type=int, default=100, help="largest span of the near pairs (frames)")
+    p.add_argument("--steps", type=int, default=2000,
+                   help="optimiser steps, the same for every variant (default: %(default)s)")
+    p.add_argument("--batch-size", type=int, default=128, help="(default: %(default)s)")
+    p.add_argument("--lr", type=float, default=1e-3, help="learning rate (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="(default: %(default)s)")
+    p.add_argument("--hidden-dim", type=int, default=256, help="(default: %(default)s)")
+    p.add_argument("--max-delta", type=int, default=100,
+                   help="largest span of the near pairs in frames (default: %(default)s)")
     p.add_argument("--cameras", default="", help="comma-separated camera keys to encode (default: state only)")
     p.add_argument("--backbone", default=None, metavar="DIR",
                    help="encode cameras with this pretrained backbone folder (frozen) instead of the small CNN")

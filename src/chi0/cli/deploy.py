@@ -31,7 +31,7 @@ def _run(args: argparse.Namespace) -> int:
         result = compare_buffers(
             policy, task=task, buffers=[b for b in args.buffers.split(",") if b],
             delays=[int(d) for d in args.delays.split(",") if d], episodes=args.episodes, seed=args.seed,
-            max_steps=args.steps, out=args.out)
+            max_steps=args.steps or 400, out=args.out)
         print(format_table(result))
         return 0
     from chi0.deploy.jobs import DeployConfig, run_deploy
@@ -50,7 +50,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--policy", required=True, help="chi0 checkpoint folder or ws://HOST:PORT")
     p.add_argument("--robot", default="sim:transfer_cube", help="sim:<task>")
     p.add_argument("--buffer", default="smoothing",
-                   help="sync | naive_async | temporal_ensembling | aggregate[:fn] | smoothing | rtc | smoothing+rtc")
+                   help="sync | naive_async | temporal_ensembling | aggregate[:fn] | smoothing | rtc | smoothing+rtc "
+                        "(default: %(default)s)")
     p.add_argument("--buffer-param", action="append", default=[], metavar="KEY=VALUE",
                    help="buffer parameter, e.g. d_max=8 (repeatable)")
     p.add_argument("--latency", type=int, default=None,
@@ -59,7 +60,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--inference-rate", type=float, default=None, help="request rate in Hz (default back-to-back)")
     p.add_argument("--realtime-priority", type=int, default=None, metavar="N",
                    help="wall clock: run the control thread SCHED_FIFO at priority N (Linux, CAP_SYS_NICE)")
-    p.add_argument("--steps", type=int, default=400, help="control ticks per episode (bounded)")
+    p.add_argument("--steps", type=int, default=None,
+                   help="control ticks per episode (default: the sim task's episode limit, else 400)")
     p.add_argument("--episodes", type=int, default=1)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-delta", type=float, default=0.2, help="safety: max joint change per tick")
@@ -70,7 +72,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="advantage indicator (default: positive for an advantage-conditioned checkpoint, else none)")
     p.add_argument("--cfg-scale", type=float, default=None, metavar="W",
                    help="classifier-free guidance weight for an advantage-conditioned checkpoint (default: none)")
-    p.add_argument("--out", default=None, help="folder for the JSON result")
+    p.add_argument("--out", default=None, help="folder for deploy_result.json (default: runs/deploy/<time>)")
     p.add_argument("--compare", action="store_true",
                    help="run every --buffers × --delays in simulated time instead (evidence table)")
     p.add_argument("--buffers", default="sync,naive_async,temporal_ensembling,aggregate,smoothing,rtc,smoothing+rtc")

@@ -121,7 +121,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     sm = g.add_parser("sim", help="run simulated trials of a policy and append trial records")
     sm.add_argument("--policy", required=True, help="chi0 checkpoint folder or ws://HOST:PORT policy server")
     sm.add_argument("--task", default="transfer_cube")
-    sm.add_argument("--buffer", default="smoothing", help="action buffer strategy (chi0.deploy.make_buffer)")
+    from chi0.deploy.buffers import BUFFERS
+
+    sm.add_argument("--buffer", default="smoothing", metavar="NAME",
+                    help=f"action buffer: {' | '.join(BUFFERS)} (aggregate:FN picks the aggregate function; "
+                         "default: %(default)s)")
     sm.add_argument("--latency", type=int, default=0, help="injected inference delay in control steps")
     sm.add_argument("--trials", type=int, default=10)
     sm.add_argument("--out", required=True, help="JSONL trial record file to append to")

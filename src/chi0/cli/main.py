@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 
@@ -53,10 +54,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0 if args.command is None else 2
     try:
         code = handler(args)
+        sys.stdout.flush()  # a closed pipe (`chi0 data info DS | head`) surfaces here, inside the try
+    except BrokenPipeError:
+        # The reader went away: stop quietly, as `head` and friends expect (no traceback at exit either).
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141  # 128 + SIGPIPE, what a shell reports for a command killed by a closed pipe
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-    except (ValueError, FileNotFoundError, FileExistsError, KeyError) as exc:
+    except (ValueError, FileNotFoundError, FileExistsError, KeyError, PermissionError) as exc:
         # Library errors already name the file/key/shape; show them without a traceback.
         print(f"chi0: error: {exc}", file=sys.stderr)
         return 1

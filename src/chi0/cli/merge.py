@@ -62,7 +62,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     w.add_argument("--seed", type=int, default=42, help="subset split seed (reference: 42)")
     w.add_argument("--val-episodes", type=int, default=2, help="held-out in-domain validation episodes")
     w.add_argument("--ood-val", default=None, metavar="DATASET", help="OOD validation dataset (e.g. DAgger data)")
-    w.add_argument("--strategy", nargs="+", default=["all"], metavar="NAME")
+    w.add_argument("--strategy", nargs="+", default=["all"], metavar="NAME",
+                   help=f"one or more of {', '.join(s for s in ALL_STRATEGIES if s not in ('task_arithmetic', 'ties'))}"
+                        ", or 'all' (default: all but manual)")
     w.add_argument("--steps", type=int, default=None, help="training steps per model (trainer default if unset)")
     w.add_argument("--train-config", default=None, metavar="JSON", help="TrainConfig fields as a JSON object")
     w.add_argument("--sim-task", default=None, help="also evaluate in sim on this task (e.g. transfer_cube)")

@@ -82,7 +82,10 @@ class WebsocketPolicy:
         except InvalidStatus as exc:
             status = exc.response.status_code
             if status == 401:
-                raise PermissionError(f"{self.url}: server rejected the API key (HTTP 401)") from None
+                raise PermissionError(
+                    f"{self.url}: server rejected the API key (HTTP 401)" if self.api_key else
+                    f"{self.url}: the server needs an API key (HTTP 401); pass --api-key KEY or set CHI0_API_KEY"
+                ) from None
             raise PolicyUnavailable(f"{self.url}: handshake refused (HTTP {status})") from None
         except InvalidURI as exc:
             raise ValueError(f"policy url: {exc}") from None

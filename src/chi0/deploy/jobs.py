@@ -63,7 +63,9 @@ class DeployConfig:
     latency: int | None = None
     """Injected delay in control ticks → simulated time; None → wall-clock time at `rate`."""
     rate: float | None = None
-    steps: int = 400
+    steps: int | None = None
+    """Control ticks per episode; None: the simulated task's own limit (400 for other robots). A simulated
+    task's limit is raised to `steps` when asked for more (never silently cut)."""
     episodes: int = 1
     seed: int = 0
     max_delta: float | None = 0.2
@@ -76,6 +78,7 @@ class DeployConfig:
     inference_rate: float | None = None
     realtime_priority: int | None = None
     out: str | None = None
+    """Folder for deploy_result.json (None: runs/deploy/<time>)."""
 
 
 def run_deploy(cfg: DeployConfig) -> dict[str, Any]:
@@ -88,25 +91,34 @@ def run_deploy(cfg: DeployConfig) -> dict[str, Any]:
     policy = load_any_policy(cfg.policy, api_key=api_key, obs_format=cfg.obs_format, seed=cfg.seed, **extra_kw)
     indicator, note = resolve_indicator(policy, cfg.indicator)
     print(f"deploy: {note}", flush=True)
+    from chi0.deploy.ticks import TickProgress, default_out, env_step_limit
+    from chi0.utils import progress
+
     episodes: list[dict[str, Any]] = []
     for e in range(cfg.episodes):
         kw = env_kwargs_for(policy) if cfg.robot.startswith("sim:") else {}
+        if kw and cfg.steps is not None:
+            kw["max_steps"] = cfg.steps  # the task's own limit would cut a longer run short
         robot = make_robot(cfg.robot, seed=cfg.seed + e, **kw)
+        steps = cfg.steps if cfg.steps is not None else (env_step_limit(robot) or 400)
+        bar = progress(total=steps, desc=f"deploy {cfg.robot} episode {e + 1}/{cfg.episodes}", unit="tick")
         try:
             robot.reset(seed=cfg.seed + e)
             safety = robot_safety(robot, policy.metadata.action_dim or None, cfg.max_delta)
             buffer = make_buffer(cfg.buffer, **cfg.buffer_params)
             res: RunResult
+            ticking = TickProgress(robot, bar)
             if cfg.latency is not None:
-                res = run_simulated(policy, robot, buffer, safety=safety, config=SimRunConfig(
-                    delay=cfg.latency, max_steps=cfg.steps, indicator=indicator))
+                res = run_simulated(policy, ticking, buffer, safety=safety, config=SimRunConfig(
+                    delay=cfg.latency, max_steps=steps, indicator=indicator))
             else:
-                res = AsyncRuntime(policy, robot, buffer, safety=safety, rate_hz=cfg.rate,
+                res = AsyncRuntime(policy, ticking, buffer, safety=safety, rate_hz=cfg.rate,
                                    inference_rate_hz=cfg.inference_rate, indicator=indicator,
                                    realtime_priority=cfg.realtime_priority).run(
-                    max_steps=cfg.steps)
+                    max_steps=steps)
             episodes.append({"episode": e, "seed": cfg.seed + e, **res.summary()})
         finally:
+            bar.close()
             if isinstance(robot, SimRobot):
                 robot.close()
     if hasattr(policy, "close"):
@@ -119,10 +131,10 @@ def run_deploy(cfg: DeployConfig) -> dict[str, Any]:
         "success_rate": float(np.mean([bool(ep.get("is_success", False)) for ep in episodes])),
         "mean_score": float(np.mean([float(ep.get("score", 0.0)) for ep in episodes])),
     }
-    if cfg.out:
-        out = Path(cfg.out)
-        out.mkdir(parents=True, exist_ok=True)
-        result["result_path"] = str(write_result(out / "deploy_result.json", "deploy", result))
+    out = Path(cfg.out or default_out("deploy"))
+    out.mkdir(parents=True, exist_ok=True)
+    result["result_path"] = str(write_result(out / "deploy_result.json", "deploy", result))
     print(summary_line("deploy", buffer=cfg.buffer, clock=result["clock"], episodes=cfg.episodes,
-                       success_rate=result["success_rate"], mean_score=result["mean_score"]))
+                       indicator=result["indicator"], success_rate=result["success_rate"],
+                       mean_score=result["mean_score"], result=result["result_path"]))
     return result

@@ -15,8 +15,11 @@ import numpy as np
 import torch
 
 from chi0.policy.checkpoint import load_checkpoint
-from chi0.policy.model import ENV_KEY, STATE_KEY, FlowMatchingPolicy
+from chi0.policy.model import ENV_KEY, STATE_KEY, FlowMatchingPolicy, split_task
 from chi0.policy.protocol import Indicator, Observation, PolicyMetadata
+from chi0.utils import get_logger
+
+log = get_logger(__name__)
 
 IMAGE_PREFIX = "observation.images."
 
@@ -90,9 +93,30 @@ class FlowPolicyAdapter:
             t = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1)
             t = t.float() / 255.0 if img.dtype == np.uint8 else t.float()
             batch[cam] = t[None]
-        task = observation.get("task", "")
-        batch["task"] = [str(task)]
+        batch["task"] = [self.task_of(observation)]
         return batch
+
+    def task_of(self, observation: Observation) -> str:
+        """The prompt for this observation. Without a `task`, a checkpoint trained on one task uses that task
+        (said once) and one trained on several refuses; a task the checkpoint never saw is warned about once.
+        Never a silent fall-back to a prompt the policy was not trained on (such as the empty one)."""
+        trained = [t for t in self.model.config.tasks if t]
+        task = str(observation.get("task") or "")
+        if not task:
+            if len(trained) > 1:
+                raise KeyError(f"observation: missing 'task'; checkpoint {self.source or '?'} was trained on "
+                               f"{len(trained)} tasks {trained}: name one")
+            if trained:
+                if not getattr(self, "_said_default", False):
+                    log.info("observation has no 'task': using the checkpoint's training task %r", trained[0])
+                    self._said_default = True
+                return trained[0]
+            return task
+        if trained and split_task(task)[0] not in trained and not getattr(self, "_said_unknown", False):
+            log.warning("task %r is not one checkpoint %s was trained on (%s); its prompt is outside the "
+                        "training distribution", task, self.source or "?", trained)
+            self._said_unknown = True
+        return task
 
     def predict_chunk(self, observation: Observation, *, prefix: np.ndarray | None = None, delay: int = 0,
                       indicator: Indicator = None) -> np.ndarray:

@@ -87,6 +87,18 @@ def default_save(model: nn.Module, folder: Path) -> Any:
     return folder
 
 
+def effective_warmup(warmup: int, steps: int) -> int:
+    """The warm-up actually used: `warmup`, unless it would take more than half of a short run (e.g. the
+    default 100 steps in `chi0 train steps=50`, which would never reach the full learning rate); then
+    a tenth of the run, with a warning saying so."""
+    if warmup > 0 and warmup > steps / 2:
+        scaled = max(1, steps // 10)
+        log.warning("warm-up of %d steps is more than half of %d training steps; using %d (set warmup_steps "
+                    "to choose)", warmup, steps, scaled)
+        return scaled
+    return warmup
+
+
 def lr_lambda(step: int, *, warmup: int, total: int, min_ratio: float) -> float:
     """Linear warm-up to 1, then cosine decay to `min_ratio` at `total`."""
     if warmup > 0 and step < warmup:
@@ -239,8 +251,9 @@ def fit(model: nn.Module, train_data: Dataset, *, config: TrainConfig | None = N
     optimizer = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
                                    {"params": no_decay, "weight_decay": 0.0}],
                                   lr=cfg.lr, betas=tuple(cfg.betas))
+    warmup = effective_warmup(cfg.warmup_steps, cfg.steps)
     scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda s: lr_lambda(s, warmup=cfg.warmup_steps, total=cfg.steps, min_ratio=cfg.min_lr_ratio))
+        optimizer, lambda s: lr_lambda(s, warmup=warmup, total=cfg.steps, min_ratio=cfg.min_lr_ratio))
 
     wrapper = _LossModule(model)
     wrapper, optimizer, loader = accelerator.prepare(wrapper, optimizer, loader)
