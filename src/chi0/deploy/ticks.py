@@ -25,9 +25,10 @@ class TickProgress:
             self._bar.set_postfix(score=info.get("score"), refresh=False)
 
 
-def env_step_limit(robot: Any) -> int | None:
-    """The episode limit of a simulated robot's env (None for other robots)."""
-    env = getattr(robot, "env", None)
+def env_step_limit(env: Any) -> int | None:
+    """The episode limit of a simulated env (or of a robot's `.env`); None when it has none."""
+    if hasattr(env, "act"):  # a robot: its simulator, if it has one
+        env = getattr(env, "env", None)
     if env is None:
         return None
     spec = getattr(env, "spec", None)

@@ -191,11 +191,8 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
 
 
 def _env_step_limit(env: Any) -> int | None:
-    spec = getattr(env, "spec", None)
-    limit = getattr(spec, "max_episode_steps", None) if spec is not None else None
-    if limit is None:
-        limit = getattr(getattr(env, "unwrapped", env), "max_steps", None)
-    return int(limit) if isinstance(limit, int) and limit > 0 else None
+    (env_step_limit,) = _need("chi0.deploy.ticks", ("env_step_limit",), "the deploy helpers")
+    return env_step_limit(env)
 
 
 def _check_rubric(task: str) -> None:
