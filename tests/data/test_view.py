@@ -70,3 +70,20 @@ def test_view_default_path_and_bad_episode(tmp_path, capsys):
     assert (tmp_path / "ds_episode_0.rrd").is_file()
     assert main(["data", "view", str(ds), "--episode", "5"]) == 1
     assert "episode 5 out of range" in capsys.readouterr().err
+
+
+def test_view_serves_the_web_viewer(tmp_path):
+    import socket
+    import urllib.request
+
+    from chi0.data.view import view_episode
+
+    ports = []
+    for _ in range(2):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            ports.append(s.getsockname()[1])
+    res = view_episode(_labelled(tmp_path / "ds"), 0, serve=True, web_port=ports[0], grpc_port=ports[1])
+    assert str(ports[1]) in res["serving"] and res["frames"] == N
+    with urllib.request.urlopen(f"http://127.0.0.1:{ports[0]}/", timeout=30) as r:
+        assert r.status == 200 and b"<html" in r.read(2000).lower()

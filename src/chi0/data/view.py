@@ -88,9 +88,10 @@ def log_episode(ds: Any, episode: int, rec: Any) -> dict[str, Any]:
 
 
 def view_episode(root: str | os.PathLike[str], episode: int = 0, *, out: str | os.PathLike[str] | None = None,
-                 serve: bool = False, web_port: int | None = None) -> dict[str, Any]:
+                 serve: bool = False, web_port: int | None = None, grpc_port: int | None = None) -> dict[str, Any]:
     """Log one episode and write it to `out` (default `<dataset>_episode_<N>.rrd` beside the dataset), or
-    serve it to the web viewer (`serve=True`; blocks until interrupted). Returns what was logged."""
+    serve it to the web viewer (`serve=True`: the servers run in this process until it exits; the CLI waits
+    for Ctrl-C). Returns what was logged (`serving`: the gRPC address the viewer connects to)."""
     from chi0.data import open_dataset
 
     rr = _rerun()
@@ -99,7 +100,7 @@ def view_episode(root: str | os.PathLike[str], episode: int = 0, *, out: str | o
         raise ValueError(f"{ds.root}: episode {episode} out of range (the dataset has {ds.num_episodes} episodes)")
     rec = rr.RecordingStream("chi0_data_view", recording_id=f"{ds.root.name}-episode-{episode}")
     if serve:
-        uri = rec.serve_grpc()
+        uri = rec.serve_grpc(grpc_port=grpc_port)
         rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=uri)
         logged = log_episode(ds, episode, rec)
         logged["serving"] = uri
