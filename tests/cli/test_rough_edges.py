@@ -69,3 +69,12 @@ def test_short_runs_scale_the_warmup(caplog):
     assert "warm-up of 100 steps" in caplog.text
     # with the scaled warm-up a 50-step run reaches the full learning rate
     assert max(lr_lambda(s, warmup=effective_warmup(100, 50), total=50, min_ratio=0.05) for s in range(50)) == 1.0
+
+
+def test_a_group_whose_optional_dependency_is_missing_is_named_not_offered():
+    code = ("import sys; sys.modules['mujoco'] = None\n"  # as in a LeRobot env without MuJoCo
+            "from chi0.cli.main import build_parser\n"
+            "p = build_parser(); print(p.format_help())\n"
+            "print('MERGE_OK' if p.parse_args(['merge', '--candidates', 'a', '--out', 'b']).handler else '')")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert "not available in this install: sim (needs mujoco)" in out and "MERGE_OK" in out

@@ -10,9 +10,8 @@ Three layouts are understood, and a merge keeps the layout of its inputs:
 - **safetensors** — a plain PyTorch state dict: a `.safetensors` file, or a folder with
   `model.safetensors` or a sharded index, as openpi's PyTorch port writes them.
 
-Weight tensors are merged with the chosen method; statistics files are always mixed with the
-same α as the α-mixture's statistics (`stats_mix`); every other top-level file is copied from
-the first candidate (openpi's `assets/*/norm_stats.json` are mixed after the copy).
+Weight tensors are merged with the chosen method; statistics files are always mixed
+linearly with the same α; every other top-level file is copied from the first candidate.
 """
 
 from __future__ import annotations
@@ -27,7 +26,7 @@ from chi0.arithmetic.safetensors_io import SafetensorsFile
 INDEX_NAME = "model.safetensors.index.json"
 WEIGHTS_NAME = "model.safetensors"
 CHI0_STATS_NAME = "stats.safetensors"
-COPIED_DIRS = ("assets",)  # openpi assets: copied from the first candidate, norm_stats.json then mixed
+COPIED_DIRS = ("assets",)  # openpi keeps norm stats / assets here; copied from the first candidate
 
 
 @dataclass

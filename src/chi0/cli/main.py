@@ -26,6 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"chi0 {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    missing: list[str] = []
     for name in GROUPS:
         module_name = f"chi0.cli.{name}"
         before = (dict(sub._name_parser_map), list(sub._choices_actions))
@@ -39,6 +40,10 @@ def build_parser() -> argparse.ArgumentParser:
             sub._name_parser_map.clear()
             sub._name_parser_map.update(before[0])
             sub._choices_actions[:] = before[1]
+            if exc.name != module_name:
+                missing.append(f"{name} (needs {exc.name.split('.')[0]})")
+    if missing:
+        parser.epilog = f"not available in this install: {', '.join(missing)}"
     return parser
 
 
