@@ -74,3 +74,14 @@ def test_merged_act_loads_back_in_lerobot_with_mixture_statistics(act_merge, str
     unnorm = got["stats"]["UnnormalizerProcessorStep"]
     np.testing.assert_allclose(unnorm["action.mean"], norm["action.mean"], rtol=1e-6)
     assert load_file(str(out / strategy / POST)).keys() == load_file(str(cands[0] / POST)).keys()
+
+
+FIXTURES = Path("/work/shared/fixtures/lerobot")
+
+
+@pytest.mark.skipif(not (FIXTURES / "act_tiny").is_dir(), reason="LeRobot fixtures not present")
+def test_act_hook_reproduces_the_loss_lerobot_recorded(lerobot_python):
+    got = run_side("hook_check.py", str(FIXTURES / "act_tiny"))
+    assert got["hook"] == pytest.approx(got["lerobot"], rel=1e-6)  # LeRobot's own value, 0.8933...
+    assert got["again"] == got["hook"] and got["with_grad"] == pytest.approx(got["hook"], rel=1e-7)
+    assert got["tensors_with_grad"] > 30  # the loss is differentiable in (nearly) every weight
