@@ -6,11 +6,11 @@ Uses the fixture's `expected_output.safetensors` (inputs, target chunk and `loss
 LeRobot 0.4.4 itself). Prints one JSON line: the hook's loss (twice, and with gradients) and LeRobot's.
 """
 
-import _shim  # noqa: F401  (must come first)
 import json
 import sys
 from pathlib import Path
 
+import _shim  # noqa: F401  (must come first)
 import torch
 from safetensors.torch import load_file
 
