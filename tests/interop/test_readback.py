@@ -1,7 +1,8 @@
 """LeRobot 0.4.4 opens what every `chi0 data` writer path writes, and reads the same values chi0 does.
 
 Writers: `chi0 sim collect` (AV1 video cameras), `data mirror`, `data time-scale`, `data merge`,
-`data select` and Stage-Advantage labelling (`advantage_indicator` / `advantage` columns). LeRobot runs in
+`data select`, `data split`, and Stage Advantage's stage annotation (of a LeRobot-written dataset) and
+labelling (`advantage_indicator` / `advantage` columns). LeRobot runs in
 the side venv (`make lerobot-venv`); the test skips, with the reason, where that venv is absent.
 """
 
@@ -15,15 +16,19 @@ import pytest
 from .side_venv import run_side
 
 pytestmark = pytest.mark.slow
+FIXTURES = Path("/work/shared/fixtures/lerobot")
 
 
 @pytest.fixture(scope="module")
 def written(tmp_path_factory, lerobot_python) -> dict[str, Path]:
-    from chi0.advantage import AdvantageTrainConfig, label_dataset, train_estimator
+    import json
+
+    from chi0.advantage import AdvantageTrainConfig, annotate_dataset, label_dataset, train_estimator
     from chi0.cli.main import main
+    from chi0.data import open_dataset
 
     root = tmp_path_factory.mktemp("writers")
-    out = {k: root / k for k in ("collect", "mirror", "time_scale", "merge", "select", "label")}
+    out = {k: root / k for k in ("collect", "mirror", "time_scale", "merge", "select", "label", "annotate")}
     assert main(["sim", "collect", "--task", "transfer_cube", "--episodes", "2", "--obs", "pixels", "--image-size",
                  "48x64", "--cameras", "top,left_wrist,right_wrist", "--max-steps", "40", "--workers", "1",
                  "--out", str(out["collect"])]) == 0
@@ -35,6 +40,15 @@ def written(tmp_path_factory, lerobot_python) -> dict[str, Path]:
     train_estimator(out["collect"], root / "est", AdvantageTrainConfig(variant="stage", steps=3, batch_size=8,
                                                                       hidden_dim=16, use_shared_trainer=False))
     label_dataset(out["collect"], root / "est", out["label"], interval=10, top=0.3)
+    assert main(["data", "split", str(out["merge"]), "--subsets", "2", "--out", str(root / "split")]) == 0
+    out["split"] = root / "split" / "subset_0"
+    lerobot_written = FIXTURES / "v30_aloha_video"
+    if lerobot_written.is_dir():
+        n = open_dataset(lerobot_written).episode_lengths
+        (root / "b.json").write_text(json.dumps({"num_stages": 2, "episodes": {str(e): [k // 2] for e, k in enumerate(n)}}))
+        annotate_dataset(lerobot_written, root / "b.json", out["annotate"])
+    else:
+        del out["annotate"]
     return out
 
 
@@ -70,3 +84,5 @@ def test_lerobot_opens_every_chi0_writer_output_with_the_same_values(written):
     labelled = seen[str(written["label"])]
     assert {"advantage", "advantage_indicator"} <= set(labelled["features"])
     assert any("advantage_indicator" in row for row in labelled["items"].values())
+    if "annotate" in written:
+        assert {"stage_index", "progress_gt"} <= set(seen[str(written["annotate"])]["features"])
