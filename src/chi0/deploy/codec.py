@@ -2,32 +2,68 @@
 
 Encoding is byte-compatible with `openpi_client.msgpack_numpy` (arrays and numpy scalars as
 `__npgeneric__`). Decoding is stricter than openpi's, because a server must survive whatever
-arrives: only numeric/bool dtypes, a shape that matches the byte count, bounded nesting — anything
-else raises `DecodeError` naming the problem, never executes anything (msgpack has no pickle).
+arrives: only numeric/bool dtypes, a shape that matches the byte count — anything else raises
+`DecodeError` naming the problem, never executes anything (msgpack has no pickle).
+
+Why a decoder of our own instead of `msgpack.unpackb`: a server must bound the work and memory a
+frame can cost *before* materialising it. A 31 MiB frame holding a list of 32 M small ints (or
+empty maps) decodes to gigabytes of Python objects in tens of seconds inside `msgpack.unpackb`,
+and no after-the-fact check can take that back. This decoder counts elements, nesting depth and
+materialised bytes as it goes (`DecodeLimits`) and stops at the first limit crossed, so the cost of
+any frame is O(limits), not O(frame). It is also zero-copy for arrays: the `data` of an
+`__ndarray__` becomes a read-only numpy view into the received frame rather than a copy — which is
+what keeps the server's round trip close to a bare echo of the same bytes. Observations have a few
+dozen elements, so a pure-Python walk costs microseconds.
 """
 
 from __future__ import annotations
 
+import functools
+import struct
+from dataclasses import dataclass
 from typing import Any
 
 import msgpack
 import numpy as np
 
-__all__ = ["DecodeError", "packb", "unpackb"]
+__all__ = ["DecodeError", "DecodeLimits", "packb", "unpackb"]
 
 _ALLOWED_KINDS = frozenset("biuf")  # bool, signed, unsigned, float — never object/void/complex
+_ELEMENT_BYTES = 64  # rough CPython cost of one decoded element (an int, a dict slot, a list slot)
 
 
 class DecodeError(ValueError):
-    """The bytes are not a valid openpi-protocol message."""
+    """The bytes are not a valid openpi-protocol message (or exceed a decoding limit)."""
+
+
+@dataclass(frozen=True)
+class DecodeLimits:
+    """Caps applied *while* decoding one message; crossing one raises `DecodeError` at once.
+
+    The defaults are generous for observations (a few dozen elements, a handful of arrays) and tiny
+    for what an attacker needs to hurt a server: at most `max_elements` Python objects are ever
+    created per frame and at most `max_decoded_bytes` are copied out of it (array data is not
+    copied at all).
+    """
+
+    max_depth: int = 32
+    """Deepest nesting of maps/lists."""
+    max_elements: int = 10_000
+    """Total decoded items (every map key and value, list item, scalar and string) in one message."""
+    max_decoded_bytes: int = 16 * 1024 * 1024
+    """Bytes materialised beyond the frame itself: strings copied out plus ~64 B per element."""
+
+
+DEFAULT_LIMITS = DecodeLimits()
 
 
 def _encode(obj: Any) -> Any:
     if isinstance(obj, np.ndarray | np.generic) and obj.dtype.kind in ("V", "O", "c"):
         raise TypeError(f"cannot encode numpy dtype {obj.dtype} (openpi's format has no object/void/complex)")
     if isinstance(obj, np.ndarray):
-        arr = np.ascontiguousarray(obj)
-        return {b"__ndarray__": True, b"data": arr.tobytes(), b"dtype": arr.dtype.str, b"shape": arr.shape}
+        # the array's own buffer when contiguous (no copy); shape from `obj` (ascontiguousarray makes 0-d 1-d)
+        data = obj.data if obj.flags.c_contiguous else obj.tobytes()
+        return {b"__ndarray__": True, b"data": data, b"dtype": obj.dtype.str, b"shape": obj.shape}
     if isinstance(obj, np.generic):
         return {b"__npgeneric__": True, b"data": obj.item(), b"dtype": obj.dtype.str}
     raise TypeError(f"cannot encode {type(obj).__name__} in an openpi message")
@@ -38,9 +74,14 @@ def packb(obj: Any) -> bytes:
     return msgpack.packb(obj, default=_encode, use_bin_type=True)
 
 
+@functools.lru_cache(maxsize=64)
+def _dtype_of(raw: str) -> np.dtype:
+    return _dtype(raw)
+
+
 def _dtype(raw: Any) -> np.dtype:
-    if isinstance(raw, bytes):
-        raw = raw.decode("ascii", "replace")
+    if isinstance(raw, bytes | memoryview):
+        raw = bytes(raw).decode("ascii", "replace")
     if not isinstance(raw, str) or len(raw) > 8:
         raise DecodeError(f"ndarray dtype: expected a short numpy dtype string like '<f4', got {raw!r}")
     try:
@@ -52,63 +93,257 @@ def _dtype(raw: Any) -> np.dtype:
     return dt
 
 
-def _hook(obj: dict[Any, Any]) -> Any:
-    if b"__ndarray__" in obj or "__ndarray__" in obj:
-        get = obj.get
-        data = get(b"data", get("data"))
-        shape = get(b"shape", get("shape"))
-        dt = _dtype(get(b"dtype", get("dtype")))
-        if not isinstance(data, bytes | bytearray):
-            raise DecodeError(f"ndarray data: expected bytes, got {type(data).__name__}")
-        if not isinstance(shape, list | tuple) or len(shape) > 8:
-            raise DecodeError(f"ndarray shape: expected a list of at most 8 sizes, got {shape!r}")
-        if not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape):
-            raise DecodeError(f"ndarray shape: sizes must be non-negative integers, got {shape!r}")
-        n = 1
+def _get(obj: dict[Any, Any], key: str) -> Any:
+    """openpi writes the array-map keys as bytes; accept str keys too."""
+    value = obj.get(_BYTES_KEYS[key])
+    return obj.get(key) if value is None else value
+
+
+_BYTES_KEYS = {k: k.encode() for k in ("data", "shape", "dtype")}
+
+
+def _ndarray(obj: dict[Any, Any]) -> np.ndarray:
+    data, shape, raw_dtype = _get(obj, "data"), _get(obj, "shape"), _get(obj, "dtype")
+    dt = _dtype_of(raw_dtype) if type(raw_dtype) is str else _dtype(raw_dtype)
+    if not isinstance(data, bytes | bytearray | memoryview):
+        raise DecodeError(f"ndarray data: expected bytes, got {type(data).__name__}")
+    if not isinstance(shape, list | tuple) or len(shape) > 8:
+        raise DecodeError(f"ndarray shape: expected a list of at most 8 sizes, got {shape!r}")
+    if not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in shape):
+        raise DecodeError(f"ndarray shape: sizes must be non-negative integers, got {shape!r}")
+    n = 1
+    for s in shape:
+        n *= s
+    if n * dt.itemsize != len(data):
+        raise DecodeError(f"ndarray: shape {list(shape)} of dtype {dt.str} needs {n * dt.itemsize} bytes, "
+                          f"got {len(data)}")
+    return np.frombuffer(data, dtype=dt).reshape(shape)  # a read-only view, no copy
+
+
+def _npgeneric(obj: dict[Any, Any]) -> Any:
+    dt = _dtype(_get(obj, "dtype"))
+    value = _get(obj, "data")
+    if not isinstance(value, bool | int | float):
+        raise DecodeError(f"npgeneric data: expected a number, got {type(value).__name__}")
+    try:
+        return dt.type(value)
+    except (OverflowError, ValueError) as exc:
+        raise DecodeError(f"npgeneric: {value!r} does not fit {dt.str} ({exc})") from None
+
+
+_NDARRAY_KEYS = (b"__ndarray__", "__ndarray__")
+_NPGENERIC_KEYS = (b"__npgeneric__", "__npgeneric__")
+_HASHABLE_KEYS = (str, bytes, int, float, bool, type(None))
+
+_ND_HEAD = b"\xc4\x0b__ndarray__\xc3"
+_ND_DATA = b"\xc4\x04data"
+_ND_DTYPE = b"\xc4\x05dtype"
+_ND_SHAPE = b"\xc4\x05shape"
+
+_U8, _U16, _U32, _U64 = struct.Struct(">B"), struct.Struct(">H"), struct.Struct(">I"), struct.Struct(">Q")
+_I8, _I16, _I32, _I64 = struct.Struct(">b"), struct.Struct(">h"), struct.Struct(">i"), struct.Struct(">q")
+_F32, _F64 = struct.Struct(">f"), struct.Struct(">d")
+_FIXED = {0xCA: _F32, 0xCB: _F64, 0xCC: _U8, 0xCD: _U16, 0xCE: _U32, 0xCF: _U64,
+          0xD0: _I8, 0xD1: _I16, 0xD2: _I32, 0xD3: _I64}
+_SIZE_UINT = {0xCC: _U8, 0xCD: _U16, 0xCE: _U32}
+_LEN = {0xC4: _U8, 0xC5: _U16, 0xC6: _U32, 0xD9: _U8, 0xDA: _U16, 0xDB: _U32,
+        0xDC: _U16, 0xDD: _U32, 0xDE: _U16, 0xDF: _U32}
+
+
+class _Decoder:
+    """One message's walk: position, element and byte budgets; `value()` decodes one object."""
+
+    __slots__ = ("budget_bytes", "budget_elements", "buf", "end", "limits", "pos")
+
+    def __init__(self, data: bytes | bytearray | memoryview, limits: DecodeLimits) -> None:
+        self.buf = memoryview(data).cast("B") if not isinstance(data, bytes) else memoryview(data)
+        self.pos = 0
+        self.end = len(self.buf)
+        self.limits = limits
+        self.budget_elements = limits.max_elements
+        self.budget_bytes = limits.max_decoded_bytes
+
+    def _take(self, n: int) -> int:
+        start = self.pos
+        if n > self.end - start:
+            raise DecodeError(f"malformed msgpack: truncated message: needs {n} more bytes at offset {start}, "
+                              f"only {self.end - start} left")
+        self.pos = start + n
+        return start
+
+    def _count(self, n: int, nbytes: int = 0) -> None:
+        self.budget_elements -= n
+        self.budget_bytes -= n * _ELEMENT_BYTES + nbytes
+        if self.budget_elements < 0:
+            raise DecodeError(f"message has more than {self.limits.max_elements} elements")
+        if self.budget_bytes < 0:
+            raise DecodeError(f"message would decode to more than {self.limits.max_decoded_bytes} bytes")
+
+    def value(self, depth: int) -> Any:
+        buf, pos = self.buf, self.pos
+        if pos >= self.end:
+            raise DecodeError(f"malformed msgpack: truncated message: ends at offset {pos} where a value should start")
+        b = buf[pos]
+        self.pos = pos + 1
+        if b <= 0x7F:
+            return b
+        if b >= 0xE0:
+            return b - 0x100
+        if b >= 0xA0:
+            if b <= 0xBF:
+                return self._str(b & 0x1F)
+        elif b >= 0x90:
+            return self._list(b & 0x0F, depth)
+        else:
+            if b == 0x84:
+                arr = self._openpi_ndarray(depth)
+                if arr is not None:
+                    return arr
+            return self._map(b & 0x0F, depth)
+        if b == 0xC0:
+            return None
+        if b == 0xC2:
+            return False
+        if b == 0xC3:
+            return True
+        fixed = _FIXED.get(b)
+        if fixed is not None:
+            return fixed.unpack_from(buf, self._take(fixed.size))[0]
+        size = _LEN.get(b)
+        if size is None:  # 0xC1 (never used) and the ext family: openpi messages have no extensions
+            raise DecodeError(f"malformed msgpack: unsupported type byte 0x{b:02x} at offset {pos}")
+        n = size.unpack_from(buf, self._take(size.size))[0]
+        if b <= 0xC6:
+            start = self._take(n)
+            return buf[start: start + n]  # bin: a view into the frame (zero-copy)
+        if b <= 0xDB:
+            return self._str(n)
+        if b <= 0xDD:
+            return self._list(n, depth)
+        return self._map(n, depth)
+
+    def _openpi_ndarray(self, depth: int) -> np.ndarray | None:
+        """Fast path for the exact bytes openpi's packer writes for an array (None: not that layout).
+
+        `{b"__ndarray__": True, b"data": <bin>, b"dtype": <fixstr>, b"shape": [<fixint>...]}` is read
+        with a handful of slices instead of eleven generic values; anything else takes the general path.
+        """
+        buf, pos, end = self.buf, self.pos, self.end
+        if depth >= self.limits.max_depth or buf[pos: pos + 14] != _ND_HEAD or buf[pos + 14: pos + 20] != _ND_DATA:
+            return None
+        p = pos + 20
+        if p + 5 > end:
+            return None
+        tag = buf[p]
+        size = _LEN.get(tag) if tag in (0xC4, 0xC5, 0xC6) else None
+        if size is None:
+            return None
+        n = size.unpack_from(buf, p + 1)[0]
+        data_start = p + 1 + size.size
+        p = data_start + n
+        if p > end or buf[p: p + 7] != _ND_DTYPE or p + 8 > end:
+            return None
+        slen = buf[p + 7] - 0xA0
+        if not 0 <= slen <= 8:
+            return None
+        dt_raw = str(buf[p + 8: p + 8 + slen], "ascii", "replace")
+        p += 8 + slen
+        if buf[p: p + 7] != _ND_SHAPE or p + 8 > end:
+            return None
+        ndim = buf[p + 7] - 0x90
+        if not 0 <= ndim <= 8:
+            return None
+        p += 8
+        shape = []
+        for _ in range(ndim):  # sizes as openpi writes them: fixint, uint8, uint16 or uint32
+            if p >= end:
+                return None
+            tag = buf[p]
+            if tag <= 0x7F:
+                shape.append(tag)
+                p += 1
+                continue
+            size = _SIZE_UINT.get(tag)
+            if size is None or p + 1 + size.size > end:
+                return None
+            shape.append(size.unpack_from(buf, p + 1)[0])
+            p += 1 + size.size
+        self._count(9 + ndim)
+        self.pos = p
+        dt = _dtype_of(dt_raw)
+        count = 1
         for s in shape:
-            n *= s
-        if n * dt.itemsize != len(data):
-            raise DecodeError(
-                f"ndarray: shape {list(shape)} of dtype {dt.str} needs {n * dt.itemsize} bytes, got {len(data)}"
-            )
-        return np.frombuffer(data, dtype=dt).reshape(shape)
-    if b"__npgeneric__" in obj or "__npgeneric__" in obj:
-        dt = _dtype(obj.get(b"dtype", obj.get("dtype")))
-        value = obj.get(b"data", obj.get("data"))
-        if not isinstance(value, bool | int | float):
-            raise DecodeError(f"npgeneric data: expected a number, got {type(value).__name__}")
+            count *= s
+        if count * dt.itemsize != n:
+            raise DecodeError(f"ndarray: shape {shape} of dtype {dt.str} needs {count * dt.itemsize} bytes, got {n}")
+        return np.frombuffer(buf[data_start: data_start + n], dtype=dt).reshape(shape)
+
+    def _str(self, n: int) -> str:
+        if n > 64:  # short strings (keys, prompts) are covered by the per-element allowance
+            self._count(0, n)
+        start = self._take(n)
         try:
-            return dt.type(value)
-        except (OverflowError, ValueError) as exc:
-            raise DecodeError(f"npgeneric: {value!r} does not fit {dt.str} ({exc})") from None
-    return obj
+            return str(self.buf[start: self.pos], "utf-8")
+        except UnicodeDecodeError as exc:
+            raise DecodeError(f"malformed msgpack: string at offset {start} is not UTF-8 ({exc.reason})") from None
+
+    def _list(self, n: int, depth: int) -> list[Any]:
+        if depth >= self.limits.max_depth:
+            raise DecodeError(f"message nests deeper than {self.limits.max_depth} levels")
+        if n > self.end - self.pos:  # every item needs at least one byte
+            raise DecodeError(f"malformed msgpack: truncated message: a list of {n} items at offset {self.pos} cannot fit")
+        self._count(n)
+        value = self.value
+        out = [value(depth + 1) for _ in range(n)]
+        for i, item in enumerate(out):
+            if type(item) is memoryview:
+                out[i] = bytes(item)
+        return out
+
+    def _map(self, n: int, depth: int) -> Any:
+        if depth >= self.limits.max_depth:
+            raise DecodeError(f"message nests deeper than {self.limits.max_depth} levels")
+        if 2 * n > self.end - self.pos:
+            raise DecodeError(f"malformed msgpack: truncated message: a map of {n} entries at offset {self.pos} cannot fit")
+        self._count(2 * n)
+        value = self.value
+        out: dict[Any, Any] = {}
+        for _ in range(n):
+            key = value(depth + 1)
+            if type(key) is memoryview:
+                key = bytes(key)
+            elif not isinstance(key, _HASHABLE_KEYS):
+                raise DecodeError(f"map key: expected a string or number, got {type(key).__name__}")
+            out[key] = value(depth + 1)
+        if _NDARRAY_KEYS[0] in out or _NDARRAY_KEYS[1] in out:
+            return _ndarray(out)
+        if _NPGENERIC_KEYS[0] in out or _NPGENERIC_KEYS[1] in out:
+            return _npgeneric(out)
+        for key, item in out.items():
+            if type(item) is memoryview:
+                out[key] = bytes(item)
+        return out
 
 
-def unpackb(data: bytes, *, max_depth: int = 32) -> Any:
-    """Decode one message; raise `DecodeError` for anything malformed."""
+def unpackb(data: bytes | bytearray | memoryview, *, limits: DecodeLimits | None = None,
+            max_depth: int | None = None) -> Any:
+    """Decode one message within `limits`; raise `DecodeError` for anything malformed or too costly.
+
+    Arrays come back as read-only numpy views into `data` (which they keep alive).
+    """
     if not isinstance(data, bytes | bytearray | memoryview):
         raise DecodeError(f"expected a binary frame, got {type(data).__name__}")
+    limits = limits or DEFAULT_LIMITS
+    if max_depth is not None:
+        limits = DecodeLimits(max_depth=max_depth, max_elements=limits.max_elements,
+                              max_decoded_bytes=limits.max_decoded_bytes)
+    dec = _Decoder(data, limits)
+    if dec.end == 0:
+        raise DecodeError("malformed msgpack: empty frame")
     try:
-        obj = msgpack.unpackb(
-            data, object_hook=_hook, raw=False, strict_map_key=False, use_list=True
-        )
-    except DecodeError:
-        raise
-    except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError, TypeError) as exc:
-        raise DecodeError(f"malformed msgpack ({type(exc).__name__}: {exc})") from None
-    except Exception as exc:  # msgpack raises a few odd types on garbage; all mean the same here
-        raise DecodeError(f"malformed msgpack ({type(exc).__name__}: {exc})") from None
-    _check_depth(obj, max_depth)
-    return obj
-
-
-def _check_depth(obj: Any, limit: int) -> None:
-    stack = [(obj, 0)]
-    while stack:
-        cur, depth = stack.pop()
-        if depth > limit:
-            raise DecodeError(f"message nests deeper than {limit} levels")
-        if isinstance(cur, dict):
-            stack.extend((v, depth + 1) for v in cur.values())
-        elif isinstance(cur, list):
-            stack.extend((v, depth + 1) for v in cur)
+        out = dec.value(0)
+    except RecursionError:
+        raise DecodeError("message nests too deeply") from None
+    if dec.pos != dec.end:
+        raise DecodeError(f"malformed msgpack: extra bytes after the message: {dec.end - dec.pos} at offset {dec.pos}")
+    return bytes(out) if type(out) is memoryview else out

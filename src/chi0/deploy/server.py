@@ -9,8 +9,15 @@ Where chi0 is stricter than openpi: it binds to loopback unless told otherwise, 
 API key from the `Authorization: Api-Key <key>` header (401 at the handshake), caps message size
 (websockets closes oversized frames with 1009), validates every observation against the policy's
 metadata, and a bad request only costs that request: the connection stays open and other clients
-are never affected. Policy calls run one at a time in a worker thread so the event loop keeps
-answering health checks and handshakes while a chunk computes.
+are never affected. Decoding, validation, the policy call and encoding of the reply run one
+request at a time in a worker thread, so the event loop keeps answering health checks and
+handshakes while a chunk computes, and no request can hold the loop.
+
+Hostile or careless clients are bounded (see `ServerConfig`): decoding stops at the first crossed
+element/depth/byte limit (`chi0.deploy.codec.DecodeLimits`), every numeric input is checked for
+NaN/inf after the cast to the policy's dtype and every action chunk before it is sent (a text
+error frame instead), and connections are closed — with the reason logged — when idle, when a
+frame stays incomplete, or refused (HTTP 503) beyond a connection cap.
 
 Observations may use LeRobot keys (`observation.state`, `observation.images.<cam>`, `task`) or
 openpi's (`state`, `images: {cam: CHW|HWC}`, `prompt`). chi0 extensions: `prefix` `[P, A]`,
@@ -21,11 +28,13 @@ conditioning; openpi clients simply never send them.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import hmac
 import http
+import queue
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -34,10 +43,10 @@ from websockets.asyncio.server import Server, ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
-from chi0.deploy.codec import DecodeError, packb, unpackb
+from chi0.deploy.codec import DecodeError, DecodeLimits, packb, unpackb
 from chi0.utils import get_logger
 
-__all__ = ["PolicyServer", "RequestError", "ServerConfig", "normalize_observation"]
+__all__ = ["PolicyServer", "RequestError", "ServerConfig", "check_finite_inputs", "normalize_observation"]
 
 log = get_logger(__name__)
 
@@ -53,6 +62,57 @@ class ServerConfig:
     api_key: str | None = None
     max_message_bytes: int = 32 * 1024 * 1024
     """Largest accepted frame; bigger ones close that connection with code 1009 (message too big)."""
+    max_elements: int = 10_000
+    """Most decoded items (keys, values, list items) in one request; an observation has a few dozen."""
+    max_depth: int = 32
+    """Deepest nesting of maps/lists in one request."""
+    max_decoded_bytes: int = 16 * 1024 * 1024
+    """Most bytes one request may materialise beyond its frame (arrays are zero-copy views)."""
+    idle_timeout_s: float | None = 300.0
+    """Close a connection that sent no complete request for this long (None: never)."""
+    frame_timeout_s: float | None = 20.0
+    """Close a connection whose request started arriving but is still incomplete after this long."""
+    max_connections: int = 32
+    """Open connections at most (TCP level); beyond it handshakes get HTTP 503. With the frame limit
+    this bounds buffered request memory to about max_connections × max_message_bytes."""
+
+    def decode_limits(self) -> DecodeLimits:
+        return DecodeLimits(max_depth=self.max_depth, max_elements=self.max_elements,
+                            max_decoded_bytes=self.max_decoded_bytes)
+
+
+POLICY_DTYPE = np.dtype(np.float32)
+"""What numeric inputs become before the policy sees them; finiteness is checked after this cast,
+because a float64 1e300 is finite but turns into inf as float32."""
+
+
+class PolicyOutputError(RuntimeError):
+    """The policy produced something that must not be sent (non-finite or mis-shaped actions)."""
+
+
+def check_finite_inputs(obs: Mapping[str, Any], kwargs: Mapping[str, Any]) -> None:
+    """Raise `RequestError` naming the key if any float input is NaN/inf as `POLICY_DTYPE`.
+
+    Runs after `normalize_observation` (which has cast state/environment state/prefix); integer
+    inputs (images) are finite by construction.
+    """
+    for key, value in (*obs.items(), *kwargs.items()):
+        if isinstance(value, np.ndarray) and value.dtype.kind == "f":
+            cast = value if value.dtype == POLICY_DTYPE else value.astype(POLICY_DTYPE)
+            if not np.isfinite(cast).all():
+                bad = int(np.size(cast) - np.count_nonzero(np.isfinite(cast)))
+                raise RequestError(f"{key}: {bad} value(s) NaN or inf as {POLICY_DTYPE} (the policy's dtype)")
+
+
+def check_actions(chunk: Any) -> np.ndarray:
+    """The policy's chunk as float32 `[H, A]`, or `PolicyOutputError`: nothing non-finite is ever sent."""
+    actions = np.asarray(chunk, dtype=np.float32)
+    if actions.ndim != 2:
+        raise PolicyOutputError(f"policy returned actions of shape {list(actions.shape)}, expected [H, A]")
+    if not np.isfinite(actions).all():
+        bad = int(actions.size - np.count_nonzero(np.isfinite(actions)))
+        raise PolicyOutputError(f"policy returned {bad} of {actions.size} action values NaN or inf; not sent")
+    return actions
 
 
 def _as_array(value: Any, key: str, *, kinds: str, ndim: int) -> np.ndarray:
@@ -164,25 +224,98 @@ def metadata_dict(policy: Any) -> dict[str, Any]:
     return out
 
 
+class _Worker:
+    """One thread that runs request work in order; cheaper to hand work to than `asyncio.to_thread`.
+
+    A single thread serialises policy calls (the policy is not assumed thread-safe) and keeps every
+    request's CPU work — decode, validate, infer, encode — off the event loop.
+    """
+
+    def __init__(self) -> None:
+        self._jobs: queue.SimpleQueue[tuple[Callable[[], Any], asyncio.AbstractEventLoop, asyncio.Future] | None]
+        self._jobs = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name="chi0-serve-worker", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while (job := self._jobs.get()) is not None:
+            fn, loop, fut = job
+            try:
+                result, error = fn(), None
+            except BaseException as exc:  # handed back to the awaiting coroutine
+                result, error = None, exc
+            with contextlib.suppress(RuntimeError):  # the loop closed while this ran (server stopping)
+                loop.call_soon_threadsafe(_settle, fut, result, error)
+
+    def submit(self, fn: Callable[[], Any]) -> asyncio.Future:
+        loop = asyncio.get_running_loop()
+        fut = loop.create_future()
+        self._jobs.put((fn, loop, fut))
+        return fut
+
+    def stop(self) -> None:
+        self._jobs.put(None)
+        self._thread.join(timeout=10.0)
+
+
+def _settle(fut: asyncio.Future, result: Any, error: BaseException | None) -> None:
+    if fut.done():  # the awaiting handler was cancelled
+        return
+    if error is None:
+        fut.set_result(result)
+    else:
+        fut.set_exception(error)
+
+
+class _GuardedConnection(ServerConnection):
+    """A server connection that knows when its pending request began arriving (for the frame timeout)
+    and keeps the server's open-connection count (for the connection cap)."""
+
+    open_count = 0  # replaced per server by a subclass attribute
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        type(self).open_count += 1
+        self.partial_since: float | None = None
+        self.last_request = time.monotonic()
+        super().connection_made(transport)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        type(self).open_count -= 1
+        super().connection_lost(exc)
+
+    def data_received(self, data: bytes) -> None:
+        if self.partial_since is None:
+            self.partial_since = time.monotonic()
+        super().data_received(data)
+
+
 class PolicyServer:
-    """Serve one policy over openpi's websocket protocol (asyncio; one policy call at a time)."""
+    """Serve one policy over openpi's websocket protocol (asyncio; one request computed at a time)."""
 
     def __init__(self, policy: Any, config: ServerConfig | None = None) -> None:
         self.policy = policy
         self.config = config or ServerConfig()
         self.metadata = metadata_dict(policy)
         self._packed_metadata = packb(self.metadata)
+        self._limits = self.config.decode_limits()
         self._server: Server | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
-        self._policy_lock: asyncio.Lock | None = None
+        self._worker: _Worker | None = None
+        self._connection_type = type("_Connection", (_GuardedConnection,), {"open_count": 0})
         self.requests = 0
         self.errors = 0
+        self.closed_reasons: dict[str, int] = {}
+        """How many connections each limit closed or refused ("idle", "frame", "max_connections")."""
 
-    # -- HTTP stage: health check and API key ---------------------------------------------------
+    # -- HTTP stage: health check, connection cap and API key --------------------------------------
     def _process_request(self, connection: ServerConnection, request: Request) -> Response | None:
         if request.path == "/healthz":
             return connection.respond(http.HTTPStatus.OK, "OK\n")
+        if self._connection_type.open_count > self.config.max_connections:
+            self._closed("max_connections", connection, f"refused: {self.config.max_connections} connections open")
+            return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE,
+                                      f"too many connections (at most {self.config.max_connections})\n")
         key = self.config.api_key
         if key:
             header = request.headers.get("Authorization", "")
@@ -194,54 +327,104 @@ class PolicyServer:
                 )
         return None
 
+    def _closed(self, reason: str, ws: ServerConnection, detail: str) -> None:
+        self.closed_reasons[reason] = self.closed_reasons.get(reason, 0) + 1
+        peer = getattr(ws, "remote_address", None)
+        log.warning("connection %s: %s (limit: %s)", peer, detail, reason)
+
+    # -- one request (runs on the worker thread) ------------------------------------------------------
+    def _answer(self, frame: bytes | str, prev_total: float | None) -> bytes | str:
+        try:
+            if isinstance(frame, str):
+                raise RequestError("expected a binary msgpack frame, got a text frame")
+            with np.errstate(over="ignore", invalid="ignore"):  # overflow to inf is reported just below
+                obs, kwargs = normalize_observation(unpackb(frame, limits=self._limits), self.policy.metadata)
+            check_finite_inputs(obs, kwargs)
+            t0 = time.monotonic()
+            chunk = self.policy.predict_chunk(obs, **kwargs)
+            infer_s = time.monotonic() - t0
+            actions = check_actions(chunk)
+            timing = {"infer_ms": infer_s * 1000.0}
+            if prev_total is not None:
+                timing["prev_total_ms"] = prev_total * 1000.0
+            return packb({"actions": actions, "server_timing": timing})
+        except (DecodeError, RequestError) as exc:
+            self.errors += 1
+            return f"bad request: {exc}"
+        except PolicyOutputError as exc:
+            self.errors += 1
+            log.warning("%s", exc)
+            return f"policy error: {exc}"
+        except Exception as exc:  # the policy failed on this request; the server lives on
+            self.errors += 1
+            log.exception("policy error")
+            return f"policy error: {type(exc).__name__}: {exc}"
+
     # -- one connection ----------------------------------------------------------------------------
-    async def _handler(self, ws: ServerConnection) -> None:
-        assert self._policy_lock is not None
-        await ws.send(self._packed_metadata)
-        prev_total: float | None = None
+    async def _watchdog(self, ws: _GuardedConnection, busy: list[bool]) -> None:
+        """Close `ws` when it idles or leaves a request half-sent past the configured timeouts."""
+        idle, frame = self.config.idle_timeout_s, self.config.frame_timeout_s
+        limits = [t for t in (idle, frame) if t]
+        if not limits:
+            return
+        poll = min(max(min(limits) / 4, 0.02), 1.0)
         while True:
-            try:
-                frame = await ws.recv()
-            except ConnectionClosed:
+            await asyncio.sleep(poll)
+            if busy[0]:
+                continue
+            now = time.monotonic()
+            if frame and ws.partial_since is not None and now - ws.partial_since > frame:
+                self._closed("frame", ws, f"request incomplete after {frame:g}s; closing")
+                # no closing handshake: the peer is mid-frame and could not answer one; drop the bytes now
+                ws.transport.abort()
                 return
-            start = time.monotonic()
-            try:
-                if isinstance(frame, str):
-                    raise RequestError("expected a binary msgpack frame, got a text frame")
-                obs, kwargs = normalize_observation(unpackb(frame), self.policy.metadata)
-                async with self._policy_lock:
-                    t0 = time.monotonic()
-                    chunk = await asyncio.to_thread(self.policy.predict_chunk, obs, **kwargs)
-                    infer_s = time.monotonic() - t0
-                actions = np.asarray(chunk, dtype=np.float32)
-                if actions.ndim != 2:
-                    raise RuntimeError(f"policy returned actions of shape {list(actions.shape)}, expected [H, A]")
-                timing = {"infer_ms": infer_s * 1000.0}
-                if prev_total is not None:
-                    timing["prev_total_ms"] = prev_total * 1000.0
-                reply = packb({"actions": actions, "server_timing": timing})
-            except (DecodeError, RequestError) as exc:
-                self.errors += 1
-                reply = f"bad request: {exc}"
-            except Exception as exc:  # the policy failed on this request; the server lives on
-                self.errors += 1
-                log.exception("policy error")
-                reply = f"policy error: {type(exc).__name__}: {exc}"
-            self.requests += 1
-            try:
-                await ws.send(reply)
-            except ConnectionClosed:
+            if idle and now - ws.last_request > idle:
+                self._closed("idle", ws, f"no request for {idle:g}s; closing")
+                await ws.close(code=1001, reason=f"idle for {idle:g}s")
                 return
-            prev_total = time.monotonic() - start
+
+    async def _handler(self, ws: ServerConnection) -> None:
+        assert self._worker is not None
+        guarded = ws if isinstance(ws, _GuardedConnection) else None
+        busy = [False]
+        watchdog = asyncio.ensure_future(self._watchdog(guarded, busy)) if guarded is not None else None
+        try:
+            await ws.send(self._packed_metadata)
+            if guarded is not None:
+                guarded.partial_since = None  # the handshake's bytes were not a request
+            prev_total: float | None = None
+            while True:
+                try:
+                    frame = await ws.recv()
+                except ConnectionClosed:
+                    return
+                start = time.monotonic()
+                busy[0] = True
+                if guarded is not None:
+                    guarded.partial_since = None
+                reply = await self._worker.submit(lambda f=frame, p=prev_total: self._answer(f, p))
+                self.requests += 1
+                try:
+                    await ws.send(reply)
+                except ConnectionClosed:
+                    return
+                busy[0] = False
+                if guarded is not None:
+                    guarded.last_request = time.monotonic()
+                prev_total = time.monotonic() - start
+        finally:
+            if watchdog is not None:
+                watchdog.cancel()
 
     # -- lifecycle -------------------------------------------------------------------------------
     async def _start(self) -> Server:
-        self._policy_lock = asyncio.Lock()
+        self._worker = _Worker()
         self._server = await serve(
             self._handler,
             self.config.host,
             self.config.port,
             process_request=self._process_request,
+            create_connection=self._connection_type,
             max_size=self.config.max_message_bytes,
             compression=None,
             ping_interval=None,
@@ -306,6 +489,9 @@ class PolicyServer:
             asyncio.run_coroutine_threadsafe(close(), loop).result(timeout=10.0)
         if self._thread is not None:
             self._thread.join(timeout=10.0)
+        if self._worker is not None:
+            self._worker.stop()
+            self._worker = None
         self._server = None
         self._loop = None
 
