@@ -51,8 +51,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-    except (ValueError, FileNotFoundError, FileExistsError, KeyError) as exc:
-        # Library errors already name the file/key/shape; show them without a traceback.
+    except (ValueError, FileNotFoundError, FileExistsError, KeyError, ConnectionError) as exc:
+        # Library errors already name the file/key/shape (a ConnectionError: the server that is not
+        # answering); show them without a traceback.
         print(f"chi0: error: {exc}", file=sys.stderr)
         return 1
     return int(code or 0)

@@ -6,19 +6,24 @@ is unreachable, which is exactly what the runtime's hold-and-retry logic expects
 
 from __future__ import annotations
 
+import contextlib
 import inspect
 import threading
+import time
 from typing import Any, Literal
 
 import numpy as np
-from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus, InvalidURI
+from websockets.exceptions import InvalidStatus, InvalidURI, WebSocketException
 from websockets.sync.client import ClientConnection, connect
 
 from chi0.deploy.codec import DecodeError, packb, unpackb
 from chi0.deploy.runtime import PolicyUnavailable
 from chi0.policy.protocol import Indicator, Observation, PolicyMetadata
+from chi0.utils import get_logger
 
-__all__ = ["ServerError", "WebsocketPolicy"]
+__all__ = ["PolicyServerDown", "ServerError", "WebsocketPolicy", "connect_waiting"]
+
+log = get_logger(__name__)
 
 # websockets >= 17.1 wants `with connect(...)`; a long-lived client says so with legacy=True.
 _CONNECT_KW = {"legacy": True} if "legacy" in inspect.signature(connect).parameters else {}
@@ -26,6 +31,10 @@ _CONNECT_KW = {"legacy": True} if "legacy" in inspect.signature(connect).paramet
 
 class ServerError(RuntimeError):
     """The server answered the request with an error (a text frame)."""
+
+
+class PolicyServerDown(PolicyUnavailable):
+    """No server answered within the wait allowed at start; the message is one line for the user."""
 
 
 ObsFormat = Literal["lerobot", "openpi"]
@@ -86,13 +95,15 @@ class WebsocketPolicy:
             raise PolicyUnavailable(f"{self.url}: handshake refused (HTTP {status})") from None
         except InvalidURI as exc:
             raise ValueError(f"policy url: {exc}") from None
-        except (OSError, InvalidHandshake, TimeoutError) as exc:
+        except (OSError, WebSocketException, TimeoutError, EOFError) as exc:
+            # every transport failure, including a reset mid-handshake (ConnectionClosedError), means
+            # "the server is not there right now" — never a crash of the caller
             raise PolicyUnavailable(f"{self.url}: cannot connect ({type(exc).__name__}: {exc})") from None
         try:
             meta = unpackb(ws.recv(timeout=self.timeout_s))
-        except (ConnectionClosed, TimeoutError, DecodeError) as exc:
+        except (OSError, WebSocketException, TimeoutError, DecodeError) as exc:
             ws.close()
-            raise PolicyUnavailable(f"{self.url}: no metadata on connect ({exc})") from None
+            raise PolicyUnavailable(f"{self.url}: no metadata on connect ({type(exc).__name__}: {exc})") from None
         self._ws = ws
         self.server_metadata = meta if isinstance(meta, dict) else {}
         self._metadata = self._parse_metadata(self.server_metadata)
@@ -123,6 +134,13 @@ class WebsocketPolicy:
         if self._ws is not None:
             self._ws.close()
             self._ws = None
+
+    def _drop(self) -> None:
+        """Forget a broken connection; closing it may itself fail on a dead socket."""
+        ws, self._ws = self._ws, None
+        if ws is not None:
+            with contextlib.suppress(Exception):  # the connection is already gone; nothing to report
+                ws.close()
 
     # -- requests --------------------------------------------------------------------------------
     def _request(self, obs: Observation, prefix: np.ndarray | None, delay: int, indicator: Indicator) -> dict:
@@ -164,12 +182,14 @@ class WebsocketPolicy:
             try:
                 ws.send(payload)
                 reply = ws.recv(timeout=self.timeout_s)
-            except (ConnectionClosed, OSError, TimeoutError) as exc:
-                self.close()
+                out = None if isinstance(reply, str) else unpackb(reply)
+            except (OSError, WebSocketException, TimeoutError, EOFError, DecodeError) as exc:
+                self._drop()  # a late or garbled reply must never be read as the answer to the next request
                 raise PolicyUnavailable(f"{self.url}: connection lost ({type(exc).__name__}: {exc})") from None
         if isinstance(reply, str):
+            if reply.startswith("policy error"):  # the server could not produce a usable chunk this time
+                raise PolicyUnavailable(f"{self.url}: {reply.strip()}")
             raise ServerError(f"{self.url}: {reply.strip()}")
-        out = unpackb(reply)
         if not isinstance(out, dict) or "actions" not in out:
             raise ServerError(f"{self.url}: reply has no 'actions' (keys: {list(out) if isinstance(out, dict) else out!r})")
         self.last_server_timing = dict(out.get("server_timing") or {})
@@ -177,3 +197,26 @@ class WebsocketPolicy:
         if actions.ndim != 2:
             raise ServerError(f"{self.url}: 'actions' has shape {list(actions.shape)}, expected [H, A]")
         return actions
+
+
+def connect_waiting(url: str, *, wait_s: float = 10.0, **kwargs: Any) -> WebsocketPolicy:
+    """Connect to `url`, retrying with backoff (0.2 s doubling to 2 s) for at most `wait_s` seconds.
+
+    A deploy started just before its server (or while it restarts) should wait rather than fail, but
+    never forever: after `wait_s` it raises `PolicyServerDown` whose message says what to check.
+    """
+    deadline = time.monotonic() + max(0.0, wait_s)
+    pause, announced = 0.2, False
+    while True:
+        try:
+            return WebsocketPolicy(url, **kwargs)
+        except PolicyUnavailable as exc:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise PolicyServerDown(f"{url}: no policy server answering after {wait_s:g}s ({exc}); "
+                                       "is `chi0 serve` running there?") from None
+            if not announced:
+                log.warning("waiting up to %gs for the policy server at %s ...", wait_s, url)
+                announced = True
+            time.sleep(min(pause, left))
+            pause = min(2 * pause, 2.0)

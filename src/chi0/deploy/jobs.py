@@ -21,12 +21,13 @@ log = get_logger(__name__)
 
 
 def load_any_policy(spec: str, *, api_key: str | None = None, obs_format: str = "lerobot",
-                    seed: int | None = 0, **policy_kwargs: Any) -> Any:
-    """`ws://HOST:PORT` → a `WebsocketPolicy`; anything else → a chi0 checkpoint folder via `load_policy`."""
+                    seed: int | None = 0, wait_s: float = 0.0, **policy_kwargs: Any) -> Any:
+    """`ws://HOST:PORT` → a `WebsocketPolicy` (waiting up to `wait_s` for the server to answer);
+    anything else → a chi0 checkpoint folder via `load_policy`."""
     if spec.startswith(("ws://", "wss://")):
-        from chi0.deploy.client import WebsocketPolicy
+        from chi0.deploy.client import connect_waiting
 
-        return WebsocketPolicy(spec, api_key=api_key, obs_format=obs_format)  # type: ignore[arg-type]
+        return connect_waiting(spec, wait_s=wait_s, api_key=api_key, obs_format=obs_format)
     path = Path(spec)
     if not path.exists():
         raise FileNotFoundError(f"{path}: policy checkpoint folder not found (or pass ws://HOST:PORT)")
@@ -73,12 +74,25 @@ class DeployConfig:
     inference_rate: float | None = None
     realtime_priority: int | None = None
     out: str | None = None
+    wait_for_server: float = 10.0
+    """Seconds to wait for a ws:// policy server that is not answering yet when the run starts."""
+
+
+OUTAGE_KEYS = ("held_ticks", "failures", "outages", "reconnects", "dropped_chunks")
+"""Per-episode counters summed into the job's `outage` totals (summary line and JSON)."""
+
+
+def outage_totals(episodes: list[dict[str, Any]]) -> dict[str, int]:
+    """What the policy's unavailability cost over the run: held ticks, failed requests, outages,
+    reconnects and dropped chunks, summed over episodes."""
+    return {k: int(sum(int(ep.get(k, 0) or 0) for ep in episodes)) for k in OUTAGE_KEYS}
 
 
 def run_deploy(cfg: DeployConfig) -> dict[str, Any]:
     """Run `cfg.episodes` episodes and return (and optionally write) the result summary."""
     api_key = cfg.api_key or os.environ.get("CHI0_API_KEY")
-    policy = load_any_policy(cfg.policy, api_key=api_key, obs_format=cfg.obs_format, seed=cfg.seed)
+    policy = load_any_policy(cfg.policy, api_key=api_key, obs_format=cfg.obs_format, seed=cfg.seed,
+                             wait_s=cfg.wait_for_server)
     episodes: list[dict[str, Any]] = []
     for e in range(cfg.episodes):
         kw = env_kwargs_for(policy) if cfg.robot.startswith("sim:") else {}
@@ -108,11 +122,12 @@ def run_deploy(cfg: DeployConfig) -> dict[str, Any]:
         "episodes": episodes,
         "success_rate": float(np.mean([bool(ep.get("is_success", False)) for ep in episodes])),
         "mean_score": float(np.mean([float(ep.get("score", 0.0)) for ep in episodes])),
+        "outage": outage_totals(episodes),
     }
     if cfg.out:
         out = Path(cfg.out)
         out.mkdir(parents=True, exist_ok=True)
         result["result_path"] = str(write_result(out / "deploy_result.json", "deploy", result))
     print(summary_line("deploy", buffer=cfg.buffer, clock=result["clock"], episodes=cfg.episodes,
-                       success_rate=result["success_rate"], mean_score=result["mean_score"]))
+                       success_rate=result["success_rate"], mean_score=result["mean_score"], **result["outage"]))
     return result

@@ -36,6 +36,7 @@ from chi0.utils import get_logger
 __all__ = [
     "AsyncRuntime",
     "LatencyEstimator",
+    "OutageTracker",
     "PolicyUnavailable",
     "RunResult",
     "SimRunConfig",
@@ -89,6 +90,8 @@ class RunResult:
     control_period: float = 0.02
     tick_times: np.ndarray | None = None  # wall-clock mode: perf_counter at each tick
     latencies_s: list[float] = field(default_factory=list)
+    outages: int = 0  # streaks of failed requests (policy unavailable)
+    reconnects: int = 0  # outages that ended with a successful request
 
     @property
     def steps(self) -> int:
@@ -102,6 +105,9 @@ class RunResult:
             "chunks_integrated": self.chunks_integrated,
             "chunks_ignored": self.chunks_ignored,
             "held_ticks": int(self.held.sum()),
+            "outages": self.outages,
+            "reconnects": self.reconnects,
+            "dropped_chunks": self.chunks_ignored + int(self.safety.get("chunks_rejected", 0)),
             **self.safety,
             **smoothness(self.actions, self.boundaries, self.control_period),
         }
@@ -143,6 +149,32 @@ def jitter_stats(tick_times: np.ndarray, period: float) -> dict[str, float]:
     }
 
 
+class OutageTracker:
+    """Counts outages (streaks of failed requests) and reconnects, and spaces retries with backoff.
+
+    The first retry waits `base`, each further consecutive failure doubles the wait up to `cap`; a
+    successful request ends the outage (a reconnect) and resets the wait. Units are the caller's
+    (ticks in simulated time, seconds on the wall clock).
+    """
+
+    def __init__(self, base: float, cap: float) -> None:
+        self.base, self.cap = base, max(cap, base)
+        self.outages = self.reconnects = self.streak = 0
+
+    def failed(self) -> float:
+        """Record a failed request; return how long to wait before the next try."""
+        if self.streak == 0:
+            self.outages += 1
+        self.streak += 1
+        return min(self.cap, self.base * 2 ** (self.streak - 1))
+
+    def succeeded(self) -> None:
+        if self.streak:
+            self.reconnects += 1
+            log.info("policy back after %d failed request(s)", self.streak)
+        self.streak = 0
+
+
 def _hold_action(robot: Any, safety: SafetyLayer, action_dim: int | None) -> np.ndarray | None:
     """With nothing ever executed, holding means commanding the robot's current joint state."""
     held = safety.filter(None)
@@ -167,7 +199,9 @@ class SimRunConfig:
     request_every: int | None = None
     """Ticks between requests (the inference rate); None = back-to-back, as soon as one returns."""
     retry_after: int = 5
-    """Ticks to wait after a failed request before trying again."""
+    """Ticks to wait after a failed request before trying again (doubling per further failure)."""
+    retry_max: int = 80
+    """Longest wait between retries during an outage, in ticks."""
     indicator: str | None = None
     stop_on_done: bool = True
 
@@ -203,6 +237,7 @@ def run_simulated(
     requests = failures = 0
     fresh = False
     period = float(getattr(robot, "control_period", 0.02))
+    outage = OutageTracker(max(1, cfg.retry_after), max(1, cfg.retry_max))
 
     def land(chunk: np.ndarray, obs_step: int) -> bool:
         ok = safety.check_chunk(chunk)
@@ -228,9 +263,11 @@ def run_simulated(
                 chunk = policy.predict_chunk(obs, prefix=prefix, delay=delay_est, indicator=cfg.indicator)
             except _LOSS_ERRORS as exc:
                 failures += 1
-                next_request = t + max(1, cfg.retry_after)
-                log.info("tick %d: policy unavailable (%s); holding and retrying", t, exc)
+                wait = int(outage.failed())
+                next_request = t + wait
+                log.info("tick %d: policy unavailable (%s); holding, retrying in %d ticks", t, exc, wait)
             else:
+                outage.succeeded()
                 est.add(cfg.delay)  # simulated round trip, in ticks
                 if cfg.request_every:
                     next_request = t + cfg.request_every
@@ -265,6 +302,8 @@ def run_simulated(
         safety=safety.stats(),
         info=dict(getattr(robot, "info", {}) or {}),
         control_period=period,
+        outages=outage.outages,
+        reconnects=outage.reconnects,
     )
 
 
@@ -305,6 +344,7 @@ class AsyncRuntime:
         inference_rate_hz: float | None = None,
         indicator: str | None = None,
         retry_s: float = 0.2,
+        retry_max_s: float = 2.0,
         latency_window: int = 10,
         switch_interval_s: float | None = 0.0002,
         spin_s: float = 0.0003,
@@ -318,6 +358,7 @@ class AsyncRuntime:
         self.inference_period = 1.0 / inference_rate_hz if inference_rate_hz else None
         self.indicator = indicator
         self.retry_s = retry_s
+        self.outage = OutageTracker(retry_s, retry_max_s)
         self.latency = LatencyEstimator(latency_window)
         self.switch_interval_s = switch_interval_s
         self.spin_s = spin_s
@@ -349,14 +390,16 @@ class AsyncRuntime:
                 chunk = self.policy.predict_chunk(obs, prefix=prefix, delay=delay, indicator=self.indicator)
             except _LOSS_ERRORS as exc:
                 self.failures += 1
-                log.info("policy unavailable (%s); holding, retrying in %.2fs", exc, self.retry_s)
-                self._stop.wait(self.retry_s)
+                wait = self.outage.failed()
+                log.info("policy unavailable (%s); holding, retrying in %.2fs", exc, wait)
+                self._stop.wait(wait)
                 continue
             except BaseException as exc:  # a bug in the policy: stop the run, report it
                 self.worker_error = exc
                 self._stop.set()
                 return
             rt = time.perf_counter() - t0
+            self.outage.succeeded()
             self.latency.add(rt)
             self.latencies_s.append(rt)
             ok = self.safety.check_chunk(chunk)
@@ -447,4 +490,6 @@ class AsyncRuntime:
             control_period=self.period,
             tick_times=ticks[:n],
             latencies_s=list(self.latencies_s),
+            outages=self.outage.outages,
+            reconnects=self.outage.reconnects,
         )
