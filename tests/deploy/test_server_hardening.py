@@ -15,8 +15,7 @@ import pytest
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
-from chi0.deploy import ReplayPolicy
-from chi0.deploy import codec
+from chi0.deploy import ReplayPolicy, codec
 from chi0.deploy.codec import DecodeError, packb, unpackb
 from chi0.deploy.server import PolicyServer, ServerConfig
 

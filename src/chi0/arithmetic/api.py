@@ -30,7 +30,7 @@ from chi0.arithmetic.merge import (
 from chi0.arithmetic.report import plot_report
 from chi0.arithmetic.strategies import NEEDS_LOSS, STRATEGIES, MergeProblem, StrategyResult, choose_alpha
 from chi0.arithmetic.validation import build_problem, load_candidate_state
-from chi0.utils import atomic_dir, get_logger, summary_line, write_result
+from chi0.utils import atomic_dir, get_logger, refuse_output_over_inputs, summary_line, write_result
 
 log = get_logger(__name__)
 
@@ -116,6 +116,7 @@ def run_merge(candidates: Sequence[str | os.PathLike[str]], out: str | os.PathLi
     out = Path(out)
     if out.exists() and not cfg.overwrite:
         raise FileExistsError(f"{out} already exists (use overwrite to replace it)")
+    refuse_output_over_inputs(out, [*candidates, *([cfg.base] if cfg.base else []), *([val] if val else [])])
     ckpts = open_candidates(candidates)
     n = len(ckpts)
     needs_loss = any(s in NEEDS_LOSS for s in cfg.strategies)

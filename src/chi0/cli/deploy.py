@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 
+from chi0.cli.args import int_at_least, non_negative_float, positive_float, positive_int
+
 
 def _params(items: list[str]) -> dict:
     out = {}
@@ -27,7 +29,8 @@ def _run(args: argparse.Namespace) -> int:
         kind, _, task = args.robot.partition(":")
         if kind != "sim" or not task:
             raise ValueError(f"--robot: --compare needs sim:<task>, got {args.robot!r}")
-        policy = load_any_policy(args.policy, api_key=args.api_key, obs_format=args.obs_format, seed=args.seed)
+        policy = load_any_policy(args.policy, api_key=args.api_key, obs_format=args.obs_format, seed=args.seed,
+                                 wait_s=args.wait_for_server)
         result = compare_buffers(
             policy, task=task, buffers=[b for b in args.buffers.split(",") if b],
             delays=[int(d) for d in args.delays.split(",") if d], episodes=args.episodes, seed=args.seed,
@@ -40,7 +43,8 @@ def _run(args: argparse.Namespace) -> int:
         policy=args.policy, robot=args.robot, buffer=args.buffer, buffer_params=_params(args.buffer_param),
         latency=args.latency, rate=args.rate, steps=args.steps, episodes=args.episodes, seed=args.seed,
         max_delta=args.max_delta, api_key=args.api_key, obs_format=args.obs_format, indicator=args.indicator,
-        inference_rate=args.inference_rate, realtime_priority=args.realtime_priority, out=args.out))
+        inference_rate=args.inference_rate, realtime_priority=args.realtime_priority, out=args.out,
+        wait_for_server=args.wait_for_server))
     return 0
 
 
@@ -52,16 +56,18 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="sync | naive_async | temporal_ensembling | aggregate[:fn] | smoothing | rtc | smoothing+rtc")
     p.add_argument("--buffer-param", action="append", default=[], metavar="KEY=VALUE",
                    help="buffer parameter, e.g. d_max=8 (repeatable)")
-    p.add_argument("--latency", type=int, default=None,
+    p.add_argument("--latency", type=int_at_least(0), default=None,
                    help="simulated time with this injected delay in control ticks (default: wall-clock time)")
-    p.add_argument("--rate", type=float, default=None, help="control rate in Hz (wall clock; default robot's)")
-    p.add_argument("--inference-rate", type=float, default=None, help="request rate in Hz (default back-to-back)")
+    p.add_argument("--rate", type=positive_float, default=None, help="control rate in Hz (wall clock; default robot's)")
+    p.add_argument("--inference-rate", type=positive_float, default=None, help="request rate in Hz (default back-to-back)")
     p.add_argument("--realtime-priority", type=int, default=None, metavar="N",
                    help="wall clock: run the control thread SCHED_FIFO at priority N (Linux, CAP_SYS_NICE)")
-    p.add_argument("--steps", type=int, default=400, help="control ticks per episode (bounded)")
-    p.add_argument("--episodes", type=int, default=1)
+    p.add_argument("--steps", type=positive_int, default=400, help="control ticks per episode (bounded)")
+    p.add_argument("--episodes", type=positive_int, default=1)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--max-delta", type=float, default=0.2, help="safety: max joint change per tick")
+    p.add_argument("--max-delta", type=positive_float, default=0.2, help="safety: max joint change per tick (> 0)")
+    p.add_argument("--wait-for-server", type=non_negative_float, default=10.0, metavar="SECONDS",
+                   help="ws:// policy: wait this long for a server that is not answering yet (default 10)")
     p.add_argument("--api-key", default=None, help="API key for a ws:// server (or CHI0_API_KEY)")
     p.add_argument("--obs-format", choices=("lerobot", "openpi"), default="lerobot",
                    help="observation keys sent to a ws:// server")

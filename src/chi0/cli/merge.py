@@ -5,14 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-
-def _size(text: str) -> int:
-    """'500MB', '2GB', '123' (bytes) -> bytes."""
-    t = text.strip().upper()
-    for suffix, mult in (("GB", 1 << 30), ("MB", 1 << 20), ("KB", 1 << 10), ("B", 1)):
-        if t.endswith(suffix):
-            return int(float(t[: -len(suffix)]) * mult)
-    return int(t)
+from chi0.cli.args import byte_size, positive_int
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -37,11 +30,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the validation batches, noise and time")
     p.add_argument("--iterations", type=int, default=50, help="gradient-descent iterations (default 50)")
     p.add_argument("--lr", type=float, default=0.05, help="gradient-descent learning rate (default 0.05)")
-    p.add_argument("--max-shard-size", type=_size, default=None, metavar="SIZE",
+    p.add_argument("--max-shard-size", type=byte_size, default=None, metavar="SIZE",
                    help="re-shard the output (e.g. 2GB); default keeps the first candidate's sharding")
     p.add_argument("--accumulate", choices=("float64", "float32"), default=None,
                    help="accumulation dtype of the weighted sum (default float64, as the reference)")
-    p.add_argument("--workers", type=int, default=None, help="merge threads (default: one per CPU core)")
+    p.add_argument("--workers", type=positive_int, default=None, help="merge threads (default: one per CPU core)")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     p.set_defaults(handler=_merge)
 

@@ -7,6 +7,8 @@ import json
 import os
 from typing import Any
 
+from chi0.cli.args import image_size, positive_int
+
 
 def _parse_perturb(text: str | None) -> dict[str, Any] | None:
     """`slip_prob=0.01,push_prob=0.002` -> dict (numbers parsed)."""
@@ -19,14 +21,6 @@ def _parse_perturb(text: str | None) -> dict[str, Any] | None:
         k, v = item.split("=", 1)
         out[k.strip()] = int(v) if k.strip() == "slip_steps" else float(v)
     return out
-
-
-def _size(text: str) -> tuple[int, int]:
-    try:
-        h, w = (int(x) for x in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--image-size {text!r}: expected HxW, e.g. 96x128") from None
-    return h, w
 
 
 def _collect(args: argparse.Namespace) -> int:
@@ -78,17 +72,17 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     c = g.add_parser("collect", help="expert demonstrations -> LeRobot v3.0 dataset")
     c.add_argument("--task", default="transfer_cube", choices=TASKS)
-    c.add_argument("--episodes", type=int, default=10)
+    c.add_argument("--episodes", type=positive_int, default=10)
     c.add_argument("--obs", default="state", choices=("state", "pixels"))
     c.add_argument("--out", required=True, help="dataset folder to create")
     c.add_argument("--init", default="default", choices=INITS, help="initial-state distribution")
     c.add_argument("--seed", type=int, default=0, help="episode i uses seed SEED+i")
     c.add_argument("--failure-state", default=None, help="start every episode in this failure state ('all' cycles)")
     c.add_argument("--perturb", default=None, help="perturbations, e.g. slip_prob=0.01,action_noise=0.01")
-    c.add_argument("--image-size", type=_size, default=(96, 128), help="HxW for pixel observations")
+    c.add_argument("--image-size", type=image_size, default=(96, 128), help="HxW for pixel observations")
     c.add_argument("--cameras", default="top", help="comma-separated cameras (top,left_wrist,right_wrist)")
-    c.add_argument("--max-steps", type=int, default=None, help="episode time limit (control steps at 50 Hz)")
-    c.add_argument("--workers", type=int, default=max(1, min(4, (os.cpu_count() or 1))),
+    c.add_argument("--max-steps", type=positive_int, default=None, help="episode time limit (control steps at 50 Hz)")
+    c.add_argument("--workers", type=positive_int, default=max(1, min(4, (os.cpu_count() or 1))),
                    help="processes simulating episodes in parallel")
     c.add_argument("--extra-steps", type=int, default=10,
                    help="frames recorded after success (the expert keeps acting: release, retreat)")

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from chi0.cli.args import positive_float, positive_int
+
 EPILOG = """overrides are key=value pairs for chi0.train.TrainConfig fields, policy.* for PolicyConfig:
   chi0 train --dataset data/transfer_cube --out runs/p0 steps=2000 policy.dim=128
   chi0 train --dataset data/adv --out runs/p1 advantage=on policy.indicator_dropout=0.3
@@ -40,9 +42,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dataset", required=True, help="LeRobot dataset folder (v3.0 or v2.1)")
     p.add_argument("--out", required=True, help="output folder: becomes a checkpoint load_policy() can serve")
     p.add_argument("--config", help="TrainConfig as JSON (e.g. a previous run's train_result.json 'config')")
-    p.add_argument("--steps", type=int)
-    p.add_argument("--batch-size", type=int)
-    p.add_argument("--lr", type=float)
+    p.add_argument("--steps", type=positive_int)
+    p.add_argument("--batch-size", type=positive_int)
+    p.add_argument("--lr", type=positive_float)
     p.add_argument("--resume", action="store_true", help="continue from OUT/training_state")
     p.add_argument("--bf16", action="store_true", help="bf16 autocast")
     p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="TrainConfig / policy.* overrides")

@@ -27,6 +27,7 @@ from chi0.data.format import (
 )
 from chi0.data.stats import Stats, aggregate_stats, stats_from_json
 from chi0.data.video import VideoReader
+from chi0.utils import recover_interrupted
 
 
 class EpisodeIndexError(IndexError, ValueError):
@@ -77,9 +78,11 @@ class Dataset:
     def __init__(self, root: str | os.PathLike[str]) -> None:
         self.root = Path(root)
         info_path = self.root / "meta" / "info.json"
-        if not self.root.is_dir():
+        if not self.root.is_dir() and not recover_interrupted(self.root):  # a killed overwrite's swap
             raise FileNotFoundError(f"{self.root}: dataset folder not found")
         self.info: dict[str, Any] = _read_json(info_path)
+        if not isinstance(self.info, dict):
+            raise ValueError(f"{info_path}: expected a JSON object (LeRobot info), got a JSON {type(self.info).__name__}")
         version = str(self.info.get("codebase_version", ""))
         if version not in READABLE_VERSIONS:
             raise ValueError(f"{info_path}: unknown codebase_version {version!r} (chi0 reads {', '.join(READABLE_VERSIONS)})")

@@ -37,6 +37,21 @@ class SafetyConfig:
     action_dim: int | None = None
 
 
+def _limit_vector(value: Any, name: str, action_dim: int | None) -> np.ndarray | None:
+    """A limit as a float32 scalar or per-joint vector; refuse NaN/inf and a wrong joint count."""
+    if value is None:
+        return None
+    try:
+        arr = np.asarray(value, dtype=np.float32)
+    except (TypeError, ValueError):
+        raise ValueError(f"safety: {name} must be a number or a list of numbers, got {value!r}") from None
+    if arr.ndim > 1 or not np.isfinite(arr).all():
+        raise ValueError(f"safety: {name} must be finite numbers (a scalar or one per joint), got {value!r}")
+    if arr.ndim == 1 and action_dim is not None and arr.size != action_dim:
+        raise ValueError(f"safety: {name} has {arr.size} values, the action has {action_dim} joints")
+    return arr
+
+
 @dataclass
 class SafetyLayer:
     """Applies `SafetyConfig` and counts what it had to do (for the run's result)."""
@@ -49,11 +64,18 @@ class SafetyLayer:
 
     def __post_init__(self) -> None:
         c = self.config
-        self._lo = None if c.lower is None else np.asarray(c.lower, dtype=np.float32)
-        self._hi = None if c.upper is None else np.asarray(c.upper, dtype=np.float32)
-        self._dmax = None if c.max_delta is None else np.asarray(c.max_delta, dtype=np.float32)
-        if self._lo is not None and self._hi is not None and np.any(self._lo > self._hi):
-            raise ValueError(f"safety: lower {c.lower} exceeds upper {c.upper} somewhere")
+        self._lo = _limit_vector(c.lower, "lower", c.action_dim)
+        self._hi = _limit_vector(c.upper, "upper", c.action_dim)
+        self._dmax = _limit_vector(c.max_delta, "max_delta", c.action_dim)
+        if self._lo is not None and self._hi is not None:
+            if self._lo.shape != self._hi.shape:
+                raise ValueError(f"safety: lower has {self._lo.size} values, upper {self._hi.size}")
+            if np.any(self._lo > self._hi):
+                raise ValueError(f"safety: lower {c.lower} exceeds upper {c.upper} somewhere")
+        if self._dmax is not None and not np.all(self._dmax > 0):
+            # a negative max change turns the rate clip inside out: every tick moves by |max_delta|
+            # *away* from the last action, past any limit; zero freezes the robot. Neither is safe.
+            raise ValueError(f"safety: max_delta must be > 0 per joint (None disables the check), got {c.max_delta}")
 
     def check_chunk(self, chunk: Any) -> np.ndarray | None:
         """Return the chunk as float32 `[H, A]`, or None (and count it) when it must be dropped."""

@@ -1,0 +1,106 @@
+"""Argument types shared by every command: refuse absurd values at parse time, in one line.
+
+argparse calls these as `type=`; an `argparse.ArgumentTypeError` becomes
+`chi0 CMD: error: argument --flag: <message>` (exit 2) instead of a traceback later, or worse, a run
+that "succeeds" with `--workers 0` or `--rate -50`. One module so every command refuses the same
+things the same way.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from collections.abc import Callable
+
+__all__ = [
+    "byte_size",
+    "finite_float",
+    "image_size",
+    "int_at_least",
+    "non_negative_float",
+    "port",
+    "positive_float",
+    "positive_int",
+]
+
+
+def _number(text: str, kind: type) -> float | int:
+    try:
+        return kind(text)
+    except ValueError:
+        what = "an integer" if kind is int else "a number"
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+
+
+def finite_float(text: str) -> float:
+    """A float that is not NaN or ±inf."""
+    value = float(_number(text, float))
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """A finite float > 0 (rates, learning rates, timeouts)."""
+    value = finite_float(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
+    return value
+
+
+def non_negative_float(text: str) -> float:
+    """A finite float >= 0 (safety limits, waits)."""
+    value = finite_float(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text!r}")
+    return value
+
+
+def int_at_least(low: int) -> Callable[[str], int]:
+    """An integer >= `low` (argparse shows the function's name in some messages, so it is kept)."""
+
+    def parse(text: str) -> int:
+        value = int(_number(text, int))
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be >= {low}, got {text!r}")
+        return value
+
+    parse.__name__ = f"int>={low}"
+    return parse
+
+
+positive_int = int_at_least(1)
+"""An integer >= 1 (episodes, steps, workers)."""
+
+
+def port(text: str) -> int:
+    """A TCP port 0..65535 (0: any free port)."""
+    value = int(_number(text, int))
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"a TCP port is 0..65535, got {text!r}")
+    return value
+
+
+def image_size(text: str) -> tuple[int, int]:
+    """`HxW` with both sides >= 1, e.g. 96x128."""
+    try:
+        h, w = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HxW, e.g. 96x128, got {text!r}") from None
+    if h < 1 or w < 1:
+        raise argparse.ArgumentTypeError(f"height and width must be >= 1, got {text!r}")
+    return h, w
+
+
+def byte_size(text: str) -> int:
+    """'500MB', '2GB', '64KB', '123' (bytes) -> bytes, at least 1."""
+    t = text.strip().upper()
+    number, mult = t, 1
+    for suffix, m in (("GB", 1 << 30), ("MB", 1 << 20), ("KB", 1 << 10), ("B", 1)):
+        if t.endswith(suffix):
+            number, mult = t[: -len(suffix)], m
+            break
+    value = finite_float(number) * mult
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1 byte, got {text!r}")
+    return int(value)
