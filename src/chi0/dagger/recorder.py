@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from chi0.utils import get_logger
+from chi0.utils import get_logger, recover_interrupted
 
 log = get_logger(__name__)
 
@@ -64,12 +64,7 @@ def _is_partial(root: Path) -> bool:
 def _restore_swapped_out(root: Path) -> None:
     """`atomic_dir` replaces a folder with two renames (old aside, new in). A kill between them leaves
     no folder at `root` but the complete previous version at `.old-<name>.<pid>`: put it back."""
-    if root.exists():
-        return
-    olds = sorted(root.parent.glob(f".old-{root.name}.*"), key=lambda p: p.stat().st_mtime)
-    if olds and (olds[-1] / "meta" / "info.json").is_file():
-        log.warning("%s: restoring the dataset from %s (a save was killed mid-swap)", root, olds[-1])
-        os.replace(olds[-1], root)
+    recover_interrupted(root)
 
 
 class EpisodeRecorder:

@@ -26,7 +26,6 @@ import math
 import os
 import re
 import shutil
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from chi0.utils import get_logger, progress, summary_line, write_result
+from chi0.utils.atomic import make_temp_dir, swap_into
 
 log = get_logger(__name__)
 
@@ -425,11 +425,9 @@ def _check_selection(src_root: Path, episodes: list[int], merge: bool) -> None:
 
 def _finish(aug_root: Path, out: Path, overwrite: bool) -> Path:
     """Move the finished dataset to `out` (replacing it only when `overwrite`)."""
-    if out.exists():
-        if not overwrite:
-            raise FileExistsError(f"{out} already exists (pass overwrite=True / --overwrite to replace it)")
-        shutil.rmtree(out)
-    os.replace(aug_root, out)
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out} already exists (pass overwrite=True / --overwrite to replace it)")
+    swap_into(aug_root, out)  # atomic exchange: `out` never stops existing
     return out
 
 
@@ -522,7 +520,7 @@ def _augment(src: Any, src_root: Path, out: Path, overwrite: bool, ratio: float,
     episodes = choose_episodes(src.num_episodes, ratio, seed)
     _check_selection(src_root, episodes, merge)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{out.name}.", dir=out.parent))
+    tmp = make_temp_dir(out)  # PID-named; leftovers of killed runs are removed first
     aug_root = tmp / "augmented"
     try:
         frames = _write_augmented(src, aug_root, episodes, transform=transform, keep_fn=keep_fn, info_fn=info_fn,
