@@ -48,7 +48,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--host", default="127.0.0.1", help="bind address (default loopback only)")
     p.add_argument("--port", type=port, default=8000)
     p.add_argument("--api-key", default=None, help="require 'Authorization: Api-Key KEY' (or set CHI0_API_KEY)")
-    p.add_argument("--max-message-mb", type=positive_float, default=32.0, help="largest accepted request (MiB)")
+    p.add_argument("--max-message-mb", type=positive_float, default=8.0,
+                   help="largest accepted request (MiB, default 8)")
     p.add_argument("--max-connections", type=positive_int, default=32,
                    help="open connections at most; more get HTTP 503 (default 32)")
     p.add_argument("--idle-timeout", type=non_negative_float, default=300.0, metavar="SECONDS",

@@ -20,6 +20,7 @@ broadcasted multiply-add and one concatenate.
 from __future__ import annotations
 
 import abc
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -52,16 +53,15 @@ def _as_chunk(chunk: Any, action_dim: int | None) -> np.ndarray:
     return arr
 
 
-_WEIGHTS: dict[int, np.ndarray] = {}
-
-
+@functools.lru_cache(maxsize=128)
 def crossfade_weights(length: int) -> np.ndarray:
-    """Algorithm 1 weights wᵢ = 1 − i/max(L−1, 1) for the old buffer, as a float32 `[L, 1]` column (cached)."""
-    w = _WEIGHTS.get(length)
-    if w is None:
-        w = (1.0 - np.arange(length, dtype=np.float64) / max(length - 1, 1)).astype(np.float32)[:, None]
-        w.setflags(write=False)
-        _WEIGHTS[length] = w
+    """Algorithm 1 weights wᵢ = 1 − i/max(L−1, 1) for the old buffer, as a float32 `[L, 1]` column.
+
+    Cached, but boundedly: overlap lengths follow the chunks a policy sends, and a long run with
+    varying (or hostile, huge) chunk lengths must not keep one array per length ever seen.
+    """
+    w = (1.0 - np.arange(length, dtype=np.float64) / max(length - 1, 1)).astype(np.float32)[:, None]
+    w.setflags(write=False)
     return w
 
 

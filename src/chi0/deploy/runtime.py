@@ -149,6 +149,20 @@ def jitter_stats(tick_times: np.ndarray, period: float) -> dict[str, float]:
     }
 
 
+def _integrate(buffer: ActionBuffer, chunk: np.ndarray, obs_step: int) -> bool:
+    """Integrate a safety-checked chunk; True if the buffer took it. A chunk the buffer refuses
+    (e.g. a length that differs from the first chunk's, for temporal ensembling) is counted as
+    ignored, never an exception in the control loop."""
+    before = buffer.integrated
+    try:
+        buffer.integrate(chunk, obs_step=obs_step)
+    except ValueError as exc:
+        buffer.ignored += 1
+        log.warning("chunk refused by the %s buffer: %s", buffer.name, exc)
+        return False
+    return buffer.integrated > before
+
+
 class OutageTracker:
     """Counts outages (streaks of failed requests) and reconnects, and spaces retries with backoff.
 
@@ -173,6 +187,16 @@ class OutageTracker:
             self.reconnects += 1
             log.info("policy back after %d failed request(s)", self.streak)
         self.streak = 0
+
+
+def _start_safety_at_robot(robot: Any, safety: SafetyLayer, action_dim: int | None) -> None:
+    """Rate-limit the first action from where the robot is (when its state is a joint vector of the
+    action's size), not from nowhere."""
+    if safety.last_safe is not None or safety.config.max_delta is None:
+        return
+    state = robot.observe().get("observation.state")
+    if state is not None and action_dim is not None and np.size(state) == action_dim:
+        safety.start_from(state)
 
 
 def _hold_action(robot: Any, safety: SafetyLayer, action_dim: int | None) -> np.ndarray | None:
@@ -229,7 +253,7 @@ def run_simulated(
     safety = safety or SafetyLayer()
     action_dim = getattr(getattr(policy, "metadata", None), "action_dim", None)
     est = LatencyEstimator()
-    in_flight: tuple[int, int, np.ndarray] | None = None  # (due tick, observed tick, chunk)
+    in_flight: tuple[int, int, Any] | None = None  # (due tick, observed tick, chunk)
     next_request = 0
     actions: list[np.ndarray] = []
     held: list[bool] = []
@@ -238,15 +262,14 @@ def run_simulated(
     fresh = False
     period = float(getattr(robot, "control_period", 0.02))
     outage = OutageTracker(max(1, cfg.retry_after), max(1, cfg.retry_max))
+    _start_safety_at_robot(robot, safety, action_dim)
 
-    def land(chunk: np.ndarray, obs_step: int) -> bool:
+    def land(chunk: Any, obs_step: int) -> bool:
         ok = safety.check_chunk(chunk)
         if ok is None:
             log.warning("tick %d: chunk dropped by the safety layer (non-finite or wrong shape)", buffer.t)
             return False
-        before = buffer.integrated
-        buffer.integrate(ok, obs_step=obs_step)
-        return buffer.integrated > before
+        return _integrate(buffer, ok, obs_step)
 
     for t in range(cfg.max_steps):
         if on_tick is not None:
@@ -274,7 +297,7 @@ def run_simulated(
                 if cfg.delay == 0:
                     fresh |= land(chunk, buffer.t)
                 else:
-                    in_flight = (t + cfg.delay, buffer.t, np.asarray(chunk))
+                    in_flight = (t + cfg.delay, buffer.t, chunk)  # checked when it lands
         action = buffer.pop()
         safe = safety.filter(action)
         is_held = action is None
@@ -405,9 +428,7 @@ class AsyncRuntime:
             ok = self.safety.check_chunk(chunk)
             if ok is not None:
                 with self._lock:
-                    before = self.buffer.integrated
-                    self.buffer.integrate(ok, obs_step=obs_tick)
-                    self._fresh |= self.buffer.integrated > before
+                    self._fresh |= _integrate(self.buffer, ok, obs_tick)
             if self.inference_period:
                 next_slot += self.inference_period
                 self._stop.wait(max(0.0, next_slot - time.perf_counter()))
@@ -439,6 +460,7 @@ class AsyncRuntime:
         ticks = np.zeros(max_steps, dtype=np.float64)
         n = 0
         self._stop.clear()
+        _start_safety_at_robot(self.robot, self.safety, action_dim)
         restore_sched = self._enter_realtime()
         worker.start()
         try:

@@ -77,6 +77,22 @@ class SafetyLayer:
             # *away* from the last action, past any limit; zero freezes the robot. Neither is safe.
             raise ValueError(f"safety: max_delta must be > 0 per joint (None disables the check), got {c.max_delta}")
 
+    def start_from(self, state: Any) -> bool:
+        """Take the robot's current joint position as the last safe action, so that the very first
+        command is rate-limited too (without it, a first chunk far from where the robot stands
+        would be executed in one jump). Ignored when a safe action exists already or `state` is not
+        a finite vector of the action's size; returns whether it was used."""
+        if self.last_safe is not None or state is None:
+            return False
+        arr = np.asarray(state, dtype=np.float32).reshape(-1)
+        dim = self.config.action_dim
+        if (dim is not None and arr.shape[0] != dim) or not np.isfinite(arr).all():
+            return False
+        if self._lo is not None or self._hi is not None:
+            arr = np.clip(arr, self._lo, self._hi)
+        self.last_safe = arr.copy()
+        return True
+
     def check_chunk(self, chunk: Any) -> np.ndarray | None:
         """Return the chunk as float32 `[H, A]`, or None (and count it) when it must be dropped."""
         try:

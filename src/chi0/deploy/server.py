@@ -60,8 +60,11 @@ class ServerConfig:
     host: str = "127.0.0.1"
     port: int = 8000
     api_key: str | None = None
-    max_message_bytes: int = 32 * 1024 * 1024
-    """Largest accepted frame; bigger ones close that connection with code 1009 (message too big)."""
+    max_message_bytes: int = 8 * 1024 * 1024
+    """Largest accepted frame; bigger ones close that connection with code 1009 (message too big) as
+    soon as their header arrives. The event loop receives (copies, unmasks) a frame in one piece,
+    so this also bounds how long one frame can hold the loop: 8 MiB fits the reference 3-camera
+    224×224 observation (452 kB) many times over; raise it for larger raw images."""
     max_elements: int = 10_000
     """Most decoded items (keys, values, list items) in one request; an observation has a few dozen."""
     max_depth: int = 32
