@@ -44,24 +44,11 @@ from hypothesis import strategies as st
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
+from bench_deploy import _serve_subprocess, tiny_policy
 from chi0.deploy.codec import packb, unpackb
 
 A, H = 14, 50
 LIMIT_CLOSE_CODES = {1009, 1008, 1001}  # message too big, frame timeout, idle
-
-
-def default_policy(folder: Path):
-    import torch
-
-    from chi0.policy import FlowMatchingPolicy, PolicyConfig, load_policy, save_checkpoint
-
-    torch.set_num_threads(1)
-    cfg = PolicyConfig(state_dim=A, action_dim=A, chunk_length=H, num_steps=10)
-    ones = np.ones(A, np.float32)
-    stats = {k: {"mean": 0 * ones, "std": ones, "min": -ones, "max": ones, "q01": -ones, "q99": ones}
-             for k in ("observation.state", "action")}
-    save_checkpoint(FlowMatchingPolicy(cfg, stats=stats), folder)
-    return load_policy(folder, seed=0)
 
 
 # -- frame strategies ----------------------------------------------------------------------------
@@ -192,26 +179,6 @@ while True:  # a frame over the server's limit closes the connection (1009): rec
 """
 
 
-def serve_subprocess(ckpt: Path) -> tuple[subprocess.Popen, int]:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    env = dict(os.environ, OMP_NUM_THREADS="1", CHI0_NO_PROGRESS="1")
-    proc = subprocess.Popen([sys.executable, "-m", "chi0", "serve", "--policy", str(ckpt), "--port", str(port)],
-                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.monotonic() + 180
-    while time.monotonic() < deadline:
-        try:
-            if urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=1).read() == b"OK\n":
-                return proc, port
-        except OSError:
-            time.sleep(0.3)
-    proc.kill()
-    raise RuntimeError("chi0 serve did not start")
-
-
 def proc_rss_mb(pid: int) -> float:
     try:
         with open(f"/proc/{pid}/statm") as fh:
@@ -235,8 +202,8 @@ def main() -> None:
     args = ap.parse_args()
     n_frames = 1000 if args.quick else args.frames
     with tempfile.TemporaryDirectory() as tmp:
-        default_policy(Path(tmp) / "ckpt")
-        server, port = serve_subprocess(Path(tmp) / "ckpt")
+        tiny_policy(Path(tmp) / "ckpt")  # the default-size flow policy of bench_deploy
+        server, port = _serve_subprocess(Path(tmp) / "ckpt")
         url = f"ws://127.0.0.1:{port}"
         try:
             result = run_fuzz(url, server, n_frames, args)
