@@ -127,3 +127,13 @@ def test_outputs_honour_the_umask(tmp_path, mask):
         os.umask(old)
     assert (tmp_path / "out").stat().st_mode & 0o777 == 0o777 & ~mask
     assert (tmp_path / "out" / "result.json").stat().st_mode & 0o777 == 0o666 & ~mask
+
+
+def test_fallback_swap_without_exchange_replaces_and_leaves_nothing(tmp_path, monkeypatch):
+    monkeypatch.setattr(atomic_mod, "exchange_paths", lambda a, b: False)  # kernel/filesystem without it
+    final = tmp_path / "out"
+    for version in ("1", "2"):
+        with atomic_dir(final, overwrite=True) as tmp:
+            (tmp / "v").write_text(version)
+    assert (final / "v").read_text() == "2"
+    assert [p.name for p in tmp_path.iterdir()] == ["out"]
