@@ -213,19 +213,31 @@ def test_half_sent_frame_is_closed_after_the_frame_timeout():
     assert server.closed_reasons.get("frame") == 1
 
 
+def test_keepalive_pings_are_not_an_incomplete_request():
+    """openpi's client pings every 20 s while idle; a complete ping frame must not start the frame timeout."""
+    server = serve(frame_timeout_s=0.3, idle_timeout_s=None)
+    try:
+        with connect(server.url, ping_interval=0.05, ping_timeout=5) as ws:
+            ws.recv(timeout=10)
+            time.sleep(1.2)  # 20+ pings, four frame timeouts
+            assert unpackb(ask(ws, packb(obs())))["actions"].shape == (10, 14)
+    finally:
+        server.stop()
+    assert "frame" not in server.closed_reasons
+
+
 def test_connection_cap_refuses_with_503_and_frees_on_close():
     server = serve(max_connections=2)
     try:
-        a, b = connect(server.url), connect(server.url)
-        with pytest.raises(InvalidStatus) as refused:
-            connect(server.url)
-        assert refused.value.response.status_code == 503
-        a.close()
-        time.sleep(0.2)
-        with connect(server.url) as c:  # a slot freed up
-            c.recv(timeout=10)
-            assert unpackb(ask(c, packb(obs())))["actions"].shape == (10, 14)
-        b.close()
+        with connect(server.url) as a, connect(server.url):
+            with pytest.raises(InvalidStatus) as refused:
+                connect(server.url)
+            assert refused.value.response.status_code == 503
+            a.close()
+            time.sleep(0.2)
+            with connect(server.url) as c:  # a slot freed up
+                c.recv(timeout=10)
+                assert unpackb(ask(c, packb(obs())))["actions"].shape == (10, 14)
     finally:
         server.stop()
     assert server.closed_reasons.get("max_connections") == 1

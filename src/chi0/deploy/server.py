@@ -287,9 +287,16 @@ class _GuardedConnection(ServerConnection):
         super().connection_lost(exc)
 
     def data_received(self, data: bytes) -> None:
-        if self.partial_since is None:
-            self.partial_since = time.monotonic()
         super().data_received(data)
+        # Incomplete = bytes of a frame still buffered, or a fragmented message still open. Control
+        # frames (keepalive pings from openpi's client) are complete on arrival and never count.
+        protocol = self.protocol
+        reader = getattr(protocol, "reader", None)
+        pending = bool(reader is not None and len(reader.buffer)) or getattr(protocol, "current_size", None) is not None
+        if not pending:
+            self.partial_since = None
+        elif self.partial_since is None:
+            self.partial_since = time.monotonic()
 
 
 class PolicyServer:
@@ -393,8 +400,6 @@ class PolicyServer:
         watchdog = asyncio.ensure_future(self._watchdog(guarded, busy)) if guarded is not None else None
         try:
             await ws.send(self._packed_metadata)
-            if guarded is not None:
-                guarded.partial_since = None  # the handshake's bytes were not a request
             prev_total: float | None = None
             while True:
                 try:
@@ -403,8 +408,6 @@ class PolicyServer:
                     return
                 start = time.monotonic()
                 busy[0] = True
-                if guarded is not None:
-                    guarded.partial_since = None
                 reply = await self._worker.submit(lambda f=frame, p=prev_total: self._answer(f, p))
                 self.requests += 1
                 try:
