@@ -32,7 +32,7 @@ from collections import Counter
 import numpy as np
 
 from chi0.deploy import BUFFERS, KinematicRobot, SafetyConfig, SafetyLayer, make_buffer
-from chi0.deploy.runtime import PolicyUnavailable, SimRunConfig, run_simulated
+from chi0.deploy.episode import EpisodeConfig, PolicyUnavailable, run_simulated
 from chi0.policy.protocol import PolicyMetadata
 
 A, H = 14, 50
@@ -176,7 +176,7 @@ def main() -> None:
             restarts = ServerRestarts(make_server, server, kill_at, kill_at + int(rng.integers(5, 61)))
             faults["server_restart"] += 1
         res = run_simulated(policy, robot, make_buffer(name), safety=safety, on_tick=restarts,
-                            config=SimRunConfig(delay=delay, max_steps=args.episode_steps, retry_after=2))
+                            config=EpisodeConfig(delay=delay, max_steps=args.episode_steps, retry_after=2))
         if restarts is not None:
             server = restarts.server
         check(res.actions, start, violations)

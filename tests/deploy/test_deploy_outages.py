@@ -14,7 +14,7 @@ import pytest
 
 from chi0.deploy import AsyncRuntime, KinematicRobot, ReplayPolicy, SafetyConfig, SafetyLayer, make_buffer
 from chi0.deploy.client import WebsocketPolicy
-from chi0.deploy.runtime import PolicyUnavailable, SimRunConfig, run_simulated
+from chi0.deploy.episode import EpisodeConfig, PolicyUnavailable, run_simulated
 from chi0.deploy.server import PolicyServer, ServerConfig
 
 
@@ -86,7 +86,7 @@ def test_simulated_time_deploy_survives_handshake_resets_and_reconnects():
     client = WebsocketPolicy(f"ws://127.0.0.1:{port}", timeout_s=2)
     try:
         res = run_simulated(client, KinematicRobot(np.zeros(14)), make_buffer("smoothing"), on_tick=on_tick,
-                            config=SimRunConfig(delay=2, max_steps=120, retry_after=2),
+                            config=EpisodeConfig(delay=2, max_steps=120, retry_after=2),
                             safety=SafetyLayer(SafetyConfig(max_delta=0.05)))
     finally:
         client.close()

@@ -8,7 +8,7 @@ import pytest
 
 from chi0.deploy import AsyncRuntime, KinematicRobot, SafetyConfig, SafetyLayer, make_buffer
 from chi0.deploy.buffers import crossfade_weights
-from chi0.deploy.runtime import SimRunConfig, run_simulated
+from chi0.deploy.episode import EpisodeConfig, run_simulated
 from chi0.policy.protocol import PolicyMetadata
 
 
@@ -32,7 +32,7 @@ GOOD = np.full((10, 3), 0.1, np.float32)
 def test_a_ragged_chunk_is_dropped_not_a_crash(delay):
     policy = Scripted([GOOD, [[0.0, 0.0, 0.0], [0.0, 0.0]], GOOD])
     res = run_simulated(policy, KinematicRobot(np.zeros(3)), make_buffer("sync"),
-                        config=SimRunConfig(delay=delay, max_steps=40),
+                        config=EpisodeConfig(delay=delay, max_steps=40),
                         safety=SafetyLayer(SafetyConfig(max_delta=None, action_dim=3)))
     assert res.steps == 40 and res.safety["chunks_rejected"] >= 1 and np.isfinite(res.actions).all()
 
@@ -41,7 +41,7 @@ def test_a_chunk_the_buffer_refuses_is_ignored_in_both_loops():
     """Temporal ensembling refuses a chunk whose length differs from the first one's."""
     replies = [GOOD, np.zeros((25, 3), np.float32), GOOD]
     res = run_simulated(Scripted(replies), KinematicRobot(np.zeros(3)), make_buffer("temporal_ensembling"),
-                        config=SimRunConfig(delay=2, max_steps=40),
+                        config=EpisodeConfig(delay=2, max_steps=40),
                         safety=SafetyLayer(SafetyConfig(max_delta=None, action_dim=3)))
     assert res.steps == 40 and res.chunks_ignored >= 1 and res.summary()["dropped_chunks"] >= 1
     rt = AsyncRuntime(Scripted(replies), KinematicRobot(np.zeros(3), control_rate_hz=200),
@@ -55,7 +55,7 @@ def test_the_first_action_is_rate_limited_from_where_the_robot_stands(buffer):
     start = np.array([0.5, -0.5, 0.0], np.float32)
     far = np.full((10, 3), -0.9, np.float32)
     res = run_simulated(Scripted([far]), KinematicRobot(start), make_buffer(buffer),
-                        config=SimRunConfig(delay=0, max_steps=20),
+                        config=EpisodeConfig(delay=0, max_steps=20),
                         safety=SafetyLayer(SafetyConfig(lower=[-1] * 3, upper=[1] * 3, max_delta=0.1,
                                                         action_dim=3)))
     steps = np.abs(np.diff(np.concatenate([start[None], res.actions]), axis=0))

@@ -5,12 +5,13 @@ from __future__ import annotations
 import argparse
 import json
 
+from chi0.arithmetic.api import ALL_STRATEGIES, MergeConfig, run_merge
+from chi0.arithmetic.workflow import WorkflowConfig, run_model_arithmetic
 from chi0.cli.args import byte_size, positive_int
+from chi0.recipe.parts import sim_eval_fn
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from chi0.arithmetic.api import ALL_STRATEGIES
-
     p = subparsers.add_parser(
         "merge", help="merge candidate checkpoints: θ = Σ αᵢθᵢ with α chosen by a strategy",
         description="Merge checkpoints (chi0, LeRobot policy folders, plain safetensors) streaming tensor by "
@@ -60,16 +61,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _strategies(names: list[str]) -> list[str]:
-    from chi0.arithmetic.api import ALL_STRATEGIES
-
     if names == ["all"]:
         return [s for s in ALL_STRATEGIES if s not in ("manual", "task_arithmetic", "ties")]
     return names
 
 
 def _merge(args: argparse.Namespace) -> int:
-    from chi0.arithmetic.api import MergeConfig, run_merge
-
     cfg = MergeConfig(strategies=_strategies(args.strategy), weights=args.weights, base=args.base,
                       scale=args.scale, density=args.density, batch_size=args.batch_size,
                       num_batches=args.num_batches, seed=args.seed, gd_iterations=args.iterations,
@@ -80,8 +77,6 @@ def _merge(args: argparse.Namespace) -> int:
 
 
 def _workflow(args: argparse.Namespace) -> int:
-    from chi0.arithmetic.workflow import WorkflowConfig, run_model_arithmetic
-
     train_overrides = json.loads(args.train_config) if args.train_config else {}
     if args.steps is not None:
         train_overrides["steps"] = args.steps
@@ -89,5 +84,7 @@ def _workflow(args: argparse.Namespace) -> int:
                          strategies=_strategies(args.strategy), train_overrides=train_overrides,
                          sim_task=args.sim_task, sim_episodes=args.sim_episodes, sim_max_steps=args.sim_max_steps,
                          full_baseline=not args.no_full_baseline, overwrite=args.overwrite)
-    run_model_arithmetic(args.dataset, args.out, cfg, ood_val=args.ood_val)
+    eval_fn = sim_eval_fn(cfg.sim_task, trials=cfg.sim_episodes, seed=cfg.sim_seed, buffer=cfg.sim_buffer,
+                          latency=cfg.sim_latency, max_steps=cfg.sim_max_steps) if cfg.sim_task else None
+    run_model_arithmetic(args.dataset, args.out, cfg, ood_val=args.ood_val, eval_fn=eval_fn)
     return 0

@@ -16,6 +16,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
+from chi0.keys import camera_key
 from chi0.sim.model import (
     ARM_SIDES,
     N_SUBSTEPS,
@@ -30,6 +31,7 @@ from chi0.sim.model import (
 from chi0.sim.perturb import Perturbations, as_perturbations
 from chi0.sim.scoring import Facts, SceneReader, Tracker
 from chi0.sim.tasks import TaskSpec, arm_start_noise, check_init, get_task, sample_object_poses
+from chi0.utils.gl import ensure_headless_gl
 
 _LIVE_ENVS: weakref.WeakSet[AlohaSimEnv] = weakref.WeakSet()
 _CLOSE_REGISTERED = False
@@ -99,7 +101,7 @@ class AlohaSimEnv(gym.Env):
         if obs == "pixels":
             h, w = self.image_size
             for cam in self.cameras:
-                obs_spaces[f"observation.images.{cam}"] = spaces.Box(0, 255, (h, w, 3), np.uint8)
+                obs_spaces[camera_key(cam)] = spaces.Box(0, 255, (h, w, 3), np.uint8)
         self.observation_space = spaces.Dict(obs_spaces)
 
         self._rng = np.random.default_rng(seed)
@@ -177,7 +179,7 @@ class AlohaSimEnv(gym.Env):
             self._default_state()
             name = options.get("failure_state")
             if name is not None:
-                from chi0.sim.failures import apply_failure_state
+                from chi0.sim.failures import apply_failure_state  # cycle: failures -> expert -> env
 
                 apply_failure_state(self, name, self._rng)
         self.step_count = 0
@@ -287,7 +289,7 @@ class AlohaSimEnv(gym.Env):
                "observation.environment_state": self.environment_state()}
         if self.obs_mode == "pixels":
             for cam in self.cameras:
-                obs[f"observation.images.{cam}"] = self.render_camera(cam)
+                obs[camera_key(cam)] = self.render_camera(cam)
         return obs
 
     def _info(self) -> dict[str, Any]:
@@ -297,8 +299,6 @@ class AlohaSimEnv(gym.Env):
                 "retries": t.retries, "step": self.step_count}
 
     def render_camera(self, camera: str, size: tuple[int, int] | None = None) -> np.ndarray:
-        from chi0.utils.gl import ensure_headless_gl
-
         h, w = size or self.image_size
         if self._renderer is None or (self._renderer.height, self._renderer.width) != (h, w):
             ensure_headless_gl()
