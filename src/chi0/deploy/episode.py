@@ -39,6 +39,7 @@ __all__ = [
     "LOSS_ERRORS",
     "EpisodeConfig",
     "LatencyEstimator",
+    "OutageTracker",
     "PolicyUnavailable",
     "RunResult",
     "TickStep",
@@ -77,7 +78,9 @@ class EpisodeConfig:
     request_every: int | None = None
     """Ticks between requests (the inference rate); None = back-to-back, as soon as one returns."""
     retry_after: int = 5
-    """Ticks to wait after a failed request before trying again."""
+    """Ticks to wait after a failed request before trying again (doubling per further failure)."""
+    retry_max: int = 80
+    """Longest wait between retries during an outage, in ticks."""
     indicator: str | None = None
     stop_on_done: bool = True
     max_delta: float | None = 0.2
@@ -119,6 +122,8 @@ class RunResult:
     control_period: float = 0.02
     tick_times: np.ndarray | None = None  # wall-clock mode: perf_counter at each tick
     latencies_s: list[float] = field(default_factory=list)
+    outages: int = 0  # streaks of failed requests (policy unavailable)
+    reconnects: int = 0  # outages that ended with a successful request
 
     @property
     def steps(self) -> int:
@@ -132,6 +137,9 @@ class RunResult:
             "chunks_integrated": self.chunks_integrated,
             "chunks_ignored": self.chunks_ignored,
             "held_ticks": int(self.held.sum()),
+            "outages": self.outages,
+            "reconnects": self.reconnects,
+            "dropped_chunks": self.chunks_ignored + int(self.safety.get("chunks_rejected", 0)),
             **self.safety,
             **smoothness(self.actions, self.boundaries, self.control_period),
         }
@@ -171,6 +179,32 @@ def jitter_stats(tick_times: np.ndarray, period: float) -> dict[str, float]:
         "jitter_max_ms": float(jit.max()),
         "rate_hz": float(1.0 / dt.mean()),
     }
+
+
+class OutageTracker:
+    """Counts outages (streaks of failed requests) and reconnects, and spaces retries with backoff.
+
+    The first retry waits `base`, each further consecutive failure doubles the wait up to `cap`; a
+    successful request ends the outage (a reconnect) and resets the wait. Units are the caller's
+    (ticks in simulated time, seconds on the wall clock).
+    """
+
+    def __init__(self, base: float, cap: float) -> None:
+        self.base, self.cap = base, max(cap, base)
+        self.outages = self.reconnects = self.streak = 0
+
+    def failed(self) -> float:
+        """Record a failed request; return how long to wait before the next try."""
+        if self.streak == 0:
+            self.outages += 1
+        self.streak += 1
+        return min(self.cap, self.base * 2 ** (self.streak - 1))
+
+    def succeeded(self) -> None:
+        if self.streak:
+            self.reconnects += 1
+            log.info("policy back after %d failed request(s)", self.streak)
+        self.streak = 0
 
 
 def robot_safety(robot: Any, action_dim: int | None, max_delta: float | None) -> SafetyLayer:
@@ -218,14 +252,31 @@ class TickStep:
         self.actions: list[np.ndarray] = []
         self.held: list[bool] = []
         self.boundaries: list[int] = []
+        self._start_safety_at_robot()
+
+    def _start_safety_at_robot(self) -> None:
+        """Rate-limit the first action from where the robot stands (when its state is a joint vector
+        of the action's size), not from nowhere: a first chunk far away must not be one jump."""
+        if self.safety.last_safe is not None or self.safety.config.max_delta is None or self.action_dim is None:
+            return
+        state = self.robot.observe().get(STATE_KEY)
+        if state is not None and np.size(state) == self.action_dim:
+            self.safety.start_from(state)
 
     def land(self, chunk: Any, obs_step: int) -> bool:
+        """Check `chunk` and integrate it; a chunk the safety layer drops or the buffer refuses (e.g.
+        another length for temporal ensembling) is counted, never an exception in the loop."""
         ok = self.safety.check_chunk(chunk)
         if ok is None:
             log.warning("tick %d: chunk dropped by the safety layer (non-finite or wrong shape)", self.buffer.t)
             return False
         before = self.buffer.integrated
-        self.buffer.integrate(ok, obs_step=obs_step)
+        try:
+            self.buffer.integrate(ok, obs_step=obs_step)
+        except ValueError as exc:
+            self.buffer.ignored += 1
+            log.warning("tick %d: chunk refused by the %s buffer: %s", self.buffer.t, self.buffer.name, exc)
+            return False
         return self.buffer.integrated > before
 
     def _hold_action(self) -> np.ndarray | None:
@@ -301,7 +352,8 @@ def run_simulated(
     safety = safety or SafetyLayer()
     step = TickStep(robot, buffer, safety, getattr(getattr(policy, "metadata", None), "action_dim", None))
     est = LatencyEstimator()
-    in_flight: tuple[int, int, np.ndarray] | None = None  # (due tick, observed tick, chunk)
+    outage = OutageTracker(max(1, cfg.retry_after), max(1, cfg.retry_max))
+    in_flight: tuple[int, int, Any] | None = None  # (due tick, observed tick, chunk)
     next_request = 0
     requests = failures = 0
     fresh = False
@@ -320,21 +372,24 @@ def run_simulated(
                 chunk = policy.predict_chunk(obs, prefix=prefix, delay=delay_est, indicator=cfg.indicator)
             except LOSS_ERRORS as exc:
                 failures += 1
-                next_request = t + max(1, cfg.retry_after)
-                log.info("tick %d: policy unavailable (%s); holding and retrying", t, exc)
+                wait = int(outage.failed())
+                next_request = t + wait
+                log.info("tick %d: policy unavailable (%s); holding, retrying in %d ticks", t, exc, wait)
             else:
+                outage.succeeded()
                 est.add(cfg.delay)  # simulated round trip, in ticks
                 if cfg.request_every:
                     next_request = t + cfg.request_every
                 if cfg.delay == 0:
                     fresh |= step.land(chunk, buffer.t)
                 else:
-                    in_flight = (t + cfg.delay, buffer.t, np.asarray(chunk))
+                    in_flight = (t + cfg.delay, buffer.t, chunk)  # checked when it lands
         fresh = step.act(buffer.pop(), fresh)
         if cfg.stop_on_done and getattr(robot, "done", False):
             break
     return step.result(requests=requests, failures=failures,
-                       control_period=float(getattr(robot, "control_period", 0.02)))
+                       control_period=float(getattr(robot, "control_period", 0.02)),
+                       outages=outage.outages, reconnects=outage.reconnects)
 
 
 def run_episode(policy: Any, robot: Any, config: EpisodeConfig | None = None, *,

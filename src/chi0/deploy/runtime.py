@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from chi0.deploy.buffers import ActionBuffer
-from chi0.deploy.episode import LOSS_ERRORS, LatencyEstimator, RunResult, TickStep
+from chi0.deploy.episode import LOSS_ERRORS, LatencyEstimator, OutageTracker, RunResult, TickStep
 from chi0.deploy.safety import SafetyLayer
 from chi0.utils import get_logger
 
@@ -66,6 +66,7 @@ class AsyncRuntime:
         inference_rate_hz: float | None = None,
         indicator: str | None = None,
         retry_s: float = 0.2,
+        retry_max_s: float = 2.0,
         latency_window: int = 10,
         switch_interval_s: float | None = 0.0002,
         spin_s: float = 0.0003,
@@ -79,6 +80,7 @@ class AsyncRuntime:
         self.inference_period = 1.0 / inference_rate_hz if inference_rate_hz else None
         self.indicator = indicator
         self.retry_s = retry_s
+        self.outage = OutageTracker(retry_s, retry_max_s)
         self.latency = LatencyEstimator(latency_window)
         self.switch_interval_s = switch_interval_s
         self.spin_s = spin_s
@@ -110,14 +112,16 @@ class AsyncRuntime:
                 chunk = self.policy.predict_chunk(obs, prefix=prefix, delay=delay, indicator=self.indicator)
             except LOSS_ERRORS as exc:
                 self.failures += 1
-                log.info("policy unavailable (%s); holding, retrying in %.2fs", exc, self.retry_s)
-                self._stop.wait(self.retry_s)
+                wait = self.outage.failed()
+                log.info("policy unavailable (%s); holding, retrying in %.2fs", exc, wait)
+                self._stop.wait(wait)
                 continue
             except BaseException as exc:  # a bug in the policy: stop the run, report it
                 self.worker_error = exc
                 self._stop.set()
                 return
             rt = time.perf_counter() - t0
+            self.outage.succeeded()
             self.latency.add(rt)
             self.latencies_s.append(rt)
             with self._lock:
@@ -182,4 +186,5 @@ class AsyncRuntime:
         if self.worker_error is not None:
             raise RuntimeError(f"inference worker failed: {self.worker_error!r}") from self.worker_error
         return step.result(requests=self.requests, failures=self.failures, control_period=self.period,
-                           tick_times=ticks[:n], latencies_s=list(self.latencies_s))
+                           tick_times=ticks[:n], latencies_s=list(self.latencies_s),
+                           outages=self.outage.outages, reconnects=self.outage.reconnects)
