@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
+from chi0.cli.args import int_at_least, non_negative_float, positive_float, positive_int
 from chi0.deploy.evidence import compare_buffers, format_table
 from chi0.deploy.jobs import DeployConfig, load_any_policy, run_deploy
 
@@ -27,11 +28,12 @@ def _run(args: argparse.Namespace) -> int:
         kind, _, task = args.robot.partition(":")
         if kind != "sim" or not task:
             raise ValueError(f"--robot: --compare needs sim:<task>, got {args.robot!r}")
-        policy = load_any_policy(args.policy, api_key=args.api_key, obs_format=args.obs_format, seed=args.seed)
+        policy = load_any_policy(args.policy, api_key=args.api_key, obs_format=args.obs_format, seed=args.seed,
+                                 wait_s=args.wait_for_server)
         result = compare_buffers(
             policy, task=task, buffers=[b for b in args.buffers.split(",") if b],
             delays=[int(d) for d in args.delays.split(",") if d], episodes=args.episodes, seed=args.seed,
-            max_steps=args.steps, out=args.out)
+            max_steps=args.steps or 400, out=args.out)
         print(format_table(result))
         return 0
 
@@ -39,7 +41,9 @@ def _run(args: argparse.Namespace) -> int:
         policy=args.policy, robot=args.robot, buffer=args.buffer, buffer_params=_params(args.buffer_param),
         latency=args.latency, rate=args.rate, steps=args.steps, episodes=args.episodes, seed=args.seed,
         max_delta=args.max_delta, api_key=args.api_key, obs_format=args.obs_format, indicator=args.indicator,
-        inference_rate=args.inference_rate, realtime_priority=args.realtime_priority, out=args.out))
+        cfg_scale=args.cfg_scale,
+        inference_rate=args.inference_rate, realtime_priority=args.realtime_priority, out=args.out,
+        wait_for_server=args.wait_for_server))
     return 0
 
 
@@ -48,24 +52,31 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--policy", required=True, help="chi0 checkpoint folder or ws://HOST:PORT")
     p.add_argument("--robot", default="sim:transfer_cube", help="sim:<task>")
     p.add_argument("--buffer", default="smoothing",
-                   help="sync | naive_async | temporal_ensembling | aggregate[:fn] | smoothing | rtc | smoothing+rtc")
+                   help="sync | naive_async | temporal_ensembling | aggregate[:fn] | smoothing | rtc | smoothing+rtc "
+                        "(default: %(default)s)")
     p.add_argument("--buffer-param", action="append", default=[], metavar="KEY=VALUE",
                    help="buffer parameter, e.g. d_max=8 (repeatable)")
-    p.add_argument("--latency", type=int, default=None,
+    p.add_argument("--latency", type=int_at_least(0), default=None,
                    help="simulated time with this injected delay in control ticks (default: wall-clock time)")
-    p.add_argument("--rate", type=float, default=None, help="control rate in Hz (wall clock; default robot's)")
-    p.add_argument("--inference-rate", type=float, default=None, help="request rate in Hz (default back-to-back)")
+    p.add_argument("--rate", type=positive_float, default=None, help="control rate in Hz (wall clock; default robot's)")
+    p.add_argument("--inference-rate", type=positive_float, default=None, help="request rate in Hz (default back-to-back)")
     p.add_argument("--realtime-priority", type=int, default=None, metavar="N",
                    help="wall clock: run the control thread SCHED_FIFO at priority N (Linux, CAP_SYS_NICE)")
-    p.add_argument("--steps", type=int, default=400, help="control ticks per episode (bounded)")
-    p.add_argument("--episodes", type=int, default=1)
+    p.add_argument("--steps", type=positive_int, default=None,
+                   help="control ticks per episode (default: the sim task's episode limit, else 400)")
+    p.add_argument("--episodes", type=positive_int, default=1)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--max-delta", type=float, default=0.2, help="safety: max joint change per tick")
+    p.add_argument("--max-delta", type=positive_float, default=0.2, help="safety: max joint change per tick (> 0)")
+    p.add_argument("--wait-for-server", type=non_negative_float, default=10.0, metavar="SECONDS",
+                   help="ws:// policy: wait this long for a server that is not answering yet (default 10)")
     p.add_argument("--api-key", default=None, help="API key for a ws:// server (or CHI0_API_KEY)")
     p.add_argument("--obs-format", choices=("lerobot", "openpi"), default="lerobot",
                    help="observation keys sent to a ws:// server")
-    p.add_argument("--indicator", choices=("positive", "negative"), default=None)
-    p.add_argument("--out", default=None, help="folder for the JSON result")
+    p.add_argument("--indicator", choices=("positive", "negative", "none"), default=None,
+                   help="advantage indicator (default: positive for an advantage-conditioned checkpoint, else none)")
+    p.add_argument("--cfg-scale", type=float, default=None, metavar="W",
+                   help="classifier-free guidance weight for an advantage-conditioned checkpoint (default: none)")
+    p.add_argument("--out", default=None, help="folder for deploy_result.json (default: runs/deploy/<time>)")
     p.add_argument("--compare", action="store_true",
                    help="run every --buffers × --delays in simulated time instead (evidence table)")
     p.add_argument("--buffers", default="sync,naive_async,temporal_ensembling,aggregate,smoothing,rtc,smoothing+rtc")

@@ -26,8 +26,7 @@ import math
 import os
 import re
 import shutil
-import tempfile
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,6 +37,7 @@ from chi0.data.dataset import open_dataset
 from chi0.data.writer import append_dataset, create_dataset
 from chi0.keys import camera_name
 from chi0.utils import get_logger, progress, summary_line, write_result
+from chi0.utils.atomic import make_temp_dir, swap_into
 
 log = get_logger(__name__)
 
@@ -243,6 +243,10 @@ class MirrorConfig:
     ratio: float = 1.0
     merge: bool = False
     seed: int = 0
+    episode_info: Callable[[dict[str, Any], np.ndarray], dict[str, Any]] | None = None
+    """Mirror of a source episode's metadata (given it and the sign map), merged into the mirrored
+    episode's: e.g. `chi0.sim.mirror.mirror_sim_info` writes the mirrored simulator initial state and
+    task, so the mirrored episodes replay in the simulator (`chi0 data mirror` uses it on sim data)."""
 
 
 def mirror_frame(frame: Mapping[str, Any], signs: np.ndarray, camera_map: Mapping[str, str],
@@ -416,11 +420,9 @@ def _check_selection(src_root: Path, episodes: list[int], merge: bool) -> None:
 
 def _finish(aug_root: Path, out: Path, overwrite: bool) -> Path:
     """Move the finished dataset to `out` (replacing it only when `overwrite`)."""
-    if out.exists():
-        if not overwrite:
-            raise FileExistsError(f"{out} already exists (pass overwrite=True / --overwrite to replace it)")
-        shutil.rmtree(out)
-    os.replace(aug_root, out)
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out} already exists (pass overwrite=True / --overwrite to replace it)")
+    swap_into(aug_root, out)  # atomic exchange: `out` never stops existing
     return out
 
 
@@ -471,7 +473,8 @@ def mirror_dataset(src_root: str | os.PathLike[str], out: str | os.PathLike[str]
     drop = ("observation.environment_state",) if env_mode == "drop" else ()
     return _augment(src, src_root, out, overwrite, cfg.ratio, cfg.seed, cfg.merge, "augment.mirror",
                     transform=transform, keep_fn=None,
-                    info_fn=lambda e: {"augmentation": "mirror", "source_episode": int(e)}, desc="mirror",
+                    info_fn=lambda e: {**(cfg.episode_info(src.episode_info(e), signs) if cfg.episode_info else {}),
+                                       "augmentation": "mirror", "source_episode": int(e)}, desc="mirror",
                     drop=drop, extra={"signs": signs.tolist(), "robot": str(cfg.robot),
                                       "camera_map": {camera_name(k): camera_name(v) for k, v in camera_map.items()},
                                       "environment_state": env_mode if has_env else None})
@@ -511,7 +514,7 @@ def _augment(src: Any, src_root: Path, out: Path, overwrite: bool, ratio: float,
     episodes = choose_episodes(src.num_episodes, ratio, seed)
     _check_selection(src_root, episodes, merge)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".tmp-{out.name}.", dir=out.parent))
+    tmp = make_temp_dir(out)  # PID-named; leftovers of killed runs are removed first
     aug_root = tmp / "augmented"
     try:
         frames = _write_augmented(src, aug_root, episodes, transform=transform, keep_fn=keep_fn, info_fn=info_fn,
