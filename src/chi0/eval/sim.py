@@ -1,6 +1,7 @@
 """Simulated trials: run a policy on the benchmark through a deploy buffer and write trial records.
 
-Each trial resets the benchmark env with seed `seed + i`, drives it in simulated time with
+Each trial resets the benchmark env with seed `seed + i` (and re-seeds a stochastic policy's
+sampling noise with it), drives it in simulated time with
 `chi0.deploy`'s runtime (the env advances `latency` control steps while the policy computes),
 and appends one `TrialRecord` as soon as it ends, so an interrupted run keeps its finished
 trials. `duration_s` is simulated time: executed control steps / control rate.
@@ -129,6 +130,9 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
             seed = cfg.seed + i
             options = {"failure_state": cfg.failure_state} if cfg.failure_state else None
             robot.reset(seed=seed, options=options)
+            reseed = getattr(pol, "reseed", None)
+            if callable(reseed):  # noise of trial i depends on its seed only, not on earlier trials
+                reseed(seed)
             buffer = make_buffer(cfg.buffer)
             safety = robot_safety(robot, action_dim, cfg.max_delta)  # fresh per trial: no held action
             result = run_simulated(pol, robot, buffer, safety=safety, config=run_config(

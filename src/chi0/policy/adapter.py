@@ -57,6 +57,11 @@ class FlowPolicyAdapter:
                    "num_steps": num_steps or cfg.num_steps, "tasks": list(cfg.tasks), "checkpoint": source},
         )
 
+    def reseed(self, seed: int) -> None:
+        """Restart the sampling noise from `seed`: a trial seeded this way draws the same noise
+        whichever trials ran before it in this process (shards, backends and reruns agree)."""
+        self._gen.manual_seed(int(seed))
+
     @property
     def metadata(self) -> PolicyMetadata:
         return self._metadata

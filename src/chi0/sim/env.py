@@ -103,6 +103,7 @@ class AlohaSimEnv(gym.Env):
         self.observation_space = spaces.Dict(obs_spaces)
 
         self._rng = np.random.default_rng(seed)
+        self._perturb_rng = _perturbation_stream(seed, self._rng)
         self._seed = seed
         self.step_count = 0
         self.tracker = Tracker(self.spec_task)
@@ -163,6 +164,7 @@ class AlohaSimEnv(gym.Env):
         super().reset(seed=seed)
         if seed is not None:
             self._rng = np.random.default_rng(seed)
+        self._perturb_rng = _perturbation_stream(seed, self._rng)
         self.episode_seed = seed
         options = dict(options or {})
         unknown = sorted(set(options) - {"failure_state", "initial_state"})
@@ -232,7 +234,7 @@ class AlohaSimEnv(gym.Env):
         self.last_action = a.astype(np.float32)
         p = self.perturbations
         if p.action_noise > 0:
-            a = a + self._rng.normal(0.0, p.action_noise, size=a.shape)
+            a = a + self._perturb_rng.normal(0.0, p.action_noise, size=a.shape)
         self.apply_action(a)
         self.tracker.note_gripper(self.data, self.arms, self.objects, {"left": a[6], "right": a[13]})
         mujoco.mj_step(self.model, self.data, nstep=N_SUBSTEPS)
@@ -257,16 +259,19 @@ class AlohaSimEnv(gym.Env):
                 m.geom_friction[:] = self._base_friction
                 m.geom_priority[:] = self._base_priority
         for name, ob in self.objects.items():
+            # Draw every number every step, used or not: step t of a seeded episode then sees the
+            # same slip and push draws whatever the policy did before, so trials are paired.
+            slip_u, push_u, push_angle = self._perturb_rng.random(3)
             held = any(f.grasp[(s, name)] for s in ARM_SIDES) and f.lifted[name]
-            if held and self._slip_left == 0 and p.slip_prob > 0 and self._rng.random() < p.slip_prob:
+            if held and self._slip_left == 0 and p.slip_prob > 0 and slip_u < p.slip_prob:
                 # MuJoCo mixes friction by max unless a geom has priority: give the object priority
                 # so its low friction, not the fingers', governs the contact.
                 m.geom_friction[ob.geoms, 0] = p.slip_friction
                 m.geom_priority[ob.geoms] = 10
                 self._slip_left = p.slip_steps
             if f.on_table[name] and not any(f.touch[(s, name)] for s in ARM_SIDES) and p.push_prob > 0 \
-                    and self._rng.random() < p.push_prob:
-                ang = self._rng.uniform(0, 2 * np.pi)
+                    and push_u < p.push_prob:
+                ang = 2 * np.pi * push_angle
                 d.qvel[ob.dof:ob.dof + 2] += p.push_speed * np.array([np.cos(ang), np.sin(ang)])
 
     # ----------------------------------------------------------------- observations
@@ -333,3 +338,20 @@ def make_env(task: str, *, obs: str = "state", init: str = "default",
     """
     return AlohaSimEnv(task, obs=obs, init=init, perturbations=perturbations, seed=seed,
                        image_size=image_size, cameras=cameras, max_steps=max_steps, out_of_range=out_of_range)
+
+
+PERTURBATION_STREAM = 0x5EED_9E27
+"""Mixed into the episode seed for the perturbation generator (kept apart from initial-state draws)."""
+
+
+def _perturbation_stream(seed: int | None, rng: np.random.Generator) -> np.random.Generator:
+    """The episode's perturbation generator: a function of the episode seed alone.
+
+    Initial-state sampling and failure states draw from `rng`; perturbations draw from this
+    stream, a fixed amount per control step, so two policies run from the same seed meet the
+    same initial state and the same slip/push/noise sequence (paired trials), however
+    differently they move.
+    """
+    if seed is None:
+        return np.random.default_rng(rng.integers(2**63))
+    return np.random.default_rng([int(seed), PERTURBATION_STREAM])
