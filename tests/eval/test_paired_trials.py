@@ -11,10 +11,11 @@ import pytest
 pytest.importorskip("mujoco")
 pytest.importorskip("gym_aloha")
 
-from chi0.eval.records import read_records  # noqa: E402
-from chi0.eval.sim import SimTrialConfig, run_sim_trials  # noqa: E402
-from chi0.sim import make_env  # noqa: E402
-from tests.deploy.conftest import tiny_checkpoint  # noqa: E402, F401  (fixture)
+from tests.deploy.conftest import tiny_checkpoint  # noqa: F401  (fixture)
+
+from chi0.eval.records import read_records
+from chi0.eval.sim import SimTrialConfig, run_sim_trials
+from chi0.sim import make_env
 
 PERTURB = {"slip_prob": 0.2, "push_prob": 0.2, "action_noise": 0.01}
 
@@ -46,7 +47,7 @@ def test_same_seed_same_start_and_perturbation_draws_whatever_the_policy_does() 
     np.testing.assert_array_equal(start_hold, start_move)
     np.testing.assert_allclose(noise_hold, noise_move, atol=1e-12)  # action noise of step t is shared
     assert state_hold == state_move  # every slip/push draw consumed identically
-    start_other, noise_other, _ = _rollout("hold", seed=8)
+    _, noise_other, _ = _rollout("hold", seed=8)
     assert not np.allclose(noise_hold, noise_other)  # and it is a function of the seed
 
 

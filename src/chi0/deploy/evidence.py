@@ -76,6 +76,8 @@ def compare_buffers(
                 if hasattr(robot, "reset"):
                     robot.reset(seed=s)
                 pol = policy if fixed else policy(robot, s)
+                if fixed and callable(getattr(pol, "reseed", None)):
+                    pol.reseed(s)  # every cell's episode e draws the same noise: paired across buffers
                 safety = robot_safety(robot, pol.metadata.action_dim or None, max_delta)
                 res = run_simulated(pol, robot, make_buffer(name), safety=safety,
                                     config=SimRunConfig(delay=int(delay), max_steps=max_steps))
@@ -86,6 +88,7 @@ def compare_buffers(
                     robot.close()
             summ = res.summary()
             summ["sim_seconds"] = res.steps * res.control_period
+            summ["seed"] = s
             per_ep.append(summ)
         sim_s = sum(ep["sim_seconds"] for ep in per_ep)
         successes = sum(bool(ep.get("is_success", False)) for ep in per_ep)
@@ -97,6 +100,11 @@ def compare_buffers(
             cell[key], cell[key + "_se"] = mean_and_se(vals)
         cell["throughput_per_hour"] = 3600.0 * successes / sim_s if sim_s > 0 else float("nan")
         cell["safety_rejected_chunks"] = int(sum(ep.get("chunks_rejected", 0) for ep in per_ep))
+        # per-episode outcomes, keyed by seed: every buffer runs the same seeds, so they compare paired
+        cell["trials"] = [{"seed": ep["seed"], "success": bool(ep.get("is_success", False)),
+                           "score": None if ep.get("score") is None else float(ep["score"]),
+                           "retries": int(ep.get("retries") or 0), "duration_s": float(ep["sim_seconds"])}
+                          for ep in per_ep]
         cells.append(cell)
     result: dict[str, Any] = {
         "task": task,

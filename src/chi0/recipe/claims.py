@@ -1,17 +1,33 @@
-"""The paper's seven claims, each checked against this run's numbers.
+"""The paper's seven claims, each checked against this run's paired trials.
 
-A comparison "holds" when the difference has the claimed sign and exceeds the combined
-standard error, "fails" when it has the opposite sign beyond that error, and is "within
-noise" otherwise. A claim is *supported* when every comparison holds, *contradicted* when
-any fails, and *inconclusive* otherwise — small simulated runs are often inconclusive,
-and the report says so rather than rounding noise into a verdict.
+Every comparison is a paired difference A − B with a 95 % interval and the smallest difference
+the run could detect (`chi0.eval.compare`): exact McNemar for success on one training seed,
+paired bootstrap for score / throughput / retries, and a hierarchical bootstrap (seeds, then
+trials) when the recipe ran several training seeds. A comparison *holds* when its interval
+excludes 0 in the claimed direction, *fails* when it excludes 0 the other way, and is
+*inconclusive* otherwise. A claim is *supported* when every comparison holds, *contradicted*
+when any fails, and *inconclusive* otherwise — reported with the detectable difference, so
+"inconclusive" says how large an effect this run could have seen.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
+
+from chi0.eval.compare import (
+    Comparison,
+    PairedSample,
+    claim_verdict,
+    compare_estimates,
+    compare_paired,
+    compare_records,
+    pair_records,
+)
+from chi0.eval.records import TrialRecord, read_records
 from chi0.recipe.config import VARIANTS
 
 CLAIMS = {
@@ -25,131 +41,148 @@ CLAIMS = {
 }
 
 
-def _est(metric: dict[str, Any]) -> tuple[float, float]:
-    mean = metric.get("mean")
-    se = metric.get("se")
-    mean = float("nan") if mean is None else float(mean)
-    se = 0.0 if se is None or not math.isfinite(float(se)) else float(se)
-    return mean, se
+class _Seeds:
+    """The step outputs of every training seed, with each model's trial records per seed."""
+
+    def __init__(self, outputs_by_seed: Sequence[dict[str, Any]]) -> None:
+        if not outputs_by_seed:
+            raise ValueError("evaluate_claims: no recipe outputs")
+        self.runs = list(outputs_by_seed)
+        self.first = self.runs[0]
+        self._cache: dict[str, list[TrialRecord]] = {}
+
+    def models(self) -> dict[str, Any]:
+        return self.first["evaluate"]["models"]
+
+    def records(self, name: str) -> list[list[TrialRecord]]:
+        out = []
+        for run in self.runs:
+            path = str(run["evaluate"]["models"][name]["records"])
+            if path not in self._cache:
+                self._cache[path] = read_records(path)
+            out.append(self._cache[path])
+        return out
+
+    def sr(self, label: str, a: str, b: str) -> Comparison:
+        return compare_records(label, "success_rate", self.records(a), self.records(b))
 
 
-def compare(label: str, a: tuple[float, float], b: tuple[float, float], *, higher_is_better: bool = True) -> dict:
-    """Is `a` better than `b`? Both are (mean, standard error)."""
-    diff = (a[0] - b[0]) if higher_is_better else (b[0] - a[0])
-    noise = math.hypot(a[1], b[1])
-    if not (math.isfinite(a[0]) and math.isfinite(b[0])):
-        status = "within noise"
-    elif diff > noise and diff > 0:
-        status = "holds"
-    elif diff < -noise and diff < 0:
-        status = "fails"
-    else:
-        status = "within noise"
-    return {"comparison": label, "a": a[0], "a_se": a[1], "b": b[0], "b_se": b[1], "status": status}
+def _group_sample(seeds: _Seeds, group_a: list[str], group_b: list[str]) -> list[PairedSample]:
+    """Per seed: per trial, mean success of the variants in group A minus that of group B (paired)."""
+    samples = []
+    for s in range(len(seeds.runs)):
+        def per_trial(names: list[str], s: int = s) -> np.ndarray:
+            recs = [seeds.records(n)[s] for n in names]
+            ref = recs[0]
+            rows = [np.array([r.success for r in pair_records(ref, other, where=n)[1]], float)
+                    for n, other in zip(names, recs)]
+            return np.mean(rows, axis=0)
+
+        ref_a = seeds.records(group_a[0])[s]
+        ref_b = seeds.records(group_b[0])[s]
+        pair_records(ref_a, ref_b, where=f"{group_a[0]} vs {group_b[0]}")  # same trial seeds on both sides
+        samples.append(PairedSample(per_trial(group_a), per_trial(group_b), scale=100.0))
+    return samples
 
 
-def verdict(comparisons: list[dict[str, Any]]) -> str:
-    statuses = [c["status"] for c in comparisons]
-    if not statuses:
-        return "inconclusive"
-    if all(s == "holds" for s in statuses):
-        return "supported"
-    if any(s == "fails" for s in statuses):
-        return "contradicted"
-    return "inconclusive"
+def _buffer_records(cells: list[dict[str, Any]], buffer: str, delay: int | None) -> list[TrialRecord]:
+    row = next(c for c in cells if c["buffer"] == buffer and (delay is None or c["delay"] == delay))
+    if "trials" not in row:
+        raise ValueError(f"buffers table: cell {buffer} d={row['delay']} has no per-trial outcomes "
+                         "(made by an older chi0); rerun the buffers step")
+    return [TrialRecord(task="buffers", variant=buffer, success=t["success"], duration_s=t["duration_s"],
+                        retries=t["retries"], seed=t["seed"], score=t["score"]) for t in row["trials"]]
 
 
-def _sr(models: dict[str, Any], name: str) -> tuple[float, float]:
-    return _est(models[name]["success_rate"])
+def _mean_se_over_seeds(values: list[float]) -> tuple[float, float]:
+    arr = np.asarray(values, float)
+    if arr.size < 2:
+        return float(arr.mean()), 0.0
+    return float(arr.mean()), float(arr.std(ddof=1) / math.sqrt(arr.size))
 
 
-def evaluate_claims(outputs: dict[str, Any]) -> list[dict[str, Any]]:
-    """Every claim with its comparisons and verdict, from the recipe's step outputs."""
-    models = outputs["evaluate"]["models"]
-    ma_val = outputs["model_arithmetic"]["validation"]
+def evaluate_claims(outputs: dict[str, Any] | Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Every claim with its paired comparisons and verdict, from the recipe's step outputs
+    (one dict, or one per training seed)."""
+    seeds = _Seeds([outputs] if isinstance(outputs, dict) else outputs)
+    first = seeds.first
+    models = seeds.models()
+    ma_val = first["model_arithmetic"]["validation"]
     strategies = [k for k in ma_val["ood"] if k not in ("single_best", "full_data")]
     claims: list[dict[str, Any]] = []
 
-    def add(n: int, comps: list[dict[str, Any]], **extra: Any) -> None:
-        claims.append({"claim": n, "text": CLAIMS[n], "verdict": verdict(comps), "comparisons": comps, **extra})
+    def add(n: int, comps: list[Comparison], **extra: Any) -> None:
+        claims.append({"claim": n, "text": CLAIMS[n], "verdict": claim_verdict(comps),
+                       "comparisons": [c.to_dict() for c in comps], **extra})
 
-    # 1: success in simulation, and OOD validation loss (lower is better)
-    comps = []
-    for st in strategies:
-        m = f"ma/ood/{st}"
-        for ref in ("ma/single_best", "ma/full_data"):
-            comps.append(compare(f"SR {st} > {ref.split('/')[-1]}", _sr(models, m), _sr(models, ref)))
+    # 1: success in simulation; OOD validation loss (lower is better) reported beside it
+    comps = [seeds.sr(f"SR {st} > {ref.split('/')[-1]}", f"ma/ood/{st}", ref)
+             for st in strategies for ref in ("ma/single_best", "ma/full_data")]
     loss_comps = []
     for st in strategies:
         for ref in ("single_best", "full_data"):
             if ref in ma_val["ood"]:
-                loss_comps.append(compare(f"OOD loss {st} < {ref}", (ma_val["ood"][st]["loss"], 0.0),
-                                          (ma_val["ood"][ref]["loss"], 0.0), higher_is_better=False))
-    add(1, comps, loss_comparisons=loss_comps, loss_verdict=verdict(loss_comps))
+                per_seed = [r["model_arithmetic"]["validation"]["ood"] for r in seeds.runs]
+                a = _mean_se_over_seeds([v[st]["loss"] for v in per_seed])
+                b = _mean_se_over_seeds([v[ref]["loss"] for v in per_seed])
+                loss_comps.append(compare_estimates(f"OOD loss {st} < {ref}", "ood_loss", a, b, claimed="less",
+                                                    n=len(per_seed)))
+    add(1, comps, loss_comparisons=[c.to_dict() for c in loss_comps], loss_verdict=claim_verdict(loss_comps))
 
     # 2: the same strategy chosen on OOD vs in-domain validation
-    comps = [compare(f"SR {st}: OOD > in-domain", _sr(models, f"ma/ood/{st}"), _sr(models, f"ma/in_domain/{st}"))
+    comps = [seeds.sr(f"SR {st}: OOD > in-domain", f"ma/ood/{st}", f"ma/in_domain/{st}")
              for st in strategies if f"ma/in_domain/{st}" in models]
     add(2, comps)
 
     # 3: greedy vs every other strategy (OOD validation)
-    if "greedy" in strategies:
-        comps = [compare(f"SR greedy > {st}", _sr(models, "ma/ood/greedy"), _sr(models, f"ma/ood/{st}"))
-                 for st in strategies if st != "greedy"]
-    else:
-        comps = []
+    comps = [seeds.sr(f"SR greedy > {st}", "ma/ood/greedy", f"ma/ood/{st}")
+             for st in strategies if st != "greedy"] if "greedy" in strategies else []
     add(3, comps)
 
-    # 4: estimator stability + policy quality
-    rows = outputs["stage_advantage"]["rows"]
+    # 4: estimator stability (independent estimates over episodes) + policy quality (paired trials)
+    rows = first["stage_advantage"]["rows"]
     comps = []
     if "stage" in rows and "value" in rows:
-        comps.append(compare("MSTD stage < value", _est(rows["stage"]["mstd"] | {"se": rows["stage"]["mstd"]["sem"]}),
-                             _est(rows["value"]["mstd"] | {"se": rows["value"]["mstd"]["sem"]}),
-                             higher_is_better=False))
-        comps.append(compare("SFR stage > value", _est(rows["stage"]["sfr"] | {"se": rows["stage"]["sfr"]["sem"]}),
-                             _est(rows["value"]["sfr"] | {"se": rows["value"]["sfr"]["sem"]})))
-    comps.append(compare("SR stage-conditioned policy > value-conditioned", _sr(models, "grid/SA"),
-                         _sr(models, "sa/value")))
+        for key, claimed, text in (("mstd", "less", "MSTD stage < value"), ("sfr", "greater", "SFR stage > value")):
+            st, va = rows["stage"][key], rows["value"][key]
+            comps.append(compare_estimates(text, key, (st["mean"], st.get("sem") or 0.0),
+                                           (va["mean"], va.get("sem") or 0.0), claimed=claimed))
+    comps.append(seeds.sr("SR stage-conditioned policy > value-conditioned", "grid/SA", "sa/value"))
     add(4, comps)
 
-    # 5: heuristic DAgger vs demonstrations only
-    comps = [compare("SR +heuristic DAgger > demos only", _sr(models, "dagger/heuristic"), _sr(models, "grid/baseline")),
-             compare("retries +heuristic DAgger > demos only", _est(models["dagger/heuristic"]["retry_cost"]),
-                     _est(models["grid/baseline"]["retry_cost"]))]
+    # 5: heuristic DAgger vs demonstrations only (retries claimed higher)
+    comps = [seeds.sr("SR +heuristic DAgger > demos only", "dagger/heuristic", "grid/baseline"),
+             compare_records("retries +heuristic DAgger > demos only", "retry_cost",
+                             seeds.records("dagger/heuristic"), seeds.records("grid/baseline"), claimed="greater")]
     add(5, comps)
 
-    # 6: buffers at the recipe's injected delay (success rate in [0, 1] there)
-    cells = outputs["buffers"]["cells"]
-    delay = outputs.get("_config", {}).get("latency")
-    at = {c["buffer"]: c for c in cells if delay is None or c["delay"] == delay} or {c["buffer"]: c for c in cells}
+    # 6: buffers at the recipe's injected delay, paired over the buffer table's episodes
+    delay = first.get("_config", {}).get("latency")
+    cells_by_seed = [r["buffers"]["cells"] for r in seeds.runs]
+    at = {c["buffer"] for c in cells_by_seed[0] if delay is None or c["delay"] == delay}
+    if not at:
+        delay = None
+        at = {c["buffer"] for c in cells_by_seed[0]}
 
-    def cell_sr(b: str) -> tuple[float, float]:
-        c = at[b]
-        return float(c["success_rate"]), float(c.get("success_rate_se") or 0.0)
+    def buf(a: str, b: str) -> Comparison:
+        return compare_records(f"SR {a} > {b}", "success_rate", [_buffer_records(c, a, delay) for c in cells_by_seed],
+                               [_buffer_records(c, b, delay) for c in cells_by_seed])
 
     comps = []
-    if {"smoothing", "temporal_ensembling", "rtc", "smoothing+rtc"} <= set(at):
-        comps += [compare("SR smoothing > temporal_ensembling", cell_sr("smoothing"), cell_sr("temporal_ensembling")),
-                  compare("SR smoothing > rtc", cell_sr("smoothing"), cell_sr("rtc"))]
-        comps += [compare(f"SR smoothing+rtc > {b}", cell_sr("smoothing+rtc"), cell_sr(b))
-                  for b in at if b != "smoothing+rtc"]
+    if {"smoothing", "temporal_ensembling", "rtc", "smoothing+rtc"} <= at:
+        comps += [buf("smoothing", "temporal_ensembling"), buf("smoothing", "rtc")]
+        comps += [buf("smoothing+rtc", b) for b in sorted(at) if b != "smoothing+rtc"]
     add(6, comps, delay=delay)
 
-    # 7: mean success by number of pillars; χ0 vs baseline
-    by_count: dict[int, list[tuple[float, float]]] = {}
+    # 7: mean success by number of pillars (paired per trial); χ0 vs baseline
+    by_count: dict[int, list[str]] = {}
     for variant, pillars in VARIANTS.items():
-        by_count.setdefault(len(pillars), []).append(_sr(models, f"grid/{variant}"))
-
-    def pooled(vals: list[tuple[float, float]]) -> tuple[float, float]:
-        mean = sum(v[0] for v in vals) / len(vals)
-        se = math.sqrt(sum(v[1] ** 2 for v in vals)) / len(vals)
-        return mean, se
-
-    comps = [compare(f"mean SR with {k + 1} pillar(s) > with {k}", pooled(by_count[k + 1]), pooled(by_count[k]))
+        by_count.setdefault(len(pillars), []).append(f"grid/{variant}")
+    comps = [compare_paired(f"mean SR with {k + 1} pillar(s) > with {k}", "success_rate",
+                            _group_sample(seeds, by_count[k + 1], by_count[k]))
              for k in sorted(by_count)[:-1]]
-    base, full = _sr(models, "grid/baseline"), _sr(models, "grid/chi0")
-    comps.append(compare("SR χ0 > baseline", full, base))
-    ratio = full[0] / base[0] if base[0] > 0 else float("inf") if full[0] > 0 else float("nan")
+    chi0 = seeds.sr("SR χ0 > baseline", "grid/chi0", "grid/baseline")
+    comps.append(chi0)
+    ratio = chi0.a / chi0.b if chi0.b > 0 else float("inf") if chi0.a > 0 else float("nan")
     add(7, comps, chi0_over_baseline=ratio)
     return claims

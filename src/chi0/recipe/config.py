@@ -18,6 +18,8 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     "chi0": ("MA", "SA", "TDA"),
 }
 
+BACKENDS = ("local", "ray")
+
 BUFFERS = ("sync", "naive_async", "temporal_ensembling", "aggregate", "rtc", "smoothing", "smoothing+rtc")
 
 
@@ -60,6 +62,15 @@ class RecipeConfig:
     action_noise: float = 0.0
     max_steps: int | None = None  # None: the task's episode limit
     threads: int = 1  # torch threads: small models train fastest on one thread per process
+    seeds: tuple[int, ...] | None = None
+    """Training seeds: the whole recipe runs once per seed (`<out>/seed_<s>`) and the claims pool
+    them with a hierarchical bootstrap. None: the one seed `seed`, in `<out>` itself."""
+    trial_shard: int = 25
+    """Trials per job when a model's trials fan out (records do not depend on the split)."""
+    backend: str = "local"
+    """Where trainings, merges and trial shards run: "local" (process pool) or "ray"."""
+    address: str | None = None
+    """Ray cluster address HOST:PORT (backend "ray"); None starts a local Ray instance."""
     extra: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
@@ -79,16 +90,50 @@ class RecipeConfig:
             raise ValueError(f"heuristic_episodes={self.heuristic_episodes}: need >= 2 (validation + training)")
         if not 0.0 < self.advantage_top < 1.0:
             raise ValueError(f"advantage_top={self.advantage_top}: expected in (0, 1)")
-        if self.trials < 1 or self.train_steps < 1:
-            raise ValueError("trials and train_steps must be >= 1")
+        if self.trials < 1:
+            raise ValueError(f"trials={self.trials}: need >= 1 trial per model")
+        if self.buffer_trials < 1:
+            raise ValueError(f"buffer_trials={self.buffer_trials}: need >= 1 trial per buffer cell")
+        if self.train_steps < 1:
+            raise ValueError(f"train_steps={self.train_steps}: need >= 1")
+        if self.seeds is not None:
+            self.seeds = tuple(int(s) for s in self.seeds)
+            if not self.seeds:
+                raise ValueError("seeds: need at least one training seed")
+            dup = sorted({s for s in self.seeds if self.seeds.count(s) > 1})
+            if dup:
+                raise ValueError(f"seeds={','.join(map(str, self.seeds))}: duplicate seed(s) {dup}; "
+                                 "each training seed runs once")
+        if self.trial_shard < 1:
+            raise ValueError(f"trial_shard={self.trial_shard}: need >= 1")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend={self.backend!r}: expected one of {', '.join(BACKENDS)}")
         for name in ("mirror_ratio", "time_scale_ratio"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise ValueError(f"{name}={value}: expected in [0, 1]")
         return self
 
+    @property
+    def training_seeds(self) -> tuple[int, ...]:
+        return self.seeds if self.seeds is not None else (self.seed,)
+
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
 
     def replace(self, **changes: Any) -> RecipeConfig:
         return dataclasses.replace(self, **changes).validate()
+
+
+PROFILES = {
+    "default": lambda **overrides: RecipeConfig(**overrides).validate(),
+    "quick": RecipeConfig.quick,
+}
+"""Named recipe sizes (`chi0 demo --profile NAME`)."""
+
+
+def profile_config(name: str, **overrides: Any) -> RecipeConfig:
+    """The `RecipeConfig` of profile `name` with `overrides`; unknown names fail naming the known ones."""
+    if name not in PROFILES:
+        raise ValueError(f"--profile {name!r}: unknown profile; expected one of {', '.join(PROFILES)}")
+    return PROFILES[name](**overrides)

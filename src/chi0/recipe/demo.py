@@ -34,9 +34,19 @@ def run_demo(out: str | os.PathLike[str], config: RecipeConfig | None = None) ->
         state = "already done, reusing" if skipped else "running"
         print(f"[{i + 1}/{n}] {name}: {state}", flush=True)
 
-    runner = StepRunner(out, build_steps(cfg))
-    outputs = runner.run(on_step=announce)
-    payload = write_recipe_report(outputs, out, config=cfg.to_json(), seconds=runner.seconds())
+    seeds = cfg.training_seeds
+    outputs_by_seed: list[dict[str, Any]] = []
+    seconds: dict[str, float] = {}
+    for k, seed in enumerate(seeds):
+        seed_cfg = cfg.replace(seed=seed, seeds=None)
+        folder = out if len(seeds) == 1 else out / f"seed_{seed}"
+        if len(seeds) > 1:
+            print(f"== training seed {seed} ({k + 1}/{len(seeds)}) in {folder}", flush=True)
+        runner = StepRunner(folder, build_steps(seed_cfg))
+        outputs_by_seed.append(runner.run(on_step=announce))
+        for name, sec in runner.seconds().items():
+            seconds[name] = seconds.get(name, 0.0) + sec
+    payload = write_recipe_report(outputs_by_seed, out, config=cfg.to_json(), seconds=seconds, seeds=list(seeds))
     verdicts = {f"claim{c['claim']}": c["verdict"] for c in payload["claims"]}
     grid = payload["models"]
     print(summary_line("chi0 demo", seconds=round(time.perf_counter() - t0, 1),

@@ -1,35 +1,31 @@
-"""Run independent jobs (trainings, simulated trials) in worker processes.
+"""Run the recipe's independent jobs (trainings, simulated trial shards) on the chosen backend.
 
 Small models train fastest on one thread each, so on an N-core machine N single-thread
-workers beat one N-thread process. Workers are spawned (never forked: MuJoCo/GL and
-torch thread pools do not survive a fork) and each pins torch to one thread.
+workers beat one N-thread process. The backends themselves (local process pool, Ray) live in
+`chi0.utils.backend`; this module keeps the recipe's one call.
 """
 
 from __future__ import annotations
 
-import multiprocessing as mp
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from typing import Any
 
+from chi0.utils.backend import TaskOutcome, make_backend, values
 
-def _init_worker(threads: int) -> None:
-    import torch
 
-    torch.set_num_threads(threads)
+def run_tasks(fn: Callable[..., Any], jobs: Sequence[tuple[Any, ...]], *, workers: int = 1, threads: int = 1,
+              backend: str = "local", address: str | None = None, retries: int = 0) -> list[TaskOutcome]:
+    """One `TaskOutcome` per job, in job order (failed tasks are reported, not raised)."""
+    if not jobs:
+        return []
+    return make_backend(backend, address=address, workers=workers, threads=threads).run(fn, jobs, retries=retries)
 
 
 def run_parallel(fn: Callable[..., Any], jobs: Sequence[tuple[Any, ...]], *, workers: int = 1,
-                 threads: int = 1) -> list[Any]:
-    """`[fn(*job) for job in jobs]`, in `workers` processes when more than one; results in job order.
+                 threads: int = 1, backend: str = "local", address: str | None = None) -> list[Any]:
+    """`[fn(*job) for job in jobs]` on `backend`; results in job order.
 
     `fn` must be a module-level function and the jobs picklable. The first failing job's
-    exception is raised after the pool shuts down.
+    exception is raised after every job finished.
     """
-    if workers <= 1 or len(jobs) <= 1:
-        return [fn(*job) for job in jobs]
-    ctx = mp.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx, initializer=_init_worker,
-                             initargs=(threads,)) as pool:
-        futures = [pool.submit(fn, *job) for job in jobs]
-        return [f.result() for f in futures]
+    return values(run_tasks(fn, jobs, workers=workers, threads=threads, backend=backend, address=address))

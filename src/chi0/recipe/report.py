@@ -61,35 +61,100 @@ def plot_buffers(cells: list[dict[str, Any]], path: Path) -> Path:
     return save_png(fig, path)
 
 
-def write_recipe_report(outputs: dict[str, Any], out_dir: Path, *, config: dict[str, Any],
-                        seconds: dict[str, float]) -> dict[str, Any]:
-    """Write `report.md`, `report.json` and figures into `out_dir`; return the JSON payload."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    outputs = {**outputs, "_config": config}
-    claims = evaluate_claims(outputs)
-    models = outputs["evaluate"]["models"]
-    grid_png = plot_grid(models, out_dir / "ablation_grid.png")
-    buffers_png = plot_buffers(outputs["buffers"]["cells"], out_dir / "buffers.png")
-    ma = outputs["model_arithmetic"]
-    sa = outputs["stage_advantage"]
+def pooled_models(outputs_by_seed: list[dict[str, Any]]) -> dict[str, Any]:
+    """Every evaluated model's figures over the trials of all training seeds (one seed: as run)."""
+    first = outputs_by_seed[0]["evaluate"]["models"]
+    if len(outputs_by_seed) == 1:
+        return first
+    from chi0.recipe.parts import summarise_records
 
-    lines = ["# χ0 recipe report", "",
-             f"Task `{config['task']}`, {config['obs']} observations, seed {config['seed']}; "
-             f"{config['trials']} trials per model, injected inference delay {config['latency']} control steps, "
-             f"slip probability {config['slip_prob']}. Total time {sum(seconds.values()):.0f} s.", "",
-             "## Claims", "", "| # | claim | verdict | evidence |", "|---|---|---|---|"]
+    return {name: {**spec, **summarise_records([run["evaluate"]["models"][name]["records"]
+                                                for run in outputs_by_seed])}
+            for name, spec in first.items()}
+
+
+def _fmt_ci(c: dict[str, Any]) -> str:
+    def f(x: Any) -> str:
+        return "n/a" if x is None else f"{x:+.3g}"
+
+    return f"Δ {f(c['diff'])} [{f(c['low'])}, {f(c['high'])}]"
+
+
+def _claim_lines(claims: list[dict[str, Any]]) -> list[str]:
+    lines = ["## Claims", "", "| # | claim | verdict | comparisons: A vs B, Δ = A − B [95 % CI], detectable Δ |",
+             "|---|---|---|---|"]
     for c in claims:
-        ev = "; ".join(f"{x['comparison']}: {_fmt(x['a'], 3)} vs {_fmt(x['b'], 3)} ({x['status']})"
+        ev = "; ".join(f"{x['label']}: {_fmt(x['a'], 3)} vs "
+                       f"{_fmt(x['b'], 3)}, {_fmt_ci(x)}, ≥ {_fmt(x['mdd'], 2)} (**{x['status']}**)"
                        for x in c["comparisons"])
         if "loss_verdict" in c:
             ev += f"; by OOD validation loss: {c['loss_verdict']}"
         if "chi0_over_baseline" in c:
             ev += f"; χ0 / baseline success = {_fmt(c['chi0_over_baseline'], 3)}×"
         lines.append(f"| {c['claim']} | {c['text']} | **{c['verdict']}** | {ev} |")
-    lines += ["", "A comparison holds when its difference exceeds the combined standard error; "
-              "*supported* = all hold, *contradicted* = one fails beyond noise, else *inconclusive*.", "",
-              "## Ablation grid", "", f"![ablation grid]({grid_png.name})", ""]
+    lines += ["", "Paired comparisons (trial i of every variant has the same seed: same start, same perturbation "
+              "draws). Success: exact McNemar interval on one training seed; score, throughput, retries and "
+              "pooled groups: paired bootstrap; several training seeds: hierarchical bootstrap (seeds, then "
+              "trials). A comparison *holds* when its 95 % interval excludes 0 in the claimed direction and "
+              "*fails* when it excludes 0 the other way; *supported* = all hold, *contradicted* = one fails, "
+              "else *inconclusive*. *Detectable Δ*: the difference this run finds with 80 % power.", ""]
+    return lines
+
+
+def _per_seed_lines(claims: list[dict[str, Any]], seeds: list[int]) -> list[str]:
+    lines = ["## Per training seed", "", "| # | comparison | " + " | ".join(f"seed {s}" for s in seeds) + " |",
+             "|---|---|" + "---|" * len(seeds)]
+    for c in claims:
+        for x in c["comparisons"]:
+            if len(x.get("per_seed") or []) != len(seeds):
+                continue
+            cells = [f"{_fmt(p['a'], 3)} vs {_fmt(p['b'], 3)}, {_fmt_ci(p)}" for p in x["per_seed"]]
+            lines.append(f"| {c['claim']} | {x['label']} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
+
+
+def _grid_by_seed(outputs_by_seed: list[dict[str, Any]], seeds: list[int]) -> list[str]:
+    lines = ["| variant | " + " | ".join(f"SR seed {s}" for s in seeds) + " |", "|---|" + "---|" * len(seeds)]
+    for v in VARIANTS:
+        vals = [run["evaluate"]["models"][f"grid/{v}"]["success_rate"]["mean"] for run in outputs_by_seed]
+        lines.append(f"| {v} | " + " | ".join(_fmt(x, 3) for x in vals) + " |")
+    return [*lines, ""]
+
+
+def write_recipe_report(outputs: dict[str, Any] | list[dict[str, Any]], out_dir: Path, *, config: dict[str, Any],
+                        seconds: dict[str, float], seeds: list[int] | None = None) -> dict[str, Any]:
+    """Write `report.md`, `report.json` and figures into `out_dir`; return the JSON payload.
+
+    `outputs`: the step outputs of one run, or one per training seed (`seeds`, same order):
+    model tables then pool every seed's trials, claims use the hierarchical bootstrap, and
+    per-seed figures are shown beside them; the pillars' own tables show the first seed.
+    """
+    out_dir.mkdir(parents=True, exist_ok=True)
+    runs = [outputs] if isinstance(outputs, dict) else list(outputs)
+    seeds = seeds or [config.get("seed", 0)]
+    runs = [{**r, "_config": config} for r in runs]
+    outputs = runs[0]
+    claims = evaluate_claims(runs)
+    models = pooled_models(runs)
+    grid_png = plot_grid(models, out_dir / "ablation_grid.png")
+    buffers_png = plot_buffers(outputs["buffers"]["cells"], out_dir / "buffers.png")
+    ma = outputs["model_arithmetic"]
+    sa = outputs["stage_advantage"]
+
+    many = len(runs) > 1
+    seed_text = (f"training seeds {', '.join(map(str, seeds))} (trials pooled; pillar tables show seed {seeds[0]})"
+                 if many else f"seed {seeds[0]}")
+    lines = ["# χ0 recipe report", "",
+             f"Task `{config['task']}`, {config['obs']} observations, {seed_text}; "
+             f"{config['trials']} trials per model per seed, injected inference delay {config['latency']} control "
+             f"steps, slip probability {config['slip_prob']}. Total time {sum(seconds.values()):.0f} s.", ""]
+    lines += _claim_lines(claims)
+    if many:
+        lines += _per_seed_lines(claims, seeds)
+    lines += ["## Ablation grid", "", f"![ablation grid]({grid_png.name})", ""]
     lines += _model_table(models, [f"grid/{v}" for v in VARIANTS], {f"grid/{v}": v for v in VARIANTS})
+    if many:
+        lines += ["", *_grid_by_seed(runs, seeds)]
     lines += ["", "## Model Arithmetic", "",
               "| strategy | OOD val loss | in-domain val loss | α (OOD) |", "|---|---|---|---|"]
     for name, row in ma["validation"]["ood"].items():
@@ -124,7 +189,7 @@ def write_recipe_report(outputs: dict[str, Any], out_dir: Path, *, config: dict[
     lines += ["", "## Time per step", "", "| step | seconds |", "|---|---|"]
     lines += [f"| {k} | {v:.1f} |" for k, v in seconds.items()]
     atomic_write_text(out_dir / "report.md", "\n".join(lines) + "\n")
-    payload = {"config": config, "claims": claims, "models": models, "buffers": outputs["buffers"]["cells"],
+    payload = {"config": config, "seeds": seeds, "claims": claims, "models": models, "buffers": outputs["buffers"]["cells"],
                "model_arithmetic": ma["validation"], "stage_advantage": sa["rows"],
                "tda_frames": outputs["tda_data"]["frames"], "seconds": seconds,
                "figures": [grid_png.name, buffers_png.name]}

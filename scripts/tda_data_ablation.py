@@ -1,0 +1,157 @@
+"""Which part of the TDA training data degrades the TDA policy even at delay 0? (issue 19, 3b)
+
+A controlled ablation on the recipe's own data: every arm fine-tunes the same pretrained base
+with the same seed and steps, on one more ingredient of the TDA data than the arm before it,
+and is evaluated on the same paired trials (sync buffer, delay 0, the recipe's slips).
+
+    .venv/bin/python scripts/tda_data_ablation.py --work runs/tda_ablation [--trials 40]
+
+Resumable: every dataset and checkpoint is reused when present. Writes `<work>/ablation.json`
+and `<work>/ablation.md` (paired differences against the demos-only arm, chi0.eval.compare).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+ARMS = {
+    "demos": ("demos",),
+    "+heuristic": ("demos", "heuristic"),
+    "+heuristic+standard": ("demos", "heuristic", "standard"),
+    "+heuristic+standard+mirror": ("demos", "heuristic", "standard", "mirror"),
+    "+heuristic+standard+time_scale": ("demos", "heuristic", "standard", "time_scale"),
+    "TDA (all four)": ("demos", "heuristic", "standard", "mirror", "time_scale"),
+}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--work", default="runs/tda_ablation")
+    ap.add_argument("--trials", type=int, default=40)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--train-steps", type=int, default=600)
+    ap.add_argument("--arms", default=",".join(ARMS))
+    args = ap.parse_args()
+
+    import torch
+
+    torch.set_num_threads(1)
+    from chi0.dagger import CollectConfig as DaggerCollect
+    from chi0.dagger import collect as dagger_collect
+    from chi0.data import merge_datasets, open_dataset, select_episodes
+    from chi0.data.augment import MirrorConfig, TimeScaleConfig, mirror_dataset, time_scale_dataset
+    from chi0.deploy.jobs import load_any_policy
+    from chi0.eval.compare import compare_records
+    from chi0.eval.records import read_records
+    from chi0.eval.sim import SimTrialConfig, run_sim_trials
+    from chi0.recipe.config import RecipeConfig
+    from chi0.recipe.parts import make_deploy_runner, train_checkpoint
+    from chi0.recipe.pipeline import _train_overrides, _with_intervention
+    from chi0.sim.collect import CollectConfig, collect
+    from chi0.train import TrainConfig
+
+    cfg = RecipeConfig(seed=args.seed, train_steps=args.train_steps, workers=1)
+    work = Path(args.work)
+    work.mkdir(parents=True, exist_ok=True)
+
+    def have(p: Path) -> bool:
+        return (p / "meta" / "info.json").is_file()
+
+    pre = work / "pretrain_demos"
+    if not have(pre):
+        collect(pre, CollectConfig(task="transfer_cube_mirrored", episodes=cfg.pretrain_episodes, obs="state",
+                                   seed=cfg.seed + 50_000, workers=1, overwrite=True))
+    base = str(train_checkpoint(pre, work / "base", TrainConfig(**_train_overrides(cfg, None,
+                                                                                  steps=cfg.pretrain_steps))))
+    demos = work / "demos"
+    if not have(demos):
+        collect(demos, CollectConfig(task=cfg.task, episodes=cfg.demo_episodes, obs="state", seed=cfg.seed,
+                                     workers=1, overwrite=True))
+    demos_i = _with_intervention(demos, work / "demos_intervention", 1)
+    heur = work / "heuristic"
+    if not have(heur):
+        dagger_collect(heur, DaggerCollect(task=cfg.task, mode="heuristic", episodes=cfg.heuristic_episodes,
+                                           seed=cfg.seed + 10_000, obs="state"))
+    n_heur = open_dataset(heur).num_episodes
+    heur_train = work / "heuristic_train"
+    if not have(heur_train):
+        select_episodes(heur, list(range(n_heur // 2, n_heur)), heur_train, overwrite=True)
+    demos_policy = train_checkpoint(demos_i, work / "policy_demos", TrainConfig(**_train_overrides(cfg, base)))
+    standard = work / "standard"
+    if not have(standard):
+        dagger_collect(standard, DaggerCollect(task=cfg.task, mode="standard", episodes=cfg.standard_episodes,
+                                               seed=cfg.seed + 20_000, obs="state", keep_failed=True),
+                       policy=load_any_policy(str(demos_policy), seed=cfg.seed),
+                       runner=make_deploy_runner("smoothing+rtc", cfg.latency, request_every=cfg.request_every))
+
+    def dataset(parts: tuple[str, ...]) -> Path:
+        name = "data_" + "_".join(parts)
+        out = work / name
+        if have(out):
+            return out
+        sources = [demos_i] + [{"heuristic": heur_train, "standard": standard}[p] for p in parts
+                               if p in ("heuristic", "standard")]
+        cur = sources[0]
+        if len(sources) > 1:
+            cur = work / (name + "_merged")
+            if not have(cur):
+                merge_datasets(sources, cur, overwrite=True)
+        if "mirror" in parts:
+            nxt = work / (name + "_mirror")
+            if not have(nxt):
+                mirror_dataset(cur, nxt, config=MirrorConfig(ratio=cfg.mirror_ratio, merge=True,
+                                                             environment_state="poses", seed=cfg.seed),
+                               overwrite=True)
+            cur = nxt
+        if "time_scale" in parts:
+            nxt = work / (name + "_ts")
+            if not have(nxt):
+                time_scale_dataset(cur, nxt, config=TimeScaleConfig(factor=2, ratio=cfg.time_scale_ratio, merge=True,
+                                                                    seed=cfg.seed), overwrite=True)
+            cur = nxt
+        return cur
+
+    records: dict[str, list] = {}
+    frames: dict[str, int] = {}
+    for arm in [a for a in args.arms.split(",") if a]:
+        parts = ARMS[arm]
+        data = dataset(parts)
+        frames[arm] = open_dataset(data).num_frames
+        ckpt = demos_policy if parts == ("demos",) else train_checkpoint(
+            data, work / ("policy_" + "_".join(parts)), TrainConfig(**_train_overrides(cfg, base)))
+        path = work / f"trials_{'_'.join(parts)}.jsonl"
+        done = read_records(path) if path.is_file() else []
+        if len(done) != args.trials:
+            path.unlink(missing_ok=True)
+            run_sim_trials(str(ckpt), path, SimTrialConfig(
+                task=cfg.task, buffer="sync", latency=0, trials=args.trials, seed=cfg.seed + 40_000, variant=arm,
+                perturbations={"slip_prob": cfg.slip_prob}, request_every=cfg.request_every))
+        records[arm] = read_records(path)
+
+    ref = records["demos"]
+    rows = []
+    for arm, recs in records.items():
+        sr = 100.0 * sum(r.success for r in recs) / len(recs)
+        row = {"arm": arm, "frames": frames[arm], "trials": len(recs), "success_rate": sr,
+               "score": sum(r.score or 0.0 for r in recs) / len(recs)}
+        if arm != "demos":
+            for metric in ("success_rate", "average_score"):
+                c = compare_records(f"{arm} vs demos", metric, [recs], [ref])
+                row[f"{metric}_vs_demos"] = c.to_dict()
+        rows.append(row)
+    (work / "ablation.json").write_text(json.dumps({"rows": rows, "seed": cfg.seed, "trials": args.trials,
+                                                    "train_steps": cfg.train_steps}, indent=2))
+    lines = ["| arm | frames | SR % | score | ΔSR vs demos [95 % CI] | detectable ΔSR |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        c = r.get("success_rate_vs_demos")
+        ci = "—" if c is None else f"{c['diff']:+.1f} [{c['low']:+.1f}, {c['high']:+.1f}] ({c['status']})"
+        mdd = "—" if c is None else f"{c['mdd']:.1f}"
+        lines.append(f"| {r['arm']} | {r['frames']} | {r['success_rate']:.1f} | {r['score']:.1f} | {ci} | {mdd} |")
+    (work / "ablation.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
