@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 
 from chi0.recipe.config import BACKENDS, PROFILES, RecipeConfig, profile_config
 
@@ -21,7 +22,11 @@ def _run(args: argparse.Namespace) -> int:
     profile = "quick" if args.quick else args.profile
     cfg = profile_config(profile, **overrides)
     out = args.out or ("runs/demo" if profile == "default" else f"runs/demo-{profile}")
-    run_demo(out, cfg)
+    try:
+        run_demo(out, cfg)
+    except (ConnectionError, ImportError) as exc:  # unreachable Ray address, Ray not installed
+        print(f"chi0: error: {exc}", file=sys.stderr)
+        return 1
     return 0
 
 

@@ -19,6 +19,10 @@ log = get_logger(__name__)
 def run_demo(out: str | os.PathLike[str], config: RecipeConfig | None = None) -> dict[str, Any]:
     """Run (or resume) every step in `out`; write `out/report.md` and `out/report.json`."""
     cfg = (config or RecipeConfig()).validate()
+    from chi0.utils.backend import make_backend
+
+    # fail before any work when Ray is missing or its address does not answer
+    make_backend(cfg.backend, address=cfg.address, workers=cfg.workers, threads=cfg.threads)
     import torch
 
     torch.set_num_threads(cfg.threads)
