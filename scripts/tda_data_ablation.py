@@ -53,6 +53,7 @@ def main() -> None:
     from chi0.train import TrainConfig
 
     cfg = RecipeConfig(seed=args.seed, train_steps=args.train_steps, workers=1)
+    tag = "" if args.train_steps == 600 else f"_steps{args.train_steps}"  # policies/trials of other budgets
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
 
@@ -78,7 +79,7 @@ def main() -> None:
     heur_train = work / "heuristic_train"
     if not have(heur_train):
         select_episodes(heur, list(range(n_heur // 2, n_heur)), heur_train, overwrite=True)
-    demos_policy = train_checkpoint(demos_i, work / "policy_demos", TrainConfig(**_train_overrides(cfg, base)))
+    demos_policy = train_checkpoint(demos_i, work / f"policy_demos{tag}", TrainConfig(**_train_overrides(cfg, base)))
     standard = work / "standard"
     if not have(standard):
         dagger_collect(standard, DaggerCollect(task=cfg.task, mode="standard", episodes=cfg.standard_episodes,
@@ -120,8 +121,8 @@ def main() -> None:
         data = dataset(parts)
         frames[arm] = open_dataset(data).num_frames
         ckpt = demos_policy if parts == ("demos",) else train_checkpoint(
-            data, work / ("policy_" + "_".join(parts)), TrainConfig(**_train_overrides(cfg, base)))
-        path = work / f"trials_{'_'.join(parts)}.jsonl"
+            data, work / ("policy_" + "_".join(parts) + tag), TrainConfig(**_train_overrides(cfg, base)))
+        path = work / f"trials_{'_'.join(parts)}{tag}.jsonl"
         done = read_records(path) if path.is_file() else []
         if len(done) != args.trials:
             path.unlink(missing_ok=True)
@@ -141,7 +142,7 @@ def main() -> None:
                 c = compare_records(f"{arm} vs demos", metric, [recs], [ref])
                 row[f"{metric}_vs_demos"] = c.to_dict()
         rows.append(row)
-    (work / "ablation.json").write_text(json.dumps({"rows": rows, "seed": cfg.seed, "trials": args.trials,
+    (work / f"ablation{tag}.json").write_text(json.dumps({"rows": rows, "seed": cfg.seed, "trials": args.trials,
                                                     "train_steps": cfg.train_steps}, indent=2))
     lines = ["| arm | frames | SR % | score | ΔSR vs demos [95 % CI] | detectable ΔSR |", "|---|---|---|---|---|---|"]
     for r in rows:
@@ -149,7 +150,7 @@ def main() -> None:
         ci = "—" if c is None else f"{c['diff']:+.1f} [{c['low']:+.1f}, {c['high']:+.1f}] ({c['status']})"
         mdd = "—" if c is None else f"{c['mdd']:.1f}"
         lines.append(f"| {r['arm']} | {r['frames']} | {r['success_rate']:.1f} | {r['score']:.1f} | {ci} | {mdd} |")
-    (work / "ablation.md").write_text("\n".join(lines) + "\n")
+    (work / f"ablation{tag}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

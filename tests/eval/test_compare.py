@@ -192,3 +192,19 @@ def test_unpaired_records_are_rejected_with_the_seeds_named() -> None:
                      where="SR x > y")
     with pytest.raises(ValueError, match="no seed"):
         pair_records(_recs([True], seeds=[None]), _recs([True]))
+
+
+def test_eval_compare_cli_prints_paired_intervals(tmp_path, capsys) -> None:
+    from chi0.cli.main import main
+    from chi0.eval.records import append_records
+
+    u = np.random.default_rng(8).random(80)
+    append_records(tmp_path / "r.jsonl", _recs(u < 0.8, variant="chi0", scores=list(100 * (u < 0.8)))
+                   + _recs(u < 0.2, variant="baseline", scores=list(100 * (u < 0.2))))
+    assert main(["eval", "compare", str(tmp_path / "r.jsonl"), "--a", "chi0", "--b", "baseline"]) == 0
+    out = capsys.readouterr().out
+    a, b = 100 * np.mean(u < 0.8), 100 * np.mean(u < 0.2)
+    assert f"chi0 vs baseline: success_rate: {a:.3g} vs {b:.3g}, Δ {a - b:.3g} [" in out
+    assert "(holds)" in out and "paired over 80 trial seeds" in out
+    assert main(["eval", "compare", str(tmp_path / "r.jsonl"), "--a", "chi0", "--b", "nope"]) == 1
+    assert "variants present: baseline, chi0" in capsys.readouterr().err

@@ -54,6 +54,19 @@ def _run_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_compare(args: argparse.Namespace) -> int:
+    from chi0.eval.compare import claim_verdict, compare_variants
+    from chi0.eval.records import read_records
+
+    records = [r for path in args.records for r in read_records(path)]
+    comps = compare_variants(records, args.a, args.b, task=args.task)
+    for c in comps:
+        print(c.format())
+    print(f"eval compare: {args.a} better than {args.b} on every metric: {claim_verdict(comps)} "
+          f"(paired over {comps[0].n_trials} trial seeds)")
+    return 0
+
+
 def _run_rubrics(args: argparse.Namespace) -> int:
     from chi0.eval.rubrics import builtin_rubrics, load_rubric
 
@@ -124,6 +137,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     rp.add_argument("--variants", default=None, help="comma-separated variants to show, in this order")
     rp.add_argument("--no-plots", action="store_true", help="skip the PNG charts")
     rp.set_defaults(handler=_run_report)
+
+    cp = g.add_parser("compare", help="paired comparison of two variants: difference, 95 % CI, detectable difference")
+    cp.add_argument("records", nargs="+", help="JSONL trial record files (trials paired by their seed)")
+    cp.add_argument("--a", required=True, help="variant claimed better")
+    cp.add_argument("--b", required=True, help="variant it is compared against")
+    cp.add_argument("--task", default=None, help="only this task's trials")
+    cp.set_defaults(handler=_run_compare)
 
     rb = g.add_parser("rubrics", help="list the shipped rubrics, or validate rubric JSON files")
     rb.add_argument("files", nargs="*", help="rubric JSON files to validate and show")

@@ -326,3 +326,21 @@ def compare_records(label: str, metric: str, a_by_seed: Sequence[Sequence[Any]],
     if claimed is None:
         claimed = "greater" if HIGHER_IS_BETTER[metric] else "less"
     return compare_paired(label, metric, samples, claimed=claimed, binary=metric == "success_rate", seed=seed)
+
+
+def compare_variants(records: Sequence[Any], a: str, b: str, *, task: str | None = None,
+                     metrics: Sequence[str] = PAIRED_METRICS) -> list[Comparison]:
+    """`a` vs `b` on every metric, from one pool of trial records (one training seed), paired by seed.
+
+    The claimed direction is each metric's better direction (higher success/score/throughput,
+    fewer retries)."""
+    def pick(name: str) -> list[Any]:
+        chosen = [r for r in records if r.variant == name and (task is None or r.task == task)]
+        if not chosen:
+            known = sorted({r.variant for r in records})
+            raise ValueError(f"variant {name!r}: no trial records" + (f" for task {task!r}" if task else "")
+                             + f"; variants present: {', '.join(known)}")
+        return chosen
+
+    ra, rb = pick(a), pick(b)
+    return [compare_records(f"{a} vs {b}: {m}", m, [ra], [rb]) for m in metrics]
