@@ -79,12 +79,14 @@ def main() -> None:
     heur_train = work / "heuristic_train"
     if not have(heur_train):
         select_episodes(heur, list(range(n_heur // 2, n_heur)), heur_train, overwrite=True)
-    demos_policy = train_checkpoint(demos_i, work / f"policy_demos{tag}", TrainConfig(**_train_overrides(cfg, base)))
+    def demos_policy() -> Path:
+        return train_checkpoint(demos_i, work / f"policy_demos{tag}", TrainConfig(**_train_overrides(cfg, base)))
+
     standard = work / "standard"
     if not have(standard):
         dagger_collect(standard, DaggerCollect(task=cfg.task, mode="standard", episodes=cfg.standard_episodes,
                                                seed=cfg.seed + 20_000, obs="state", keep_failed=True),
-                       policy=load_any_policy(str(demos_policy), seed=cfg.seed),
+                       policy=load_any_policy(str(demos_policy()), seed=cfg.seed),
                        runner=make_deploy_runner("smoothing+rtc", cfg.latency, request_every=cfg.request_every))
 
     def dataset(parts: tuple[str, ...]) -> Path:
@@ -120,7 +122,7 @@ def main() -> None:
         parts = ARMS[arm]
         data = dataset(parts)
         frames[arm] = open_dataset(data).num_frames
-        ckpt = demos_policy if parts == ("demos",) else train_checkpoint(
+        ckpt = demos_policy() if parts == ("demos",) else train_checkpoint(
             data, work / ("policy_" + "_".join(parts) + tag), TrainConfig(**_train_overrides(cfg, base)))
         path = work / f"trials_{'_'.join(parts)}{tag}.jsonl"
         done = read_records(path) if path.is_file() else []
@@ -131,22 +133,23 @@ def main() -> None:
                 perturbations={"slip_prob": cfg.slip_prob}, request_every=cfg.request_every))
         records[arm] = read_records(path)
 
-    ref = records["demos"]
+    ref_arm = next(iter(records))  # differences are against the first arm run
+    ref = records[ref_arm]
     rows = []
     for arm, recs in records.items():
         sr = 100.0 * sum(r.success for r in recs) / len(recs)
         row = {"arm": arm, "frames": frames[arm], "trials": len(recs), "success_rate": sr,
                "score": sum(r.score or 0.0 for r in recs) / len(recs)}
-        if arm != "demos":
+        if arm != ref_arm:
             for metric in ("success_rate", "average_score"):
-                c = compare_records(f"{arm} vs demos", metric, [recs], [ref])
-                row[f"{metric}_vs_demos"] = c.to_dict()
+                c = compare_records(f"{arm} vs {ref_arm}", metric, [recs], [ref])
+                row[f"{metric}_vs_ref"] = c.to_dict()
         rows.append(row)
-    (work / f"ablation{tag}.json").write_text(json.dumps({"rows": rows, "seed": cfg.seed, "trials": args.trials,
+    (work / f"ablation{tag}.json").write_text(json.dumps({"reference": ref_arm, "rows": rows, "seed": cfg.seed, "trials": args.trials,
                                                     "train_steps": cfg.train_steps}, indent=2))
-    lines = ["| arm | frames | SR % | score | ΔSR vs demos [95 % CI] | detectable ΔSR |", "|---|---|---|---|---|---|"]
+    lines = [f"| arm | frames | SR % | score | ΔSR vs {ref_arm} [95 % CI] | detectable ΔSR |", "|---|---|---|---|---|---|"]
     for r in rows:
-        c = r.get("success_rate_vs_demos")
+        c = r.get("success_rate_vs_ref")
         ci = "—" if c is None else f"{c['diff']:+.1f} [{c['low']:+.1f}, {c['high']:+.1f}] ({c['status']})"
         mdd = "—" if c is None else f"{c['mdd']:.1f}"
         lines.append(f"| {r['arm']} | {r['frames']} | {r['success_rate']:.1f} | {r['score']:.1f} | {ci} | {mdd} |")
