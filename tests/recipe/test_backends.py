@@ -16,7 +16,7 @@ from tests.deploy.conftest import tiny_checkpoint  # noqa: F401  (fixture)
 from chi0.eval.records import read_records
 from chi0.eval.sim import SimTrialConfig
 from chi0.recipe.config import RecipeConfig
-from chi0.recipe.pipeline import run_trial_jobs
+from chi0.recipe.trials import run_trial_jobs
 
 
 def _jobs(ckpt: Path, folder: Path) -> list[tuple[str, Path, SimTrialConfig]]:

@@ -13,6 +13,11 @@ from typing import Any
 from chi0.utils.backend import TaskOutcome, make_backend, values
 
 
+def fan_out(cfg: Any) -> dict[str, Any]:
+    """Where a `RecipeConfig`'s independent jobs run: worker count, threads, backend, address."""
+    return {"workers": cfg.workers, "threads": cfg.threads, "backend": cfg.backend, "address": cfg.address}
+
+
 def run_tasks(fn: Callable[..., Any], jobs: Sequence[tuple[Any, ...]], *, workers: int = 1, threads: int = 1,
               backend: str = "local", address: str | None = None, retries: int = 0) -> list[TaskOutcome]:
     """One `TaskOutcome` per job, in job order (failed tasks are reported, not raised)."""

@@ -15,9 +15,10 @@ from typing import Any
 import numpy as np
 
 from chi0.recipe.config import VARIANTS, RecipeConfig
-from chi0.recipe.parallel import run_parallel, run_tasks
+from chi0.recipe.parallel import fan_out, run_parallel
 from chi0.recipe.parts import make_deploy_runner, summarise_records, train_checkpoint
 from chi0.recipe.runner import Step
+from chi0.recipe.trials import run_trial_jobs
 from chi0.utils import get_logger
 
 log = get_logger(__name__)
@@ -78,14 +79,9 @@ def _ma(cfg: RecipeConfig, dataset: Path, out: Path, ood_val: Path, *, strategie
                                 train_many=lambda jobs: _train_all(cfg, jobs))
 
 
-def _fan_out(cfg: RecipeConfig) -> dict[str, Any]:
-    """Where the recipe's independent jobs run (worker count, threads, backend)."""
-    return {"workers": cfg.workers, "threads": cfg.threads, "backend": cfg.backend, "address": cfg.address}
-
-
 def _train_all(cfg: RecipeConfig, jobs: list[tuple[Any, ...]]) -> list[Path]:
     """Train `(dataset, out, TrainConfig)` jobs in `cfg.workers` processes (finished ones are reused)."""
-    return [Path(p) for p in run_parallel(train_checkpoint, jobs, **_fan_out(cfg))]
+    return [Path(p) for p in run_parallel(train_checkpoint, jobs, **fan_out(cfg))]
 
 
 # ---------------------------------------------------------------- steps
@@ -279,7 +275,7 @@ def step_buffers(cfg: RecipeConfig):
         kwargs = {"task": cfg.task, "delays": list(cfg.buffer_delays), "episodes": cfg.buffer_trials,
                   "seed": cfg.seed + 30_000, "max_steps": cfg.max_steps or 400, "policy_seed": cfg.seed,
                   "env_kwargs": {"perturbations": _perturbations(cfg)}}
-        per_buffer = run_parallel(_buffer_cells, [(ckpt, b, dict(kwargs)) for b in BUFFERS], **_fan_out(cfg))
+        per_buffer = run_parallel(_buffer_cells, [(ckpt, b, dict(kwargs)) for b in BUFFERS], **fan_out(cfg))
         cells = [c for rows in per_buffer for c in rows]
         write_result(folder / "deploy_compare.json", "deploy_compare", {"policy": ckpt, "cells": cells, **kwargs})
         return {"table": str(folder / "deploy_compare.json"), "policy": ckpt, "cells": cells}
@@ -310,79 +306,6 @@ def grid_models(prev: dict[str, Any]) -> dict[str, dict[str, Any]]:
     models["sa/value"] = {"checkpoint": sa["policy_value"], "buffer": PLAIN_BUFFER, "indicator": "positive"}
     models["dagger/heuristic"] = {"checkpoint": tda["policy_heuristic"], "buffer": PLAIN_BUFFER, "indicator": None}
     return models
-
-
-def _trials_job(checkpoint: str, records: str, config: Any) -> str:
-    """Run one shard of a model's simulated trials into `records` (a worker job; all or nothing)."""
-    from chi0.eval.sim import run_sim_trials
-
-    final = Path(records)
-    if not final.is_file():
-        tmp = final.with_suffix(".partial")
-        tmp.unlink(missing_ok=True)
-        run_sim_trials(checkpoint, tmp, config)
-        tmp.replace(final)
-    return str(final)
-
-
-def trial_shards(checkpoint: str, records: Path, config: Any, shard: int) -> list[tuple[str, str, Any]]:
-    """Split one model's trials into jobs of at most `shard` trials (trial seeds unchanged).
-
-    A trial's record depends on its seed alone (the env and the policy noise are re-seeded per
-    trial), so any split — and any backend — gives the same records.
-    """
-    import dataclasses
-
-    if config.trials <= shard:
-        return [(checkpoint, str(records), config)]
-    return [(checkpoint, str(records.with_name(f"{records.stem}.shard{start:05d}.jsonl")),
-             dataclasses.replace(config, seed=config.seed + start, trials=min(shard, config.trials - start)))
-            for start in range(0, config.trials, shard)]
-
-
-def failed_trial_records(config: Any, reason: str) -> list[Any]:
-    """The trials of a shard whose worker failed twice: failed trials with the reason, never dropped."""
-    from chi0.eval.records import TrialRecord
-
-    return [TrialRecord(task=config.task, variant=config.label, success=False, duration_s=0.0, retries=0,
-                        milestones=[], seed=config.seed + i, score=0.0,
-                        extra={"buffer": config.buffer, "latency": config.latency, "failed_run": True,
-                               "error": reason}) for i in range(config.trials)]
-
-
-def run_trial_jobs(jobs: list[tuple[str, Path, Any]], cfg: RecipeConfig) -> list[str]:
-    """Run every model's trials as shards on the recipe's backend; one records file per model.
-
-    A shard is retried once; a shard that fails again is recorded as failed trials with the
-    reason, so the denominator keeps every trial.
-    """
-    from chi0.eval.records import append_records, read_records
-
-    shards = [[] if Path(rec).is_file() else trial_shards(ckpt, Path(rec), conf, cfg.trial_shard)
-              for ckpt, rec, conf in jobs]  # a model whose records file exists is finished
-    todo = [s for model in shards for s in model if not Path(s[1]).is_file()]
-    outcomes = dict(zip((s[1] for s in todo), run_tasks(_trials_job, todo, retries=1, **_fan_out(cfg))))
-    for (_ckpt, rec, _conf), model in zip(jobs, shards):
-        target = Path(rec)
-        if target.is_file():
-            continue
-        records = []
-        for _ckpt, shard_path, shard_conf in model:
-            res = outcomes.get(shard_path)
-            if res is not None and not res.ok:
-                log.warning("trials %s (seeds %d..%d) failed twice: %s", shard_conf.label, shard_conf.seed,
-                            shard_conf.seed + shard_conf.trials - 1, res.error)
-                records += failed_trial_records(shard_conf, res.error or "worker failed")
-            else:
-                records += read_records(shard_path)
-        tmp = target.with_suffix(".merging")
-        tmp.unlink(missing_ok=True)
-        append_records(tmp, records)
-        tmp.replace(target)
-        for _c, shard_path, _conf in model:
-            if Path(shard_path) != target:
-                Path(shard_path).unlink(missing_ok=True)
-    return [str(rec) for _ckpt, rec, _conf in jobs]
 
 
 def step_evaluate(cfg: RecipeConfig):
