@@ -87,6 +87,8 @@ def run_trial_jobs(jobs: list[tuple[str, Path, Any]], cfg: RecipeConfig) -> list
         append_records(tmp, records)
         tmp.replace(target)
         for _c, shard_path, _conf in model:
-            if Path(shard_path) != target:
-                Path(shard_path).unlink(missing_ok=True)
+            shard = Path(shard_path)
+            if shard != target:  # merged: the shard files and their job results go
+                shard.unlink(missing_ok=True)
+                shard.with_name(shard.stem + ".result.json").unlink(missing_ok=True)
     return [str(rec) for _ckpt, rec, _conf in jobs]
