@@ -208,3 +208,8 @@ def test_eval_compare_cli_prints_paired_intervals(tmp_path, capsys) -> None:
     assert "(holds)" in out and "paired over 80 trial seeds" in out
     assert main(["eval", "compare", str(tmp_path / "r.jsonl"), "--a", "chi0", "--b", "nope"]) == 1
     assert "variants present: baseline, chi0" in capsys.readouterr().err
+
+
+def test_an_unknown_standard_error_is_inconclusive() -> None:
+    comp = compare_estimates("MSTD", "mstd", (1.0, math.nan), (2.0, 0.1), claimed="less")
+    assert comp.status == "inconclusive"

@@ -94,6 +94,15 @@ def _buffer_records(cells: list[dict[str, Any]], buffer: str, delay: int | None)
                         retries=t["retries"], seed=t["seed"], score=t["score"]) for t in row["trials"]]
 
 
+def _se(row: dict[str, Any]) -> float:
+    """A figure's standard error over estimator seeds; unknown (one seed, or none reported) is NaN,
+    so the comparison is inconclusive rather than decided on a point estimate."""
+    sem, values = row.get("sem"), row.get("values")
+    if sem is None or (values is not None and len(values) < 2):
+        return math.nan
+    return float(sem)
+
+
 def _mean_se_over_seeds(values: list[float]) -> tuple[float, float]:
     arr = np.asarray(values, float)
     if arr.size < 2:
@@ -145,8 +154,8 @@ def evaluate_claims(outputs: dict[str, Any] | Sequence[dict[str, Any]]) -> list[
     if "stage" in rows and "value" in rows:
         for key, claimed, text in (("mstd", "less", "MSTD stage < value"), ("sfr", "greater", "SFR stage > value")):
             st, va = rows["stage"][key], rows["value"][key]
-            comps.append(compare_estimates(text, key, (st["mean"], st.get("sem") or 0.0),
-                                           (va["mean"], va.get("sem") or 0.0), claimed=claimed))
+            comps.append(compare_estimates(text, key, (st["mean"], _se(st)), (va["mean"], _se(va)),
+                                           claimed=claimed))
     comps.append(seeds.sr("SR stage-conditioned policy > value-conditioned", "grid/SA", "sa/value"))
     add(4, comps)
 

@@ -85,7 +85,7 @@ def _claim_lines(claims: list[dict[str, Any]]) -> list[str]:
              "|---|---|---|---|"]
     for c in claims:
         ev = "; ".join(f"{x['label']}: {_fmt(x['a'], 3)} vs "
-                       f"{_fmt(x['b'], 3)}, {_fmt_ci(x)}, ≥ {_fmt(x['mdd'], 2)} (**{x['status']}**)"
+                       f"{_fmt(x['b'], 3)}, {_fmt_ci(x)}, ≥ {_fmt(x['mdd'], 3)} (**{x['status']}**)"
                        for x in c["comparisons"])
         if "loss_verdict" in c:
             ev += f"; by OOD validation loss: {c['loss_verdict']}"
