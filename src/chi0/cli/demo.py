@@ -47,7 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seeds", default=None, metavar="S,S,...",
                    help="training seeds: the recipe runs once per seed and the claims pool them (e.g. 0,1,2)")
     p.add_argument("--backend", default="local", choices=BACKENDS,
-                   help="where trainings, merges and trial shards run (ray: pip install 'chi0[ray]')")
+                   help="where trainings and trial shards run (ray: pip install 'chi0[ray]')")
     p.add_argument("--address", default=None, metavar="HOST:PORT",
                    help="Ray cluster to join (--backend ray); default: a local Ray instance")
     defaults = RecipeConfig()

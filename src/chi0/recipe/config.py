@@ -68,7 +68,7 @@ class RecipeConfig:
     trial_shard: int = 25
     """Trials per job when a model's trials fan out (records do not depend on the split)."""
     backend: str = "local"
-    """Where trainings, merges and trial shards run: "local" (process pool) or "ray"."""
+    """Where trainings and trial shards run: "local" (process pool) or "ray"."""
     address: str | None = None
     """Ray cluster address HOST:PORT (backend "ray"); None starts a local Ray instance."""
     extra: dict[str, Any] = field(default_factory=dict)
