@@ -13,6 +13,13 @@ import argparse
 import json
 from pathlib import Path
 
+import torch
+
+from chi0.deploy.evidence import compare_buffers
+from chi0.deploy.jobs import load_any_policy
+from chi0.eval.compare import compare_records
+from chi0.eval.records import TrialRecord
+
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -24,13 +31,7 @@ def main() -> None:
     ap.add_argument("--out", default="runs/buffer_check")
     args = ap.parse_args()
 
-    import torch
-
-    torch.set_num_threads(1)
-    from chi0.deploy.evidence import compare_buffers
-    from chi0.deploy.jobs import load_any_policy
-    from chi0.eval.compare import compare_records
-    from chi0.eval.records import TrialRecord
+    torch.set_num_threads(1)  # small models: one thread, like the recipe's workers
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -18,6 +18,16 @@ import json
 from pathlib import Path
 
 import numpy as np
+import torch
+from scipy import stats
+
+from chi0.arithmetic import WorkflowConfig, run_model_arithmetic
+from chi0.data import open_dataset, select_episodes
+from chi0.eval.records import read_records
+from chi0.eval.sim import SimTrialConfig, run_sim_trials
+from chi0.recipe.config import RecipeConfig
+from chi0.recipe.parts import train_checkpoint
+from chi0.recipe.pipeline import _train_overrides
 
 
 def main() -> None:
@@ -28,18 +38,7 @@ def main() -> None:
     ap.add_argument("--train-steps", type=int, default=600)
     args = ap.parse_args()
 
-    import torch
-
-    torch.set_num_threads(1)
-    from scipy import stats
-
-    from chi0.arithmetic import WorkflowConfig, run_model_arithmetic
-    from chi0.data import open_dataset, select_episodes
-    from chi0.eval.records import read_records
-    from chi0.eval.sim import SimTrialConfig, run_sim_trials
-    from chi0.recipe.config import RecipeConfig
-    from chi0.recipe.parts import train_checkpoint
-    from chi0.recipe.pipeline import _train_overrides
+    torch.set_num_threads(1)  # small models: one thread, like the recipe's workers
 
     cfg = RecipeConfig(train_steps=args.train_steps, workers=1)
     data, work = Path(args.data), Path(args.work)

@@ -16,6 +16,22 @@ import argparse
 import json
 from pathlib import Path
 
+import torch
+
+from chi0.dagger import CollectConfig as DaggerCollect
+from chi0.dagger import collect as dagger_collect
+from chi0.data import merge_datasets, open_dataset, select_episodes
+from chi0.data.augment import MirrorConfig, TimeScaleConfig, mirror_dataset, time_scale_dataset
+from chi0.deploy.jobs import load_any_policy
+from chi0.eval.compare import compare_records
+from chi0.eval.records import read_records
+from chi0.eval.sim import SimTrialConfig, run_sim_trials
+from chi0.recipe.config import RecipeConfig
+from chi0.recipe.parts import make_deploy_runner, train_checkpoint
+from chi0.recipe.pipeline import _train_overrides, _with_intervention
+from chi0.sim.collect import CollectConfig, collect
+from chi0.train import TrainConfig
+
 ARMS = {
     "demos": ("demos",),
     "+heuristic": ("demos", "heuristic"),
@@ -35,22 +51,7 @@ def main() -> None:
     ap.add_argument("--arms", default=",".join(ARMS))
     args = ap.parse_args()
 
-    import torch
-
-    torch.set_num_threads(1)
-    from chi0.dagger import CollectConfig as DaggerCollect
-    from chi0.dagger import collect as dagger_collect
-    from chi0.data import merge_datasets, open_dataset, select_episodes
-    from chi0.data.augment import MirrorConfig, TimeScaleConfig, mirror_dataset, time_scale_dataset
-    from chi0.deploy.jobs import load_any_policy
-    from chi0.eval.compare import compare_records
-    from chi0.eval.records import read_records
-    from chi0.eval.sim import SimTrialConfig, run_sim_trials
-    from chi0.recipe.config import RecipeConfig
-    from chi0.recipe.parts import make_deploy_runner, train_checkpoint
-    from chi0.recipe.pipeline import _train_overrides, _with_intervention
-    from chi0.sim.collect import CollectConfig, collect
-    from chi0.train import TrainConfig
+    torch.set_num_threads(1)  # small models: one thread, like the recipe's workers
 
     cfg = RecipeConfig(seed=args.seed, train_steps=args.train_steps, workers=1)
     tag = "" if args.train_steps == 600 else f"_steps{args.train_steps}"  # policies/trials of other budgets

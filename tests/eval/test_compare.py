@@ -213,3 +213,13 @@ def test_eval_compare_cli_prints_paired_intervals(tmp_path, capsys) -> None:
 def test_an_unknown_standard_error_is_inconclusive() -> None:
     comp = compare_estimates("MSTD", "mstd", (1.0, math.nan), (2.0, 0.1), claimed="less")
     assert comp.status == "inconclusive"
+
+
+def test_unscored_pairs_are_left_out_of_the_score() -> None:
+    a = _recs([True] * 4, scores=[100, 100, 100, 100])
+    b = _recs([False] * 4, scores=[0, 0, 0, 0])
+    b[0].score = None
+    comp = compare_records("score", "average_score", [a], [b])
+    assert comp.n_trials == 3
+    with pytest.raises(ValueError, match="no paired trials with a score"):
+        compare_records("score", "average_score", [_recs([True])], [_recs([True])])

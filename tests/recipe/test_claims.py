@@ -88,7 +88,7 @@ def test_a_seed_that_reverses_the_effect_makes_the_claim_inconclusive(tmp_path: 
 
 def _full(outputs: dict) -> dict:
     """The synthetic outputs plus the fields the report's pillar tables read."""
-    from chi0.recipe.parts import summarise_records
+    from chi0.eval.summary import summarise_records
 
     for model in outputs["evaluate"]["models"].values():
         model.update(summarise_records(model["records"]), checkpoint="ckpt")

@@ -34,7 +34,10 @@ from websockets.asyncio.server import Server, ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
+from chi0 import __version__
 from chi0.deploy.codec import DecodeError, packb, unpackb
+from chi0.keys import IMAGE_PREFIX, camera_key
+from chi0.policy.protocol import check_delay, check_indicator, check_prefix
 from chi0.utils import get_logger
 
 __all__ = ["PolicyServer", "RequestError", "ServerConfig", "normalize_observation"]
@@ -90,7 +93,7 @@ def normalize_observation(msg: Any, metadata: Any) -> tuple[dict[str, Any], dict
             if not isinstance(value, Mapping):
                 raise RequestError(f"images: expected a map camera -> array, got {type(value).__name__}")
             for cam, img in value.items():
-                obs[f"observation.images.{cam}"] = img
+                obs[camera_key(cam)] = img
         elif key.startswith("observation/"):  # openpi's flat LIBERO/DROID style
             obs["observation." + key.split("/", 1)[1].replace("/", ".")] = value
         else:
@@ -110,7 +113,7 @@ def normalize_observation(msg: Any, metadata: Any) -> tuple[dict[str, Any], dict
     if "observation.environment_state" in obs:
         es = _as_array(obs["observation.environment_state"], "observation.environment_state", kinds="biuf", ndim=1)
         obs["observation.environment_state"] = es.astype(np.float32)
-    for key in [k for k in obs if k.startswith("observation.images.")]:
+    for key in [k for k in obs if k.startswith(IMAGE_PREFIX)]:
         img = _as_array(obs[key], key, kinds="u", ndim=3)
         if img.dtype != np.uint8:
             raise RequestError(f"{key}: expected uint8, got {img.dtype}")
@@ -120,41 +123,31 @@ def normalize_observation(msg: Any, metadata: Any) -> tuple[dict[str, Any], dict
             raise RequestError(f"{key}: expected [H, W, 3] or [3, H, W], got {list(img.shape)}")
         obs[key] = img
     for cam in getattr(metadata, "cameras", ()) or ():
-        if f"observation.images.{cam}" not in obs:
+        if camera_key(cam) not in obs:
             raise RequestError(f"observation.images.{cam}: missing (the policy uses camera {cam!r})")
     task = obs.get("task", "")
     if not isinstance(task, str):
         raise RequestError(f"task: expected a string, got {type(task).__name__}")
     obs["task"] = task
     action_dim = getattr(metadata, "action_dim", None)
-    if obs.get("prefix") is not None:
-        pre = _as_array(obs.pop("prefix"), "prefix", kinds="biuf", ndim=2).astype(np.float32)
-        if action_dim and pre.shape[1] != action_dim:
-            raise RequestError(f"prefix: expected shape [P, {action_dim}], got {list(pre.shape)}")
-        if not np.isfinite(pre).all():
-            raise RequestError("prefix: contains NaN or inf")
-        kwargs["prefix"] = pre
-    else:
-        obs.pop("prefix", None)
-    if "delay" in obs:
-        delay = obs.pop("delay")
-        if isinstance(delay, np.integer):
-            delay = int(delay)
-        if not isinstance(delay, int) or isinstance(delay, bool) or delay < 0 or delay > 10_000:
-            raise RequestError(f"delay: expected a non-negative integer, got {delay!r}")
-        kwargs["delay"] = delay
-    if "indicator" in obs:
-        ind = obs.pop("indicator")
-        if ind not in (None, "positive", "negative"):
-            raise RequestError(f"indicator: expected 'positive', 'negative' or None, got {ind!r}")
-        kwargs["indicator"] = ind
+    try:  # the policy layer's own checks: what the server accepts, the policy accepts
+        if obs.get("prefix") is not None:
+            kwargs["prefix"] = check_prefix(_as_array(obs.pop("prefix"), "prefix", kinds="biuf", ndim=2), action_dim)
+        else:
+            obs.pop("prefix", None)
+        if "delay" in obs:
+            kwargs["delay"] = check_delay(obs.pop("delay"))
+        if "indicator" in obs:
+            kwargs["indicator"] = check_indicator(obs.pop("indicator"))
+    except RequestError:
+        raise
+    except ValueError as exc:
+        raise RequestError(str(exc)) from None
     return obs, kwargs
 
 
 def metadata_dict(policy: Any) -> dict[str, Any]:
     """What the server sends on connect: the policy's metadata plus protocol facts."""
-    from chi0 import __version__
-
     meta = policy.metadata
     out = asdict(meta) if hasattr(meta, "__dataclass_fields__") else dict(meta)
     out["cameras"] = list(out.get("cameras") or ())

@@ -299,15 +299,18 @@ def pair_records(a: Sequence[Any], b: Sequence[Any], *, where: str = "") -> tupl
 def samples_from_records(metric: str, a: Sequence[Any], b: Sequence[Any], *, where: str = "") -> PairedSample:
     """A `PairedSample` of one metric from two variants' `TrialRecord`s of one training seed.
 
-    A trial without a score counts 0 (as the summaries do for missing scores).
+    Score: a pair where either trial has no score is left out (as `chi0.eval.summary` leaves
+    unscored trials out of the average score); no scored pair at all is an error naming `where`.
     """
     ra, rb = pair_records(a, b, where=where)
     if metric == "success_rate":
         return PairedSample(np.array([r.success for r in ra], float), np.array([r.success for r in rb], float),
                             scale=100.0)
     if metric == "average_score":
-        return PairedSample(np.array([r.score or 0.0 for r in ra], float),
-                            np.array([r.score or 0.0 for r in rb], float))
+        scored = [(x.score, y.score) for x, y in zip(ra, rb) if x.score is not None and y.score is not None]
+        if not scored:
+            raise ValueError(f"{where}: no paired trials with a score on both sides")
+        return PairedSample(np.array([x for x, _ in scored], float), np.array([y for _, y in scored], float))
     if metric == "retry_cost":
         return PairedSample(np.array([r.retries for r in ra], float), np.array([r.retries for r in rb], float))
     if metric == "throughput":

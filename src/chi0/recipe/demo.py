@@ -12,6 +12,7 @@ from chi0.recipe.pipeline import build_steps
 from chi0.recipe.report import write_recipe_report
 from chi0.recipe.runner import StepRunner
 from chi0.utils import get_logger, read_json, summary_line, write_json
+from chi0.utils.backend import make_backend
 
 log = get_logger(__name__)
 
@@ -19,8 +20,6 @@ log = get_logger(__name__)
 def run_demo(out: str | os.PathLike[str], config: RecipeConfig | None = None) -> dict[str, Any]:
     """Run (or resume) every step in `out`; write `out/report.md` and `out/report.json`."""
     cfg = (config or RecipeConfig()).validate()
-    from chi0.utils.backend import make_backend
-
     # fail before any work when Ray is missing or its address does not answer
     make_backend(cfg.backend, address=cfg.address, workers=cfg.workers, threads=cfg.threads)
     import torch

@@ -10,6 +10,7 @@ import math
 from pathlib import Path
 from typing import Any
 
+from chi0.eval.summary import summarise_records
 from chi0.recipe.claims import evaluate_claims
 from chi0.recipe.config import VARIANTS
 from chi0.utils import atomic_write_text, write_result
@@ -66,8 +67,6 @@ def pooled_models(outputs_by_seed: list[dict[str, Any]]) -> dict[str, Any]:
     first = outputs_by_seed[0]["evaluate"]["models"]
     if len(outputs_by_seed) == 1:
         return first
-    from chi0.recipe.parts import summarise_records
-
     return {name: {**spec, **summarise_records([run["evaluate"]["models"][name]["records"]
                                                 for run in outputs_by_seed])}
             for name, spec in first.items()}

@@ -9,9 +9,12 @@ denominator.
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
+from chi0.eval.records import TrialRecord, append_records, read_records
+from chi0.eval.sim import run_sim_trials
 from chi0.recipe.config import RecipeConfig
 from chi0.recipe.parallel import fan_out, run_tasks
 from chi0.utils import get_logger
@@ -21,8 +24,6 @@ log = get_logger(__name__)
 
 def _trials_job(checkpoint: str, records: str, config: Any) -> str:
     """Run one shard of a model's simulated trials into `records` (a worker job; all or nothing)."""
-    from chi0.eval.sim import run_sim_trials
-
     final = Path(records)
     if not final.is_file():
         tmp = final.with_suffix(".partial")
@@ -38,8 +39,6 @@ def trial_shards(checkpoint: str, records: Path, config: Any, shard: int) -> lis
     A trial's record depends on its seed alone (the env and the policy noise are re-seeded per
     trial), so any split — and any backend — gives the same records.
     """
-    import dataclasses
-
     if config.trials <= shard:
         return [(checkpoint, str(records), config)]
     return [(checkpoint, str(records.with_name(f"{records.stem}.shard{start:05d}.jsonl")),
@@ -49,8 +48,6 @@ def trial_shards(checkpoint: str, records: Path, config: Any, shard: int) -> lis
 
 def failed_trial_records(config: Any, reason: str) -> list[Any]:
     """The trials of a shard whose worker failed twice: failed trials with the reason, never dropped."""
-    from chi0.eval.records import TrialRecord
-
     return [TrialRecord(task=config.task, variant=config.label, success=False, duration_s=0.0, retries=0,
                         milestones=[], seed=config.seed + i, score=0.0,
                         extra={"buffer": config.buffer, "latency": config.latency, "failed_run": True,
@@ -63,8 +60,6 @@ def run_trial_jobs(jobs: list[tuple[str, Path, Any]], cfg: RecipeConfig) -> list
     A shard is retried once; a shard that fails again is recorded as failed trials with the
     reason, so the denominator keeps every trial.
     """
-    from chi0.eval.records import append_records, read_records
-
     shards = [[] if Path(rec).is_file() else trial_shards(ckpt, Path(rec), conf, cfg.trial_shard)
               for ckpt, rec, conf in jobs]  # a model whose records file exists is finished
     todo = [s for model in shards for s in model if not Path(s[1]).is_file()]

@@ -18,12 +18,17 @@ from typing import Any
 
 import numpy as np
 
+from chi0.data import create_dataset
+from chi0.data.progress import progress_labels, stage_column_specs
+from chi0.keys import camera_key
 from chi0.sim.env import make_env
 from chi0.sim.expert import make_expert
 from chi0.sim.failures import FAILURE_STATES
 from chi0.sim.model import CONTROL_HZ
 from chi0.sim.perturb import as_perturbations
 from chi0.sim.tasks import NUM_STAGES, TASK_PROMPTS, get_task
+from chi0.utils import progress, write_result
+from chi0.utils.gl import ensure_headless_gl
 
 JOINT_NAMES = [f"{side}_{j}" for side in ("left", "right") for j in
                ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper")]
@@ -65,27 +70,6 @@ class CollectConfig:
             raise KeyError(f"unknown failure state {self.failure_state!r} for task {self.task}; expected "
                            f"'all' or one of {', '.join(FAILURE_STATES[spec.name])}")
         as_perturbations(self.perturbations)
-
-
-def progress_labels(stages: np.ndarray, num_stages: int) -> tuple[np.ndarray, np.ndarray]:
-    """Per-frame (stage_progress_gt, progress_gt), with the meanings chi0.advantage gives them.
-
-    stage_progress_gt = k/S + (1/S)·(pos_in_stage / stage_len), DESIGN.md's formula, per contiguous
-    run of one stage (a drop that sends the expert back to an earlier stage starts a new run, so
-    the label falls with it); progress_gt = frame_index/(T-1), plain time progress.
-    """
-    stages = np.asarray(stages, dtype=np.int64)
-    within = np.zeros(len(stages), dtype=np.float64)
-    start = 0
-    for i in range(1, len(stages) + 1):
-        if i == len(stages) or stages[i] != stages[start]:
-            n = i - start
-            within[start:i] = np.arange(n, dtype=np.float64) / n
-            start = i
-    stage_progress = ((stages + within) / float(num_stages)).astype(np.float32)
-    n = len(stages)
-    time = (np.arange(n, dtype=np.float64) / (n - 1)).astype(np.float32) if n > 1 else np.zeros(n, np.float32)
-    return stage_progress, time
 
 
 def episode_failure(config: CollectConfig, i: int) -> str | None:
@@ -150,14 +134,12 @@ def features_for(config: CollectConfig) -> dict[str, dict[str, Any]]:
         "observation.state": {"dtype": "float32", "shape": [14], "names": JOINT_NAMES},
         "observation.environment_state": {"dtype": "float32", "shape": [len(env_names)], "names": env_names},
         "action": {"dtype": "float32", "shape": [14], "names": JOINT_NAMES},
-        "stage_index": {"dtype": "int64", "shape": [1], "names": None},
-        "stage_progress_gt": {"dtype": "float32", "shape": [1], "names": None},
-        "progress_gt": {"dtype": "float32", "shape": [1], "names": None},
+        **stage_column_specs(),
     }
     if config.obs == "pixels":
         h, w = config.image_size
         for cam in config.cameras:
-            feats[f"observation.images.{cam}"] = {"dtype": "video", "shape": [h, w, 3],
+            feats[camera_key(cam)] = {"dtype": "video", "shape": [h, w, 3],
                                                   "names": ["height", "width", "channels"]}
     return feats
 
@@ -175,8 +157,6 @@ def iter_episodes(config: CollectConfig) -> Iterator[dict[str, Any]]:
             yield _worker(job)
         return
     if config.obs == "pixels":
-        from chi0.utils.gl import ensure_headless_gl
-
         ensure_headless_gl()  # children inherit the backend choice
     ctx = mp.get_context("spawn")  # MuJoCo/GL state must not be forked
     with ctx.Pool(config.workers) as pool:
@@ -189,9 +169,6 @@ def collect(out: str | os.PathLike[str], config: CollectConfig) -> dict[str, Any
     Returns (and writes to `<out>/meta/chi0_collect.json`) the job result: success rate, mean
     score, retries, frames, and the config.
     """
-    from chi0.data import create_dataset
-    from chi0.utils import progress, write_result
-
     config.validate()
     out = Path(out)
     t0 = time.perf_counter()

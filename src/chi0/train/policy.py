@@ -18,7 +18,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from chi0.policy.model import ACTION_KEY, ENV_KEY, INDICATOR_KEY, STATE_KEY, FlowMatchingPolicy, split_task
+from chi0.data import ChunkDataset, compute_stats, open_dataset
+from chi0.keys import ACTION_KEY, ENV_KEY, INDICATOR_KEY, STATE_KEY, camera_key, split_task
+from chi0.policy import load_state_dict
+from chi0.policy.model import FlowMatchingPolicy
 from chi0.train.config import TrainConfig
 from chi0.train.fit import FitResult, fit
 from chi0.utils import get_logger
@@ -47,8 +50,6 @@ def _feature_dim(features: dict[str, Any], key: str, root: Path) -> int:
 def policy_stats(chunks: Any, train_episodes: list[int], config: TrainConfig, keys: list[str]
                  ) -> dict[str, dict[str, np.ndarray]]:
     """Stats of state / env-state / action over the training frames (chunk deltas for delta actions)."""
-    from chi0.data import ChunkDataset, compute_stats
-
     ds = chunks.dataset
     cols = ds.columns()
     starts = ds.episode_from_index
@@ -80,8 +81,6 @@ def init_from_checkpoint(model: torch.nn.Module, folder: str | os.PathLike[str])
     initialisation and are logged. Fine-tunes of one base stay in one basin, which is what makes
     their weights mergeable (Model Arithmetic).
     """
-    from chi0.policy import load_state_dict
-
     base = load_state_dict(folder)
     own = model.state_dict()
     mismatched = [f"{k}: base {tuple(base[k].shape)} vs model {tuple(v.shape)}" for k, v in own.items()
@@ -102,8 +101,6 @@ def init_from_checkpoint(model: torch.nn.Module, folder: str | os.PathLike[str])
 def build_policy_for_dataset(dataset_root: str | os.PathLike[str], config: TrainConfig
                              ) -> tuple[FlowMatchingPolicy, Any, Any, dict[str, Any]]:
     """Size a policy for the dataset; returns (model, train ChunkDataset, val ChunkDataset | None, info)."""
-    from chi0.data import ChunkDataset, open_dataset
-
     root = Path(dataset_root)
     ds = open_dataset(root)
     feats = ds.features
@@ -113,7 +110,7 @@ def build_policy_for_dataset(dataset_root: str | os.PathLike[str], config: Train
     pcfg.env_state_dim = _feature_dim(feats, ENV_KEY, root) if (config.use_environment_state and ENV_KEY in feats) \
         else 0
     cams = list(ds.camera_keys) if config.cameras is None else [
-        c if c.startswith("observation.images.") else f"observation.images.{c}" for c in config.cameras]
+        camera_key(c) for c in config.cameras]
     missing = [c for c in cams if c not in ds.camera_keys]
     if missing:
         raise KeyError(f"{root}: cameras {missing} not in the dataset (cameras: {ds.camera_keys})")
