@@ -15,16 +15,19 @@ the recipe or the CLI, so it never imports evaluation itself.
 from __future__ import annotations
 
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from chi0.deploy.buffers import make_buffer
 from chi0.deploy.episode import EpisodeConfig, env_kwargs_for, run_episode
+from chi0.deploy.indicator import check_cfg_scale, resolve_indicator
 from chi0.deploy.jobs import load_any_policy
 from chi0.deploy.robot import SimRobot
+from chi0.deploy.ticks import env_step_limit
 from chi0.eval.records import TrialRecord, append_record
 from chi0.eval.rubrics import find_rubric
+from chi0.eval.video import RecordingRobot, video_path
 from chi0.sim import MILESTONES, make_env
 from chi0.utils import get_logger, progress, summary_line, write_result
 
@@ -51,6 +54,10 @@ class SimTrialConfig:
     failure_state: str | None = None
     indicator: str | None = None
     request_every: int | None = None
+    cfg_scale: float | None = None
+    """Classifier-free guidance weight β for advantage-conditioned policies (None: plain conditioning)."""
+    video: int = 0
+    """Render the first `video` trials to MP4 files beside the records (chi0.eval.video)."""
 
     @property
     def label(self) -> str:
@@ -62,11 +69,13 @@ class SimTrialConfig:
                              request_every=self.request_every, max_delta=self.max_delta)
 
 
-def open_policy(spec: str | os.PathLike[str] | Any, *, seed: int | None = None) -> Any:
+def open_policy(spec: str | os.PathLike[str] | Any, *, seed: int | None = None, cfg_scale: float | None = None
+                ) -> Any:
     """A `Policy` from a checkpoint folder, a `ws://` server URL, or an object that already is one."""
     if hasattr(spec, "predict_chunk"):
         return spec
-    return load_any_policy(str(spec), seed=seed)
+    check_cfg_scale(str(spec), cfg_scale)
+    return load_any_policy(str(spec), seed=seed, **({"cfg_scale": cfg_scale} if cfg_scale is not None else {}))
 
 
 def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[str],
@@ -82,8 +91,12 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
         raise ValueError(f"trials: must be >= 1, got {cfg.trials}")
     if cfg.latency < 0:
         raise ValueError(f"latency: must be >= 0 control steps, got {cfg.latency}")
+    if cfg.video < 0:
+        raise ValueError(f"video: must be >= 0 trials, got {cfg.video}")
     make_buffer(cfg.buffer)  # unknown buffer names fail before any env is built
-    pol = open_policy(policy, seed=cfg.seed)
+    pol = open_policy(policy, seed=cfg.seed, cfg_scale=cfg.cfg_scale)
+    indicator, note = resolve_indicator(pol, cfg.indicator)
+    print(f"eval sim: {note}", flush=True)
     _check_rubric(cfg.task)
 
     env_kwargs: dict[str, Any] = dict(env_kwargs_for(pol))
@@ -98,29 +111,40 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
     if own_env:
         env = make_env(cfg.task, **env_kwargs)
     robot = SimRobot(cfg.task, env=env, seed=cfg.seed)
-    step_bound = cfg.max_steps or _env_step_limit(env) or 2000
+    step_bound = cfg.max_steps or env_step_limit(env) or 2000
     out = Path(out)
     policy_name = type(policy).__name__ if hasattr(policy, "predict_chunk") else str(policy)
     records: list[TrialRecord] = []
-    episode = cfg.episode(step_bound)
+    episode = replace(cfg.episode(step_bound), indicator=indicator)
     try:
         for i in progress(range(cfg.trials), desc=f"eval sim {cfg.task} {cfg.label}", unit="trial"):
             seed = cfg.seed + i
             options = {"failure_state": cfg.failure_state} if cfg.failure_state else None
-            robot.reset(seed=seed, options=options)
+            trial_robot = robot
+            if i < cfg.video:
+                trial_robot = RecordingRobot(robot, video_path(out, cfg.label, seed))
+            trial_robot.reset(seed=seed, options=options)
             reseed = getattr(pol, "reseed", None)
             if callable(reseed):  # noise of trial i depends on its seed only, not on earlier trials
                 reseed(seed)
-            result = run_episode(pol, robot, episode)  # fresh buffer and safety layer per trial
+            try:
+                result = run_episode(pol, trial_robot, episode)  # fresh buffer and safety layer per trial
+            except BaseException:
+                if trial_robot is not robot:
+                    trial_robot.abort()
+                raise
             info = dict(result.info)
             summary = result.summary()
             extra = {"buffer": cfg.buffer, "latency": cfg.latency, "steps": result.steps, "init": cfg.init,
+                     "indicator": indicator or "none",
                      "obs": env_kwargs.get("obs"), "policy": policy_name}
             for key in ("mean_abs_jerk", "boundary_jump", "held_ticks", "requests"):
                 if key in summary and summary[key] == summary[key]:  # drop NaN
                     extra[key] = summary[key]
             if cfg.failure_state:
                 extra["failure_state"] = cfg.failure_state
+            if trial_robot is not robot:
+                extra["video"] = str(trial_robot.finish())
             score = info.get("score")
             record = TrialRecord(
                 task=cfg.task, variant=cfg.label, success=bool(info.get("is_success", False)),
@@ -141,14 +165,6 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
     write_result(result_path, "eval.sim", {"records": str(out), "config": asdict(cfg), **figures,
                                            "summary": line})
     return {"records": str(out), "result": str(result_path), **figures, "summary": line}
-
-
-def _env_step_limit(env: Any) -> int | None:
-    spec = getattr(env, "spec", None)
-    limit = getattr(spec, "max_episode_steps", None) if spec is not None else None
-    if limit is None:
-        limit = getattr(getattr(env, "unwrapped", env), "max_steps", None)
-    return int(limit) if isinstance(limit, int) and limit > 0 else None
 
 
 def _check_rubric(task: str) -> None:

@@ -21,10 +21,12 @@ import os
 import socket
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any, Protocol
+
+from chi0.utils.progress import progress
 
 BACKENDS = ("local", "ray")
 CONNECT_TIMEOUT_S = 10.0
@@ -51,9 +53,11 @@ class Backend(Protocol):
 
 
 def _init_worker(threads: int) -> None:
-    import torch
+    import torch  # here, not at module level: chi0.utils stays importable without loading torch
 
     os.environ.setdefault("MUJOCO_GL", "egl")
+    # Workers' own bars would interleave on the parent's terminal line; the parent shows one bar over jobs.
+    os.environ["CHI0_NO_PROGRESS"] = "1"
     torch.set_num_threads(threads)
 
 
@@ -62,6 +66,13 @@ def _describe(exc: BaseException) -> str:
         return "worker process died (crash or killed) while running this task"
     text = str(exc).strip().splitlines()
     return f"{type(exc).__name__}: {text[0] if text else ''}".rstrip(": ")
+
+
+def _progress_over(futures: list[Any], fn: Callable[..., Any], workers: int) -> None:
+    """One bar over the jobs as they finish (in any order); their results are read afterwards."""
+    with progress(total=len(futures), desc=f"{getattr(fn, '__name__', 'jobs')} ×{workers}", unit="job") as bar:
+        for _ in as_completed(futures):
+            bar.update(1)
 
 
 def _call_in_process(fn: Callable[..., Any], job: tuple[Any, ...]) -> TaskOutcome:
@@ -125,6 +136,7 @@ class LocalBackend:
             return results
         with self._pool(min(workers, len(which))) as pool:
             futures = [pool.submit(fn, *jobs[i]) for i in which]
+            _progress_over(futures, fn, min(workers, len(which)))
             return [self._collect(f) for f in futures]
 
     @staticmethod
