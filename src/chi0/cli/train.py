@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from chi0.cli.args import positive_float, positive_int
 from chi0.train import TrainConfig, apply_overrides, train_policy
 from chi0.utils import read_json, summary_line
 
@@ -40,9 +41,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dataset", required=True, help="LeRobot dataset folder (v3.0 or v2.1)")
     p.add_argument("--out", required=True, help="output folder: becomes a checkpoint load_policy() can serve")
     p.add_argument("--config", help="TrainConfig as JSON (e.g. a previous run's train_result.json 'config')")
-    p.add_argument("--steps", type=int)
-    p.add_argument("--batch-size", type=int)
-    p.add_argument("--lr", type=float)
+    p.add_argument("--steps", type=positive_int)
+    p.add_argument("--batch-size", type=positive_int)
+    p.add_argument("--lr", type=positive_float)
     p.add_argument("--resume", action="store_true", help="continue from OUT/training_state")
     p.add_argument("--bf16", action="store_true", help="bf16 autocast")
     p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="TrainConfig / policy.* overrides")
