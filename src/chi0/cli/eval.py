@@ -80,7 +80,8 @@ def _run_sim(args: argparse.Namespace) -> int:
     config = SimTrialConfig(task=args.task, buffer=args.buffer, latency=args.latency, trials=args.trials,
                             seed=args.seed, variant=args.variant, init=args.init, obs=args.obs,
                             max_delta=args.max_delta, perturbations=_perturbations(args.perturbations),
-                            max_steps=args.max_steps, failure_state=args.failure_state)
+                            max_steps=args.max_steps, failure_state=args.failure_state,
+                            batch=1 if args.one_at_a_time else args.batch)
     result = run_sim_trials(args.policy, args.out, config)
     print(result["summary"])
     return 0
@@ -136,4 +137,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     sm.add_argument("--perturbations", default=None, help="JSON object (or file) of perturbation fields, e.g. '{\"slip_prob\": 0.01}' (docs/sim.md)")
     sm.add_argument("--failure-state", default=None, help="start every trial in this designed failure state")
     sm.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the task's)")
+    sm.add_argument("--batch", type=int, default=SimTrialConfig.batch,
+                    help="environments run in lockstep, one batched policy call per tick (default %(default)s)")
+    sm.add_argument("--one-at-a-time", action="store_true",
+                    help="run trials one after another (--batch 1): the same records, slower")
     sm.set_defaults(handler=_run_sim)

@@ -37,10 +37,12 @@ from chi0.utils import get_logger
 
 __all__ = [
     "LOSS_ERRORS",
+    "ChunkRequest",
     "EpisodeConfig",
     "LatencyEstimator",
     "PolicyUnavailable",
     "RunResult",
+    "SimulatedEpisode",
     "TickStep",
     "env_kwargs_for",
     "jitter_stats",
@@ -48,6 +50,7 @@ __all__ = [
     "run_episode",
     "run_simulated",
     "smoothness",
+    "start_episode",
 ]
 
 log = get_logger(__name__)
@@ -277,6 +280,91 @@ class TickStep:
         )
 
 
+@dataclass
+class ChunkRequest:
+    """What one episode asks the policy for at one tick (the arguments of `predict_chunk`)."""
+
+    observation: dict[str, Any]
+    prefix: np.ndarray | None
+    delay: int
+    indicator: str | None
+
+
+class SimulatedEpisode:
+    """One simulated-time episode as a state machine split at the policy call.
+
+    A tick is `begin_tick()` (land the chunk due now; return a `ChunkRequest` when the buffer wants
+    one and none is in flight), then `answer(chunk)` or `fail(exc)` for that request, then
+    `end_tick()` (execute one action through `TickStep`). `run_simulated` drives one of these with
+    `predict_chunk`; `chi0.eval.batched` drives many in lockstep and answers all their requests of a
+    tick with one batched policy call — the same code per episode, so both give the same actions.
+    """
+
+    def __init__(self, robot: Any, buffer: ActionBuffer, *, config: EpisodeConfig | None = None,
+                 safety: SafetyLayer | None = None, action_dim: int | None = None) -> None:
+        self.config = cfg = config or EpisodeConfig()
+        if cfg.delay < 0:
+            raise ValueError(f"delay: must be >= 0 ticks, got {cfg.delay}")
+        self.robot = robot
+        self.buffer = buffer
+        self.step = TickStep(robot, buffer, safety or SafetyLayer(), action_dim)
+        self.t = 0
+        self.finished = cfg.max_steps <= 0
+        self.requests = self.failures = 0
+        self._est = LatencyEstimator()
+        self._in_flight: tuple[int, int, np.ndarray] | None = None  # (due tick, observed tick, chunk)
+        self._next_request = 0
+        self._fresh = False
+        self._asking = False
+
+    def begin_tick(self) -> ChunkRequest | None:
+        """Land the chunk due at this tick; the request to make now, if any."""
+        cfg, buffer, t = self.config, self.buffer, self.t
+        if self._in_flight is not None and self._in_flight[0] <= t:
+            self._fresh |= self.step.land(self._in_flight[2], self._in_flight[1])
+            self._in_flight = None
+        if self._in_flight is None and t >= self._next_request and buffer.needs_chunk():
+            prefix = buffer.pending() if buffer.uses_prefix and len(buffer) else None
+            delay_est = self._est.delay_steps(1.0) if self._est.median_s is not None else cfg.delay
+            self.requests += 1
+            self._asking = True
+            return ChunkRequest(self.robot.observe(), prefix, delay_est, cfg.indicator)
+        return None
+
+    def answer(self, chunk: Any) -> None:
+        """The policy answered this tick's request: due now (delay 0) or `delay` ticks later."""
+        cfg, t = self.config, self.t
+        self._asking = False
+        self._est.add(cfg.delay)  # simulated round trip, in ticks
+        if cfg.request_every:
+            self._next_request = t + cfg.request_every
+        if cfg.delay == 0:
+            self._fresh |= self.step.land(chunk, self.buffer.t)
+        else:
+            self._in_flight = (t + cfg.delay, self.buffer.t, np.asarray(chunk))
+
+    def fail(self, exc: BaseException) -> None:
+        """The policy was unreachable for this tick's request: hold and retry after `retry_after`."""
+        self._asking = False
+        self.failures += 1
+        self._next_request = self.t + max(1, self.config.retry_after)
+        log.info("tick %d: policy unavailable (%s); holding and retrying", self.t, exc)
+
+    def end_tick(self) -> bool:
+        """Execute this tick's action; True once the episode is over (done or out of steps)."""
+        if self._asking:
+            raise RuntimeError(f"tick {self.t}: the request of this tick was neither answered nor failed")
+        self._fresh = self.step.act(self.buffer.pop(), self._fresh)
+        self.t += 1
+        if (self.config.stop_on_done and getattr(self.robot, "done", False)) or self.t >= self.config.max_steps:
+            self.finished = True
+        return self.finished
+
+    def result(self) -> RunResult:
+        return self.step.result(requests=self.requests, failures=self.failures,
+                                control_period=float(getattr(self.robot, "control_period", 0.02)))
+
+
 def run_simulated(
     policy: Any,
     robot: Any,
@@ -295,46 +383,29 @@ def run_simulated(
     it to kill and restart a server). `config.buffer` and `config.max_delta` are not read here:
     the caller passes the built `buffer` and `safety` (`run_episode` builds them from the config).
     """
-    cfg = config or EpisodeConfig()
-    if cfg.delay < 0:
-        raise ValueError(f"delay: must be >= 0 ticks, got {cfg.delay}")
-    safety = safety or SafetyLayer()
-    step = TickStep(robot, buffer, safety, getattr(getattr(policy, "metadata", None), "action_dim", None))
-    est = LatencyEstimator()
-    in_flight: tuple[int, int, np.ndarray] | None = None  # (due tick, observed tick, chunk)
-    next_request = 0
-    requests = failures = 0
-    fresh = False
-    for t in range(cfg.max_steps):
+    episode = SimulatedEpisode(robot, buffer, config=config, safety=safety, action_dim=policy_action_dim(policy))
+    while not episode.finished:
         if on_tick is not None:
-            on_tick(t)
-        if in_flight is not None and in_flight[0] <= t:
-            fresh |= step.land(in_flight[2], in_flight[1])
-            in_flight = None
-        if in_flight is None and t >= next_request and buffer.needs_chunk():
-            obs = robot.observe()
-            prefix = buffer.pending() if buffer.uses_prefix and len(buffer) else None
-            delay_est = est.delay_steps(1.0) if est.median_s is not None else cfg.delay
-            requests += 1
+            on_tick(episode.t)
+        request = episode.begin_tick()
+        if request is not None:
             try:
-                chunk = policy.predict_chunk(obs, prefix=prefix, delay=delay_est, indicator=cfg.indicator)
+                chunk = policy.predict_chunk(request.observation, prefix=request.prefix, delay=request.delay,
+                                             indicator=request.indicator)
             except LOSS_ERRORS as exc:
-                failures += 1
-                next_request = t + max(1, cfg.retry_after)
-                log.info("tick %d: policy unavailable (%s); holding and retrying", t, exc)
+                episode.fail(exc)
             else:
-                est.add(cfg.delay)  # simulated round trip, in ticks
-                if cfg.request_every:
-                    next_request = t + cfg.request_every
-                if cfg.delay == 0:
-                    fresh |= step.land(chunk, buffer.t)
-                else:
-                    in_flight = (t + cfg.delay, buffer.t, np.asarray(chunk))
-        fresh = step.act(buffer.pop(), fresh)
-        if cfg.stop_on_done and getattr(robot, "done", False):
-            break
-    return step.result(requests=requests, failures=failures,
-                       control_period=float(getattr(robot, "control_period", 0.02)))
+                episode.answer(chunk)
+        episode.end_tick()
+    return episode.result()
+
+
+def start_episode(policy: Any, robot: Any, config: EpisodeConfig | None = None) -> SimulatedEpisode:
+    """A `SimulatedEpisode` on an already reset `robot` with a fresh buffer and safety layer (as `run_episode`)."""
+    cfg = config or EpisodeConfig()
+    buffer = make_buffer(cfg.buffer, **cfg.buffer_params)
+    safety = robot_safety(robot, policy_action_dim(policy), cfg.max_delta)
+    return SimulatedEpisode(robot, buffer, config=cfg, safety=safety, action_dim=policy_action_dim(policy))
 
 
 def run_episode(policy: Any, robot: Any, config: EpisodeConfig | None = None, *,
@@ -344,7 +415,6 @@ def run_episode(policy: Any, robot: Any, config: EpisodeConfig | None = None, *,
     A fresh buffer and a fresh safety layer (no held action from an earlier episode) are built
     for every episode, so episodes with the same seeds execute the same actions in every job.
     """
-    cfg = config or EpisodeConfig()
-    buffer = make_buffer(cfg.buffer, **cfg.buffer_params)
-    safety = robot_safety(robot, policy_action_dim(policy), cfg.max_delta)
-    return run_simulated(policy, robot, buffer, config=cfg, safety=safety, on_tick=on_tick)
+    episode = start_episode(policy, robot, config)
+    return run_simulated(policy, robot, episode.buffer, config=episode.config, safety=episode.step.safety,
+                         on_tick=on_tick)

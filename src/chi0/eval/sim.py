@@ -1,8 +1,10 @@
 """Simulated trials: run a policy on the benchmark through a deploy buffer and write trial records.
 
-Each trial resets the benchmark env with seed `seed + i`, runs one `chi0.deploy.episode` episode
-in simulated time (the env advances `latency` control steps while the policy computes), and
-appends one `TrialRecord` as soon as it ends, so an interrupted run keeps its finished trials.
+Each trial resets a benchmark env with seed `seed + i` (and re-seeds a stochastic policy's
+sampling noise with it), runs one `chi0.deploy.episode` episode in simulated time (the env advances `latency` control steps while the policy computes), and
+appends one `TrialRecord` as soon as it and the trials before it end, so an interrupted run keeps
+its finished trials. By default `batch` envs run in lockstep with one batched policy call per tick
+(`chi0.eval.batched`); the records are the same as one trial at a time.
 `duration_s` is simulated time: executed control steps / control rate.
 
 Evaluation sits above deploy and sim in the layers (docs/DESIGN.md): it composes the simulator
@@ -19,9 +21,10 @@ from pathlib import Path
 from typing import Any
 
 from chi0.deploy.buffers import make_buffer
-from chi0.deploy.episode import EpisodeConfig, env_kwargs_for, run_episode
+from chi0.deploy.episode import EpisodeConfig, RunResult, env_kwargs_for, run_episode
 from chi0.deploy.jobs import load_any_policy
 from chi0.deploy.robot import SimRobot
+from chi0.eval.batched import run_lockstep
 from chi0.eval.records import TrialRecord, append_record
 from chi0.eval.rubrics import find_rubric
 from chi0.sim import MILESTONES, make_env
@@ -50,6 +53,9 @@ class SimTrialConfig:
     failure_state: str | None = None
     indicator: str | None = None
     request_every: int | None = None
+    batch: int = 32
+    """Environments run in lockstep, their chunk requests answered by one batched policy call
+    (`chi0.eval.batched`); 1 = one trial at a time (the same records, slower)."""
 
     @property
     def label(self) -> str:
@@ -73,14 +79,18 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
     """Run `config.trials` simulated trials and append their records to `out` (JSONL).
 
     `env`: an env already made with `chi0.sim.make_env` for `config.task` (the caller keeps
-    owning it, e.g. to drive an expert on the same env); by default one is made from `config`.
-    Returns the job result (also written to `<out stem>.result.json`) with the summary line.
+    owning it, e.g. to drive an expert on the same env); trials then run one at a time on it. By
+    default envs are made from `config`: `config.batch` of them in lockstep (`chi0.eval.batched`),
+    or one when `config.batch` is 1. Records are written in trial order either way and are the
+    same for the same seeds. Returns the job result (also written to `<out stem>.result.json`).
     """
     cfg = config or SimTrialConfig()
     if cfg.trials < 1:
         raise ValueError(f"trials: must be >= 1, got {cfg.trials}")
     if cfg.latency < 0:
         raise ValueError(f"latency: must be >= 0 control steps, got {cfg.latency}")
+    if cfg.batch < 1:
+        raise ValueError(f"batch: must be >= 1 environment (1 = one trial at a time), got {cfg.batch}")
     make_buffer(cfg.buffer)  # unknown buffer names fail before any env is built
     pol = open_policy(policy, seed=cfg.seed)
     _check_rubric(cfg.task)
@@ -93,41 +103,46 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
         env_kwargs["perturbations"] = cfg.perturbations
     if cfg.max_steps is not None:
         env_kwargs["max_steps"] = cfg.max_steps
-    own_env = env is None
-    if own_env:
-        env = make_env(cfg.task, **env_kwargs)
-    robot = SimRobot(cfg.task, env=env, seed=cfg.seed)
-    step_bound = cfg.max_steps or _env_step_limit(env) or 2000
+    n_envs = 1 if env is not None else min(cfg.batch, cfg.trials)
+    envs = [env] if env is not None else [make_env(cfg.task, **env_kwargs) for _ in range(n_envs)]
+    robots = [SimRobot(cfg.task, env=e, seed=cfg.seed) for e in envs]
+    step_bound = cfg.max_steps or _env_step_limit(envs[0]) or 2000
     out = Path(out)
     policy_name = type(policy).__name__ if hasattr(policy, "predict_chunk") else str(policy)
     records: list[TrialRecord] = []
     episode = cfg.episode(step_bound)
-    try:
-        for i in progress(range(cfg.trials), desc=f"eval sim {cfg.task} {cfg.label}", unit="trial"):
-            seed = cfg.seed + i
-            options = {"failure_state": cfg.failure_state} if cfg.failure_state else None
-            robot.reset(seed=seed, options=options)
-            result = run_episode(pol, robot, episode)  # fresh buffer and safety layer per trial
-            info = dict(result.info)
-            summary = result.summary()
-            extra = {"buffer": cfg.buffer, "latency": cfg.latency, "steps": result.steps, "init": cfg.init,
-                     "obs": env_kwargs.get("obs"), "policy": policy_name}
-            for key in ("mean_abs_jerk", "boundary_jump", "held_ticks", "requests"):
-                if key in summary and summary[key] == summary[key]:  # drop NaN
-                    extra[key] = summary[key]
-            if cfg.failure_state:
-                extra["failure_state"] = cfg.failure_state
-            score = info.get("score")
-            record = TrialRecord(
-                task=cfg.task, variant=cfg.label, success=bool(info.get("is_success", False)),
-                duration_s=float(result.steps * result.control_period), retries=int(info.get("retries", 0)),
-                milestones=list(dict.fromkeys(info.get("milestones", []))), seed=seed,
-                score=None if score is None else float(min(max(score, 0.0), 100.0)), extra=extra)
+    options = {"failure_state": cfg.failure_state} if cfg.failure_state else None
+    seeds = [cfg.seed + i for i in range(cfg.trials)]
+
+    def reset(robot: SimRobot, seed: int) -> None:
+        robot.reset(seed=seed, options=options)
+        reseed = getattr(pol, "reseed", None)
+        if callable(reseed):  # noise of trial i depends on its seed only, not on earlier trials
+            reseed(seed)
+
+    done: dict[int, TrialRecord] = {}
+    bar = progress(total=cfg.trials, desc=f"eval sim {cfg.task} {cfg.label}", unit="trial")
+
+    def finished(index: int, result: RunResult) -> None:
+        done[index] = _record(cfg, seeds[index], result, env_kwargs.get("obs"), policy_name)
+        bar.update(1)
+        while len(records) in done:  # append in trial order, each as soon as those before it are in
+            record = done.pop(len(records))
             append_record(out, record)
             records.append(record)
+
+    try:
+        if n_envs == 1:
+            for i, seed in enumerate(seeds):
+                reset(robots[0], seed)
+                finished(i, run_episode(pol, robots[0], episode))  # fresh buffer and safety layer per trial
+        else:
+            run_lockstep(pol, robots, seeds, episode, finished, reset=reset)
     finally:
-        if own_env:
-            robot.close()
+        bar.close()
+        if env is None:
+            for robot in robots:
+                robot.close()
     successes = sum(r.success for r in records)
     figures = {"trials": len(records), "successes": successes, "success_rate": 100.0 * successes / len(records),
                "mean_retries": sum(r.retries for r in records) / len(records),
@@ -137,6 +152,25 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
     write_result(result_path, "eval.sim", {"records": str(out), "config": asdict(cfg), **figures,
                                            "summary": line})
     return {"records": str(out), "result": str(result_path), **figures, "summary": line}
+
+
+def _record(cfg: SimTrialConfig, seed: int, result: RunResult, obs: str | None, policy_name: str) -> TrialRecord:
+    """The trial record of one finished episode (the same whichever runner ran it)."""
+    info = dict(result.info)
+    summary = result.summary()
+    extra = {"buffer": cfg.buffer, "latency": cfg.latency, "steps": result.steps, "init": cfg.init,
+             "obs": obs, "policy": policy_name}
+    for key in ("mean_abs_jerk", "boundary_jump", "held_ticks", "requests"):
+        if key in summary and summary[key] == summary[key]:  # drop NaN
+            extra[key] = summary[key]
+    if cfg.failure_state:
+        extra["failure_state"] = cfg.failure_state
+    score = info.get("score")
+    return TrialRecord(
+        task=cfg.task, variant=cfg.label, success=bool(info.get("is_success", False)),
+        duration_s=float(result.steps * result.control_period), retries=int(info.get("retries", 0)),
+        milestones=list(dict.fromkeys(info.get("milestones", []))), seed=seed,
+        score=None if score is None else float(min(max(score, 0.0), 100.0)), extra=extra)
 
 
 def _env_step_limit(env: Any) -> int | None:

@@ -8,6 +8,7 @@ first call instead of producing plausible garbage.
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -64,6 +65,18 @@ class FlowPolicyAdapter:
                    "num_steps": num_steps or cfg.num_steps, "tasks": list(cfg.tasks), "checkpoint": source},
         )
 
+    def reseed(self, seed: int) -> None:
+        """Restart the sampling noise from `seed`: a trial seeded this way draws the same noise
+        whichever trials ran before it in this process (shards, backends and reruns agree)."""
+        self._gen.manual_seed(int(seed))
+
+    def noise_stream(self, seed: int) -> torch.Generator:
+        """A private noise generator that draws what `reseed(seed)` then `predict_chunk` calls would:
+        batched trials give each environment one, so its chunk k gets the noise of (seed, k)."""
+        gen = torch.Generator(device="cpu")
+        gen.manual_seed(int(seed))
+        return gen
+
     @property
     def metadata(self) -> PolicyMetadata:
         return self._metadata
@@ -101,18 +114,61 @@ class FlowPolicyAdapter:
 
     def predict_chunk(self, observation: Observation, *, prefix: np.ndarray | None = None, delay: int = 0,
                       indicator: Indicator = None) -> np.ndarray:
+        return self.predict_chunks([observation], prefixes=[prefix], delays=[delay], indicator=indicator,
+                                   generators=[self._gen])[0]
+
+    def predict_chunks(self, observations: Sequence[Observation], *,
+                       prefixes: Sequence[np.ndarray | None] | None = None, delays: Sequence[int] | None = None,
+                       indicator: Indicator = None, generators: Sequence[torch.Generator] | None = None
+                       ) -> np.ndarray:
+        """Chunks `[B, H, A]` for B observations in batched model calls; row i equals `predict_chunk`
+        of observation i with prefix i and delay i drawing its noise from `generators[i]`.
+
+        Each row draws its own noise from its own generator (default: this adapter's, in row
+        order), so a row's chunk does not depend on which other rows share the call. Rows are
+        grouped by prefix length and delay (the sampler takes one of each per call); within a
+        group the model's per-row arithmetic is the same at every batch size (tests check it).
+        """
         cfg = self.model.config
-        batch = self.to_batch(observation)
+        n = len(observations)
+        prefixes = list(prefixes) if prefixes is not None else [None] * n
+        delays = list(delays) if delays is not None else [0] * n
+        gens = list(generators) if generators is not None else [self._gen] * n
+        if not (len(prefixes) == len(delays) == len(gens) == n):
+            raise ValueError(f"predict_chunks: {n} observations but {len(prefixes)} prefixes, {len(delays)} "
+                             f"delays and {len(gens)} generators")
         indicator = check_indicator(self.default_indicator if indicator is None else indicator)
-        pre = None if prefix is None else check_prefix(prefix, cfg.action_dim)
-        if pre is not None and len(pre) == 0:
-            pre = None
-        delay = check_delay(delay)
-        noise = torch.randn((1, cfg.chunk_length, cfg.action_dim), generator=self._gen) * self.noise_scale
-        chunk = self.model.sample(batch, noise=noise, num_steps=self.num_steps, indicator=indicator,
-                                  cfg_scale=self.cfg_scale if indicator is not None else None,
-                                  prefix=pre, delay=delay, rtc=self.rtc, max_guidance=self.max_guidance)
-        return chunk[0].detach().cpu().numpy().astype(np.float32)
+        groups: dict[tuple[int, int], list[int]] = {}
+        pres: list[np.ndarray | None] = []
+        noises: list[torch.Tensor] = []
+        rows_in = []
+        for i in range(n):
+            rows_in.append(self.to_batch(observations[i]))
+            pre = None if prefixes[i] is None else check_prefix(prefixes[i], cfg.action_dim)
+            if pre is not None and len(pre) == 0:
+                pre = None
+            d = check_delay(delays[i])
+            pres.append(pre)
+            noises.append(torch.randn((1, cfg.chunk_length, cfg.action_dim), generator=gens[i]) * self.noise_scale)
+            groups.setdefault((-1 if pre is None else len(pre), d), []).append(i)
+        out = np.empty((n, cfg.chunk_length, cfg.action_dim), dtype=np.float32)
+        for (plen, d), rows in groups.items():
+            batch = collate([rows_in[i] for i in rows])
+            prefix = None if plen < 0 else torch.from_numpy(np.stack([pres[i] for i in rows]))  # type: ignore[misc]
+            chunk = self.model.sample(batch, noise=torch.cat([noises[i] for i in rows]), num_steps=self.num_steps,
+                                      indicator=indicator, cfg_scale=self.cfg_scale if indicator is not None else None,
+                                      prefix=prefix, delay=d, rtc=self.rtc, max_guidance=self.max_guidance)
+            out[rows] = chunk.detach().cpu().numpy().astype(np.float32)
+        return out
+
+
+def collate(batches: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Batches of one from `FlowPolicyAdapter.to_batch` -> one batch (tensors stacked, task lists joined)."""
+    out: dict[str, Any] = {}
+    for key, first in batches[0].items():
+        out[key] = torch.cat([b[key] for b in batches]) if isinstance(first, torch.Tensor) else \
+            [v for b in batches for v in b[key]]
+    return out
 
 
 def load_policy(path: str | os.PathLike[str], *, device: str = "cpu", num_steps: int | None = None,

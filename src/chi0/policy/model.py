@@ -40,6 +40,27 @@ def _mlp(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(d_in, d_hidden), nn.SiLU(), nn.Linear(d_hidden, d_out))
 
 
+def rowwise(module: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """`module(x)` for a Linear or a Sequential of Linears and activations on `[B, D]`, with each
+    row's result independent of B.
+
+    A 2-D `Linear` is one GEMM whose kernel (and so its summation order) BLAS picks by the number
+    of rows, so a row of a batch of 40 differs from the same row alone at rounding level — and a
+    closed-loop trial amplifies that into a different trajectory. As a batch of B one-row
+    products (`bmm`), every row is computed by the same kernel whatever B is. Used by `sample`,
+    so batched trials equal one-at-a-time trials exactly; training keeps the plain GEMM.
+    """
+    if isinstance(module, nn.Sequential):
+        for layer in module:
+            x = rowwise(layer, x)
+        return x
+    if isinstance(module, nn.Linear) and x.dim() == 2:
+        w = module.weight.t()
+        out = torch.bmm(x[:, None, :], w.expand(x.shape[0], *w.shape))[:, 0]
+        return out if module.bias is None else out + module.bias
+    return module(x)
+
+
 def time_embedding(t: torch.Tensor, dim: int, min_period: float = 4e-3, max_period: float = 4.0) -> torch.Tensor:
     """π0's sine-cosine embedding of flow time `t` (any shape) -> `[..., dim]`."""
     half = dim // 2
@@ -55,6 +76,7 @@ class FlowMatchingPolicy(nn.Module):
     def __init__(self, config: PolicyConfig, stats: Mapping[str, Mapping[str, Any]] | None = None) -> None:
         super().__init__()
         self.config = cfg = config.validate()
+        self._rowwise = False  # True while sampling: per-row 2-D linears (see `rowwise`)
         d = cfg.dim
         self.state_norm = Normalizer(cfg.state_dim, cfg.norm_mode, cfg.norm_min_scale)
         self.action_norm = Normalizer(cfg.action_dim, cfg.norm_mode, cfg.norm_min_scale)
@@ -162,7 +184,8 @@ class FlowMatchingPolicy(nn.Module):
         """Observation tokens `[B, C, dim]` for the action expert."""
         state = self._state(batch)
         b = state.shape[0]
-        tokens = [self.state_proj(self.state_norm.normalize(state))]
+        lin = rowwise if self._rowwise else (lambda m, x: m(x))
+        tokens = [lin(self.state_proj, self.state_norm.normalize(state))]
         if self.env_proj is not None:
             if ENV_KEY not in batch:
                 raise KeyError(f"batch: missing {ENV_KEY!r} (the policy was built with env_state_dim="
@@ -170,7 +193,7 @@ class FlowMatchingPolicy(nn.Module):
             env = batch[ENV_KEY].to(self.device, torch.float32)
             if env.dim() == 3:
                 env = env[:, -1]
-            tokens.append(self.env_proj(self.env_norm.normalize(env)))  # type: ignore[union-attr]
+            tokens.append(lin(self.env_proj, self.env_norm.normalize(env)))  # type: ignore[arg-type,union-attr]
         for cam, enc in zip(self.config.cameras, self.image_encoders):
             if cam not in batch:
                 raise KeyError(f"batch: missing camera {cam!r}")
@@ -193,7 +216,8 @@ class FlowMatchingPolicy(nn.Module):
         te = time_embedding(t_tok, a.shape[-1]).to(a.dtype)
         tok = self.action_time_mlp(torch.cat([a, te], dim=-1)) + self.action_pos[: x_t.shape[1]]
         if self.ctx_to_actions is not None:
-            tok = tok + self.ctx_to_actions(context.flatten(1).to(tok.dtype))[:, None]
+            flat = context.flatten(1).to(tok.dtype)
+            tok = tok + (rowwise(self.ctx_to_actions, flat) if self._rowwise else self.ctx_to_actions(flat))[:, None]
         h = self.expert(torch.cat([context.to(tok.dtype), tok], dim=1))
         return self.action_out(self.out_norm(h[:, context.shape[1]:]))
 
@@ -267,6 +291,21 @@ class FlowMatchingPolicy(nn.Module):
     # ------------------------------------------------------------------ inference
     @torch.no_grad()
     def sample(self, batch: Mapping[str, Any], *, noise: torch.Tensor | None = None,
+               num_steps: int | None = None, indicator: str | None = None, cfg_scale: float | None = None,
+               prefix: torch.Tensor | np.ndarray | None = None, delay: int = 0, rtc: str = "auto",
+               max_guidance: float | None = None, schedule: str | None = None,
+               generator: torch.Generator | None = None) -> torch.Tensor:
+        """Sample raw action chunks `[B, H, A]` (see `_sample`); a row's chunk is the same at every
+        batch size for a state-only policy (2-D linears run per row, see `rowwise`)."""
+        self._rowwise = True
+        try:
+            return self._sample(batch, noise=noise, num_steps=num_steps, indicator=indicator, cfg_scale=cfg_scale,
+                                prefix=prefix, delay=delay, rtc=rtc, max_guidance=max_guidance, schedule=schedule,
+                                generator=generator)
+        finally:
+            self._rowwise = False
+
+    def _sample(self, batch: Mapping[str, Any], *, noise: torch.Tensor | None = None,
                num_steps: int | None = None, indicator: str | None = None, cfg_scale: float | None = None,
                prefix: torch.Tensor | np.ndarray | None = None, delay: int = 0, rtc: str = "auto",
                max_guidance: float | None = None, schedule: str | None = None,

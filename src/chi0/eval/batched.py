@@ -1,0 +1,129 @@
+"""Batched simulated trials: many environments in lockstep, one policy call per request tick.
+
+A trial's time goes into the policy: an asynchronous buffer asks for a chunk at every tick, and
+one small flow-matching call costs far more in per-call overhead than in arithmetic. So the
+trials of a run share the policy: a pool of environments (one `SimRobot` each) advances one tick
+at a time, and every environment that wants a chunk at that tick is answered by ONE batched call
+(`FlowPolicyAdapter.predict_chunks`). When a trial ends, its environment is reset to the next
+trial's seed and rejoins the pool, so the batch stays full until the last trials.
+
+Each environment runs its own `chi0.deploy.episode.SimulatedEpisode` — its own buffer, latency
+queue and safety layer, the same per-tick code as the one-at-a-time loop — and draws its
+sampling noise from its own generator seeded with the trial seed (`noise_stream(seed)`, what
+`reseed(seed)` gives the one-at-a-time loop). A row's chunk does not depend on which other rows
+share the call, so batched and one-at-a-time runs give the same records for the same seeds.
+
+Environments are stepped in-process: with state observations a MuJoCo step costs tens of
+microseconds, less than shipping an observation to a worker process and back, and the machine
+this targets has two cores (benchmarks/bench_eval.py measures the whole).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from chi0.deploy.episode import (
+    LOSS_ERRORS,
+    ChunkRequest,
+    EpisodeConfig,
+    RunResult,
+    SimulatedEpisode,
+    start_episode,
+)
+
+__all__ = ["answer_requests", "noise_streams", "run_lockstep"]
+
+Answer = np.ndarray | BaseException
+"""A chunk for a request, or the error (one of `LOSS_ERRORS`) that made the policy unreachable."""
+
+
+def noise_streams(policy: Any, seeds: Sequence[int]) -> list[Any] | None:
+    """One noise generator per trial seed when the policy can batch with private streams, else None."""
+    make = getattr(policy, "noise_stream", None)
+    if not callable(make) or not callable(getattr(policy, "predict_chunks", None)):
+        return None
+    return [make(s) for s in seeds]
+
+
+def answer_requests(policy: Any, requests: Sequence[ChunkRequest], streams: Sequence[Any] | None) -> list[Answer]:
+    """Answer every request of one tick: one `predict_chunks` call per indicator when the policy
+    batches (it always does with one indicator per run), else `predict_chunk` row by row."""
+    answers: list[Answer | None] = [None] * len(requests)
+    if streams is not None:
+        by_indicator: dict[Any, list[int]] = {}
+        for i, req in enumerate(requests):
+            by_indicator.setdefault(req.indicator, []).append(i)
+        for indicator, rows in by_indicator.items():
+            try:
+                chunks = policy.predict_chunks([requests[i].observation for i in rows],
+                                               prefixes=[requests[i].prefix for i in rows],
+                                               delays=[requests[i].delay for i in rows], indicator=indicator,
+                                               generators=[streams[i] for i in rows])
+            except LOSS_ERRORS as exc:
+                for i in rows:
+                    answers[i] = exc
+            else:
+                for i, chunk in zip(rows, chunks):
+                    answers[i] = chunk
+        return answers  # type: ignore[return-value]
+    for i, req in enumerate(requests):
+        try:
+            answers[i] = np.asarray(policy.predict_chunk(req.observation, prefix=req.prefix, delay=req.delay,
+                                                         indicator=req.indicator))
+        except LOSS_ERRORS as exc:
+            answers[i] = exc
+    return answers  # type: ignore[return-value]
+
+
+def run_lockstep(policy: Any, robots: Sequence[Any], seeds: Sequence[int], config: EpisodeConfig,
+                 on_result: Callable[[int, RunResult], None], *,
+                 reset: Callable[[Any, int], None]) -> None:
+    """Run one episode per seed on a pool of `robots`, all advancing one tick at a time.
+
+    `reset(robot, seed)` prepares a robot for the trial with that seed (the env reset); each
+    finished trial is handed to `on_result(index, result)` in the order trials finish. A robot
+    whose trial ended takes the next seed at once, so up to `len(robots)` trials share each call.
+    """
+    if not robots:
+        raise ValueError("run_lockstep: needs at least one robot")
+    queue = list(enumerate(seeds))[::-1]  # pop() takes the lowest index first
+    slots: list[tuple[int, SimulatedEpisode, Any] | None] = [None] * len(robots)
+
+    def start(slot: int) -> None:
+        if not queue:
+            slots[slot] = None
+            return
+        index, seed = queue.pop()
+        reset(robots[slot], seed)
+        streams = noise_streams(policy, [seed])
+        slots[slot] = (index, start_episode(policy, robots[slot], config), None if streams is None else streams[0])
+        if slots[slot][1].finished:  # max_steps 0: nothing to run
+            on_result(index, slots[slot][1].result())  # type: ignore[index]
+            start(slot)
+
+    for slot in range(len(robots)):
+        start(slot)
+    batched = noise_streams(policy, []) is not None
+    while any(s is not None for s in slots):
+        live = [s for s in range(len(slots)) if slots[s] is not None]
+        asks: list[tuple[int, ChunkRequest]] = []
+        for s in live:
+            request = slots[s][1].begin_tick()  # type: ignore[index]
+            if request is not None:
+                asks.append((s, request))
+        if asks:
+            streams = [slots[s][2] for s, _ in asks] if batched else None  # type: ignore[index]
+            for (s, _), answer in zip(asks, answer_requests(policy, [r for _, r in asks], streams)):
+                episode = slots[s][1]  # type: ignore[index]
+                if isinstance(answer, BaseException):
+                    episode.fail(answer)
+                else:
+                    episode.answer(answer)
+        for s in live:
+            index, episode, _ = slots[s]  # type: ignore[misc]
+            if episode.end_tick():
+                on_result(index, episode.result())
+                start(s)

@@ -1,0 +1,160 @@
+"""Batched trials: one policy call per tick for many envs, and the same records as one trial at a time."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from chi0.eval.records import read_records  # noqa: E402
+from chi0.eval.sim import SimTrialConfig, run_sim_trials  # noqa: E402
+from chi0.policy import FlowMatchingPolicy, PolicyConfig  # noqa: E402
+from chi0.policy.adapter import FlowPolicyAdapter  # noqa: E402
+
+DIM = 14
+
+
+def _stats() -> dict:
+    ones = np.ones(DIM, np.float32)
+    return {key: {"mean": 0 * ones, "std": ones, "min": -ones, "max": ones, "q01": -ones, "q99": ones}
+            for key in ("observation.state", "action")}
+
+
+def _adapter(*, advantage: bool = False, cfg_scale: float | None = None, train_rtc: int = 0,
+             chunk: int = 50, seed: int = 0) -> FlowPolicyAdapter:
+    """An untrained (seeded) flow policy at the default width: its chunks are noisy and state-dependent,
+    so any difference in noise or arithmetic shows up in the executed trajectory."""
+    torch.manual_seed(seed)
+    cfg = PolicyConfig(state_dim=DIM, action_dim=DIM, chunk_length=chunk, advantage_conditioned=advantage,
+                       train_rtc_max_delay=train_rtc, num_steps=4)
+    model = FlowMatchingPolicy(cfg, stats=_stats())
+    return FlowPolicyAdapter(model, seed=seed, cfg_scale=cfg_scale,
+                             default_indicator="positive" if advantage else None)
+
+
+@pytest.mark.parametrize("case", ["plain", "rtc_guidance", "rtc_training", "cfg", "cfg_rtc"])
+def test_each_row_of_a_batched_call_equals_a_batch_of_one(case: str) -> None:
+    policy = _adapter(advantage=case.startswith("cfg"), cfg_scale=1.7 if case.startswith("cfg") else None,
+                      train_rtc=6 if case == "rtc_training" else 0)
+    rng = np.random.default_rng(1)
+    n = 13
+    obs = [{"observation.state": rng.standard_normal(DIM).astype(np.float32), "task": "transfer"} for _ in range(n)]
+    rtc = "rtc" in case
+    # mixed prefix lengths and delays: rows are grouped, and each group must still be exact
+    prefixes = [rng.standard_normal((20 + i % 3, DIM)).astype(np.float32) if rtc else None for i in range(n)]
+    delays = [(i % 2) * 4 if rtc else 0 for i in range(n)]
+    alone = np.stack([policy.predict_chunks([obs[i]], prefixes=[prefixes[i]], delays=[delays[i]],
+                                            generators=[policy.noise_stream(100 + i)])[0] for i in range(n)])
+    for size in (2, 5, n):
+        batched = np.concatenate([
+            policy.predict_chunks(obs[j:j + size], prefixes=prefixes[j:j + size], delays=delays[j:j + size],
+                                  generators=[policy.noise_stream(100 + i) for i in range(j, min(j + size, n))])
+            for j in range(0, n, size)])
+        np.testing.assert_array_equal(batched, alone)  # exactly, not approximately
+    # the row noise is the trial's own: another seed gives another chunk
+    other = policy.predict_chunks([obs[0]], prefixes=[prefixes[0]], delays=[delays[0]],
+                                  generators=[policy.noise_stream(999)])[0]
+    assert not np.array_equal(other, alone[0])
+
+
+def test_predict_chunk_after_reseed_draws_the_trials_stream() -> None:
+    policy = _adapter()
+    ob = {"observation.state": np.zeros(DIM, np.float32), "task": "transfer"}
+    policy.reseed(7)
+    seq = [policy.predict_chunk(ob) for _ in range(3)]
+    gen = policy.noise_stream(7)
+    for chunk in seq:  # chunk k of trial seed 7 gets the k-th draw of stream 7, in either path
+        np.testing.assert_array_equal(policy.predict_chunks([ob], generators=[gen])[0], chunk)
+
+
+def _records(path: Path) -> list[dict]:
+    return [asdict(r) for r in read_records(path)]
+
+
+SIM = pytest.importorskip("chi0.sim")
+
+# every buffer with latency (RTC prefixes, in-flight chunks), and the blocking and default ones without
+CASES = [(b, 3) for b in ("sync", "naive_async", "smoothing", "smoothing+rtc", "rtc", "temporal_ensembling",
+                          "aggregate")] + [("sync", 0), ("smoothing", 0)]
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize(("buffer", "latency"), CASES)
+def test_batched_and_one_at_a_time_trials_give_the_same_records(tmp_path: Path, buffer: str, latency: int) -> None:
+    policy = _adapter(chunk=12)
+    cfg = dict(task="transfer_cube", buffer=buffer, latency=latency, trials=5, seed=11, max_steps=30)
+    # 5 trials on 2 envs: envs are reset to the next seed mid-run, the pool refills
+    run_sim_trials(policy, tmp_path / "batched.jsonl", SimTrialConfig(batch=2, **cfg))
+    run_sim_trials(policy, tmp_path / "single.jsonl", SimTrialConfig(batch=1, **cfg))
+    batched, single = _records(tmp_path / "batched.jsonl"), _records(tmp_path / "single.jsonl")
+    assert [r["seed"] for r in batched] == [11, 12, 13, 14, 15]
+    assert batched == single
+    # the trials did differ from one another (noise and start states are per trial)
+    assert len({r["extra"]["mean_abs_jerk"] for r in batched}) > 1
+
+
+@pytest.mark.sim
+def test_cfg_and_rtc_guided_trials_are_the_same_batched(tmp_path: Path) -> None:
+    policy = _adapter(advantage=True, cfg_scale=1.5, chunk=12)
+    cfg = dict(task="transfer_cube", buffer="smoothing+rtc", latency=4, trials=4, seed=3, max_steps=30)
+    run_sim_trials(policy, tmp_path / "b.jsonl", SimTrialConfig(batch=4, **cfg))
+    run_sim_trials(policy, tmp_path / "s.jsonl", SimTrialConfig(batch=1, **cfg))
+    assert _records(tmp_path / "b.jsonl") == _records(tmp_path / "s.jsonl")
+
+
+class CountingPolicy:
+    """Wraps an adapter and counts batched calls and their sizes."""
+
+    def __init__(self, inner: FlowPolicyAdapter) -> None:
+        self.inner = inner
+        self.metadata = inner.metadata
+        self.sizes: list[int] = []
+
+    def reseed(self, seed: int) -> None:
+        self.inner.reseed(seed)
+
+    def noise_stream(self, seed: int):
+        return self.inner.noise_stream(seed)
+
+    def predict_chunk(self, observation, **kw):
+        self.sizes.append(1)
+        return self.inner.predict_chunk(observation, **kw)
+
+    def predict_chunks(self, observations, **kw):
+        self.sizes.append(len(observations))
+        return self.inner.predict_chunks(observations, **kw)
+
+
+@pytest.mark.sim
+def test_one_policy_call_per_request_tick(tmp_path: Path) -> None:
+    policy = CountingPolicy(_adapter(chunk=12))
+    cfg = SimTrialConfig(task="transfer_cube", buffer="smoothing", latency=0, trials=4, seed=0, max_steps=20, batch=4)
+    run_sim_trials(policy, tmp_path / "r.jsonl", cfg)
+    # smoothing asks at every tick: 20 ticks, each one call with all four envs
+    assert policy.sizes == [4] * 20
+    assert all(r.extra["requests"] == 20 for r in read_records(tmp_path / "r.jsonl"))
+
+
+def test_batch_zero_is_rejected(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="batch"):
+        run_sim_trials("unused", tmp_path / "r.jsonl", SimTrialConfig(batch=0))
+
+
+@pytest.mark.sim
+def test_cli_batched_default_and_one_at_a_time_flag_agree(tmp_path: Path) -> None:
+    from chi0.cli.main import main
+    from chi0.policy import save_checkpoint
+
+    save_checkpoint(_adapter(chunk=10).model, tmp_path / "ckpt")
+    common = ["eval", "sim", "--policy", str(tmp_path / "ckpt"), "--buffer", "smoothing", "--latency", "2",
+              "--trials", "3", "--max-steps", "20", "--seed", "5"]
+    assert main([*common, "--batch", "2", "--out", str(tmp_path / "b.jsonl")]) == 0
+    assert main([*common, "--one-at-a-time", "--out", str(tmp_path / "s.jsonl")]) == 0
+    assert json.loads((tmp_path / "b.result.json").read_text())["config"]["batch"] == 2
+    assert json.loads((tmp_path / "s.result.json").read_text())["config"]["batch"] == 1
+    assert _records(tmp_path / "b.jsonl") == _records(tmp_path / "s.jsonl")
