@@ -5,7 +5,9 @@ Both runners evaluate the same policy (the recipe's default `PolicyConfig`, untr
 seeded 0: speed depends on the architecture, not on the weights) with the same settings (the
 recipe's evaluation: smoothing buffer, injected delay 8 ticks, a request every 10 ticks, state
 observations, the task's episode limit) in this process. Rounds interleave the two runners, so a
-machine shared with other work slows both alike; `speedup` is the ratio of total trials/s.
+machine shared with other work slows both alike; `speedup` is the ratio of total trials/s (wall
+clock), `speedup_cpu_time` the same ratio in this process's CPU time (what contention from other
+processes does not inflate; with one torch thread the two agree on an idle machine).
 The records of the trials both runners ran (the first `--sequential-trials` seeds) are compared
 too, and `same_records` says whether they are identical.
 
@@ -65,6 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     base = dict(task=args.task, buffer=args.buffer, latency=args.latency, seed=0, obs="state",
                 request_every=args.request_every or None, max_steps=args.max_steps)
     times = {"batched": 0.0, "sequential": 0.0}
+    cpu = {"batched": 0.0, "sequential": 0.0}
     counts = {"batched": 0, "sequential": 0}
     steps = {"batched": 0, "sequential": 0}
     same = True
@@ -75,9 +78,10 @@ def main(argv: list[str] | None = None) -> int:
                 n = args.batch if mode == "batched" else args.sequential_trials
                 cfg = SimTrialConfig(trials=n, batch=args.batch if mode == "batched" else 1, **base)
                 out = Path(tmp) / f"{mode}-{r}.jsonl"
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 run_sim_trials(policy, out, cfg)
                 times[mode] += time.perf_counter() - t0
+                cpu[mode] += time.process_time() - c0
                 counts[mode] += n
                 steps[mode] += sum(int(rec.extra["steps"]) for rec in read_records(out))
             k = args.sequential_trials
@@ -85,6 +89,7 @@ def main(argv: list[str] | None = None) -> int:
             single = [asdict(x) for x in read_records(Path(tmp) / f"sequential-{r}.jsonl")]
             same &= batched == single[: len(batched)]
     rate = {m: counts[m] / times[m] for m in times}
+    cpu_rate = {m: counts[m] / cpu[m] for m in cpu}
     line = {
         "bench": "eval",
         "task": args.task, "buffer": args.buffer, "latency": args.latency,
@@ -94,6 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         "batched_trials_per_s": round(rate["batched"], 4),
         "sequential_trials_per_s": round(rate["sequential"], 4),
         "speedup": round(rate["batched"] / rate["sequential"], 2),
+        "speedup_cpu_time": round(cpu_rate["batched"] / cpu_rate["sequential"], 2),
         "target_speedup": 10.0,
         "same_records": bool(same),
     }

@@ -5,11 +5,11 @@ from __future__ import annotations
 import argparse
 import json
 
+from chi0.cli.perturb import add_perturb, parse_perturb
 from chi0.eval.records import log_trial
 from chi0.eval.report import report_from_files
 from chi0.eval.rubrics import RubricSet, builtin_rubrics, load_rubric
 from chi0.eval.sim import SimTrialConfig, run_sim_trials
-from chi0.utils import read_json
 
 
 def _bool(text: str) -> bool:
@@ -64,23 +64,12 @@ def _run_rubrics(args: argparse.Namespace) -> int:
     return 0
 
 
-def _perturbations(text: str | None) -> dict | None:
-    """`--perturbations`: a JSON object, or a path to a JSON file holding one."""
-    if not text:
-        return None
-    from pathlib import Path
-
-    data = json.loads(text) if text.lstrip().startswith("{") else read_json(Path(text))
-    if not isinstance(data, dict):
-        raise ValueError(f"--perturbations: expected a JSON object of perturbation fields, got {text!r}")
-    return data
-
-
 def _run_sim(args: argparse.Namespace) -> int:
     config = SimTrialConfig(task=args.task, buffer=args.buffer, latency=args.latency, trials=args.trials,
                             seed=args.seed, variant=args.variant, init=args.init, obs=args.obs,
-                            max_delta=args.max_delta, perturbations=_perturbations(args.perturbations),
-                            max_steps=args.max_steps, failure_state=args.failure_state,
+                            max_delta=args.max_delta, perturbations=parse_perturb(args.perturb),
+                            max_steps=args.max_steps, failure_state=args.failure_state, video=args.video,
+                            indicator=args.indicator, cfg_scale=args.cfg_scale,
                             batch=1 if args.one_at_a_time else args.batch)
     result = run_sim_trials(args.policy, args.out, config)
     print(result["summary"])
@@ -123,7 +112,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     sm = g.add_parser("sim", help="run simulated trials of a policy and append trial records")
     sm.add_argument("--policy", required=True, help="chi0 checkpoint folder or ws://HOST:PORT policy server")
     sm.add_argument("--task", default="transfer_cube")
-    sm.add_argument("--buffer", default="smoothing", help="action buffer strategy (chi0.deploy.make_buffer)")
+    from chi0.deploy.buffers import BUFFERS
+
+    sm.add_argument("--buffer", default="smoothing", metavar="NAME",
+                    help=f"action buffer: {' | '.join(BUFFERS)} (aggregate:FN picks the aggregate function; "
+                         "default: %(default)s)")
     sm.add_argument("--latency", type=int, default=0, help="injected inference delay in control steps")
     sm.add_argument("--trials", type=int, default=10)
     sm.add_argument("--out", required=True, help="JSONL trial record file to append to")
@@ -134,11 +127,17 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="observation mode (default: what the policy consumes)")
     sm.add_argument("--max-delta", type=float, default=0.2,
                     help="safety: largest joint change per control tick (as chi0 deploy)")
-    sm.add_argument("--perturbations", default=None, help="JSON object (or file) of perturbation fields, e.g. '{\"slip_prob\": 0.01}' (docs/sim.md)")
+    add_perturb(sm, "--perturbations")
     sm.add_argument("--failure-state", default=None, help="start every trial in this designed failure state")
     sm.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the task's)")
     sm.add_argument("--batch", type=int, default=SimTrialConfig.batch,
                     help="environments run in lockstep, one batched policy call per tick (default %(default)s)")
     sm.add_argument("--one-at-a-time", action="store_true",
                     help="run trials one after another (--batch 1): the same records, slower")
+    sm.add_argument("--indicator", choices=("positive", "negative", "none"), default=None,
+                    help="advantage indicator (default: positive for an advantage-conditioned checkpoint, else none)")
+    sm.add_argument("--cfg-scale", type=float, default=None, metavar="W",
+                    help="classifier-free guidance weight for an advantage-conditioned checkpoint (default: none)")
+    sm.add_argument("--video", type=int, default=0, metavar="K",
+                    help="render the first K trials to MP4 files beside --out (default 0: none)")
     sm.set_defaults(handler=_run_sim)

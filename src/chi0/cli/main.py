@@ -1,13 +1,15 @@
 """`chi0` entry point: collects subcommand groups from `chi0.cli.<group>` modules.
 
-Each group module defines `register(subparsers)`; a group whose module is absent is
-simply not offered, so `chi0 --help` lists only commands that exist.
+Each group module defines `register(subparsers)`; a group whose module (or an optional
+third-party dependency of it, e.g. mujoco for `sim`) is absent is simply not offered, so
+`chi0 --help` lists only commands that work in this install.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from collections.abc import Sequence
 
@@ -25,15 +27,24 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"chi0 {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    missing: list[str] = []
     for name in GROUPS:
         module_name = f"chi0.cli.{name}"
+        before = (dict(sub._name_parser_map), list(sub._choices_actions))
         try:
-            module = importlib.import_module(module_name)
+            importlib.import_module(module_name).register(sub)
         except ModuleNotFoundError as exc:
-            if exc.name == module_name:
-                continue  # group not built (yet): do not advertise it
-            raise
-        module.register(sub)
+            if exc.name != module_name and not (exc.name and not exc.name.startswith("chi0")):
+                raise
+            # group not built (yet), or its optional dependency (e.g. mujoco for `sim`) is not
+            # installed here: do not advertise it (and drop what it registered before failing)
+            sub._name_parser_map.clear()
+            sub._name_parser_map.update(before[0])
+            sub._choices_actions[:] = before[1]
+            if exc.name != module_name:
+                missing.append(f"{name} (needs {exc.name.split('.')[0]})")
+    if missing:
+        parser.epilog = f"not available in this install: {', '.join(missing)}"
     return parser
 
 
@@ -47,10 +58,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0 if args.command is None else 2
     try:
         code = handler(args)
+        sys.stdout.flush()  # a closed pipe (`chi0 data info DS | head`) surfaces here, inside the try
+    except BrokenPipeError:
+        # The reader went away: stop quietly, as `head` and friends expect (no traceback at exit either).
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 141  # 128 + SIGPIPE, what a shell reports for a command killed by a closed pipe
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-    except (ValueError, FileNotFoundError, FileExistsError, KeyError) as exc:
+    except (ValueError, FileNotFoundError, FileExistsError, KeyError, PermissionError) as exc:
         # Library errors already name the file/key/shape; show them without a traceback.
         print(f"chi0: error: {exc}", file=sys.stderr)
         return 1

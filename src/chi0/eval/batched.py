@@ -79,39 +79,40 @@ def answer_requests(policy: Any, requests: Sequence[ChunkRequest], streams: Sequ
 
 
 def run_lockstep(policy: Any, robots: Sequence[Any], seeds: Sequence[int], config: EpisodeConfig,
-                 on_result: Callable[[int, RunResult], None], *,
-                 reset: Callable[[Any, int], None]) -> None:
+                 on_result: Callable[[int, RunResult], None], *, reset: Callable[[Any, int], Any]) -> None:
     """Run one episode per seed on a pool of `robots`, all advancing one tick at a time.
 
-    `reset(robot, seed)` prepares a robot for the trial with that seed (the env reset); each
-    finished trial is handed to `on_result(index, result)` in the order trials finish. A robot
-    whose trial ended takes the next seed at once, so up to `len(robots)` trials share each call.
+    `reset(robot, index)` prepares a pool robot for trial `index` (the env reset with
+    `seeds[index]`) and returns the robot that trial runs on (the same one, or a wrapper such as
+    a video recorder); each finished trial is handed to `on_result(index, result)` in the order
+    trials finish. A robot whose trial ended takes the next trial at once, so up to `len(robots)`
+    trials share each policy call.
     """
     if not robots:
         raise ValueError("run_lockstep: needs at least one robot")
-    queue = list(enumerate(seeds))[::-1]  # pop() takes the lowest index first
+    queue = list(range(len(seeds)))[::-1]  # pop() takes the lowest index first
     slots: list[tuple[int, SimulatedEpisode, Any] | None] = [None] * len(robots)
+    batched = noise_streams(policy, []) is not None
 
     def start(slot: int) -> None:
-        if not queue:
-            slots[slot] = None
-            return
-        index, seed = queue.pop()
-        reset(robots[slot], seed)
-        streams = noise_streams(policy, [seed])
-        slots[slot] = (index, start_episode(policy, robots[slot], config), None if streams is None else streams[0])
-        if slots[slot][1].finished:  # max_steps 0: nothing to run
-            on_result(index, slots[slot][1].result())  # type: ignore[index]
-            start(slot)
+        while queue:
+            index = queue.pop()
+            robot = reset(robots[slot], index)
+            episode = start_episode(policy, robot, config)
+            if not episode.finished:
+                streams = noise_streams(policy, [seeds[index]]) if batched else None
+                slots[slot] = (index, episode, None if streams is None else streams[0])
+                return
+            on_result(index, episode.result())  # max_steps 0: nothing to run
+        slots[slot] = None
 
     for slot in range(len(robots)):
         start(slot)
-    batched = noise_streams(policy, []) is not None
     while any(s is not None for s in slots):
-        live = [s for s in range(len(slots)) if slots[s] is not None]
+        live = [(s, slot) for s, slot in enumerate(slots) if slot is not None]
         asks: list[tuple[int, ChunkRequest]] = []
-        for s in live:
-            request = slots[s][1].begin_tick()  # type: ignore[index]
+        for s, (_, episode, _) in live:
+            request = episode.begin_tick()
             if request is not None:
                 asks.append((s, request))
         if asks:
@@ -122,8 +123,7 @@ def run_lockstep(policy: Any, robots: Sequence[Any], seeds: Sequence[int], confi
                     episode.fail(answer)
                 else:
                     episode.answer(answer)
-        for s in live:
-            index, episode, _ = slots[s]  # type: ignore[misc]
+        for s, (index, episode, _) in live:
             if episode.end_tick():
                 on_result(index, episode.result())
                 start(s)

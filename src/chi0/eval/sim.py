@@ -1,8 +1,8 @@
 """Simulated trials: run a policy on the benchmark through a deploy buffer and write trial records.
 
 Each trial resets a benchmark env with seed `seed + i` (and re-seeds a stochastic policy's
-sampling noise with it), runs one `chi0.deploy.episode` episode in simulated time (the env advances `latency` control steps while the policy computes), and
-appends one `TrialRecord` as soon as it and the trials before it end, so an interrupted run keeps
+sampling noise with it), runs one `chi0.deploy.episode` episode in simulated time (the env
+advances `latency` control steps while the policy computes), and appends one `TrialRecord` as soon as it and the trials before it end, so an interrupted run keeps
 its finished trials. By default `batch` envs run in lockstep with one batched policy call per tick
 (`chi0.eval.batched`); the records are the same as one trial at a time.
 `duration_s` is simulated time: executed control steps / control rate.
@@ -16,17 +16,20 @@ the recipe or the CLI, so it never imports evaluation itself.
 from __future__ import annotations
 
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from chi0.deploy.buffers import make_buffer
 from chi0.deploy.episode import EpisodeConfig, RunResult, env_kwargs_for, run_episode
+from chi0.deploy.indicator import check_cfg_scale, resolve_indicator
 from chi0.deploy.jobs import load_any_policy
 from chi0.deploy.robot import SimRobot
+from chi0.deploy.ticks import env_step_limit
 from chi0.eval.batched import run_lockstep
 from chi0.eval.records import TrialRecord, append_record
 from chi0.eval.rubrics import find_rubric
+from chi0.eval.video import RecordingRobot, video_path
 from chi0.sim import MILESTONES, make_env
 from chi0.utils import get_logger, progress, summary_line, write_result
 
@@ -53,6 +56,10 @@ class SimTrialConfig:
     failure_state: str | None = None
     indicator: str | None = None
     request_every: int | None = None
+    cfg_scale: float | None = None
+    """Classifier-free guidance weight β for advantage-conditioned policies (None: plain conditioning)."""
+    video: int = 0
+    """Render the first `video` trials to MP4 files beside the records (chi0.eval.video)."""
     batch: int = 32
     """Environments run in lockstep, their chunk requests answered by one batched policy call
     (`chi0.eval.batched`); 1 = one trial at a time (the same records, slower)."""
@@ -67,11 +74,13 @@ class SimTrialConfig:
                              request_every=self.request_every, max_delta=self.max_delta)
 
 
-def open_policy(spec: str | os.PathLike[str] | Any, *, seed: int | None = None) -> Any:
+def open_policy(spec: str | os.PathLike[str] | Any, *, seed: int | None = None, cfg_scale: float | None = None
+                ) -> Any:
     """A `Policy` from a checkpoint folder, a `ws://` server URL, or an object that already is one."""
     if hasattr(spec, "predict_chunk"):
         return spec
-    return load_any_policy(str(spec), seed=seed)
+    check_cfg_scale(str(spec), cfg_scale)
+    return load_any_policy(str(spec), seed=seed, **({"cfg_scale": cfg_scale} if cfg_scale is not None else {}))
 
 
 def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[str],
@@ -89,10 +98,14 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
         raise ValueError(f"trials: must be >= 1, got {cfg.trials}")
     if cfg.latency < 0:
         raise ValueError(f"latency: must be >= 0 control steps, got {cfg.latency}")
+    if cfg.video < 0:
+        raise ValueError(f"video: must be >= 0 trials, got {cfg.video}")
     if cfg.batch < 1:
         raise ValueError(f"batch: must be >= 1 environment (1 = one trial at a time), got {cfg.batch}")
     make_buffer(cfg.buffer)  # unknown buffer names fail before any env is built
-    pol = open_policy(policy, seed=cfg.seed)
+    pol = open_policy(policy, seed=cfg.seed, cfg_scale=cfg.cfg_scale)
+    indicator, note = resolve_indicator(pol, cfg.indicator)
+    print(f"eval sim: {note}", flush=True)
     _check_rubric(cfg.task)
 
     env_kwargs: dict[str, Any] = dict(env_kwargs_for(pol))
@@ -106,25 +119,32 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
     n_envs = 1 if env is not None else min(cfg.batch, cfg.trials)
     envs = [env] if env is not None else [make_env(cfg.task, **env_kwargs) for _ in range(n_envs)]
     robots = [SimRobot(cfg.task, env=e, seed=cfg.seed) for e in envs]
-    step_bound = cfg.max_steps or _env_step_limit(envs[0]) or 2000
+    step_bound = cfg.max_steps or env_step_limit(envs[0]) or 2000
     out = Path(out)
     policy_name = type(policy).__name__ if hasattr(policy, "predict_chunk") else str(policy)
     records: list[TrialRecord] = []
-    episode = cfg.episode(step_bound)
+    episode = replace(cfg.episode(step_bound), indicator=indicator)
     options = {"failure_state": cfg.failure_state} if cfg.failure_state else None
     seeds = [cfg.seed + i for i in range(cfg.trials)]
+    filming: dict[int, RecordingRobot] = {}
 
-    def reset(robot: SimRobot, seed: int) -> None:
-        robot.reset(seed=seed, options=options)
+    def reset(robot: SimRobot, index: int) -> Any:
+        trial_robot: Any = robot
+        if index < cfg.video:
+            trial_robot = filming[index] = RecordingRobot(robot, video_path(out, cfg.label, seeds[index]))
+        trial_robot.reset(seed=seeds[index], options=options)
         reseed = getattr(pol, "reseed", None)
         if callable(reseed):  # noise of trial i depends on its seed only, not on earlier trials
-            reseed(seed)
+            reseed(seeds[index])
+        return trial_robot
 
     done: dict[int, TrialRecord] = {}
     bar = progress(total=cfg.trials, desc=f"eval sim {cfg.task} {cfg.label}", unit="trial")
 
     def finished(index: int, result: RunResult) -> None:
-        done[index] = _record(cfg, seeds[index], result, env_kwargs.get("obs"), policy_name)
+        video = filming.pop(index).finish() if index in filming else None
+        done[index] = _record(cfg, seeds[index], result, obs=env_kwargs.get("obs"), policy_name=policy_name,
+                              indicator=indicator, video=video)
         bar.update(1)
         while len(records) in done:  # append in trial order, each as soon as those before it are in
             record = done.pop(len(records))
@@ -133,13 +153,14 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
 
     try:
         if n_envs == 1:
-            for i, seed in enumerate(seeds):
-                reset(robots[0], seed)
-                finished(i, run_episode(pol, robots[0], episode))  # fresh buffer and safety layer per trial
+            for i in range(cfg.trials):
+                finished(i, run_episode(pol, reset(robots[0], i), episode))  # fresh buffer and safety layer
         else:
             run_lockstep(pol, robots, seeds, episode, finished, reset=reset)
     finally:
         bar.close()
+        for recorder in filming.values():  # trials that did not finish leave no half video
+            recorder.abort()
         if env is None:
             for robot in robots:
                 robot.close()
@@ -154,31 +175,26 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
     return {"records": str(out), "result": str(result_path), **figures, "summary": line}
 
 
-def _record(cfg: SimTrialConfig, seed: int, result: RunResult, obs: str | None, policy_name: str) -> TrialRecord:
+def _record(cfg: SimTrialConfig, seed: int, result: RunResult, *, obs: str | None, policy_name: str,
+            indicator: str | None, video: Path | None) -> TrialRecord:
     """The trial record of one finished episode (the same whichever runner ran it)."""
     info = dict(result.info)
     summary = result.summary()
     extra = {"buffer": cfg.buffer, "latency": cfg.latency, "steps": result.steps, "init": cfg.init,
-             "obs": obs, "policy": policy_name}
+             "indicator": indicator or "none", "obs": obs, "policy": policy_name}
     for key in ("mean_abs_jerk", "boundary_jump", "held_ticks", "requests"):
         if key in summary and summary[key] == summary[key]:  # drop NaN
             extra[key] = summary[key]
     if cfg.failure_state:
         extra["failure_state"] = cfg.failure_state
+    if video is not None:
+        extra["video"] = str(video)
     score = info.get("score")
     return TrialRecord(
         task=cfg.task, variant=cfg.label, success=bool(info.get("is_success", False)),
         duration_s=float(result.steps * result.control_period), retries=int(info.get("retries", 0)),
         milestones=list(dict.fromkeys(info.get("milestones", []))), seed=seed,
         score=None if score is None else float(min(max(score, 0.0), 100.0)), extra=extra)
-
-
-def _env_step_limit(env: Any) -> int | None:
-    spec = getattr(env, "spec", None)
-    limit = getattr(spec, "max_episode_steps", None) if spec is not None else None
-    if limit is None:
-        limit = getattr(getattr(env, "unwrapped", env), "max_steps", None)
-    return int(limit) if isinstance(limit, int) and limit > 0 else None
 
 
 def _check_rubric(task: str) -> None:

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from chi0.keys import ENV_KEY, STATE_KEY, camera_name
+from chi0.keys import ENV_KEY, STATE_KEY, camera_name, split_task
 from chi0.policy.checkpoint import load_checkpoint
 from chi0.policy.model import FlowMatchingPolicy
 from chi0.policy.protocol import (
@@ -26,7 +26,10 @@ from chi0.policy.protocol import (
     check_indicator,
     check_prefix,
 )
+from chi0.utils import get_logger
 from chi0.utils.images import image_to_tensor
+
+log = get_logger(__name__)
 
 
 class FlowPolicyAdapter:
@@ -108,9 +111,30 @@ class FlowPolicyAdapter:
             if img.shape != (h, w, c):
                 raise ValueError(f"observation {cam!r}: expected uint8 HWC shape {(h, w, c)}, got {img.shape}")
             batch[cam] = image_to_tensor(img)[None]
-        task = observation.get("task", "")
-        batch["task"] = [str(task)]
+        batch["task"] = [self.task_of(observation)]
         return batch
+
+    def task_of(self, observation: Observation) -> str:
+        """The prompt for this observation. Without a `task`, a checkpoint trained on one task uses that task
+        (said once) and one trained on several refuses; a task the checkpoint never saw is warned about once.
+        Never a silent fall-back to a prompt the policy was not trained on (such as the empty one)."""
+        trained = [t for t in self.model.config.tasks if t]
+        task = str(observation.get("task") or "")
+        if not task:
+            if len(trained) > 1:
+                raise KeyError(f"observation: missing 'task'; checkpoint {self.source or '?'} was trained on "
+                               f"{len(trained)} tasks {trained}: name one")
+            if trained:
+                if not getattr(self, "_said_default", False):
+                    log.info("observation has no 'task': using the checkpoint's training task %r", trained[0])
+                    self._said_default = True
+                return trained[0]
+            return task
+        if trained and split_task(task)[0] not in trained and not getattr(self, "_said_unknown", False):
+            log.warning("task %r is not one checkpoint %s was trained on (%s); its prompt is outside the "
+                        "training distribution", task, self.source or "?", trained)
+            self._said_unknown = True
+        return task
 
     def predict_chunk(self, observation: Observation, *, prefix: np.ndarray | None = None, delay: int = 0,
                       indicator: Indicator = None) -> np.ndarray:
