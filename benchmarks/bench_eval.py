@@ -18,6 +18,7 @@ too, and `same_records` says whether they are identical.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -79,7 +80,8 @@ def main(argv: list[str] | None = None) -> int:
                 cfg = SimTrialConfig(trials=n, batch=args.batch if mode == "batched" else 1, **base)
                 out = Path(tmp) / f"{mode}-{r}.jsonl"
                 t0, c0 = time.perf_counter(), time.process_time()
-                run_sim_trials(policy, out, cfg)
+                with contextlib.redirect_stdout(sys.stderr):  # stdout carries the one JSON line only
+                    run_sim_trials(policy, out, cfg)
                 times[mode] += time.perf_counter() - t0
                 cpu[mode] += time.process_time() - c0
                 counts[mode] += n

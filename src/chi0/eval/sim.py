@@ -26,7 +26,7 @@ from chi0.deploy.indicator import check_cfg_scale, resolve_indicator
 from chi0.deploy.jobs import load_any_policy
 from chi0.deploy.robot import SimRobot
 from chi0.deploy.ticks import env_step_limit
-from chi0.eval.batched import run_lockstep
+from chi0.eval.batched import noise_streams, run_lockstep
 from chi0.eval.records import TrialRecord, append_record
 from chi0.eval.rubrics import find_rubric
 from chi0.eval.video import RecordingRobot, video_path
@@ -89,8 +89,8 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
 
     `env`: an env already made with `chi0.sim.make_env` for `config.task` (the caller keeps
     owning it, e.g. to drive an expert on the same env); trials then run one at a time on it. By
-    default envs are made from `config`: `config.batch` of them in lockstep (`chi0.eval.batched`),
-    or one when `config.batch` is 1. Records are written in trial order either way and are the
+    default envs are made from `config`: `config.batch` of them in lockstep (`chi0.eval.batched`)
+    when the policy batches (`predict_chunks` with per-trial `noise_stream`s), else one. Records are written in trial order either way and are the
     same for the same seeds. Returns the job result (also written to `<out stem>.result.json`).
     """
     cfg = config or SimTrialConfig()
@@ -116,7 +116,10 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
         env_kwargs["perturbations"] = cfg.perturbations
     if cfg.max_steps is not None:
         env_kwargs["max_steps"] = cfg.max_steps
-    n_envs = 1 if env is not None else min(cfg.batch, cfg.trials)
+    # lockstep only pays with a policy that answers many rows in one call (a ws:// server or a
+    # scripted policy is asked row by row anyway, and its noise, if any, is not per trial)
+    can_batch = noise_streams(pol, []) is not None
+    n_envs = 1 if env is not None or not can_batch else min(cfg.batch, cfg.trials)
     envs = [env] if env is not None else [make_env(cfg.task, **env_kwargs) for _ in range(n_envs)]
     robots = [SimRobot(cfg.task, env=e, seed=cfg.seed) for e in envs]
     step_bound = cfg.max_steps or env_step_limit(envs[0]) or 2000
