@@ -13,9 +13,10 @@ sampling noise from its own generator seeded with the trial seed (`noise_stream(
 `reseed(seed)` gives the one-at-a-time loop). A row's chunk does not depend on which other rows
 share the call, so batched and one-at-a-time runs give the same records for the same seeds.
 
-Environments are stepped in-process: with state observations a MuJoCo step costs tens of
-microseconds, less than shipping an observation to a worker process and back, and the machine
-this targets has two cores (benchmarks/bench_eval.py measures the whole).
+Environments are stepped in-process, one after another: on the 2-core machines this targets,
+worker processes would compete with the batched policy call for the same cores, so they could at
+best halve the simulator's part (about 1 ms per control step); benchmarks/bench_eval.py measures
+the whole and docs/eval.md says where the time goes.
 """
 
 from __future__ import annotations
