@@ -40,6 +40,7 @@ __all__ = [
     "ChunkRequest",
     "EpisodeConfig",
     "LatencyEstimator",
+    "OutageTracker",
     "PolicyUnavailable",
     "RunResult",
     "SimulatedEpisode",
@@ -80,7 +81,9 @@ class EpisodeConfig:
     request_every: int | None = None
     """Ticks between requests (the inference rate); None = back-to-back, as soon as one returns."""
     retry_after: int = 5
-    """Ticks to wait after a failed request before trying again."""
+    """Ticks to wait after a failed request before trying again (doubling per further failure)."""
+    retry_max: int = 80
+    """Longest wait between retries during an outage, in ticks."""
     indicator: str | None = None
     stop_on_done: bool = True
     max_delta: float | None = 0.2
@@ -122,6 +125,8 @@ class RunResult:
     control_period: float = 0.02
     tick_times: np.ndarray | None = None  # wall-clock mode: perf_counter at each tick
     latencies_s: list[float] = field(default_factory=list)
+    outages: int = 0  # streaks of failed requests (policy unavailable)
+    reconnects: int = 0  # outages that ended with a successful request
 
     @property
     def steps(self) -> int:
@@ -135,6 +140,9 @@ class RunResult:
             "chunks_integrated": self.chunks_integrated,
             "chunks_ignored": self.chunks_ignored,
             "held_ticks": int(self.held.sum()),
+            "outages": self.outages,
+            "reconnects": self.reconnects,
+            "dropped_chunks": self.chunks_ignored + int(self.safety.get("chunks_rejected", 0)),
             **self.safety,
             **smoothness(self.actions, self.boundaries, self.control_period),
         }
@@ -174,6 +182,32 @@ def jitter_stats(tick_times: np.ndarray, period: float) -> dict[str, float]:
         "jitter_max_ms": float(jit.max()),
         "rate_hz": float(1.0 / dt.mean()),
     }
+
+
+class OutageTracker:
+    """Counts outages (streaks of failed requests) and reconnects, and spaces retries with backoff.
+
+    The first retry waits `base`, each further consecutive failure doubles the wait up to `cap`; a
+    successful request ends the outage (a reconnect) and resets the wait. Units are the caller's
+    (ticks in simulated time, seconds on the wall clock).
+    """
+
+    def __init__(self, base: float, cap: float) -> None:
+        self.base, self.cap = base, max(cap, base)
+        self.outages = self.reconnects = self.streak = 0
+
+    def failed(self) -> float:
+        """Record a failed request; return how long to wait before the next try."""
+        if self.streak == 0:
+            self.outages += 1
+        self.streak += 1
+        return min(self.cap, self.base * 2 ** (self.streak - 1))
+
+    def succeeded(self) -> None:
+        if self.streak:
+            self.reconnects += 1
+            log.info("policy back after %d failed request(s)", self.streak)
+        self.streak = 0
 
 
 def robot_safety(robot: Any, action_dim: int | None, max_delta: float | None) -> SafetyLayer:
@@ -221,14 +255,31 @@ class TickStep:
         self.actions: list[np.ndarray] = []
         self.held: list[bool] = []
         self.boundaries: list[int] = []
+        self._start_safety_at_robot()
+
+    def _start_safety_at_robot(self) -> None:
+        """Rate-limit the first action from where the robot stands (when its state is a joint vector
+        of the action's size), not from nowhere: a first chunk far away must not be one jump."""
+        if self.safety.last_safe is not None or self.safety.config.max_delta is None or self.action_dim is None:
+            return
+        state = self.robot.observe().get(STATE_KEY)
+        if state is not None and np.size(state) == self.action_dim:
+            self.safety.start_from(state)
 
     def land(self, chunk: Any, obs_step: int) -> bool:
+        """Check `chunk` and integrate it; a chunk the safety layer drops or the buffer refuses (e.g.
+        another length for temporal ensembling) is counted, never an exception in the loop."""
         ok = self.safety.check_chunk(chunk)
         if ok is None:
             log.warning("tick %d: chunk dropped by the safety layer (non-finite or wrong shape)", self.buffer.t)
             return False
         before = self.buffer.integrated
-        self.buffer.integrate(ok, obs_step=obs_step)
+        try:
+            self.buffer.integrate(ok, obs_step=obs_step)
+        except ValueError as exc:
+            self.buffer.ignored += 1
+            log.warning("tick %d: chunk refused by the %s buffer: %s", self.buffer.t, self.buffer.name, exc)
+            return False
         return self.buffer.integrated > before
 
     def _hold_action(self) -> np.ndarray | None:
@@ -312,7 +363,8 @@ class SimulatedEpisode:
         self.finished = cfg.max_steps <= 0
         self.requests = self.failures = 0
         self._est = LatencyEstimator()
-        self._in_flight: tuple[int, int, np.ndarray] | None = None  # (due tick, observed tick, chunk)
+        self._outage = OutageTracker(max(1, cfg.retry_after), max(1, cfg.retry_max))
+        self._in_flight: tuple[int, int, Any] | None = None  # (due tick, observed tick, chunk)
         self._next_request = 0
         self._fresh = False
         self._asking = False
@@ -335,20 +387,22 @@ class SimulatedEpisode:
         """The policy answered this tick's request: due now (delay 0) or `delay` ticks later."""
         cfg, t = self.config, self.t
         self._asking = False
+        self._outage.succeeded()
         self._est.add(cfg.delay)  # simulated round trip, in ticks
         if cfg.request_every:
             self._next_request = t + cfg.request_every
         if cfg.delay == 0:
             self._fresh |= self.step.land(chunk, self.buffer.t)
         else:
-            self._in_flight = (t + cfg.delay, self.buffer.t, np.asarray(chunk))
+            self._in_flight = (t + cfg.delay, self.buffer.t, chunk)  # checked when it lands
 
     def fail(self, exc: BaseException) -> None:
-        """The policy was unreachable for this tick's request: hold and retry after `retry_after`."""
+        """The policy was unreachable for this tick's request: hold, retry with backoff (`OutageTracker`)."""
         self._asking = False
         self.failures += 1
-        self._next_request = self.t + max(1, self.config.retry_after)
-        log.info("tick %d: policy unavailable (%s); holding and retrying", self.t, exc)
+        wait = int(self._outage.failed())
+        self._next_request = self.t + wait
+        log.info("tick %d: policy unavailable (%s); holding, retrying in %d ticks", self.t, exc, wait)
 
     def end_tick(self) -> bool:
         """Execute this tick's action; True once the episode is over (done or out of steps)."""
@@ -362,7 +416,8 @@ class SimulatedEpisode:
 
     def result(self) -> RunResult:
         return self.step.result(requests=self.requests, failures=self.failures,
-                                control_period=float(getattr(self.robot, "control_period", 0.02)))
+                                control_period=float(getattr(self.robot, "control_period", 0.02)),
+                                outages=self._outage.outages, reconnects=self._outage.reconnects)
 
 
 def run_simulated(
@@ -403,9 +458,13 @@ def run_simulated(
 def start_episode(policy: Any, robot: Any, config: EpisodeConfig | None = None) -> SimulatedEpisode:
     """A `SimulatedEpisode` on an already reset `robot` with a fresh buffer and safety layer (as `run_episode`)."""
     cfg = config or EpisodeConfig()
-    buffer = make_buffer(cfg.buffer, **cfg.buffer_params)
-    safety = robot_safety(robot, policy_action_dim(policy), cfg.max_delta)
+    buffer, safety = _fresh_buffer_and_safety(policy, robot, cfg)
     return SimulatedEpisode(robot, buffer, config=cfg, safety=safety, action_dim=policy_action_dim(policy))
+
+
+def _fresh_buffer_and_safety(policy: Any, robot: Any, cfg: EpisodeConfig) -> tuple[ActionBuffer, SafetyLayer]:
+    """A new buffer of the configured strategy and a safety layer with no held action."""
+    return make_buffer(cfg.buffer, **cfg.buffer_params), robot_safety(robot, policy_action_dim(policy), cfg.max_delta)
 
 
 def run_episode(policy: Any, robot: Any, config: EpisodeConfig | None = None, *,
@@ -415,6 +474,6 @@ def run_episode(policy: Any, robot: Any, config: EpisodeConfig | None = None, *,
     A fresh buffer and a fresh safety layer (no held action from an earlier episode) are built
     for every episode, so episodes with the same seeds execute the same actions in every job.
     """
-    episode = start_episode(policy, robot, config)
-    return run_simulated(policy, robot, episode.buffer, config=episode.config, safety=episode.step.safety,
-                         on_tick=on_tick)
+    cfg = config or EpisodeConfig()
+    buffer, safety = _fresh_buffer_and_safety(policy, robot, cfg)
+    return run_simulated(policy, robot, buffer, config=cfg, safety=safety, on_tick=on_tick)
