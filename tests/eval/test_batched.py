@@ -99,6 +99,17 @@ def test_batched_and_one_at_a_time_trials_give_the_same_records(tmp_path: Path, 
 
 
 @pytest.mark.sim
+def test_perturbed_long_horizon_trials_are_the_same_batched(tmp_path: Path) -> None:
+    """Slips and action noise draw from each env's own per-episode stream: lockstep must not mix them."""
+    policy = _adapter(chunk=12)
+    cfg = dict(task="handover_bin", buffer="smoothing", latency=4, trials=4, seed=2, max_steps=40,
+               perturbations={"slip_prob": 0.2, "action_noise": 0.05})
+    run_sim_trials(policy, tmp_path / "b.jsonl", SimTrialConfig(batch=3, **cfg))
+    run_sim_trials(policy, tmp_path / "s.jsonl", SimTrialConfig(batch=1, **cfg))
+    assert _records(tmp_path / "b.jsonl") == _records(tmp_path / "s.jsonl")
+
+
+@pytest.mark.sim
 def test_cfg_and_rtc_guided_trials_are_the_same_batched(tmp_path: Path) -> None:
     policy = _adapter(advantage=True, cfg_scale=1.5, chunk=12)
     cfg = dict(task="transfer_cube", buffer="smoothing+rtc", latency=4, trials=4, seed=3, max_steps=30)
