@@ -62,6 +62,24 @@ def test_each_row_of_a_batched_call_equals_a_batch_of_one(case: str) -> None:
     assert not np.array_equal(other, alone[0])
 
 
+def _pixel_adapter() -> FlowPolicyAdapter:
+    torch.manual_seed(0)
+    cfg = PolicyConfig(state_dim=DIM, action_dim=DIM, chunk_length=12, cameras=["observation.images.top"],
+                       image_shape=[3, 48, 64], num_steps=3)
+    return FlowPolicyAdapter(FlowMatchingPolicy(cfg, stats=_stats()), seed=0)
+
+
+def test_a_camera_policy_row_is_the_same_in_any_batch() -> None:
+    """oneDNN convolutions differ by batch size at rounding level: images are encoded one at a time."""
+    policy = _pixel_adapter()
+    rng = np.random.default_rng(0)
+    obs = [{"observation.state": rng.standard_normal(DIM).astype(np.float32), "task": "transfer",
+            "observation.images.top": rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)} for _ in range(9)]
+    alone = np.stack([policy.predict_chunks([o], generators=[policy.noise_stream(i)])[0] for i, o in enumerate(obs)])
+    batched = policy.predict_chunks(obs, generators=[policy.noise_stream(i) for i in range(9)])
+    np.testing.assert_array_equal(batched, alone)
+
+
 def test_predict_chunk_after_reseed_draws_the_trials_stream() -> None:
     policy = _adapter()
     ob = {"observation.state": np.zeros(DIM, np.float32), "task": "transfer"}
@@ -107,6 +125,17 @@ def test_perturbed_long_horizon_trials_are_the_same_batched(tmp_path: Path) -> N
     run_sim_trials(policy, tmp_path / "b.jsonl", SimTrialConfig(batch=3, **cfg))
     run_sim_trials(policy, tmp_path / "s.jsonl", SimTrialConfig(batch=1, **cfg))
     assert _records(tmp_path / "b.jsonl") == _records(tmp_path / "s.jsonl")
+
+
+@pytest.mark.sim
+def test_pixel_trials_are_the_same_batched(tmp_path: Path) -> None:
+    policy = _pixel_adapter()
+    cfg = dict(task="transfer_cube", buffer="smoothing", latency=2, trials=3, seed=4, max_steps=15)
+    run_sim_trials(policy, tmp_path / "b.jsonl", SimTrialConfig(batch=3, **cfg))
+    run_sim_trials(policy, tmp_path / "s.jsonl", SimTrialConfig(batch=1, **cfg))
+    batched = _records(tmp_path / "b.jsonl")
+    assert batched[0]["extra"]["obs"] == "pixels"
+    assert batched == _records(tmp_path / "s.jsonl")
 
 
 @pytest.mark.sim

@@ -37,10 +37,14 @@ class SmallCNN(nn.Module):
         # mean and max pooling keep both "how much" and "where the strongest response is"
         self.proj = nn.Linear(2 * c_in, dim)
 
-    def forward(self, img: torch.Tensor) -> torch.Tensor:
+    def pooled(self, img: torch.Tensor) -> torch.Tensor:
+        """The pooled conv features `[B, 2C]` that `proj` maps to the token (split out so sampling
+        can run `proj` per row, see `chi0.policy.model.rowwise`)."""
         f = self.net(img * 2.0 - 1.0)
-        pooled = torch.cat([f.mean(dim=(2, 3)), f.amax(dim=(2, 3))], dim=-1)
-        return self.proj(pooled)
+        return torch.cat([f.mean(dim=(2, 3)), f.amax(dim=(2, 3))], dim=-1)
+
+    def forward(self, img: torch.Tensor) -> torch.Tensor:
+        return self.proj(self.pooled(img))
 
 
 class _BasicBlock(nn.Module):

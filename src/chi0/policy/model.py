@@ -61,6 +61,12 @@ def rowwise(module: nn.Module, x: torch.Tensor) -> torch.Tensor:
     return module(x)
 
 
+def per_image(fn: Any, img: torch.Tensor) -> torch.Tensor:
+    """`fn(img)` one image at a time: oneDNN picks convolution kernels by batch size too, so an
+    image's features must be computed alone to be the same in a batch of one and of many."""
+    return torch.cat([fn(img[i : i + 1]) for i in range(img.shape[0])])
+
+
 def time_embedding(t: torch.Tensor, dim: int, min_period: float = 4e-3, max_period: float = 4.0) -> torch.Tensor:
     """π0's sine-cosine embedding of flow time `t` (any shape) -> `[..., dim]`."""
     half = dim // 2
@@ -202,8 +208,10 @@ class FlowMatchingPolicy(nn.Module):
                 img = img[:, -1]
             if self.backbone is not None:
                 with torch.set_grad_enabled(torch.is_grad_enabled() and not self.config.freeze_backbone):
-                    feat = self.backbone(img)
-                tokens.append(enc(feat))
+                    feat = per_image(self.backbone, img) if self._rowwise else self.backbone(img)
+                tokens.append(lin(enc, feat))
+            elif self._rowwise and isinstance(enc, SmallCNN):
+                tokens.append(rowwise(enc.proj, per_image(enc.pooled, img)))
             else:
                 tokens.append(enc(img))
         tokens.append(self.task_emb(self._task_ids(batch, b)))
@@ -296,7 +304,7 @@ class FlowMatchingPolicy(nn.Module):
                max_guidance: float | None = None, schedule: str | None = None,
                generator: torch.Generator | None = None) -> torch.Tensor:
         """Sample raw action chunks `[B, H, A]` (see `_sample`); a row's chunk is the same at every
-        batch size for a state-only policy (2-D linears run per row, see `rowwise`)."""
+        batch size (2-D linears run per row, see `rowwise`; image encoders per image, `per_image`)."""
         self._rowwise = True
         try:
             return self._sample(batch, noise=noise, num_steps=num_steps, indicator=indicator, cfg_scale=cfg_scale,
