@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import statistics
 import tempfile
@@ -111,11 +112,31 @@ def _serve_subprocess(ckpt: Path):
     raise RuntimeError("chi0 serve did not start")
 
 
-def bench_jitter(policy, ckpt: Path, ticks: int) -> dict:
-    def loop(pol, realtime: int | None = None) -> dict:
+class _BusyCore:
+    """Another process keeping one core busy (a camera driver, a logger...) while the loop runs."""
+
+    def __enter__(self):
+        import subprocess
+        import sys
+
+        self.proc = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+        time.sleep(0.5)
+        return self
+
+    def __exit__(self, *exc):
+        self.proc.kill()
+        self.proc.wait()
+
+
+def bench_jitter(policy, ckpt: Path, ticks: int, load: str, realtime: bool) -> dict:
+    """p50/p99/max period jitter at 100 Hz: no inference (baseline), in-process thread, child process
+    (`chi0 deploy`'s default) and a `chi0 serve` subprocess, without and/or with a busy core."""
+    from chi0.deploy.inference_process import ProcessPolicy, ProcessPolicyConfig
+
+    def loop(pol, rt_prio: int | None = None) -> dict:
         robot = KinematicRobot(np.zeros(A, np.float32), control_rate_hz=100)
         rt = AsyncRuntime(pol, robot, make_buffer("smoothing"), safety=SafetyLayer(SafetyConfig(max_delta=None)),
-                          realtime_priority=realtime)
+                          realtime_priority=rt_prio)
         res = rt.run(max_steps=ticks)
         s = res.summary()
         return {k: s.get(k) for k in ("jitter_p50_ms", "jitter_p99_ms", "jitter_max_ms", "rate_hz", "requests",
@@ -127,15 +148,25 @@ def bench_jitter(policy, ckpt: Path, ticks: int) -> dict:
         def predict_chunk(self, *a, **k):
             raise ConnectionError("idle")
 
-    out = {"jitter_no_inference": loop(Idle()), "jitter_inprocess_inference": loop(policy),
-           "jitter_inprocess_inference_realtime": loop(policy, realtime=10)}
+    child = ProcessPolicy(ProcessPolicyConfig(checkpoint=str(ckpt)))
     proc, port = _serve_subprocess(ckpt)
+    client = WebsocketPolicy(f"ws://127.0.0.1:{port}")
+    out: dict = {}
     try:
-        client = WebsocketPolicy(f"ws://127.0.0.1:{port}")
-        out["jitter_websocket_inference"] = loop(client)
-        out["jitter_websocket_inference_realtime"] = loop(client, realtime=10)
-        client.close()
+        for loaded in {"both": (False, True), "on": (True,), "off": (False,)}[load]:
+            suffix = "_load" if loaded else ""
+            ctx = _BusyCore() if loaded else contextlib.nullcontext()
+            with ctx:
+                out["jitter_no_inference" + suffix] = loop(Idle())
+                out["jitter_inprocess" + suffix] = loop(policy)
+                out["jitter_child_process" + suffix] = loop(child)
+                out["jitter_serve" + suffix] = loop(client)
+                if realtime:
+                    out["jitter_inprocess_realtime" + suffix] = loop(policy, rt_prio=10)
+                    out["jitter_serve_realtime" + suffix] = loop(client, rt_prio=10)
     finally:
+        client.close()
+        child.close()
         proc.terminate()
         proc.wait(10)
     return out
@@ -206,13 +237,20 @@ def bench_roundtrip(reps: int) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer repetitions (smoke run)")
+    ap.add_argument("--load", choices=("both", "on", "off"), default="both",
+                    help="jitter runs with another process keeping one core busy: both (default), on, off")
+    ap.add_argument("--realtime", action="store_true", help="also run in-process and serve at SCHED_FIFO 10")
+    ap.add_argument("--only-jitter", action="store_true", help="skip the integrate and round-trip figures")
     args = ap.parse_args()
     figures: dict = {"bench": "deploy"}
-    figures.update(bench_integrate(300 if args.quick else 3000))
+    if not args.only_jitter:
+        figures.update(bench_integrate(300 if args.quick else 3000))
     with tempfile.TemporaryDirectory() as tmp:
         policy = tiny_policy(Path(tmp) / "ckpt")
-        figures.update(bench_jitter(policy, Path(tmp) / "ckpt", 200 if args.quick else 1000))
-    figures.update(bench_roundtrip(20 if args.quick else 200))
+        figures.update(bench_jitter(policy, Path(tmp) / "ckpt", 200 if args.quick else 1000, args.load,
+                                    args.realtime))
+    if not args.only_jitter:
+        figures.update(bench_roundtrip(20 if args.quick else 200))
     print(json.dumps(figures))
 
 

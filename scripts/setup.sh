@@ -41,8 +41,9 @@ if ! $VENV/bin/python -c "import torch, sys; sys.exit(torch.__version__.split('+
   echo "setup: installing torch==$TORCH_VERSION"
   $VENV/bin/pip install -q "torch==$TORCH_VERSION"
 fi
-echo "setup: installing chi0[sim,dev]"
-$VENV/bin/pip install -q -e '.[sim,dev]' "torch==$TORCH_VERSION"
+echo "setup: installing chi0[sim,dev,piper]"
+# piper: AgileX piper_sdk + python-can, so the Piper driver's tests run against the fake firmware.
+$VENV/bin/pip install -q -e '.[sim,dev,piper]' "torch==$TORCH_VERSION"
 # openpi-client pins numpy<2 but works with numpy 2; install it beside its other requirements.
 $VENV/bin/pip install -q --no-deps "openpi-client==0.1.2"
 echo "$want" > "$STAMP"

@@ -36,18 +36,26 @@ def _run(args: argparse.Namespace) -> int:
         return 0
     from chi0.deploy.jobs import DeployConfig, run_deploy
 
-    run_deploy(DeployConfig(
+    result = run_deploy(DeployConfig(
         policy=args.policy, robot=args.robot, buffer=args.buffer, buffer_params=_params(args.buffer_param),
         latency=args.latency, rate=args.rate, steps=args.steps, episodes=args.episodes, seed=args.seed,
         max_delta=args.max_delta, api_key=args.api_key, obs_format=args.obs_format, indicator=args.indicator,
-        inference_rate=args.inference_rate, realtime_priority=args.realtime_priority, out=args.out))
-    return 0
+        inference_rate=args.inference_rate, realtime_priority=args.realtime_priority, out=args.out,
+        inference=args.inference, on_inference_death=args.on_inference_death, cameras=args.camera))
+    return 3 if result.get("stopped") else 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("deploy", help="run a policy on a robot through an action buffer (sim or wall clock)")
     p.add_argument("--policy", required=True, help="chi0 checkpoint folder or ws://HOST:PORT")
-    p.add_argument("--robot", default="sim:transfer_cube", help="sim:<task>")
+    p.add_argument("--robot", default="sim:transfer_cube",
+                   help="sim:<task> | kinematic:<dim> | piper:left=CAN_L,right=CAN_R[,interface=socketcan]")
+    p.add_argument("--camera", default=None, metavar="NAME=DEVICE,...",
+                   help="real robots: cameras, e.g. top=/dev/video0,wrist=/dev/video2 (fake = synthetic frames)")
+    p.add_argument("--inference", choices=("process", "thread"), default="process",
+                   help="wall clock, checkpoint folder: infer in a child process (default) or a thread")
+    p.add_argument("--on-inference-death", choices=("restart", "exit"), default="restart",
+                   help="when the inference process dies: the robot holds, then restart it or stop the run")
     p.add_argument("--buffer", default="smoothing",
                    help="sync | naive_async | temporal_ensembling | aggregate[:fn] | smoothing | rtc | smoothing+rtc")
     p.add_argument("--buffer-param", action="append", default=[], metavar="KEY=VALUE",

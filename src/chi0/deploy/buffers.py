@@ -130,6 +130,11 @@ class ActionBuffer(abc.ABC):
         """Whether the loop should request a new chunk now (asynchronous buffers: always)."""
         return True
 
+    def clear(self) -> None:
+        """Drop the pending actions but keep the clock: the policy that planned them was lost."""
+        self._buf = self._buf[:0]
+        self._i = 0
+
     def reset(self) -> None:
         """Forget everything (a new episode)."""
         self.__init__(**self.params())  # type: ignore[misc]
@@ -307,6 +312,10 @@ class TemporalEnsemblingBuffer(ActionBuffer):
         self._chunks = np.concatenate([chunks, arr[None]])
         self._starts = np.append(starts, start)
         self.integrated += 1
+
+    def clear(self) -> None:
+        if self._chunks is not None:
+            self._chunks, self._starts = self._chunks[:0], self._starts[:0]
 
     def __len__(self) -> int:
         if self._chunks is None or self._starts.size == 0:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -10,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from chi0.deploy.buffers import make_buffer
-from chi0.deploy.robot import SimRobot, make_robot
+from chi0.deploy.robot import make_robot
 from chi0.deploy.runtime import AsyncRuntime, RunResult, SimRunConfig, run_simulated
 from chi0.deploy.safety import SafetyConfig, SafetyLayer
 from chi0.utils import get_logger, summary_line, write_result
@@ -73,38 +74,87 @@ class DeployConfig:
     inference_rate: float | None = None
     realtime_priority: int | None = None
     out: str | None = None
+    inference: str = "process"
+    """Wall clock with a checkpoint folder: `process` (a child process, the default) or `thread`."""
+    on_inference_death: str = "restart"
+    """`restart` the inference process or `exit` the run when it dies (the robot holds either way)."""
+    cameras: str | None = None
+    """Real robots: `top=/dev/video0,wrist=fake` (see `chi0.deploy.cameras`)."""
+
+
+def _load_policy(cfg: DeployConfig, api_key: str | None) -> Any:
+    """In-process for simulated time and ws:// servers; a child process for wall-clock checkpoints."""
+    if cfg.inference not in ("process", "thread"):
+        raise ValueError(f"inference: expected 'process' or 'thread', got {cfg.inference!r}")
+    if cfg.latency is None and cfg.inference == "process" and not cfg.policy.startswith(("ws://", "wss://")):
+        if not Path(cfg.policy).exists():
+            raise FileNotFoundError(f"{cfg.policy}: policy checkpoint folder not found (or pass ws://HOST:PORT)")
+        from chi0.deploy.inference_process import ProcessPolicy, ProcessPolicyConfig
+
+        return ProcessPolicy(ProcessPolicyConfig(checkpoint=cfg.policy, seed=cfg.seed,
+                                                 on_death=cfg.on_inference_death))
+    return load_any_policy(cfg.policy, api_key=api_key, obs_format=cfg.obs_format, seed=cfg.seed)
+
+
+def check_action_dim(robot: Any, policy: Any) -> None:
+    """Refuse, before any motion, a policy whose actions do not fit the robot."""
+    robot_dim = getattr(robot, "action_dim", None)
+    policy_dim = policy.metadata.action_dim
+    if robot_dim is not None and policy_dim and int(robot_dim) != int(policy_dim):
+        raise ValueError(f"policy action_dim {policy_dim} does not match the robot's {robot_dim} "
+                         f"({type(robot).__name__}); refusing to move")
 
 
 def run_deploy(cfg: DeployConfig) -> dict[str, Any]:
     """Run `cfg.episodes` episodes and return (and optionally write) the result summary."""
+    from chi0.deploy.cameras import parse_camera_spec
+    from chi0.deploy.inference_process import HoldOnLossBuffer, InferenceDied
+
     api_key = cfg.api_key or os.environ.get("CHI0_API_KEY")
-    policy = load_any_policy(cfg.policy, api_key=api_key, obs_format=cfg.obs_format, seed=cfg.seed)
+    cameras = parse_camera_spec(cfg.cameras)
+    policy = _load_policy(cfg, api_key)
     episodes: list[dict[str, Any]] = []
+    stopped: str | None = None
     for e in range(cfg.episodes):
         kw = env_kwargs_for(policy) if cfg.robot.startswith("sim:") else {}
+        if cameras:
+            kw["cameras"] = cameras
         robot = make_robot(cfg.robot, seed=cfg.seed + e, **kw)
         try:
+            check_action_dim(robot, policy)
             robot.reset(seed=cfg.seed + e)
             safety = robot_safety(robot, policy.metadata.action_dim or None, cfg.max_delta)
-            buffer = make_buffer(cfg.buffer, **cfg.buffer_params)
+            buffer: Any = make_buffer(cfg.buffer, **cfg.buffer_params)
+            if hasattr(policy, "lost"):
+                buffer = HoldOnLossBuffer(buffer, policy.lost)
             res: RunResult
             if cfg.latency is not None:
                 res = run_simulated(policy, robot, buffer, safety=safety, config=SimRunConfig(
                     delay=cfg.latency, max_steps=cfg.steps, indicator=cfg.indicator))
             else:
-                res = AsyncRuntime(policy, robot, buffer, safety=safety, rate_hz=cfg.rate,
-                                   inference_rate_hz=cfg.inference_rate, indicator=cfg.indicator,
-                                   realtime_priority=cfg.realtime_priority).run(
-                    max_steps=cfg.steps)
+                try:
+                    res = AsyncRuntime(policy, robot, buffer, safety=safety, rate_hz=cfg.rate,
+                                       inference_rate_hz=cfg.inference_rate, indicator=cfg.indicator,
+                                       realtime_priority=cfg.realtime_priority).run(
+                        max_steps=cfg.steps)
+                except RuntimeError as exc:
+                    if not isinstance(exc.__cause__, InferenceDied):
+                        raise
+                    stopped = str(exc.__cause__)
+                    print(f"deploy: {stopped}", file=sys.stderr)
+                    break
             episodes.append({"episode": e, "seed": cfg.seed + e, **res.summary()})
         finally:
-            if isinstance(robot, SimRobot):
+            if hasattr(robot, "close"):
                 robot.close()
     if hasattr(policy, "close"):
         policy.close()
     result: dict[str, Any] = {
         "config": {k: v for k, v in asdict(cfg).items() if k != "api_key"},
         "clock": "simulated" if cfg.latency is not None else "wall",
+        "inference": ("child_process" if hasattr(policy, "lost") else
+                      "server" if cfg.policy.startswith(("ws://", "wss://")) else "in_process"),
+        "stopped": stopped,
         "episodes": episodes,
         "success_rate": float(np.mean([bool(ep.get("is_success", False)) for ep in episodes])),
         "mean_score": float(np.mean([float(ep.get("score", 0.0)) for ep in episodes])),

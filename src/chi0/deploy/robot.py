@@ -147,12 +147,19 @@ class KinematicRobot:
         return self.observe()
 
 
-def make_robot(spec: str, **kwargs: Any) -> SimRobot | KinematicRobot:
+def make_robot(spec: str, **kwargs: Any) -> Any:
     """`sim:<task>` → a `SimRobot`; `kinematic:<action_dim>` → a `KinematicRobot` at zero (dry runs of a
-    policy server without MuJoCo). Real robot drivers implement `Robot` directly."""
+    policy server without MuJoCo); `piper:left=CAN,right=CAN` → a `PiperRobot` (not yet connected:
+    `reset()` enables it; `cameras={name: device}` adds cameras). Other drivers implement `Robot` directly."""
     kind, _, name = spec.partition(":")
     if kind == "sim" and name:
         return SimRobot(name, **kwargs)
     if kind == "kinematic" and name.isdigit():
         return KinematicRobot(np.zeros(int(name), np.float32), control_rate_hz=kwargs.get("control_rate_hz") or 50.0)
-    raise ValueError(f"robot: expected 'sim:<task>' (e.g. sim:transfer_cube) or 'kinematic:<dim>', got {spec!r}")
+    if kind == "piper":
+        from chi0.deploy.robots.piper import PiperRobot, parse_piper_spec
+
+        return PiperRobot(parse_piper_spec(name, control_rate_hz=kwargs.get("control_rate_hz"),
+                                           cameras=kwargs.get("cameras") or None, task=kwargs.get("prompt")))
+    raise ValueError(f"robot: expected 'sim:<task>' (e.g. sim:transfer_cube), 'kinematic:<dim>' or "
+                     f"'piper:left=CAN,right=CAN', got {spec!r}")
