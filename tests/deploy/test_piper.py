@@ -213,3 +213,24 @@ def test_spec_parsing():
     assert cfg.interface == "virtual" and cfg.control_rate_hz == 100
     with pytest.raises(ValueError, match="bogus"):
         parse_piper_spec("left=can0,bogus=1")
+
+
+def test_nan_policy_through_the_runtime_never_reaches_the_arm():
+    from chi0.deploy import AsyncRuntime, make_buffer
+    from chi0.deploy.jobs import robot_safety
+
+    class NaNPolicy(TowardTarget):
+        def predict_chunk(self, observation, **kw):
+            chunk = super().predict_chunk(observation, **kw)
+            chunk[3:, 2] = np.nan
+            return chunk
+
+    with fake_rig(n_arms=1) as (fws, arms), _robot(arms) as robot:
+        start = robot.reset()["observation.state"]
+        policy = NaNPolicy(start + 0.2, chunk_length=10)
+        res = AsyncRuntime(policy, robot, make_buffer("smoothing"), safety=robot_safety(robot, 7, 0.05),
+                           rate_hz=50, inference_rate_hz=10).run(max_steps=30)
+        time.sleep(0.03)
+        assert res.summary()["chunks_rejected"] >= 1 and policy.calls >= 1
+        assert np.isfinite(fws[0].targets).all() and np.isfinite(fws[0].max_target_mdeg).all()
+        np.testing.assert_allclose(fws[0].targets, np.rad2deg(start[:6]) * 1000, atol=1)  # held where it was

@@ -36,6 +36,8 @@ __all__ = ["HoldOnLossBuffer", "InferenceDied", "ProcessPolicy", "ProcessPolicyC
 log = get_logger(__name__)
 
 ON_DEATH = ("restart", "exit")
+_ERRORS: dict[str, type[Exception]] = {"FileNotFoundError": FileNotFoundError, "ValueError": ValueError,
+                                       "KeyError": KeyError}
 
 
 class InferenceDied(RuntimeError):
@@ -91,7 +93,11 @@ def _child_main(conn: Any, cfg: dict[str, Any]) -> None:
     torch.set_num_threads(int(cfg["torch_threads"]))
     from chi0.policy import load_policy
 
-    policy = load_policy(cfg["checkpoint"], seed=cfg["seed"])
+    try:
+        policy = load_policy(cfg["checkpoint"], seed=cfg["seed"])
+    except Exception as exc:  # the parent re-raises it: a bad checkpoint reads as it would in process
+        conn.send(("failed", type(exc).__name__, str(exc)))
+        return
     meta = policy.metadata
     out = _SharedArrays({"chunk": (0, (meta.chunk_length, meta.action_dim), "<f4")})
     conn.send(("ready", asdict(meta), out.shm.name))
@@ -160,7 +166,15 @@ class ProcessPolicy:
             proc.kill()
             raise RuntimeError(f"inference process for {self.config.checkpoint} did not start "
                                f"(exit code {proc.exitcode}); run `chi0 serve --policy` on it to see the error")
-        _, meta, out_name = parent.recv()
+        try:
+            reply = parent.recv()
+        except EOFError:
+            reply = ("failed", "RuntimeError", f"inference process exited with code {proc.exitcode} while loading")
+        if reply[0] == "failed":
+            proc.join(timeout=5)
+            error = _ERRORS.get(reply[1], RuntimeError)
+            raise error(reply[2])
+        _, meta, out_name = reply
         meta["cameras"] = tuple(meta.get("cameras") or ())
         self._meta = PolicyMetadata(**meta)
         self._out = _SharedArrays({"chunk": (0, (self._meta.chunk_length, self._meta.action_dim), "<f4")},
