@@ -1,4 +1,4 @@
-"""`chi0 dagger collect`: heuristic or standard DAgger episodes from the simulated benchmark."""
+"""`chi0 dagger collect`: heuristic or standard DAgger episodes (simulated benchmark, or a real robot with a human)."""
 
 from __future__ import annotations
 
@@ -17,8 +17,37 @@ def _evidence(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_human(args: argparse.Namespace) -> int:
+    """Standard DAgger on a real robot: the policy drives, a key hands control to --teleop."""
+    from chi0.dagger.detect import DetectorConfig
+    from chi0.dagger.human import HumanDaggerConfig, Keys, collect_human
+    from chi0.deploy.cameras import parse_camera_spec
+    from chi0.deploy.jobs import load_any_policy
+    from chi0.deploy.robot import make_robot
+    from chi0.recipe.parts import estimator_advantage_fn, make_wallclock_runner
+
+    if args.mode != "standard" or not args.policy or not args.teleop:
+        raise ValueError("--robot (a real robot) needs --mode standard --policy CKPT --teleop ROBOT")
+    cfg = HumanDaggerConfig(episodes=args.episodes, max_steps=args.max_policy_steps or 3000,
+                            prompt=args.prompt or "", keys=Keys(toggle=args.key_toggle), max_delta=args.max_delta or 0.05,
+                            image_dtype=args.image_format,
+                            detector=DetectorConfig(patience=args.patience, max_failed_grasps=args.max_failed_grasps))
+    advantage_fn = estimator_advantage_fn(args.estimator) if args.estimator else None
+    policy = load_any_policy(args.policy, seed=args.seed)
+    robot = make_robot(args.robot, cameras=parse_camera_spec(args.camera) or None, prompt=args.prompt)
+    teleop = make_robot(args.teleop)
+    runner = make_wallclock_runner(args.buffer, args.max_delta or 0.05, rate=args.rate)
+    collect_human(args.out, robot, teleop, policy, runner, cfg, advantage_fn=advantage_fn)
+    return 0
+
+
 def _run(args: argparse.Namespace) -> int:
     from chi0.dagger import CollectConfig, DetectorConfig, collect
+
+    if args.robot and not args.robot.startswith("sim:"):
+        return _run_human(args)
+    if args.robot:
+        args.task = args.robot.removeprefix("sim:")
 
     perturbations = None
     if args.slip_prob is not None:
@@ -41,7 +70,8 @@ def _run(args: argparse.Namespace) -> int:
         policy = load_any_policy(args.policy, seed=args.seed)
         from chi0.recipe.parts import make_deploy_runner
 
-        runner = make_deploy_runner(args.buffer, args.latency, args.max_delta, args.request_every or None)
+        runner = make_deploy_runner(args.buffer, args.latency, 0.2 if args.max_delta is None else args.max_delta,
+                                    args.request_every or None)
     elif args.policy:
         raise ValueError("--policy is only used with --mode standard (heuristic DAgger runs no policy)")
     collect(args.out, cfg, policy=policy, runner=runner)
@@ -55,6 +85,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--mode", choices=("heuristic", "standard"), default="heuristic")
     c.add_argument("--policy", default=None, help="standard mode: checkpoint folder or ws://HOST:PORT")
     c.add_argument("--task", default="transfer_cube")
+    c.add_argument("--robot", default=None,
+                   help="a real robot (e.g. piper:left=can_l,right=can_r): human DAgger with --teleop; "
+                        "sim:<task> = --task")
+    c.add_argument("--teleop", default=None,
+                   help="real robot: the teleoperation source read as a Robot (e.g. piper:left=can_l2,leader=1)")
+    c.add_argument("--camera", default=None, metavar="NAME=DEVICE,...", help="real robot: cameras to record")
+    c.add_argument("--estimator", default=None, metavar="DIR",
+                   help="real robot: Stage Advantage estimator folder that judges progress for the detector")
+    c.add_argument("--key-toggle", default=" ", help="real robot: the key (or pedal) that toggles intervention")
+    c.add_argument("--rate", type=float, default=None, help="real robot: control rate in Hz (default robot's)")
     c.add_argument("--episodes", type=int, default=10)
     c.add_argument("--out", required=True, help="dataset folder (appended to if it exists)")
     c.add_argument("--seed", type=int, default=0)
@@ -72,7 +112,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--only-interventions", action="store_true", help="standard: drop episodes the policy solved")
     c.add_argument("--buffer", default="smoothing", help="deploy action buffer (see chi0 deploy --help)")
     c.add_argument("--latency", type=int, default=0, help="injected inference delay in control ticks")
-    c.add_argument("--max-delta", type=float, default=0.2, help="safety: max joint change per tick")
+    c.add_argument("--max-delta", type=float, default=None,
+                   help="safety: max joint change per tick (default 0.2 in sim, 0.05 on a real robot, where it "
+                        "also ramps every hand-over)")
     c.add_argument("--request-every", type=int, default=0,
                    help="control ticks between policy requests (0 = back-to-back, as chi0 deploy)")
     c.set_defaults(handler=_run)

@@ -30,6 +30,56 @@ def make_deploy_runner(buffer: str = "smoothing", delay: int = 0, max_delta: flo
     return run
 
 
+def make_wallclock_runner(buffer: str = "smoothing", max_delta: float | None = 0.05, rate: float | None = None,
+                          inference_rate: float | None = None) -> Callable[[Any, Any, int], Any]:
+    """The wall-clock deploy runtime as a DAgger `PolicyRunner` for a real robot (human DAgger)."""
+    from chi0.deploy.buffers import make_buffer
+    from chi0.deploy.jobs import robot_safety
+    from chi0.deploy.runtime import AsyncRuntime
+
+    def run(policy: Any, robot: Any, max_steps: int) -> Any:
+        safety = robot_safety(robot, policy.metadata.action_dim, max_delta)
+        buf: Any = make_buffer(buffer)
+        if hasattr(policy, "lost"):  # child-process inference: hold the moment it dies
+            from chi0.deploy.inference_process import HoldOnLossBuffer
+
+            buf = HoldOnLossBuffer(buf, policy.lost)
+        return AsyncRuntime(policy, robot, buf, safety=safety, rate_hz=rate,
+                            inference_rate_hz=inference_rate).run(max_steps=max_steps)
+
+    return run
+
+
+def estimator_advantage_fn(path: str | Path) -> Callable[[Any, Any], float]:
+    """A Stage Advantage estimator folder as DAgger's `advantage_fn(obs_then, obs_now) -> float`: the
+    progress it predicts between two live observations (the stage, unknown online, is taken from a
+    `stage_index` in the observation when there is one, else 0)."""
+    import numpy as np
+    import torch
+
+    from chi0.advantage.model import load_estimator
+
+    model = load_estimator(path).eval()
+    cfg = model.config
+
+    def side(obs: Any) -> dict[str, Any]:
+        missing = [k for k in (*cfg.state_keys, *cfg.camera_keys) if k not in obs]
+        if missing:
+            raise KeyError(f"--estimator {path}: the robot's observation has no {missing}")
+        state = np.concatenate([np.asarray(obs[k], np.float32).reshape(-1) for k in cfg.state_keys])
+        out: dict[str, Any] = {"state": torch.from_numpy(state)[None]}
+        for cam in cfg.camera_keys:
+            out[f"images.{cam}"] = torch.from_numpy(np.ascontiguousarray(obs[cam]))[None]
+        return out
+
+    @torch.no_grad()
+    def advantage(then: Any, now: Any) -> float:
+        stage = float(np.asarray(now.get("stage_index", 0)).reshape(-1)[0]) / cfg.num_stages
+        return float(model.advantage(side(then), side(now), torch.tensor([stage]))[0])
+
+    return advantage
+
+
 def summarise_records(records_path: str | Path | list[str | Path]) -> dict[str, Any]:
     """SR / throughput / retry cost / score (mean ± SE) of one trial-record file, or of the
     trials of several files pooled."""

@@ -107,6 +107,9 @@ class PiperConfig:
     cameras: dict[str, str] = field(default_factory=dict)
     """Camera name → device (`/dev/video0`) or `fake`; see `chi0.deploy.cameras`."""
     task: str = ""
+    leader: bool = False
+    """Leader (master) arms for teleoperation: never enabled or commanded; their state is the joint and
+    gripper commands they broadcast (0x155-0x159), which is what a leader arm puts on its CAN bus."""
 
 
 class PiperArm:
@@ -141,6 +144,9 @@ class PiperArm:
                 raise TimeoutError(f"piper: no feedback from arm {self.name!r} on CAN channel {self.channel!r} "
                                    f"within {cfg.enable_timeout_s:g} s (powered? CAN cable on that channel?)")
             time.sleep(0.01)
+        if cfg.leader:
+            log.info("piper: leader arm %s on %s connected (read only)", self.name, self.channel)
+            return
         while True:
             sdk.EnableArm(ENABLE_ALL_MOTORS)
             # enable the gripper where it is: an enable at 0 would close it
@@ -160,7 +166,7 @@ class PiperArm:
     def close(self) -> None:
         """Disable the motors and gripper, close the bus. Safe to call twice, and before connect."""
         if self.sdk is not None:
-            self._shutdown(disable=True)
+            self._shutdown(disable=not self.config.leader)
 
     def _shutdown(self, *, disable: bool) -> None:
         sdk, self.sdk = self.sdk, None
@@ -179,16 +185,24 @@ class PiperArm:
         """Seconds since the oldest of the joint and gripper feedback frames (inf before the first)."""
         if self.sdk is None:
             return math.inf
-        stamps = (self.sdk.GetArmJointMsgs().time_stamp, self.sdk.GetArmGripperMsgs().time_stamp)
+        if self.config.leader:
+            stamps = (self.sdk.GetArmJointCtrl().time_stamp, self.sdk.GetArmGripperCtrl().time_stamp)
+        else:
+            stamps = (self.sdk.GetArmJointMsgs().time_stamp, self.sdk.GetArmGripperMsgs().time_stamp)
         if min(stamps) <= 0:
             return math.inf
         return max(0.0, time.time() - min(stamps))
 
     def state(self) -> np.ndarray:
         """`[j1..j6, gripper]`: radians and the gripper opening in [0, 1]."""
-        js = self.sdk.GetArmJointMsgs().joint_state
+        if self.config.leader:
+            js = self.sdk.GetArmJointCtrl().joint_ctrl
+            grip_um = self.sdk.GetArmGripperCtrl().gripper_ctrl.grippers_angle
+        else:
+            js = self.sdk.GetArmJointMsgs().joint_state
+            grip_um = self.sdk.GetArmGripperMsgs().gripper_state.grippers_angle
         mdeg = [js.joint_1, js.joint_2, js.joint_3, js.joint_4, js.joint_5, js.joint_6]
-        grip = self.sdk.GetArmGripperMsgs().gripper_state.grippers_angle / PIPER_GRIPPER_STROKE_UM
+        grip = grip_um / PIPER_GRIPPER_STROKE_UM
         return np.append(joints_from_sdk(mdeg), np.clip(grip, 0.0, 1.0)).astype(np.float32)
 
     # -- commands ----------------------------------------------------------------------------------
@@ -201,6 +215,8 @@ class PiperArm:
 
     def send(self, command: np.ndarray) -> None:
         """Send `[j1..j6, gripper]` (clamped). Non-finite input repeats the last command instead."""
+        if self.config.leader:
+            raise RuntimeError(f"piper: arm {self.name!r} on {self.channel!r} is a leader arm: it is read, never commanded")
         command = np.asarray(command, dtype=np.float32)
         if command.shape != (7,):
             raise ValueError(f"piper: arm {self.name!r} command must have shape (7,), got {command.shape}")
@@ -364,8 +380,10 @@ def parse_piper_spec(body: str, **overrides: Any) -> PiperConfig:
             opts["stale_after_s"] = float(value)
         elif key == "timeout":
             opts["enable_timeout_s"] = float(value)
+        elif key == "leader":
+            opts["leader"] = value.lower() in ("1", "true", "yes")
         else:
-            raise ValueError(f"--robot piper: unknown key {key!r} (left, right, interface, rate, stale, timeout)")
+            raise ValueError(f"--robot piper: unknown key {key!r} (left, right, interface, rate, stale, timeout, leader)")
     if not arms:
         raise ValueError("--robot piper: name at least one arm, e.g. piper:left=can_left,right=can_right")
     ordered = {k: arms[k] for k in ("left", "right") if k in arms}

@@ -36,7 +36,8 @@ class FakePiperFirmware:
     """Runs on `channel` (python-can `virtual`) in a background thread until `stop()`."""
 
     def __init__(self, channel: str, *, rate_hz: float = 200.0, tau_s: float = 0.05,
-                 initial_joints_mdeg: list[int] | None = None, answer_enable: bool = True) -> None:
+                 initial_joints_mdeg: list[int] | None = None, answer_enable: bool = True,
+                 leader: bool = False) -> None:
         import can
         from piper_sdk import C_PiperParserV2, CanIDPiper, PiperMessage
 
@@ -46,6 +47,8 @@ class FakePiperFirmware:
         self.period = 1.0 / rate_hz
         self.tau_s = tau_s
         self.answer_enable = answer_enable
+        self.leader = leader
+        """A leader arm: broadcasts its joints as control frames (0x155-0x159); set `joints` to move it."""
         self.joints = np.asarray(initial_joints_mdeg or [0, 30_000, -30_000, 0, 0, 0], dtype=np.float64)
         self.targets = self.joints.copy()
         self.gripper = 0.0  # µm
@@ -92,7 +95,7 @@ class FakePiperFirmware:
             self._integrate(now - last)
             last = now
             if not self._muted.is_set():
-                self._send_feedback()
+                self._send_leader() if self.leader else self._send_feedback()
             next_t += self.period
             self._stop.wait(max(0.0, next_t - time.perf_counter()))
 
@@ -138,6 +141,22 @@ class FakePiperFirmware:
             self.joints += a * (self.targets - self.joints)
             self.gripper += a * (self.gripper_target - self.gripper)
 
+    def _send_leader(self) -> None:
+        p, ids = self.parser, self._ids
+        q = [round(v) for v in self.joints]
+        self._send([(ids.ARM_JOINT_CTRL_12.value, p.ConvertToList_32bit(q[0]) + p.ConvertToList_32bit(q[1])),
+                    (ids.ARM_JOINT_CTRL_34.value, p.ConvertToList_32bit(q[2]) + p.ConvertToList_32bit(q[3])),
+                    (ids.ARM_JOINT_CTRL_56.value, p.ConvertToList_32bit(q[4]) + p.ConvertToList_32bit(q[5])),
+                    (ids.ARM_GRIPPER_CTRL.value, p.ConvertToList_32bit(round(self.gripper))
+                     + p.ConvertToList_16bit(1000, False) + p.ConvertToList_8bit(0x01, False) + [0])])
+
+    def _send(self, frames: list[tuple[int, list[int]]]) -> None:
+        for cid, data in frames:
+            try:
+                self.bus.send(self._can.Message(arbitration_id=cid, data=data, is_extended_id=False))
+            except self._can.CanError:
+                return
+
     def _send_feedback(self) -> None:
         p, ids = self.parser, self._ids
         q = [round(v) for v in self.joints]
@@ -154,8 +173,4 @@ class FakePiperFirmware:
             cid = getattr(ids, f"ARM_INFO_LOW_SPD_FEEDBACK_{m + 1}").value
             frames.append((cid, p.ConvertToList_16bit(240, False) + p.ConvertToList_16bit(30)
                            + p.ConvertToList_8bit(30) + p.ConvertToList_8bit(status, False) + [0, 0]))
-        for cid, data in frames:
-            try:
-                self.bus.send(self._can.Message(arbitration_id=cid, data=data, is_extended_id=False))
-            except self._can.CanError:
-                return
+        self._send(frames)
