@@ -37,7 +37,8 @@ def _rig(n_leader_arms: int = 2):
 
 
 def test_scripted_session_labels_interventions_and_keys_decide_the_episode(tmp_path):
-    from chi0.dagger.human import HumanDaggerConfig, ScriptedKeys, collect_human
+    from chi0.dagger.events import Event, ScriptedEvents
+    from chi0.dagger.human import HumanDaggerConfig, collect_human
     from chi0.data import open_dataset
     from chi0.recipe.parts import make_wallclock_runner
 
@@ -48,11 +49,12 @@ def test_scripted_session_labels_interventions_and_keys_decide_the_episode(tmp_p
         target[[0, 7]] = [-0.3, 0.3]
         policy = TowardTarget(target, chunk_length=20)
         # ticks are counted across episodes: ep0 = polls 0..60, ep1 = 61..71, ep2 = 72..87
-        keys = ScriptedKeys([(10, " "), (40, " "), (60, "s"), (71, "d"), (87, "f")])
+        keys = ScriptedEvents({10: Event.TAKEOVER, 40: Event.TAKEOVER, 60: Event.SAVE, 71: Event.DISCARD,
+                               87: Event.FAIL})
         cfg = HumanDaggerConfig(episodes=3, max_steps=500, prompt="fold the towel", max_delta=0.05)
         out = tmp_path / "human"
         result = collect_human(out, robot, teleop, policy, make_wallclock_runner(rate=50, inference_rate=10),
-                               cfg, keys=keys)
+                               cfg, events=keys)
         time.sleep(0.05)  # the firmware reads the disable frames
     finally:
         for fw in fws + leaders:
@@ -77,7 +79,8 @@ def test_scripted_session_labels_interventions_and_keys_decide_the_episode(tmp_p
 
 
 def test_teleop_with_a_different_joint_count_is_refused_before_motion(tmp_path):
-    from chi0.dagger.human import HumanDaggerConfig, ScriptedKeys, collect_human
+    from chi0.dagger.events import ScriptedEvents
+    from chi0.dagger.human import HumanDaggerConfig, collect_human
     from chi0.recipe.parts import make_wallclock_runner
 
     fws, leaders, robot, teleop = _rig(n_leader_arms=1)
@@ -85,7 +88,7 @@ def test_teleop_with_a_different_joint_count_is_refused_before_motion(tmp_path):
         with pytest.raises(ValueError, match="7 joint values.*14-d"):
             collect_human(tmp_path / "x", robot, teleop, TowardTarget(np.zeros(14, np.float32)),
                           make_wallclock_runner(rate=50), HumanDaggerConfig(episodes=1, prompt="x"),
-                          keys=ScriptedKeys([]))
+                          events=ScriptedEvents({}))
         time.sleep(0.05)
         assert all(fw.events == [] and fw.commands == 0 for fw in fws)
     finally:

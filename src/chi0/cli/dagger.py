@@ -20,7 +20,8 @@ def _evidence(args: argparse.Namespace) -> int:
 def _run_human(args: argparse.Namespace) -> int:
     """Standard DAgger on a real robot: the policy drives, a key hands control to --teleop."""
     from chi0.dagger.detect import DetectorConfig
-    from chi0.dagger.human import HumanDaggerConfig, Keys, collect_human
+    from chi0.dagger.events import DEFAULT_KEYMAP, Event, KeyboardEvents
+    from chi0.dagger.human import HumanDaggerConfig, collect_human
     from chi0.deploy.cameras import parse_camera_spec
     from chi0.deploy.jobs import load_any_policy
     from chi0.deploy.robot import make_robot
@@ -29,7 +30,7 @@ def _run_human(args: argparse.Namespace) -> int:
     if args.mode != "standard" or not args.policy or not args.teleop:
         raise ValueError("--robot (a real robot) needs --mode standard --policy CKPT --teleop ROBOT")
     cfg = HumanDaggerConfig(episodes=args.episodes, max_steps=args.max_policy_steps or 3000,
-                            prompt=args.prompt or "", keys=Keys(toggle=args.key_toggle), max_delta=args.max_delta or 0.05,
+                            prompt=args.prompt or "", max_delta=args.max_delta or 0.05,
                             image_dtype=args.image_format,
                             detector=DetectorConfig(patience=args.patience, max_failed_grasps=args.max_failed_grasps))
     advantage_fn = estimator_advantage_fn(args.estimator) if args.estimator else None
@@ -37,7 +38,8 @@ def _run_human(args: argparse.Namespace) -> int:
     robot = make_robot(args.robot, cameras=parse_camera_spec(args.camera) or None, prompt=args.prompt)
     teleop = make_robot(args.teleop)
     runner = make_wallclock_runner(args.buffer, args.max_delta or 0.05, rate=args.rate)
-    collect_human(args.out, robot, teleop, policy, runner, cfg, advantage_fn=advantage_fn)
+    with KeyboardEvents({**DEFAULT_KEYMAP, args.key_toggle: Event.TAKEOVER}) as events:
+        collect_human(args.out, robot, teleop, policy, runner, cfg, events=events, advantage_fn=advantage_fn)
     return 0
 
 
@@ -93,7 +95,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--camera", default=None, metavar="NAME=DEVICE,...", help="real robot: cameras to record")
     c.add_argument("--estimator", default=None, metavar="DIR",
                    help="real robot: Stage Advantage estimator folder that judges progress for the detector")
-    c.add_argument("--key-toggle", default=" ", help="real robot: the key (or pedal) that toggles intervention")
+    c.add_argument("--key-toggle", default=" ",
+                   help="real robot: a key (e.g. a pedal's) that also toggles intervention; space/t do by default")
     c.add_argument("--rate", type=float, default=None, help="real robot: control rate in Hz (default robot's)")
     c.add_argument("--episodes", type=int, default=10)
     c.add_argument("--out", required=True, help="dataset folder (appended to if it exists)")

@@ -43,6 +43,8 @@ class Event(enum.Enum):
     DISCARD = "discard"
     RESUME = "resume"
     QUIT = "quit"
+    FAIL = "fail"
+    """Save the episode marked as a failure (`success: false`)."""
 
 
 class State(enum.Enum):
@@ -54,7 +56,8 @@ class State(enum.Enum):
 
 
 DEFAULT_KEYMAP: dict[str, Event] = {"p": Event.PAUSE, "t": Event.TAKEOVER, " ": Event.TAKEOVER,
-                                    "s": Event.SAVE, "d": Event.DISCARD, "r": Event.RESUME, "q": Event.QUIT}
+                                    "s": Event.SAVE, "f": Event.FAIL, "d": Event.DISCARD, "r": Event.RESUME,
+                                    "q": Event.QUIT}
 """Keys of the default keyboard layout. A three-button foot pedal is usually programmed to send
 keys; map its keys here (e.g. {"a": TAKEOVER, "b": SAVE, "c": RESUME})."""
 
@@ -168,9 +171,11 @@ class InterventionSession:
             self.state = State.PAUSED
         elif event is Event.TAKEOVER and s in (State.POLICY, State.PAUSED):
             self.state = State.HUMAN
-        elif event is Event.SAVE and s in (State.POLICY, State.PAUSED, State.HUMAN):
+        elif event in (Event.SAVE, Event.FAIL) and s in (State.POLICY, State.PAUSED, State.HUMAN):
             info = self.episode_info() if self.episode_info else {}
-            if self.recorder.save({"operator": "save", **info}):
+            if event is Event.FAIL:
+                info = {**info, "success": False}
+            if self.recorder.save({"operator": event.value, **info}):
                 self.stats.saved += 1
             self.state = State.IDLE
         elif event is Event.DISCARD and s in (State.POLICY, State.PAUSED, State.HUMAN):

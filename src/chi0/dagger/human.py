@@ -9,18 +9,17 @@ Advantage estimator for progress) hands control to the human by itself when the 
 Every command sent is limited to `max_delta` per tick relative to the command actually sent last,
 so a hand-over in either direction ramps instead of jumping.
 
-Keys (one character each; a foot pedal that types a key works the same): toggle intervention,
-mark the episode a success or a failure (it is saved with the crash-safe recorder), discard it, or
-quit after it. Episodes that reach the step budget without a key are saved as failures.
+Operator events come from `chi0.dagger.events` (the keyboard, a foot pedal that types keys, or a
+script): TAKEOVER toggles intervention, RESUME hands back, SAVE / FAIL save the episode as a success
+or a failure with the crash-safe recorder, DISCARD drops it, QUIT stops after it. Episodes that
+reach the step budget without an event are saved as failures.
 """
 
 from __future__ import annotations
 
 import os
-import queue
 import sys
-import threading
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,80 +27,15 @@ from typing import Any
 import numpy as np
 
 from chi0.dagger.detect import AdvantageFn, DetectorConfig, FailureDetector, RobotSignals
+from chi0.dagger.events import Event, EventSource, KeyboardEvents
 from chi0.dagger.recorder import EpisodeRecorder, features_from_observation
 from chi0.utils import get_logger, summary_line, write_result
 
-__all__ = ["HumanDaggerConfig", "HumanInterventionRobot", "Keys", "ScriptedKeys", "StdinKeys", "collect_human"]
+__all__ = ["HumanDaggerConfig", "HumanInterventionRobot", "check_teleop_matches", "collect_human"]
 
 log = get_logger(__name__)
 
-
-@dataclass
-class Keys:
-    toggle: str = " "
-    success: str = "s"
-    failure: str = "f"
-    discard: str = "d"
-    quit: str = "q"
-
-    def describe(self) -> str:
-        name = {" ": "space"}.get(self.toggle, self.toggle)
-        return (f"[{name}] intervene/hand back  [{self.success}] success  [{self.failure}] failure  "
-                f"[{self.discard}] discard  [{self.quit}] quit after this episode")
-
-
-class ScriptedKeys:
-    """Keys pressed at given control ticks: `[(tick, key), ...]` (tests, and replaying a session)."""
-
-    def __init__(self, script: Iterable[tuple[int, str]]) -> None:
-        self.script = sorted(script)
-        self.tick = 0
-
-    def poll(self) -> list[str]:
-        out = [k for t, k in self.script if t == self.tick]
-        self.tick += 1
-        return out
-
-    def close(self) -> None:
-        pass
-
-
-class StdinKeys:
-    """Single key presses from the terminal (cbreak mode, restored on close), read on a thread."""
-
-    def __init__(self, stream: Any = None) -> None:
-        self.stream = stream or sys.stdin
-        self._q: queue.Queue[str] = queue.Queue()
-        self._restore: Callable[[], None] | None = None
-        if self.stream.isatty():
-            import termios
-            import tty
-
-            fd = self.stream.fileno()
-            old = termios.tcgetattr(fd)
-            tty.setcbreak(fd)
-            self._restore = lambda: termios.tcsetattr(fd, termios.TCSADRAIN, old)
-        threading.Thread(target=self._read, name="dagger-keys", daemon=True).start()
-
-    def _read(self) -> None:
-        while True:
-            ch = self.stream.read(1)
-            if not ch:
-                return
-            self._q.put(ch)
-
-    def poll(self) -> list[str]:
-        out = []
-        while True:
-            try:
-                out.append(self._q.get_nowait())
-            except queue.Empty:
-                return out
-
-    def close(self) -> None:
-        if self._restore is not None:
-            self._restore()
-            self._restore = None
+_OUTCOMES = {Event.SAVE: "success", Event.FAIL: "failure", Event.DISCARD: "discard"}
 
 
 @dataclass
@@ -110,7 +44,6 @@ class HumanDaggerConfig:
     max_steps: int = 3000
     """Control ticks per episode (60 s at 50 Hz); then it is saved as a failure."""
     prompt: str = ""
-    keys: Keys = field(default_factory=Keys)
     max_delta: float = 0.05
     """Largest change of any joint per tick of a command actually sent (radians; grippers [0,1])."""
     auto_intervene: bool = True
@@ -123,9 +56,9 @@ class HumanDaggerConfig:
 class HumanInterventionRobot:
     """The runtime's `Robot`: forwards the policy's actions, or the teleop's while intervention is on."""
 
-    def __init__(self, robot: Any, teleop: Any, keys: Any, recorder: EpisodeRecorder, config: HumanDaggerConfig,
-                 detector: FailureDetector) -> None:
-        self.robot, self.teleop, self.keys, self.recorder = robot, teleop, keys, recorder
+    def __init__(self, robot: Any, teleop: Any, events: EventSource, recorder: EpisodeRecorder,
+                 config: HumanDaggerConfig, detector: FailureDetector) -> None:
+        self.robot, self.teleop, self.events, self.recorder = robot, teleop, events, recorder
         self.config = config
         self.detector = detector
         self.intervention = False
@@ -159,14 +92,15 @@ class HumanInterventionRobot:
         obs.setdefault("task", self.config.prompt)
         return obs
 
-    def _handle_keys(self) -> None:
-        k = self.config.keys
-        for key in self.keys.poll():
-            if key == k.toggle:
+    def _handle_events(self) -> None:
+        for event in self.events.poll():
+            if event is Event.TAKEOVER:
                 self._set_intervention(not self.intervention, "key")
-            elif key in (k.success, k.failure, k.discard):
-                self.outcome = {k.success: "success", k.failure: "failure", k.discard: "discard"}[key]
-            elif key == k.quit:
+            elif event is Event.RESUME:
+                self._set_intervention(False, "key")
+            elif event in _OUTCOMES:
+                self.outcome = _OUTCOMES[event]
+            elif event is Event.QUIT:
                 self.quit = True
                 print("dagger: quitting after this episode (mark it: success/failure/discard)", file=sys.stderr)
 
@@ -181,7 +115,7 @@ class HumanInterventionRobot:
     def act(self, action: np.ndarray) -> None:
         if self.done:
             return
-        self._handle_keys()
+        self._handle_events()
         if self.done:
             return
         obs = self.observe()
@@ -226,18 +160,23 @@ def check_teleop_matches(robot: Any, teleop: Any) -> None:
 
 def collect_human(out: str | os.PathLike[str], robot: Any, teleop: Any, policy: Any,
                   runner: Callable[[Any, Any, int], Any], config: HumanDaggerConfig | None = None, *,
-                  keys: Any = None, advantage_fn: AdvantageFn | None = None) -> dict[str, Any]:
+                  events: EventSource | None = None, advantage_fn: AdvantageFn | None = None) -> dict[str, Any]:
     """Record `config.episodes` human-DAgger episodes on `robot` into the dataset at `out`.
 
     `runner(policy, robot, max_steps)` is the deploy runtime (wall clock); `teleop` any `Robot`
-    whose `observation.state` is the command the human gives. Writes `<out>.dagger.json`.
+    whose `observation.state` is the command the human gives; `events` default to the keyboard
+    (`KeyboardEvents`: space/t take over and hand back, r hands back, s success, f failure,
+    d discard, q quit after the episode). Writes `<out>.dagger.json`.
     """
     cfg = config or HumanDaggerConfig()
     if not cfg.prompt:
         raise ValueError("prompt: give the task string the policy was trained with (--prompt); it is recorded "
                          "with every frame")
     out = Path(out)
-    keys = keys if keys is not None else StdinKeys()
+    keyboard = None
+    if events is None:
+        keyboard = KeyboardEvents().__enter__()
+        events = keyboard
     dim = getattr(robot, "action_dim", None)
     if dim is not None and int(policy.metadata.action_dim) != int(dim):
         raise ValueError(f"policy action_dim {policy.metadata.action_dim} does not match the robot's {dim}; "
@@ -251,10 +190,11 @@ def collect_human(out: str | os.PathLike[str], robot: Any, teleop: Any, policy: 
         features = features_from_observation(first, action_dim, image_dtype=cfg.image_dtype)
         recorder = EpisodeRecorder(out, fps=round(1.0 / float(robot.control_period)), features=features,
                                    robot_type=cfg.robot_type)
-        print(f"dagger: {cfg.keys.describe()}", file=sys.stderr)
+        print("dagger: [space/t] take over / hand back  [r] hand back  [s] success  [f] failure  [d] discard  "
+              "[q] quit after this episode", file=sys.stderr)
         for e in range(cfg.episodes):
             detector = FailureDetector(cfg.detector, advantage_fn=advantage_fn, signals=RobotSignals())
-            view = HumanInterventionRobot(robot, teleop, keys, recorder, cfg, detector)
+            view = HumanInterventionRobot(robot, teleop, events, recorder, cfg, detector)
             robot.reset()
             runner(policy, view, cfg.max_steps)
             outcome = view.outcome or "failure"
@@ -275,7 +215,8 @@ def collect_human(out: str | os.PathLike[str], robot: Any, teleop: Any, policy: 
             if view.quit:
                 break
     finally:
-        keys.close()
+        if keyboard is not None:
+            keyboard.__exit__(None, None, None)
         for r in (robot, teleop):
             if hasattr(r, "close"):
                 r.close()
