@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import multiprocessing as mp
 import os
+import signal
 import threading
 from dataclasses import asdict, dataclass
 from multiprocessing import shared_memory
@@ -83,6 +84,8 @@ class _SharedArrays:
 
 def _child_main(conn: Any, cfg: dict[str, Any]) -> None:
     """The child: load the policy, then answer `predict` messages until the pipe closes."""
+    # Ctrl-C is the parent's to handle (it holds and disables the robot); the child ends when the pipe closes.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     with contextlib.suppress(OSError, AttributeError):  # SCHED_BATCH: never preempt the loop on wake-up
         os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
     if cfg["nice"]:
