@@ -165,3 +165,31 @@ def test_cli_human_dagger_with_keys_on_stdin(tmp_path, monkeypatch):
     flags = ds.episode(0)["intervention"].reshape(-1)
     assert ds.num_episodes == 1 and 0 < flags.sum() < flags.size  # both the policy and the human drove
     assert not any(fw.enabled for fw in fws)
+
+
+def test_estimator_judges_progress_for_the_robot_detector(tmp_path):
+    import torch
+
+    from chi0.advantage.model import AdvantageEstimator, EstimatorConfig, save_estimator
+    from chi0.dagger.detect import DetectorConfig, FailureDetector, RobotSignals
+    from chi0.recipe.parts import estimator_advantage_fn
+
+    torch.manual_seed(0)
+    model = AdvantageEstimator(EstimatorConfig(variant="stage", state_dim=14, num_stages=2, hidden_dim=16, depth=1))
+    save_estimator(model, tmp_path / "est")
+    fn = estimator_advantage_fn(tmp_path / "est")
+    a = {"observation.state": np.zeros(14, np.float32)}
+    b = {"observation.state": np.linspace(-1, 1, 14, dtype=np.float32)}
+    with torch.no_grad():
+        want = float(model.eval().advantage({"state": torch.zeros(1, 14)},
+                                            {"state": torch.from_numpy(b["observation.state"])[None]},
+                                            torch.zeros(1))[0])
+    assert fn(a, b) == pytest.approx(want, abs=1e-6) and -1 <= fn(a, b) <= 1
+    with pytest.raises(KeyError, match="observation.state"):
+        fn({}, b)
+    # the detector asks it, every `advantage_every` ticks, about the observation `patience` ticks back
+    threshold = fn(a, b) + 1.0  # above anything it predicts: never enough progress
+    det = FailureDetector(DetectorConfig(patience=3, advantage_every=1, min_advance=threshold),
+                          advantage_fn=fn, signals=RobotSignals())
+    out = [det.update(b if t % 2 else a, {}) for t in range(6)]
+    assert out[:3] == [None] * 3 and out[3] == "no_progress"
