@@ -2,13 +2,14 @@
 
 1. `integrate` µs per 50×14 chunk for every buffer (steady state: 8 actions popped between chunks),
    against Algorithm 1 written with plain Python lists (`smoothing_reference`) — target ≥ 10×.
-2. Control-loop period jitter p50/p99 at 100 Hz while a flow-matching policy infers concurrently
-   (in-process thread, and over a websocket to `chi0 serve`-style server), against the same loop
-   with no inference — target p99 ≤ 1 ms.
+2. Control-loop period jitter p50/p99/max at 100 Hz while a flow-matching policy infers
+   concurrently — in process (a thread), in a child process (`chi0 deploy`'s default) and through a
+   `chi0 serve` subprocess — against the same loop with no inference, without and with another
+   process keeping one core busy (`--load`) — target p99 ≤ 1 ms without real-time priority.
 3. Server round trip for the reference observation (14-d state + three 224×224 images) against a
    bare websocket echo server replying with bytes of the same size.
 
-Usage: .venv/bin/python benchmarks/bench_deploy.py [--quick]
+Usage: .venv/bin/python benchmarks/bench_deploy.py [--quick] [--load both|on|off] [--realtime] [--only-jitter]
 """
 
 from __future__ import annotations
