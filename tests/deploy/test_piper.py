@@ -234,3 +234,19 @@ def test_nan_policy_through_the_runtime_never_reaches_the_arm():
         assert res.summary()["chunks_rejected"] >= 1 and policy.calls >= 1
         assert np.isfinite(fws[0].targets).all() and np.isfinite(fws[0].max_target_mdeg).all()
         np.testing.assert_allclose(fws[0].targets, np.rad2deg(start[:6]) * 1000, atol=1)  # held where it was
+
+
+def test_chi0_deploy_on_the_rig_with_child_process_inference(tiny_checkpoint, tmp_path):
+    from chi0.deploy.jobs import DeployConfig, run_deploy
+
+    with fake_rig() as (fws, arms):
+        spec = f"piper:left={arms['left']},right={arms['right']},interface=virtual"
+        result = run_deploy(DeployConfig(policy=str(tiny_checkpoint), robot=spec, steps=100, rate=50,
+                                         prompt="fold the towel", max_delta=0.01, out=str(tmp_path)))
+        time.sleep(0.05)
+    ep = result["episodes"][0]
+    assert result["inference"] == "child_process" and result["stopped"] is None
+    assert ep["steps"] == 100 and ep["chunks_integrated"] >= 1
+    assert all(fw.commands >= 3 * 100 for fw in fws)  # every tick reached both arms
+    assert all(fw.events[-1].kind == "disable" for fw in fws)
+    assert (tmp_path / "deploy_result.json").is_file()

@@ -41,7 +41,8 @@ def _run(args: argparse.Namespace) -> int:
         latency=args.latency, rate=args.rate, steps=args.steps, episodes=args.episodes, seed=args.seed,
         max_delta=args.max_delta, api_key=args.api_key, obs_format=args.obs_format, indicator=args.indicator,
         inference_rate=args.inference_rate, realtime_priority=args.realtime_priority, out=args.out,
-        inference=args.inference, on_inference_death=args.on_inference_death, cameras=args.camera))
+        inference=args.inference, on_inference_death=args.on_inference_death, cameras=args.camera,
+        prompt=args.prompt))
     return 3 if result.get("stopped") else 0
 
 
@@ -52,6 +53,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="sim:<task> | kinematic:<dim> | piper:left=CAN_L,right=CAN_R[,interface=socketcan]")
     p.add_argument("--camera", default=None, metavar="NAME=DEVICE,...",
                    help="real robots: cameras, e.g. top=/dev/video0,wrist=/dev/video2 (fake = synthetic frames)")
+    p.add_argument("--prompt", default=None, help="real robots: the task string the policy was trained with")
     p.add_argument("--inference", choices=("process", "thread"), default="process",
                    help="wall clock, checkpoint folder: infer in a child process (default) or a thread")
     p.add_argument("--on-inference-death", choices=("restart", "exit"), default="restart",

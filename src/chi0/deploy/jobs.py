@@ -80,6 +80,8 @@ class DeployConfig:
     """`restart` the inference process or `exit` the run when it dies (the robot holds either way)."""
     cameras: str | None = None
     """Real robots: `top=/dev/video0,wrist=fake` (see `chi0.deploy.cameras`)."""
+    prompt: str | None = None
+    """Real robots: the task string the policy was trained with (sim robots know their task's)."""
 
 
 def _load_policy(cfg: DeployConfig, api_key: str | None) -> Any:
@@ -119,6 +121,8 @@ def run_deploy(cfg: DeployConfig) -> dict[str, Any]:
         kw = env_kwargs_for(policy) if cfg.robot.startswith("sim:") else {}
         if cameras:
             kw["cameras"] = cameras
+        if cfg.prompt:
+            kw["prompt"] = cfg.prompt
         robot = make_robot(cfg.robot, seed=cfg.seed + e, **kw)
         try:
             check_action_dim(robot, policy)
