@@ -104,8 +104,8 @@ def test_robot_signals_count_failed_grasps_and_detect_no_motion():
     def obs(g):
         return {"observation.state": np.array([g, float(np.random.default_rng(int(g * 1e3)).random())])}
 
-    seq = [1.0, 0.2, 0.01, 1.0, 0.2, 0.02, 1.0]  # two grasps that closed on nothing
-    assert [det.update(obs(g), {}) for g in seq] == [None] * 7 and det.failed_grasps == 2
+    seq = [0.0, 0.0, 1.0, 0.2, 0.01, 0.01, 0.01, 1.0, 0.2, 0.02, 1.0]  # starts closed: no attempt; then two misses
+    assert [det.update(obs(g), {}) for g in seq] == [None] * 11 and det.failed_grasps == 2
     # a grasp that holds something (stays between empty and closed) ends the run of failures
     for g in [0.2] + [0.15] * 10 + [1.0]:
         det.update(obs(g), {})

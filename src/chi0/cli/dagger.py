@@ -23,7 +23,7 @@ def _run_human(args: argparse.Namespace) -> int:
     from chi0.dagger.events import DEFAULT_KEYMAP, Event, KeyboardEvents
     from chi0.dagger.human import HumanDaggerConfig, collect_human
     from chi0.deploy.cameras import parse_camera_spec
-    from chi0.deploy.jobs import load_any_policy
+    from chi0.deploy.jobs import load_wallclock_policy
     from chi0.deploy.robot import make_robot
     from chi0.recipe.parts import estimator_advantage_fn, make_wallclock_runner
 
@@ -34,12 +34,16 @@ def _run_human(args: argparse.Namespace) -> int:
                             image_dtype=args.image_format,
                             detector=DetectorConfig(patience=args.patience, max_failed_grasps=args.max_failed_grasps))
     advantage_fn = estimator_advantage_fn(args.estimator) if args.estimator else None
-    policy = load_any_policy(args.policy, seed=args.seed)
     robot = make_robot(args.robot, cameras=parse_camera_spec(args.camera) or None, prompt=args.prompt)
     teleop = make_robot(args.teleop)
+    policy = load_wallclock_policy(args.policy, seed=args.seed)  # a checkpoint infers in a child process
     runner = make_wallclock_runner(args.buffer, args.max_delta or 0.05, rate=args.rate)
-    with KeyboardEvents({**DEFAULT_KEYMAP, args.key_toggle: Event.TAKEOVER}) as events:
-        collect_human(args.out, robot, teleop, policy, runner, cfg, events=events, advantage_fn=advantage_fn)
+    try:
+        with KeyboardEvents({**DEFAULT_KEYMAP, args.key_toggle: Event.TAKEOVER}) as events:
+            collect_human(args.out, robot, teleop, policy, runner, cfg, events=events, advantage_fn=advantage_fn)
+    finally:
+        if hasattr(policy, "close"):
+            policy.close()
     return 0
 
 

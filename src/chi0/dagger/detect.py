@@ -102,6 +102,7 @@ class RobotSignals:
 
     def reset(self) -> None:
         self._grasping = [False] * len(self.grippers)
+        self._open = [False] * len(self.grippers)  # seen open since the last grasp ended
         self._held = [0] * len(self.grippers)
         self.failed_in_a_row = 0
 
@@ -110,11 +111,13 @@ class RobotSignals:
         for i, g in enumerate(self.grippers):
             opening = float(state[g])
             if not self._grasping[i]:
-                if opening < self.closed_below:
-                    self._grasping[i], self._held[i] = True, 0
+                if opening >= self.closed_below:
+                    self._open[i] = True
+                elif self._open[i]:  # closing after being open: a grasp attempt
+                    self._grasping[i], self._open[i], self._held[i] = True, False, 0
                 continue
             if opening >= self.closed_below:  # released (after holding, or reopened to try again)
-                self._grasping[i] = False
+                self._grasping[i], self._open[i] = False, True
             elif opening < self.empty_below:
                 self.failed_in_a_row += 1
                 self._grasping[i] = False  # counted once; a new attempt needs the gripper to reopen

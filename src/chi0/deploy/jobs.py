@@ -16,7 +16,7 @@ from chi0.deploy.runtime import AsyncRuntime, RunResult, SimRunConfig, run_simul
 from chi0.deploy.safety import SafetyConfig, SafetyLayer
 from chi0.utils import get_logger, summary_line, write_result
 
-__all__ = ["DeployConfig", "load_any_policy", "robot_safety", "run_deploy"]
+__all__ = ["DeployConfig", "check_action_dim", "load_any_policy", "load_wallclock_policy", "robot_safety", "run_deploy"]
 
 log = get_logger(__name__)
 
@@ -84,18 +84,27 @@ class DeployConfig:
     """Real robots: the task string the policy was trained with (sim robots know their task's)."""
 
 
-def _load_policy(cfg: DeployConfig, api_key: str | None) -> Any:
-    """In-process for simulated time and ws:// servers; a child process for wall-clock checkpoints."""
-    if cfg.inference not in ("process", "thread"):
-        raise ValueError(f"inference: expected 'process' or 'thread', got {cfg.inference!r}")
-    if cfg.latency is None and cfg.inference == "process" and not cfg.policy.startswith(("ws://", "wss://")):
-        if not Path(cfg.policy).exists():
-            raise FileNotFoundError(f"{cfg.policy}: policy checkpoint folder not found (or pass ws://HOST:PORT)")
+def load_wallclock_policy(spec: str, *, inference: str = "process", on_death: str = "restart",
+                          seed: int | None = 0, api_key: str | None = None, obs_format: str = "lerobot") -> Any:
+    """For a robot on the wall clock: a checkpoint folder in a child process (`inference="process"`)
+    or in this process (`"thread"`); a ws:// server through the client."""
+    if inference not in ("process", "thread"):
+        raise ValueError(f"inference: expected 'process' or 'thread', got {inference!r}")
+    if inference == "process" and not spec.startswith(("ws://", "wss://")):
+        if not Path(spec).exists():
+            raise FileNotFoundError(f"{spec}: policy checkpoint folder not found (or pass ws://HOST:PORT)")
         from chi0.deploy.inference_process import ProcessPolicy, ProcessPolicyConfig
 
-        return ProcessPolicy(ProcessPolicyConfig(checkpoint=cfg.policy, seed=cfg.seed,
-                                                 on_death=cfg.on_inference_death))
-    return load_any_policy(cfg.policy, api_key=api_key, obs_format=cfg.obs_format, seed=cfg.seed)
+        return ProcessPolicy(ProcessPolicyConfig(checkpoint=spec, seed=seed, on_death=on_death))
+    return load_any_policy(spec, api_key=api_key, obs_format=obs_format, seed=seed)
+
+
+def _load_policy(cfg: DeployConfig, api_key: str | None) -> Any:
+    """In-process for simulated time (deterministic); `load_wallclock_policy` on the wall clock."""
+    if cfg.latency is not None:
+        return load_any_policy(cfg.policy, api_key=api_key, obs_format=cfg.obs_format, seed=cfg.seed)
+    return load_wallclock_policy(cfg.policy, inference=cfg.inference, on_death=cfg.on_inference_death,
+                                 seed=cfg.seed, api_key=api_key, obs_format=cfg.obs_format)
 
 
 def check_action_dim(robot: Any, policy: Any) -> None:
