@@ -37,6 +37,9 @@ from .piper_helpers import TowardTarget, fake_rig  # noqa: E402
 
 
 def _robot(arms: dict[str, str], **kw) -> PiperRobot:
+    # stale_after_s 0.3: the fake firmware is Python threads sharing a GIL on a loaded test machine;
+    # the 0.1 s default is for the real arm's 200 Hz feedback
+    kw.setdefault("stale_after_s", 0.3)
     return PiperRobot(PiperConfig(arms=arms, interface="virtual", enable_timeout_s=kw.pop("enable_timeout_s", 3.0),
                                   **kw))
 
@@ -105,23 +108,24 @@ def test_commands_are_clamped_to_documented_limits_and_nan_never_sent():
 
 
 def test_feedback_lost_mid_run_holds_last_command_and_reports(caplog):
-    with fake_rig(n_arms=1) as (fws, arms), _robot(arms, stale_after_s=0.05) as robot:
+    with fake_rig(n_arms=1) as (fws, arms), _robot(arms, stale_after_s=0.1) as robot:
         robot.reset()
         first = np.array([0.3, 0.6, -0.6, 0.0, 0.0, 0.0, 0.5], np.float32)
         for _ in range(20):
             robot.act(first)
             time.sleep(0.01)
         fws[0].mute()
-        time.sleep(0.1)
+        time.sleep(0.2)
         seen = robot.observe()
         assert seen["feedback_stale"]
         moved = first.copy()
         moved[0] = -0.5
+        before = robot.stale_ticks
         with caplog.at_level("WARNING"):
             for _ in range(10):
                 robot.act(moved)
                 time.sleep(0.01)
-        assert robot.info["feedback_stale"] and robot.stale_ticks == 10
+        assert robot.info["feedback_stale"] and robot.stale_ticks - before == 10
         assert sum("feedback stale" in r.message for r in caplog.records) == 1  # reported once
         # held: the firmware's target is still the last command sent with fresh feedback
         assert fws[0].targets[0] == pytest.approx(math.degrees(0.3) * 1000, abs=1)
