@@ -172,7 +172,9 @@ class ProcessPolicy:
         try:
             reply = parent.recv()
         except EOFError:
-            reply = ("failed", "RuntimeError", f"inference process exited with code {proc.exitcode} while loading")
+            reply = ("failed", "RuntimeError", f"inference process exited with code {proc.exitcode} while loading "
+                     "(its error is above; from a script, start it under `if __name__ == '__main__':`, "
+                     "as spawned processes re-import the main module)")
         if reply[0] == "failed":
             proc.join(timeout=5)
             error = _ERRORS.get(reply[1], RuntimeError)
