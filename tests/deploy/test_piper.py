@@ -250,7 +250,7 @@ def test_chi0_deploy_on_the_rig_with_child_process_inference(tiny_checkpoint, tm
         time.sleep(0.05)
     ep = result["episodes"][0]
     assert result["inference"] == "child_process" and result["stopped"] is None
-    assert ep["steps"] == 100 and ep["chunks_integrated"] >= 1
+    assert ep["steps"] == 100 and ep["chunks_integrated"] >= 1 and ep["stale_ticks"] == 0 and "clamped" in ep
     assert all(fw.commands >= 3 * 100 for fw in fws)  # every tick reached both arms
     assert all(fw.events[-1].kind == "disable" for fw in fws)
     assert (tmp_path / "deploy_result.json").is_file()

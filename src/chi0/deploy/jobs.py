@@ -156,7 +156,8 @@ def run_deploy(cfg: DeployConfig) -> dict[str, Any]:
                     stopped = str(exc.__cause__)
                     print(f"deploy: {stopped}", file=sys.stderr)
                     break
-            episodes.append({"episode": e, "seed": cfg.seed + e, **res.summary()})
+            driver = {k: res.info[k] for k in ("stale_ticks", "clamped") if k in res.info}  # real-robot drivers
+            episodes.append({"episode": e, "seed": cfg.seed + e, **res.summary(), **driver})
         finally:
             if hasattr(robot, "close"):
                 robot.close()
