@@ -91,3 +91,30 @@ def test_exit_on_death_stops_the_run_with_the_robot_held(tiny_checkpoint):
 def test_on_death_flag_is_validated(tiny_checkpoint):
     with pytest.raises(ValueError, match="on_death"):
         ProcessPolicy(ProcessPolicyConfig(checkpoint=str(tiny_checkpoint), on_death="pray"))
+
+
+def test_chi0_deploy_says_so_in_one_line_and_stops_when_asked(tiny_checkpoint, capsys, monkeypatch):
+    import multiprocessing as mp
+
+    from chi0.deploy.jobs import DeployConfig, run_deploy
+
+    act = KinematicRobot.act
+    seen = {"moving": 0}
+
+    def act_then_kill(self, action):  # once the policy's chunks drive the robot, kill inference
+        act(self, action)
+        if np.any(action != 0):
+            seen["moving"] += 1
+            if seen["moving"] == 10:
+                for child in mp.active_children():
+                    if child.name == "chi0-inference":
+                        os.kill(child.pid, signal.SIGKILL)
+
+    monkeypatch.setattr(KinematicRobot, "act", act_then_kill)
+    result = run_deploy(DeployConfig(policy=str(tiny_checkpoint), robot="kinematic:14", steps=1500, rate=50,
+                                     on_inference_death="exit"))
+    assert seen["moving"] >= 10
+    assert result["inference"] == "child_process" and "died" in result["stopped"]
+    assert result["episodes"] == []  # the episode did not run to its end
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("deploy:")]
+    assert len(lines) == 1 and "--on-inference-death exit" in lines[0]

@@ -170,8 +170,8 @@ def run_deploy(cfg: DeployConfig) -> dict[str, Any]:
                       "server" if cfg.policy.startswith(("ws://", "wss://")) else "in_process"),
         "stopped": stopped,
         "episodes": episodes,
-        "success_rate": float(np.mean([bool(ep.get("is_success", False)) for ep in episodes])),
-        "mean_score": float(np.mean([float(ep.get("score", 0.0)) for ep in episodes])),
+        "success_rate": float(np.mean([bool(ep.get("is_success", False)) for ep in episodes])) if episodes else 0.0,
+        "mean_score": float(np.mean([float(ep.get("score", 0.0)) for ep in episodes])) if episodes else 0.0,
     }
     if cfg.out:
         out = Path(cfg.out)
