@@ -129,19 +129,24 @@ class _BusyCore:
         self.proc.wait()
 
 
-def bench_jitter(policy, ckpt: Path, ticks: int, load: str, realtime: bool) -> dict:
+def bench_jitter(policy, ckpt: Path, ticks: int, load: str, realtime: bool, rounds: int = 1) -> dict:
     """p50/p99/max period jitter at 100 Hz: no inference (baseline), in-process thread, child process
-    (`chi0 deploy`'s default) and a `chi0 serve` subprocess, without and/or with a busy core."""
+    (`chi0 deploy`'s default) and a `chi0 serve` subprocess, without and/or with a busy core.
+
+    With `rounds` > 1 the modes run interleaved, round after round, and each figure pools the
+    periods of all its rounds: on a shared machine a burst of someone else's load then hits every
+    mode alike instead of whichever ran at that moment."""
     from chi0.deploy.inference_process import ProcessPolicy, ProcessPolicyConfig
 
-    def loop(pol, rt_prio: int | None = None) -> dict:
+    period = 0.01
+
+    def loop(pol, rt_prio: int | None = None) -> tuple[np.ndarray, dict]:
         robot = KinematicRobot(np.zeros(A, np.float32), control_rate_hz=100)
         rt = AsyncRuntime(pol, robot, make_buffer("smoothing"), safety=SafetyLayer(SafetyConfig(max_delta=None)),
                           realtime_priority=rt_prio)
         res = rt.run(max_steps=ticks)
         s = res.summary()
-        return {k: s.get(k) for k in ("jitter_p50_ms", "jitter_p99_ms", "jitter_max_ms", "rate_hz", "requests",
-                                       "latency_median_ms")}
+        return np.diff(res.tick_times), {k: s.get(k) for k in ("requests", "latency_median_ms")}
 
     class Idle:  # a policy that is never ready: the same loop with no inference at all (baseline)
         metadata = policy.metadata
@@ -152,19 +157,28 @@ def bench_jitter(policy, ckpt: Path, ticks: int, load: str, realtime: bool) -> d
     child = ProcessPolicy(ProcessPolicyConfig(checkpoint=str(ckpt)))
     proc, port = _serve_subprocess(ckpt)
     client = WebsocketPolicy(f"ws://127.0.0.1:{port}")
-    out: dict = {}
+    modes = [("no_inference", Idle(), None), ("inprocess", policy, None), ("child_process", child, None),
+             ("serve", client, None)]
+    if realtime:
+        modes += [("inprocess_realtime", policy, 10), ("serve_realtime", client, 10)]
+    out: dict = {"jitter_rounds": rounds, "jitter_ticks_per_round": ticks}
     try:
         for loaded in {"both": (False, True), "on": (True,), "off": (False,)}[load]:
             suffix = "_load" if loaded else ""
+            periods: dict[str, list[np.ndarray]] = {name: [] for name, _, _ in modes}
+            extra: dict[str, dict] = {}
             ctx = _BusyCore() if loaded else contextlib.nullcontext()
             with ctx:
-                out["jitter_no_inference" + suffix] = loop(Idle())
-                out["jitter_inprocess" + suffix] = loop(policy)
-                out["jitter_child_process" + suffix] = loop(child)
-                out["jitter_serve" + suffix] = loop(client)
-                if realtime:
-                    out["jitter_inprocess_realtime" + suffix] = loop(policy, rt_prio=10)
-                    out["jitter_serve_realtime" + suffix] = loop(client, rt_prio=10)
+                for _ in range(rounds):
+                    for name, pol, prio in modes:
+                        dt, extra[name] = loop(pol, prio)
+                        periods[name].append(dt)
+            for name, _, _ in modes:
+                dt = np.concatenate(periods[name])
+                jit = np.abs(dt - period) * 1000
+                out[f"jitter_{name}{suffix}"] = {
+                    "jitter_p50_ms": float(np.percentile(jit, 50)), "jitter_p99_ms": float(np.percentile(jit, 99)),
+                    "jitter_max_ms": float(jit.max()), "rate_hz": float(1.0 / dt.mean()), **extra[name]}
     finally:
         client.close()
         child.close()
@@ -242,6 +256,7 @@ def main() -> None:
                     help="jitter runs with another process keeping one core busy: both (default), on, off")
     ap.add_argument("--realtime", action="store_true", help="also run in-process and serve at SCHED_FIFO 10")
     ap.add_argument("--only-jitter", action="store_true", help="skip the integrate and round-trip figures")
+    ap.add_argument("--rounds", type=int, default=1, help="jitter: interleaved rounds per mode, periods pooled")
     args = ap.parse_args()
     figures: dict = {"bench": "deploy"}
     if not args.only_jitter:
@@ -249,7 +264,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         policy = tiny_policy(Path(tmp) / "ckpt")
         figures.update(bench_jitter(policy, Path(tmp) / "ckpt", 200 if args.quick else 1000, args.load,
-                                    args.realtime))
+                                    args.realtime, args.rounds))
     if not args.only_jitter:
         figures.update(bench_roundtrip(20 if args.quick else 200))
     print(json.dumps(figures))
