@@ -173,14 +173,14 @@ def collect_human(out: str | os.PathLike[str], robot: Any, teleop: Any, policy: 
         raise ValueError("prompt: give the task string the policy was trained with (--prompt); it is recorded "
                          "with every frame")
     out = Path(out)
-    keyboard = None
-    if events is None:
-        keyboard = KeyboardEvents().__enter__()
-        events = keyboard
     dim = getattr(robot, "action_dim", None)
     if dim is not None and int(policy.metadata.action_dim) != int(dim):
         raise ValueError(f"policy action_dim {policy.metadata.action_dim} does not match the robot's {dim}; "
                          "refusing to start")
+    keyboard = None
+    if events is None:
+        keyboard = KeyboardEvents().__enter__()
+        events = keyboard
     episodes: list[dict[str, Any]] = []
     try:
         teleop.reset()
