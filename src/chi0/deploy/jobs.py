@@ -126,43 +126,45 @@ def run_deploy(cfg: DeployConfig) -> dict[str, Any]:
     policy = _load_policy(cfg, api_key)
     episodes: list[dict[str, Any]] = []
     stopped: str | None = None
-    for e in range(cfg.episodes):
-        kw = env_kwargs_for(policy) if cfg.robot.startswith("sim:") else {}
-        if cameras:
-            kw["cameras"] = cameras
-        if cfg.prompt:
-            kw["prompt"] = cfg.prompt
-        robot = make_robot(cfg.robot, seed=cfg.seed + e, **kw)
-        try:
-            check_action_dim(robot, policy)
-            robot.reset(seed=cfg.seed + e)
-            safety = robot_safety(robot, policy.metadata.action_dim or None, cfg.max_delta)
-            buffer: Any = make_buffer(cfg.buffer, **cfg.buffer_params)
-            if hasattr(policy, "lost"):
-                buffer = HoldOnLossBuffer(buffer, policy.lost)
-            res: RunResult
-            if cfg.latency is not None:
-                res = run_simulated(policy, robot, buffer, safety=safety, config=SimRunConfig(
-                    delay=cfg.latency, max_steps=cfg.steps, indicator=cfg.indicator))
-            else:
-                try:
-                    res = AsyncRuntime(policy, robot, buffer, safety=safety, rate_hz=cfg.rate,
-                                       inference_rate_hz=cfg.inference_rate, indicator=cfg.indicator,
-                                       realtime_priority=cfg.realtime_priority).run(
-                        max_steps=cfg.steps)
-                except RuntimeError as exc:
-                    if not isinstance(exc.__cause__, InferenceDied):
-                        raise
-                    stopped = str(exc.__cause__)
-                    print(f"deploy: {stopped}", file=sys.stderr)
-                    break
-            driver = {k: res.info[k] for k in ("stale_ticks", "clamped") if k in res.info}  # real-robot drivers
-            episodes.append({"episode": e, "seed": cfg.seed + e, **res.summary(), **driver})
-        finally:
-            if hasattr(robot, "close"):
-                robot.close()
-    if hasattr(policy, "close"):
-        policy.close()
+    try:
+        for e in range(cfg.episodes):
+            kw = env_kwargs_for(policy) if cfg.robot.startswith("sim:") else {}
+            if cameras:
+                kw["cameras"] = cameras
+            if cfg.prompt:
+                kw["prompt"] = cfg.prompt
+            robot = make_robot(cfg.robot, seed=cfg.seed + e, **kw)
+            try:
+                check_action_dim(robot, policy)
+                robot.reset(seed=cfg.seed + e)
+                safety = robot_safety(robot, policy.metadata.action_dim or None, cfg.max_delta)
+                buffer: Any = make_buffer(cfg.buffer, **cfg.buffer_params)
+                if hasattr(policy, "lost"):
+                    buffer = HoldOnLossBuffer(buffer, policy.lost)
+                res: RunResult
+                if cfg.latency is not None:
+                    res = run_simulated(policy, robot, buffer, safety=safety, config=SimRunConfig(
+                        delay=cfg.latency, max_steps=cfg.steps, indicator=cfg.indicator))
+                else:
+                    try:
+                        res = AsyncRuntime(policy, robot, buffer, safety=safety, rate_hz=cfg.rate,
+                                           inference_rate_hz=cfg.inference_rate, indicator=cfg.indicator,
+                                           realtime_priority=cfg.realtime_priority).run(
+                            max_steps=cfg.steps)
+                    except RuntimeError as exc:
+                        if not isinstance(exc.__cause__, InferenceDied):
+                            raise
+                        stopped = str(exc.__cause__)
+                        print(f"deploy: {stopped}", file=sys.stderr)
+                        break
+                driver = {k: res.info[k] for k in ("stale_ticks", "clamped") if k in res.info}  # real-robot drivers
+                episodes.append({"episode": e, "seed": cfg.seed + e, **res.summary(), **driver})
+            finally:
+                if hasattr(robot, "close"):
+                    robot.close()
+    finally:
+        if hasattr(policy, "close"):
+            policy.close()
     result: dict[str, Any] = {
         "config": {k: v for k, v in asdict(cfg).items() if k != "api_key"},
         "clock": "simulated" if cfg.latency is not None else "wall",

@@ -161,6 +161,7 @@ class PiperArm:
             time.sleep(0.02)
         sdk.MotionCtrl_2(0x01, 0x01, int(cfg.speed_percent), 0x00)  # CAN control, MOVE J, position mode
         self.enabled = True
+        self.send(self.state())  # the first target is where the arm is: entering CAN mode never moves it
         log.info("piper: arm %s on %s enabled", self.name, self.channel)
 
     def close(self) -> None:
