@@ -154,11 +154,12 @@ def bench_jitter(policy, ckpt: Path, ticks: int, load: str, realtime: bool, roun
         def predict_chunk(self, *a, **k):
             raise ConnectionError("idle")
 
-    child = ProcessPolicy(ProcessPolicyConfig(checkpoint=str(ckpt)))
+    child = ProcessPolicy(ProcessPolicyConfig(checkpoint=str(ckpt)))  # the default: SCHED_IDLE child
+    child_batch = ProcessPolicy(ProcessPolicyConfig(checkpoint=str(ckpt), sched="batch"))
     proc, port = _serve_subprocess(ckpt)
     client = WebsocketPolicy(f"ws://127.0.0.1:{port}")
     modes = [("no_inference", Idle(), None), ("inprocess", policy, None), ("child_process", child, None),
-             ("serve", client, None)]
+             ("child_process_batch", child_batch, None), ("serve", client, None)]
     if realtime:
         modes += [("inprocess_realtime", policy, 10), ("serve_realtime", client, 10)]
     out: dict = {"jitter_rounds": rounds, "jitter_ticks_per_round": ticks}
@@ -182,6 +183,7 @@ def bench_jitter(policy, ckpt: Path, ticks: int, load: str, realtime: bool, roun
     finally:
         client.close()
         child.close()
+        child_batch.close()
         proc.terminate()
         proc.wait(10)
     return out

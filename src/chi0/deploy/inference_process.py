@@ -2,8 +2,9 @@
 
 In one process a CPU-bound policy competes with the control thread for the GIL and, on a small
 robot PC, for the same core at the same priority. `ProcessPolicy` loads the checkpoint in a child
-process (spawned, never forked: torch and threads) that runs at a lower CPU priority (`nice`) with
-one torch thread. Observation arrays and the returned chunk cross through shared memory; only a
+process (spawned, never forked: torch and threads) that runs with one torch thread under
+SCHED_IDLE (default; see `ProcessPolicyConfig.sched`), so the control loop preempts it the moment
+it wakes. Observation arrays and the returned chunk cross through shared memory; only a
 few bytes of control message go through a pipe. To the runtime it is an ordinary `Policy`: the
 worker thread blocks on the pipe with the GIL released, so the control thread never waits for it.
 
@@ -51,6 +52,12 @@ class ProcessPolicyConfig:
     seed: int | None = 0
     nice: int = 10
     """Niceness added in the child: the control loop outranks inference for the CPU (no root needed)."""
+    sched: str = "idle"
+    """The child's Linux scheduling policy. `idle` (SCHED_IDLE): a CPU running only the child counts as
+    idle, so the control loop's wake-up lands there and preempts it at once — inference gets every
+    cycle the loop leaves, but yields to any other normal-priority work (on a machine saturated by
+    other jobs it slows down). `batch` (SCHED_BATCH, nice'd): a fairer share, slower preemption.
+    `normal`: unchanged."""
     torch_threads: int = 1
     on_death: str = "restart"
     start_timeout_s: float = 180.0
@@ -86,8 +93,10 @@ def _child_main(conn: Any, cfg: dict[str, Any]) -> None:
     """The child: load the policy, then answer `predict` messages until the pipe closes."""
     # Ctrl-C is the parent's to handle (it holds and disables the robot); the child ends when the pipe closes.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    with contextlib.suppress(OSError, AttributeError):  # SCHED_BATCH: never preempt the loop on wake-up
-        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+    policies = {"idle": getattr(os, "SCHED_IDLE", None), "batch": getattr(os, "SCHED_BATCH", None)}
+    if policies.get(cfg["sched"]) is not None:  # lowering one's own policy needs no privilege
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, policies[cfg["sched"]], os.sched_param(0))
     if cfg["nice"]:
         with contextlib.suppress(OSError):
             os.nice(int(cfg["nice"]))
@@ -141,6 +150,8 @@ class ProcessPolicy:
     """A `Policy` whose `predict_chunk` runs in a child process (see the module docstring)."""
 
     def __init__(self, config: ProcessPolicyConfig) -> None:
+        if config.sched not in ("idle", "batch", "normal"):
+            raise ValueError(f"sched: expected 'idle', 'batch' or 'normal', got {config.sched!r}")
         if config.on_death not in ON_DEATH:
             raise ValueError(f"on_death: expected one of {ON_DEATH}, got {config.on_death!r}")
         self.config = config
