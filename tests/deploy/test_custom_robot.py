@@ -15,7 +15,8 @@ from typing import ClassVar
 import numpy as np
 
 from chi0.deploy import AsyncRuntime, make_buffer
-from chi0.deploy.jobs import check_action_dim, robot_safety
+from chi0.deploy.episode import robot_safety
+from chi0.deploy.jobs import check_action_dim
 
 from .piper_helpers import TowardTarget
 

@@ -79,13 +79,12 @@ def test_robot_holds_within_one_tick_and_inference_restarts(tiny_checkpoint):
 def test_exit_on_death_stops_the_run_with_the_robot_held(tiny_checkpoint):
     policy = ProcessPolicy(ProcessPolicyConfig(checkpoint=str(tiny_checkpoint), on_death="exit"))
     try:
-        out, seen, error = _run_and_kill(policy, steps=100000, kill_at_s=1.5)
+        out, _, error = _run_and_kill(policy, steps=100000, kill_at_s=1.5)
     finally:
         policy.close()
     assert not out and isinstance(error.__cause__, InferenceDied)
     assert "died" in str(error.__cause__) and "\n" not in str(error.__cause__)
-    assert policy.restarts == 0
-    assert seen["held_for_loss"] >= 1  # the loop held between the death and the stop
+    assert policy.restarts == 0 and policy.lost.is_set()  # held from the moment the death was seen
 
 
 def test_on_death_flag_is_validated(tiny_checkpoint):

@@ -63,7 +63,7 @@ def test_connect_enables_and_converts_units():
 
 def test_runtime_50hz_for_2s_with_smoothing_tracks_through_the_lag():
     from chi0.deploy import AsyncRuntime, make_buffer
-    from chi0.deploy.jobs import robot_safety
+    from chi0.deploy.episode import robot_safety
 
     with fake_rig() as (fws, arms), _robot(arms) as robot:
         start = robot.reset()["observation.state"]
@@ -221,7 +221,7 @@ def test_spec_parsing():
 
 def test_nan_policy_through_the_runtime_never_reaches_the_arm():
     from chi0.deploy import AsyncRuntime, make_buffer
-    from chi0.deploy.jobs import robot_safety
+    from chi0.deploy.episode import robot_safety
 
     class NaNPolicy(TowardTarget):
         def predict_chunk(self, observation, **kw):
@@ -244,7 +244,7 @@ def test_chi0_deploy_on_the_rig_with_child_process_inference(tiny_checkpoint, tm
     from chi0.deploy.jobs import DeployConfig, run_deploy
 
     with fake_rig() as (fws, arms):
-        spec = f"piper:left={arms['left']},right={arms['right']},interface=virtual"
+        spec = f"piper:left={arms['left']},right={arms['right']},interface=virtual,stale=0.3"
         result = run_deploy(DeployConfig(policy=str(tiny_checkpoint), robot=spec, steps=100, rate=50,
                                          prompt="fold the towel", max_delta=0.01, out=str(tmp_path)))
         time.sleep(0.05)

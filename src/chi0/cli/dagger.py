@@ -4,11 +4,22 @@ from __future__ import annotations
 
 import argparse
 
+from chi0.dagger import CollectConfig, DetectorConfig, collect
+from chi0.dagger.events import DEFAULT_KEYMAP, Event, KeyboardEvents
+from chi0.dagger.evidence import EvidenceConfig
+from chi0.dagger.human import HumanDaggerConfig, collect_human
+from chi0.deploy.cameras import parse_camera_spec
+from chi0.deploy.jobs import load_any_policy, load_wallclock_policy
+from chi0.deploy.robot import make_robot
+from chi0.recipe.parts import (
+    estimator_advantage_fn,
+    make_deploy_runner,
+    make_wallclock_runner,
+    run_dagger_evidence_seeds,
+)
+
 
 def _evidence(args: argparse.Namespace) -> int:
-    from chi0.dagger.evidence import EvidenceConfig
-    from chi0.recipe.parts import run_dagger_evidence_seeds
-
     cfg = EvidenceConfig(task=args.task, arms=tuple(a for a in args.arms.split(",") if a), slip_prob=args.slip_prob,
                          heuristic_episodes=args.heuristic_episodes)
     seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
@@ -19,14 +30,6 @@ def _evidence(args: argparse.Namespace) -> int:
 
 def _run_human(args: argparse.Namespace) -> int:
     """Standard DAgger on a real robot: the policy drives, a key hands control to --teleop."""
-    from chi0.dagger.detect import DetectorConfig
-    from chi0.dagger.events import DEFAULT_KEYMAP, Event, KeyboardEvents
-    from chi0.dagger.human import HumanDaggerConfig, collect_human
-    from chi0.deploy.cameras import parse_camera_spec
-    from chi0.deploy.jobs import load_wallclock_policy
-    from chi0.deploy.robot import make_robot
-    from chi0.recipe.parts import estimator_advantage_fn, make_wallclock_runner
-
     if args.mode != "standard" or not args.policy or not args.teleop:
         raise ValueError("--robot (a real robot) needs --mode standard --policy CKPT --teleop ROBOT")
     cfg = HumanDaggerConfig(episodes=args.episodes, max_steps=args.max_policy_steps or 3000,
@@ -48,8 +51,6 @@ def _run_human(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from chi0.dagger import CollectConfig, DetectorConfig, collect
-
     if args.robot and not args.robot.startswith("sim:"):
         return _run_human(args)
     if args.robot:
@@ -71,10 +72,8 @@ def _run(args: argparse.Namespace) -> int:
     if args.mode == "standard":
         if not args.policy:
             raise ValueError("--mode standard needs --policy CKPT (a chi0 checkpoint folder or ws://HOST:PORT)")
-        from chi0.deploy.jobs import load_any_policy
 
         policy = load_any_policy(args.policy, seed=args.seed)
-        from chi0.recipe.parts import make_deploy_runner
 
         runner = make_deploy_runner(args.buffer, args.latency, 0.2 if args.max_delta is None else args.max_delta,
                                     args.request_every or None)

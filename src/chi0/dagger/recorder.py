@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+import chi0.data as data
+from chi0.keys import IMAGE_PREFIX
 from chi0.utils import get_logger
 
 log = get_logger(__name__)
@@ -41,7 +43,7 @@ def features_from_observation(observation: Mapping[str, Any], action_dim: int, *
         if key == "task" or not key.startswith("observation."):
             continue
         arr = np.asarray(value)
-        if key.startswith("observation.images."):
+        if key.startswith(IMAGE_PREFIX):
             if arr.dtype != np.uint8 or arr.ndim != 3:
                 raise ValueError(f"observation {key!r}: expected a uint8 HWC image, got {arr.dtype} {arr.shape}")
             feats[key] = {"dtype": image_dtype, "shape": list(arr.shape), "names": ["height", "width", "channels"]}
@@ -98,8 +100,6 @@ class EpisodeRecorder:
             self._check_resume()
 
     def _check_resume(self) -> None:
-        import chi0.data as data
-
         ds = data.open_dataset(self.root)
         for name, spec in self.features.items():
             have = ds.features.get(name)
@@ -158,7 +158,6 @@ class EpisodeRecorder:
         """
         if not self._frames:
             return 0
-        import chi0.data as data
 
         if (self.root / "meta" / "info.json").is_file():
             writer = data.append_dataset(self.root)

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from chi0.deploy.buffers import ActionBuffer
+from chi0.deploy.episode import PolicyUnavailable
 from chi0.policy.protocol import PolicyMetadata
 from chi0.utils import get_logger
 
@@ -100,10 +101,12 @@ def _child_main(conn: Any, cfg: dict[str, Any]) -> None:
     if cfg["nice"]:
         with contextlib.suppress(OSError):
             os.nice(int(cfg["nice"]))
+    # imported here, after the scheduling settings: only the child loads torch's threads and the model
     import torch
 
-    torch.set_num_threads(int(cfg["torch_threads"]))
     from chi0.policy import load_policy
+
+    torch.set_num_threads(int(cfg["torch_threads"]))
 
     try:
         policy = load_policy(cfg["checkpoint"], seed=cfg["seed"])
@@ -270,9 +273,8 @@ class ProcessPolicy:
                 assert self._out is not None
                 return self._out.views["chunk"].copy()
             break
-        # died mid-request: the watcher has set `lost`; the loss path holds the robot
-        from chi0.deploy.runtime import PolicyUnavailable
-
+        # died mid-request: hold now (the watcher thread may not have run yet), then restart or stop
+        self.lost.set()
         if self.config.on_death == "exit":
             raise InferenceDied(f"inference process died (exit code {self._proc.exitcode}) during a request; "
                                 "stopped as asked (--on-inference-death exit)")

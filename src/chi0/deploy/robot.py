@@ -10,6 +10,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from chi0.deploy.robots.piper import PiperRobot, parse_piper_spec
 from chi0.utils.spaces import action_bounds
 
 __all__ = ["KinematicRobot", "Robot", "SimRobot", "make_robot"]
@@ -36,7 +37,7 @@ class Robot(Protocol):
 def _default_prompt(task: str) -> str:
     """The prompt the benchmark's datasets are recorded with (policies are conditioned on it)."""
     try:
-        from chi0.sim.collect import TASK_PROMPTS
+        from chi0.sim.collect import TASK_PROMPTS  # optional [sim] extra: real robots need no benchmark
     except ImportError:
         return task
     return TASK_PROMPTS.get(task, task)
@@ -60,7 +61,7 @@ class SimRobot:
         **env_kwargs: Any,
     ) -> None:
         if env is None:
-            from chi0.sim import make_env
+            from chi0.sim import make_env  # optional [sim] extra (as above)
 
             env = make_env(task, seed=seed, **env_kwargs)
         self.env = env
@@ -157,8 +158,6 @@ def make_robot(spec: str, **kwargs: Any) -> Any:
     if kind == "kinematic" and name.isdigit():
         return KinematicRobot(np.zeros(int(name), np.float32), control_rate_hz=kwargs.get("control_rate_hz") or 50.0)
     if kind == "piper":
-        from chi0.deploy.robots.piper import PiperRobot, parse_piper_spec
-
         return PiperRobot(parse_piper_spec(name, control_rate_hz=kwargs.get("control_rate_hz"),
                                            cameras=kwargs.get("cameras") or None, task=kwargs.get("prompt")))
     raise ValueError(f"robot: expected 'sim:<task>' (e.g. sim:transfer_cube), 'kinematic:<dim>' or "

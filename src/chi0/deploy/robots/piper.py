@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from chi0.deploy.cameras import open_cameras
 from chi0.utils import get_logger
 
 __all__ = [
@@ -287,8 +288,6 @@ class PiperRobot:
             for arm in self.arms:
                 arm.connect()
             if self.config.cameras:
-                from chi0.deploy.cameras import open_cameras
-
                 self.cameras = open_cameras(self.config.cameras)
         except BaseException:
             self.close()
