@@ -11,10 +11,9 @@ import pytest
 
 from chi0.deploy.robots.piper import PiperConfig, PiperRobot, piper_sdk_available
 
-pytestmark = [
-    pytest.mark.skipif(not piper_sdk_available(), reason="piper_sdk / python-can not installed (pip install 'chi0[piper]')"),
-    pytest.mark.filterwarnings("ignore:The 'bustype' argument is deprecated:DeprecationWarning"),
-]
+needs_piper = pytest.mark.skipif(not piper_sdk_available(),
+                                 reason="piper_sdk / python-can not installed (pip install 'chi0[piper]')")
+pytestmark = pytest.mark.filterwarnings("ignore:The 'bustype' argument is deprecated:DeprecationWarning")
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "deploy"))
 from piper_helpers import TowardTarget, fresh_channels  # noqa: E402
@@ -36,6 +35,7 @@ def _rig(n_leader_arms: int = 2):
     return fws, leaders, robot, teleop
 
 
+@needs_piper
 def test_scripted_session_labels_interventions_and_keys_decide_the_episode(tmp_path):
     from chi0.dagger.events import Event, ScriptedEvents
     from chi0.dagger.human import HumanDaggerConfig, collect_human
@@ -78,6 +78,7 @@ def test_scripted_session_labels_interventions_and_keys_decide_the_episode(tmp_p
     assert all(fw.events == [] for fw in leaders)  # the leader arm was never enabled or commanded
 
 
+@needs_piper
 def test_teleop_with_a_different_joint_count_is_refused_before_motion(tmp_path):
     from chi0.dagger.events import ScriptedEvents
     from chi0.dagger.human import HumanDaggerConfig, collect_human
@@ -121,6 +122,7 @@ def test_robot_signals_count_failed_grasps_and_detect_no_motion():
     assert all(moving.update({"observation.state": np.array([1.0, 0.1 * t])}, {}) is None for t in range(20))
 
 
+@needs_piper
 def test_cli_human_dagger_with_keys_on_stdin(tmp_path, monkeypatch):
     import os
     import threading
