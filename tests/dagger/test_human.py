@@ -148,10 +148,10 @@ def test_cli_human_dagger_with_keys_on_stdin(tmp_path, monkeypatch):
 
     def operator() -> None:  # the human: once the arm moves, take over, hand back, call it a success
         deadline = time.monotonic() + 60
-        while fws[0].commands < 30 and time.monotonic() < deadline:
-            time.sleep(0.01)
-        for delay, key in ((0.3, " "), (0.5, " "), (0.5, "s")):
-            time.sleep(delay)
+        for key in (" ", " ", "s"):  # each key 20 control ticks (3 joint frames each) after the last
+            target = fws[0].commands + 60
+            while fws[0].commands < target and time.monotonic() < deadline:
+                time.sleep(0.005)
             os.write(w, key.encode())
 
     threading.Thread(target=operator, daemon=True).start()
