@@ -92,7 +92,7 @@ def test_on_death_flag_is_validated(tiny_checkpoint):
         ProcessPolicy(ProcessPolicyConfig(checkpoint=str(tiny_checkpoint), on_death="pray"))
 
 
-def test_chi0_deploy_says_so_in_one_line_and_stops_when_asked(tiny_checkpoint, capsys, monkeypatch):
+def test_chi0_deploy_says_so_in_one_line_and_stops_when_asked(tiny_checkpoint, capsys, monkeypatch, tmp_path):
     import multiprocessing as mp
 
     from chi0.deploy.jobs import DeployConfig, run_deploy
@@ -111,7 +111,7 @@ def test_chi0_deploy_says_so_in_one_line_and_stops_when_asked(tiny_checkpoint, c
 
     monkeypatch.setattr(KinematicRobot, "act", act_then_kill)
     result = run_deploy(DeployConfig(policy=str(tiny_checkpoint), robot="kinematic:14", steps=1500, rate=50,
-                                     on_inference_death="exit"))
+                                     on_inference_death="exit", out=str(tmp_path)))
     assert seen["moving"] >= 10
     assert result["inference"] == "child_process" and "died" in result["stopped"]
     assert result["episodes"] == []  # the episode did not run to its end

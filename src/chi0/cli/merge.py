@@ -7,7 +7,6 @@ import json
 
 from chi0.arithmetic.api import ALL_STRATEGIES, MergeConfig, run_merge
 from chi0.arithmetic.workflow import WorkflowConfig, run_model_arithmetic
-from chi0.recipe.parts import sim_eval_fn
 
 
 def _size(text: str) -> int:
@@ -23,13 +22,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "merge", help="merge candidate checkpoints: θ = Σ αᵢθᵢ with α chosen by a strategy",
         description="Merge checkpoints (chi0, LeRobot policy folders, plain safetensors) streaming tensor by "
-                    "tensor. Strategies that need losses use --val (chi0 checkpoints). Writes the merged "
+                    "tensor. Strategies that need losses use --val, scored by chi0's own loss (chi0 checkpoints) or, "
+                    "for any format, by --loss MODULE:FUNCTION (LeRobot ACT: chi0.arithmetic.lerobot_act:act_loss). "
+                    "Writes the merged "
                     "checkpoint, merge_report.json and merge_report.png to --out.")
     p.add_argument("--candidates", nargs="+", required=True, metavar="CKPT", help="candidate checkpoints")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--strategy", nargs="+", default=["average"], metavar="NAME",
                    help=f"one or more of {', '.join(ALL_STRATEGIES)}, or 'all' (default: average)")
     p.add_argument("--val", default=None, metavar="DATASET", help="validation dataset (LeRobot format)")
+    p.add_argument("--loss", default=None, metavar="MODULE:FUNCTION",
+                   help="validation loss of any format: fn(state, batches, context) -> float "
+                        "(e.g. chi0.arithmetic.lerobot_act:act_loss; docs/arithmetic.md)")
+    p.add_argument("--chunk-length", type=int, default=None,
+                   help="action chunk of the validation batches (default: the checkpoint's config)")
     p.add_argument("--weights", nargs="+", type=float, default=None, help="weights for manual/task_arithmetic/ties")
     p.add_argument("--base", default=None, help="base checkpoint for task_arithmetic / ties")
     p.add_argument("--scale", type=float, default=1.0, help="λ for task_arithmetic / ties (default 1)")
@@ -57,7 +63,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     w.add_argument("--seed", type=int, default=42, help="subset split seed (reference: 42)")
     w.add_argument("--val-episodes", type=int, default=2, help="held-out in-domain validation episodes")
     w.add_argument("--ood-val", default=None, metavar="DATASET", help="OOD validation dataset (e.g. DAgger data)")
-    w.add_argument("--strategy", nargs="+", default=["all"], metavar="NAME")
+    w.add_argument("--strategy", nargs="+", default=["all"], metavar="NAME",
+                   help=f"one or more of {', '.join(s for s in ALL_STRATEGIES if s not in ('task_arithmetic', 'ties'))}"
+                        ", or 'all' (default: all but manual)")
     w.add_argument("--steps", type=int, default=None, help="training steps per model (trainer default if unset)")
     w.add_argument("--train-config", default=None, metavar="JSON", help="TrainConfig fields as a JSON object")
     w.add_argument("--sim-task", default=None, help="also evaluate in sim on this task (e.g. transfer_cube)")
@@ -79,7 +87,7 @@ def _merge(args: argparse.Namespace) -> int:
                       scale=args.scale, density=args.density, batch_size=args.batch_size,
                       num_batches=args.num_batches, seed=args.seed, gd_iterations=args.iterations,
                       gd_lr=args.lr, max_shard_bytes=args.max_shard_size, workers=args.workers,
-                      overwrite=args.overwrite, **({"accumulate": args.accumulate} if args.accumulate else {}))
+                      overwrite=args.overwrite, loss=args.loss, chunk_length=args.chunk_length, **({"accumulate": args.accumulate} if args.accumulate else {}))
     run_merge(args.candidates, args.out, cfg, val=args.val)
     return 0
 
@@ -92,7 +100,13 @@ def _workflow(args: argparse.Namespace) -> int:
                          strategies=_strategies(args.strategy), train_overrides=train_overrides,
                          sim_task=args.sim_task, sim_episodes=args.sim_episodes, sim_max_steps=args.sim_max_steps,
                          full_baseline=not args.no_full_baseline, overwrite=args.overwrite)
-    eval_fn = sim_eval_fn(cfg.sim_task, trials=cfg.sim_episodes, seed=cfg.sim_seed, buffer=cfg.sim_buffer,
-                          latency=cfg.sim_latency, max_steps=cfg.sim_max_steps) if cfg.sim_task else None
+    eval_fn = None
+    if cfg.sim_task:
+        # Imported here: the simulator (MuJoCo) is an optional extra, and `chi0 merge` must keep working in an
+        # install without it (e.g. LeRobot's side venv, where the ACT loss hook runs).
+        from chi0.recipe.parts import sim_eval_fn
+
+        eval_fn = sim_eval_fn(cfg.sim_task, trials=cfg.sim_episodes, seed=cfg.sim_seed, buffer=cfg.sim_buffer,
+                              latency=cfg.sim_latency, max_steps=cfg.sim_max_steps)
     run_model_arithmetic(args.dataset, args.out, cfg, ood_val=args.ood_val, eval_fn=eval_fn)
     return 0

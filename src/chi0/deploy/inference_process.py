@@ -22,7 +22,7 @@ import multiprocessing as mp
 import os
 import signal
 import threading
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from multiprocessing import shared_memory
 from multiprocessing.connection import wait
 from typing import Any
@@ -62,6 +62,8 @@ class ProcessPolicyConfig:
     torch_threads: int = 1
     on_death: str = "restart"
     start_timeout_s: float = 180.0
+    policy_kwargs: dict[str, Any] = field(default_factory=dict)
+    """Passed to `chi0.policy.load_policy` in the child (e.g. `cfg_scale`)."""
 
 
 class _SharedArrays:
@@ -109,7 +111,7 @@ def _child_main(conn: Any, cfg: dict[str, Any]) -> None:
     torch.set_num_threads(int(cfg["torch_threads"]))
 
     try:
-        policy = load_policy(cfg["checkpoint"], seed=cfg["seed"])
+        policy = load_policy(cfg["checkpoint"], seed=cfg["seed"], **cfg["policy_kwargs"])
     except Exception as exc:  # the parent re-raises it: a bad checkpoint reads as it would in process
         conn.send(("failed", type(exc).__name__, str(exc)))
         return

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 import sys
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -21,11 +21,13 @@ from chi0.deploy.episode import (
     robot_safety,
     run_episode,
 )
+from chi0.deploy.indicator import check_cfg_scale, resolve_indicator
 from chi0.deploy.inference_process import HoldOnLossBuffer, InferenceDied, ProcessPolicy, ProcessPolicyConfig
 from chi0.deploy.robot import make_robot
 from chi0.deploy.runtime import AsyncRuntime
+from chi0.deploy.ticks import TickProgress, default_out, env_step_limit
 from chi0.policy import load_policy
-from chi0.utils import get_logger, summary_line, write_result
+from chi0.utils import get_logger, progress, summary_line, write_result
 
 __all__ = ["DeployConfig", "check_action_dim", "load_any_policy", "load_wallclock_policy", "run_deploy"]
 
@@ -53,16 +55,22 @@ class DeployConfig:
     latency: int | None = None
     """Injected delay in control ticks → simulated time; None → wall-clock time at `rate`."""
     rate: float | None = None
-    steps: int = 400
+    steps: int | None = None
+    """Control ticks per episode; None: the simulated task's own limit (400 for other robots). A simulated
+    task's limit is raised to `steps` when asked for more (never silently cut)."""
     episodes: int = 1
     seed: int = 0
     max_delta: float | None = 0.2
     api_key: str | None = None
     obs_format: str = "lerobot"
     indicator: str | None = None
+    """positive | negative | none; None: positive for an advantage-conditioned checkpoint, else none."""
+    cfg_scale: float | None = None
+    """Classifier-free guidance weight β (checkpoints; None: plain conditioning)."""
     inference_rate: float | None = None
     realtime_priority: int | None = None
     out: str | None = None
+    """Folder for deploy_result.json (None: runs/deploy/<time>)."""
     inference: str = "process"
     """Wall clock with a checkpoint folder: `process` (a child process, the default) or `thread`."""
     on_inference_death: str = "restart"
@@ -79,24 +87,28 @@ class DeployConfig:
 
 
 def load_wallclock_policy(spec: str, *, inference: str = "process", on_death: str = "restart",
-                          seed: int | None = 0, api_key: str | None = None, obs_format: str = "lerobot") -> Any:
+                          seed: int | None = 0, api_key: str | None = None, obs_format: str = "lerobot",
+                          **policy_kwargs: Any) -> Any:
     """For a robot on the wall clock: a checkpoint folder in a child process (`inference="process"`)
-    or in this process (`"thread"`); a ws:// server through the client."""
+    or in this process (`"thread"`); a ws:// server through the client. `policy_kwargs` go to
+    `load_policy` (e.g. `cfg_scale`)."""
     if inference not in ("process", "thread"):
         raise ValueError(f"inference: expected 'process' or 'thread', got {inference!r}")
     if inference == "process" and not spec.startswith(("ws://", "wss://")):
         if not Path(spec).exists():
             raise FileNotFoundError(f"{spec}: policy checkpoint folder not found (or pass ws://HOST:PORT)")
-        return ProcessPolicy(ProcessPolicyConfig(checkpoint=spec, seed=seed, on_death=on_death))
-    return load_any_policy(spec, api_key=api_key, obs_format=obs_format, seed=seed)
+        return ProcessPolicy(ProcessPolicyConfig(checkpoint=spec, seed=seed, on_death=on_death,
+                                                 policy_kwargs=dict(policy_kwargs)))
+    return load_any_policy(spec, api_key=api_key, obs_format=obs_format, seed=seed, **policy_kwargs)
 
 
 def _load_policy(cfg: DeployConfig, api_key: str | None) -> Any:
     """In-process for simulated time (deterministic); `load_wallclock_policy` on the wall clock."""
+    extra_kw = {"cfg_scale": cfg.cfg_scale} if cfg.cfg_scale is not None else {}
     if cfg.latency is not None:
-        return load_any_policy(cfg.policy, api_key=api_key, obs_format=cfg.obs_format, seed=cfg.seed)
+        return load_any_policy(cfg.policy, api_key=api_key, obs_format=cfg.obs_format, seed=cfg.seed, **extra_kw)
     return load_wallclock_policy(cfg.policy, inference=cfg.inference, on_death=cfg.on_inference_death,
-                                 seed=cfg.seed, api_key=api_key, obs_format=cfg.obs_format)
+                                 seed=cfg.seed, api_key=api_key, obs_format=cfg.obs_format, **extra_kw)
 
 
 def check_action_dim(robot: Any, policy: Any) -> None:
@@ -111,34 +123,42 @@ def check_action_dim(robot: Any, policy: Any) -> None:
 def run_deploy(cfg: DeployConfig) -> dict[str, Any]:
     """Run `cfg.episodes` episodes and return (and optionally write) the result summary."""
     api_key = cfg.api_key or os.environ.get("CHI0_API_KEY")
+    check_cfg_scale(cfg.policy, cfg.cfg_scale)
     cameras = parse_camera_spec(cfg.cameras)
     policy = _load_policy(cfg, api_key)
+    indicator, note = resolve_indicator(policy, cfg.indicator)
+    print(f"deploy: {note}", flush=True)
     episodes: list[dict[str, Any]] = []
     stopped: str | None = None
     try:
         for e in range(cfg.episodes):
             kw = env_kwargs_for(policy) if cfg.robot.startswith("sim:") else {}
+            if kw and cfg.steps is not None:
+                kw["max_steps"] = cfg.steps  # the task's own limit would cut a longer run short
             if cameras:
                 kw["cameras"] = cameras
             if cfg.prompt:
                 kw["prompt"] = cfg.prompt
             robot = make_robot(cfg.robot, seed=cfg.seed + e, **kw)
+            steps = cfg.steps if cfg.steps is not None else (env_step_limit(robot) or 400)
+            bar = progress(total=steps, desc=f"deploy {cfg.robot} episode {e + 1}/{cfg.episodes}", unit="tick")
             try:
                 check_action_dim(robot, policy)
                 robot.reset(seed=cfg.seed + e)
                 res: RunResult
+                ticking = TickProgress(robot, bar)
                 if cfg.latency is not None:
-                    res = run_episode(policy, robot, cfg.episode())
+                    res = run_episode(policy, ticking, replace(cfg.episode(), max_steps=steps, indicator=indicator))
                 else:
                     safety = robot_safety(robot, policy_action_dim(policy), cfg.max_delta)
                     buffer: Any = make_buffer(cfg.buffer, **cfg.buffer_params)
                     if hasattr(policy, "lost"):
                         buffer = HoldOnLossBuffer(buffer, policy.lost)
                     try:
-                        res = AsyncRuntime(policy, robot, buffer, safety=safety, rate_hz=cfg.rate,
-                                           inference_rate_hz=cfg.inference_rate, indicator=cfg.indicator,
+                        res = AsyncRuntime(policy, ticking, buffer, safety=safety, rate_hz=cfg.rate,
+                                           inference_rate_hz=cfg.inference_rate, indicator=indicator,
                                            realtime_priority=cfg.realtime_priority).run(
-                            max_steps=cfg.steps)
+                            max_steps=steps)
                     except RuntimeError as exc:
                         if not isinstance(exc.__cause__, InferenceDied):
                             raise
@@ -148,6 +168,7 @@ def run_deploy(cfg: DeployConfig) -> dict[str, Any]:
                 driver = {k: res.info[k] for k in ("stale_ticks", "clamped") if k in res.info}  # real-robot drivers
                 episodes.append({"episode": e, "seed": cfg.seed + e, **res.summary(), **driver})
             finally:
+                bar.close()
                 if hasattr(robot, "close"):
                     robot.close()
     finally:
@@ -156,6 +177,7 @@ def run_deploy(cfg: DeployConfig) -> dict[str, Any]:
     result: dict[str, Any] = {
         "config": {k: v for k, v in asdict(cfg).items() if k != "api_key"},
         "clock": "simulated" if cfg.latency is not None else "wall",
+        "indicator": indicator or "none",
         "inference": ("child_process" if hasattr(policy, "lost") else
                       "server" if cfg.policy.startswith(("ws://", "wss://")) else "in_process"),
         "stopped": stopped,
@@ -163,10 +185,10 @@ def run_deploy(cfg: DeployConfig) -> dict[str, Any]:
         "success_rate": float(np.mean([bool(ep.get("is_success", False)) for ep in episodes])) if episodes else 0.0,
         "mean_score": float(np.mean([float(ep.get("score", 0.0)) for ep in episodes])) if episodes else 0.0,
     }
-    if cfg.out:
-        out = Path(cfg.out)
-        out.mkdir(parents=True, exist_ok=True)
-        result["result_path"] = str(write_result(out / "deploy_result.json", "deploy", result))
+    out = Path(cfg.out or default_out("deploy"))
+    out.mkdir(parents=True, exist_ok=True)
+    result["result_path"] = str(write_result(out / "deploy_result.json", "deploy", result))
     print(summary_line("deploy", buffer=cfg.buffer, clock=result["clock"], episodes=cfg.episodes,
-                       success_rate=result["success_rate"], mean_score=result["mean_score"]))
+                       indicator=result["indicator"], success_rate=result["success_rate"],
+                       mean_score=result["mean_score"], result=result["result_path"]))
     return result
