@@ -12,7 +12,7 @@ import numpy as np
 
 from chi0.deploy.buffers import make_buffer
 from chi0.deploy.cameras import parse_camera_spec
-from chi0.deploy.client import WebsocketPolicy
+from chi0.deploy.client import connect_waiting
 from chi0.deploy.episode import (
     EpisodeConfig,
     RunResult,
@@ -35,10 +35,11 @@ log = get_logger(__name__)
 
 
 def load_any_policy(spec: str, *, api_key: str | None = None, obs_format: str = "lerobot",
-                    seed: int | None = 0, **policy_kwargs: Any) -> Any:
-    """`ws://HOST:PORT` → a `WebsocketPolicy`; anything else → a chi0 checkpoint folder via `load_policy`."""
+                    seed: int | None = 0, wait_s: float = 0.0, **policy_kwargs: Any) -> Any:
+    """`ws://HOST:PORT` → a `WebsocketPolicy` (waiting up to `wait_s` for the server to answer);
+    anything else → a chi0 checkpoint folder via `load_policy`."""
     if spec.startswith(("ws://", "wss://")):
-        return WebsocketPolicy(spec, api_key=api_key, obs_format=obs_format)  # type: ignore[arg-type]
+        return connect_waiting(spec, wait_s=wait_s, api_key=api_key, obs_format=obs_format)  # type: ignore[arg-type]
     path = Path(spec)
     if not path.exists():
         raise FileNotFoundError(f"{path}: policy checkpoint folder not found (or pass ws://HOST:PORT)")
@@ -79,6 +80,8 @@ class DeployConfig:
     """Real robots: `top=/dev/video0,wrist=fake` (see `chi0.deploy.cameras`)."""
     prompt: str | None = None
     """Real robots: the task string the policy was trained with (sim robots know their task's)."""
+    wait_for_server: float = 10.0
+    """Seconds to wait for a ws:// policy server that is not answering yet when the run starts."""
 
     def episode(self) -> EpisodeConfig:
         """How each episode runs (the simulated clock reads `delay`; the wall clock ignores it)."""
@@ -88,7 +91,7 @@ class DeployConfig:
 
 def load_wallclock_policy(spec: str, *, inference: str = "process", on_death: str = "restart",
                           seed: int | None = 0, api_key: str | None = None, obs_format: str = "lerobot",
-                          **policy_kwargs: Any) -> Any:
+                          wait_s: float = 0.0, **policy_kwargs: Any) -> Any:
     """For a robot on the wall clock: a checkpoint folder in a child process (`inference="process"`)
     or in this process (`"thread"`); a ws:// server through the client. `policy_kwargs` go to
     `load_policy` (e.g. `cfg_scale`)."""
@@ -99,16 +102,18 @@ def load_wallclock_policy(spec: str, *, inference: str = "process", on_death: st
             raise FileNotFoundError(f"{spec}: policy checkpoint folder not found (or pass ws://HOST:PORT)")
         return ProcessPolicy(ProcessPolicyConfig(checkpoint=spec, seed=seed, on_death=on_death,
                                                  policy_kwargs=dict(policy_kwargs)))
-    return load_any_policy(spec, api_key=api_key, obs_format=obs_format, seed=seed, **policy_kwargs)
+    return load_any_policy(spec, api_key=api_key, obs_format=obs_format, seed=seed, wait_s=wait_s, **policy_kwargs)
 
 
 def _load_policy(cfg: DeployConfig, api_key: str | None) -> Any:
     """In-process for simulated time (deterministic); `load_wallclock_policy` on the wall clock."""
     extra_kw = {"cfg_scale": cfg.cfg_scale} if cfg.cfg_scale is not None else {}
     if cfg.latency is not None:
-        return load_any_policy(cfg.policy, api_key=api_key, obs_format=cfg.obs_format, seed=cfg.seed, **extra_kw)
+        return load_any_policy(cfg.policy, api_key=api_key, obs_format=cfg.obs_format, seed=cfg.seed,
+                               wait_s=cfg.wait_for_server, **extra_kw)
     return load_wallclock_policy(cfg.policy, inference=cfg.inference, on_death=cfg.on_inference_death,
-                                 seed=cfg.seed, api_key=api_key, obs_format=cfg.obs_format, **extra_kw)
+                                 seed=cfg.seed, api_key=api_key, obs_format=cfg.obs_format,
+                                 wait_s=cfg.wait_for_server, **extra_kw)
 
 
 def check_action_dim(robot: Any, policy: Any) -> None:
@@ -118,6 +123,16 @@ def check_action_dim(robot: Any, policy: Any) -> None:
     if robot_dim is not None and policy_dim and int(robot_dim) != int(policy_dim):
         raise ValueError(f"policy action_dim {policy_dim} does not match the robot's {robot_dim} "
                          f"({type(robot).__name__}); refusing to move")
+
+
+OUTAGE_KEYS = ("held_ticks", "failures", "outages", "reconnects", "dropped_chunks")
+"""Per-episode counters summed into the job's `outage` totals (summary line and JSON)."""
+
+
+def outage_totals(episodes: list[dict[str, Any]]) -> dict[str, int]:
+    """What the policy's unavailability cost over the run: held ticks, failed requests, outages,
+    reconnects and dropped chunks, summed over episodes."""
+    return {k: int(sum(int(ep.get(k, 0) or 0) for ep in episodes)) for k in OUTAGE_KEYS}
 
 
 def run_deploy(cfg: DeployConfig) -> dict[str, Any]:
@@ -184,11 +199,12 @@ def run_deploy(cfg: DeployConfig) -> dict[str, Any]:
         "episodes": episodes,
         "success_rate": float(np.mean([bool(ep.get("is_success", False)) for ep in episodes])) if episodes else 0.0,
         "mean_score": float(np.mean([float(ep.get("score", 0.0)) for ep in episodes])) if episodes else 0.0,
+        "outage": outage_totals(episodes),
     }
     out = Path(cfg.out or default_out("deploy"))
     out.mkdir(parents=True, exist_ok=True)
     result["result_path"] = str(write_result(out / "deploy_result.json", "deploy", result))
     print(summary_line("deploy", buffer=cfg.buffer, clock=result["clock"], episodes=cfg.episodes,
                        indicator=result["indicator"], success_rate=result["success_rate"],
-                       mean_score=result["mean_score"], result=result["result_path"]))
+                       mean_score=result["mean_score"], **result["outage"], result=result["result_path"]))
     return result
