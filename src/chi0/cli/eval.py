@@ -69,7 +69,8 @@ def _run_sim(args: argparse.Namespace) -> int:
                             seed=args.seed, variant=args.variant, init=args.init, obs=args.obs,
                             max_delta=args.max_delta, perturbations=parse_perturb(args.perturb),
                             max_steps=args.max_steps, failure_state=args.failure_state, video=args.video,
-                            indicator=args.indicator, cfg_scale=args.cfg_scale)
+                            indicator=args.indicator, cfg_scale=args.cfg_scale,
+                            batch=1 if args.one_at_a_time else args.batch)
     result = run_sim_trials(args.policy, args.out, config)
     print(result["summary"])
     return 0
@@ -129,6 +130,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_perturb(sm, "--perturbations")
     sm.add_argument("--failure-state", default=None, help="start every trial in this designed failure state")
     sm.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the task's)")
+    sm.add_argument("--batch", type=int, default=SimTrialConfig.batch,
+                    help="environments run in lockstep, one batched policy call per tick (default %(default)s)")
+    sm.add_argument("--one-at-a-time", action="store_true",
+                    help="run trials one after another (--batch 1): the same records, slower")
     sm.add_argument("--indicator", choices=("positive", "negative", "none"), default=None,
                     help="advantage indicator (default: positive for an advantage-conditioned checkpoint, else none)")
     sm.add_argument("--cfg-scale", type=float, default=None, metavar="W",
