@@ -2,19 +2,21 @@
 
 1. `integrate` µs per 50×14 chunk for every buffer (steady state: 8 actions popped between chunks),
    against Algorithm 1 written with plain Python lists (`smoothing_reference`) — target ≥ 10×.
-2. Control-loop period jitter p50/p99 at 100 Hz while a flow-matching policy infers concurrently
-   (in-process thread, and over a websocket to `chi0 serve`-style server), against the same loop
-   with no inference — target p99 ≤ 1 ms.
+2. Control-loop period jitter p50/p99/max at 100 Hz while a flow-matching policy infers
+   concurrently — in process (a thread), in a child process (`chi0 deploy`'s default) and through a
+   `chi0 serve` subprocess — against the same loop with no inference, without and with another
+   process keeping one core busy (`--load`) — target p99 ≤ 1 ms without real-time priority.
 3. Server round trip for the reference observation (14-d state + three 224×224 images) against a
    bare websocket echo server replying with bytes of the same size.
 
-Usage: .venv/bin/python benchmarks/bench_deploy.py [--quick]
+Usage: .venv/bin/python benchmarks/bench_deploy.py [--quick] [--load both|on|off] [--realtime] [--only-jitter]
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import statistics
 import tempfile
@@ -111,15 +113,40 @@ def _serve_subprocess(ckpt: Path):
     raise RuntimeError("chi0 serve did not start")
 
 
-def bench_jitter(policy, ckpt: Path, ticks: int) -> dict:
-    def loop(pol, realtime: int | None = None) -> dict:
+class _BusyCore:
+    """Another process keeping one core busy (a camera driver, a logger...) while the loop runs."""
+
+    def __enter__(self):
+        import subprocess
+        import sys
+
+        self.proc = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+        time.sleep(0.5)
+        return self
+
+    def __exit__(self, *exc):
+        self.proc.kill()
+        self.proc.wait()
+
+
+def bench_jitter(policy, ckpt: Path, ticks: int, load: str, realtime: bool, rounds: int = 1) -> dict:
+    """p50/p99/max period jitter at 100 Hz: no inference (baseline), in-process thread, child process
+    (`chi0 deploy`'s default) and a `chi0 serve` subprocess, without and/or with a busy core.
+
+    With `rounds` > 1 the modes run interleaved, round after round, and each figure pools the
+    periods of all its rounds: on a shared machine a burst of someone else's load then hits every
+    mode alike instead of whichever ran at that moment."""
+    from chi0.deploy.inference_process import ProcessPolicy, ProcessPolicyConfig
+
+    period = 0.01
+
+    def loop(pol, rt_prio: int | None = None) -> tuple[np.ndarray, dict]:
         robot = KinematicRobot(np.zeros(A, np.float32), control_rate_hz=100)
         rt = AsyncRuntime(pol, robot, make_buffer("smoothing"), safety=SafetyLayer(SafetyConfig(max_delta=None)),
-                          realtime_priority=realtime)
+                          realtime_priority=rt_prio)
         res = rt.run(max_steps=ticks)
         s = res.summary()
-        return {k: s.get(k) for k in ("jitter_p50_ms", "jitter_p99_ms", "jitter_max_ms", "rate_hz", "requests",
-                                       "latency_median_ms")}
+        return np.diff(res.tick_times), {k: s.get(k) for k in ("requests", "latency_median_ms")}
 
     class Idle:  # a policy that is never ready: the same loop with no inference at all (baseline)
         metadata = policy.metadata
@@ -127,15 +154,36 @@ def bench_jitter(policy, ckpt: Path, ticks: int) -> dict:
         def predict_chunk(self, *a, **k):
             raise ConnectionError("idle")
 
-    out = {"jitter_no_inference": loop(Idle()), "jitter_inprocess_inference": loop(policy),
-           "jitter_inprocess_inference_realtime": loop(policy, realtime=10)}
+    child = ProcessPolicy(ProcessPolicyConfig(checkpoint=str(ckpt)))  # the default: SCHED_IDLE child
+    child_batch = ProcessPolicy(ProcessPolicyConfig(checkpoint=str(ckpt), sched="batch"))
     proc, port = _serve_subprocess(ckpt)
+    client = WebsocketPolicy(f"ws://127.0.0.1:{port}")
+    modes = [("no_inference", Idle(), None), ("inprocess", policy, None), ("child_process", child, None),
+             ("child_process_batch", child_batch, None), ("serve", client, None)]
+    if realtime:
+        modes += [("inprocess_realtime", policy, 10), ("serve_realtime", client, 10)]
+    out: dict = {"jitter_rounds": rounds, "jitter_ticks_per_round": ticks}
     try:
-        client = WebsocketPolicy(f"ws://127.0.0.1:{port}")
-        out["jitter_websocket_inference"] = loop(client)
-        out["jitter_websocket_inference_realtime"] = loop(client, realtime=10)
-        client.close()
+        for loaded in {"both": (False, True), "on": (True,), "off": (False,)}[load]:
+            suffix = "_load" if loaded else ""
+            periods: dict[str, list[np.ndarray]] = {name: [] for name, _, _ in modes}
+            extra: dict[str, dict] = {}
+            ctx = _BusyCore() if loaded else contextlib.nullcontext()
+            with ctx:
+                for _ in range(rounds):
+                    for name, pol, prio in modes:
+                        dt, extra[name] = loop(pol, prio)
+                        periods[name].append(dt)
+            for name, _, _ in modes:
+                dt = np.concatenate(periods[name])
+                jit = np.abs(dt - period) * 1000
+                out[f"jitter_{name}{suffix}"] = {
+                    "jitter_p50_ms": float(np.percentile(jit, 50)), "jitter_p99_ms": float(np.percentile(jit, 99)),
+                    "jitter_max_ms": float(jit.max()), "rate_hz": float(1.0 / dt.mean()), **extra[name]}
     finally:
+        client.close()
+        child.close()
+        child_batch.close()
         proc.terminate()
         proc.wait(10)
     return out
@@ -206,13 +254,21 @@ def bench_roundtrip(reps: int) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer repetitions (smoke run)")
+    ap.add_argument("--load", choices=("both", "on", "off"), default="both",
+                    help="jitter runs with another process keeping one core busy: both (default), on, off")
+    ap.add_argument("--realtime", action="store_true", help="also run in-process and serve at SCHED_FIFO 10")
+    ap.add_argument("--only-jitter", action="store_true", help="skip the integrate and round-trip figures")
+    ap.add_argument("--rounds", type=int, default=1, help="jitter: interleaved rounds per mode, periods pooled")
     args = ap.parse_args()
     figures: dict = {"bench": "deploy"}
-    figures.update(bench_integrate(300 if args.quick else 3000))
+    if not args.only_jitter:
+        figures.update(bench_integrate(300 if args.quick else 3000))
     with tempfile.TemporaryDirectory() as tmp:
         policy = tiny_policy(Path(tmp) / "ckpt")
-        figures.update(bench_jitter(policy, Path(tmp) / "ckpt", 200 if args.quick else 1000))
-    figures.update(bench_roundtrip(20 if args.quick else 200))
+        figures.update(bench_jitter(policy, Path(tmp) / "ckpt", 200 if args.quick else 1000, args.load,
+                                    args.realtime, args.rounds))
+    if not args.only_jitter:
+        figures.update(bench_roundtrip(20 if args.quick else 200))
     print(json.dumps(figures))
 
 

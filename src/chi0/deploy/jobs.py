@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import sys
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -10,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from chi0.deploy.buffers import make_buffer
+from chi0.deploy.cameras import parse_camera_spec
 from chi0.deploy.client import connect_waiting
 from chi0.deploy.episode import (
     EpisodeConfig,
@@ -20,13 +22,14 @@ from chi0.deploy.episode import (
     run_episode,
 )
 from chi0.deploy.indicator import check_cfg_scale, resolve_indicator
-from chi0.deploy.robot import SimRobot, make_robot
+from chi0.deploy.inference_process import HoldOnLossBuffer, InferenceDied, ProcessPolicy, ProcessPolicyConfig
+from chi0.deploy.robot import make_robot
 from chi0.deploy.runtime import AsyncRuntime
 from chi0.deploy.ticks import TickProgress, default_out, env_step_limit
 from chi0.policy import load_policy
 from chi0.utils import get_logger, progress, summary_line, write_result
 
-__all__ = ["DeployConfig", "load_any_policy", "run_deploy"]
+__all__ = ["DeployConfig", "check_action_dim", "load_any_policy", "load_wallclock_policy", "run_deploy"]
 
 log = get_logger(__name__)
 
@@ -69,6 +72,14 @@ class DeployConfig:
     realtime_priority: int | None = None
     out: str | None = None
     """Folder for deploy_result.json (None: runs/deploy/<time>)."""
+    inference: str = "process"
+    """Wall clock with a checkpoint folder: `process` (a child process, the default) or `thread`."""
+    on_inference_death: str = "restart"
+    """`restart` the inference process or `exit` the run when it dies (the robot holds either way)."""
+    cameras: str | None = None
+    """Real robots: `top=/dev/video0,wrist=fake` (see `chi0.deploy.cameras`)."""
+    prompt: str | None = None
+    """Real robots: the task string the policy was trained with (sim robots know their task's)."""
     wait_for_server: float = 10.0
     """Seconds to wait for a ws:// policy server that is not answering yet when the run starts."""
 
@@ -76,6 +87,42 @@ class DeployConfig:
         """How each episode runs (the simulated clock reads `delay`; the wall clock ignores it)."""
         return EpisodeConfig(buffer=self.buffer, buffer_params=dict(self.buffer_params), delay=self.latency or 0,
                              max_steps=self.steps, indicator=self.indicator, max_delta=self.max_delta)
+
+
+def load_wallclock_policy(spec: str, *, inference: str = "process", on_death: str = "restart",
+                          seed: int | None = 0, api_key: str | None = None, obs_format: str = "lerobot",
+                          wait_s: float = 0.0, **policy_kwargs: Any) -> Any:
+    """For a robot on the wall clock: a checkpoint folder in a child process (`inference="process"`)
+    or in this process (`"thread"`); a ws:// server through the client. `policy_kwargs` go to
+    `load_policy` (e.g. `cfg_scale`)."""
+    if inference not in ("process", "thread"):
+        raise ValueError(f"inference: expected 'process' or 'thread', got {inference!r}")
+    if inference == "process" and not spec.startswith(("ws://", "wss://")):
+        if not Path(spec).exists():
+            raise FileNotFoundError(f"{spec}: policy checkpoint folder not found (or pass ws://HOST:PORT)")
+        return ProcessPolicy(ProcessPolicyConfig(checkpoint=spec, seed=seed, on_death=on_death,
+                                                 policy_kwargs=dict(policy_kwargs)))
+    return load_any_policy(spec, api_key=api_key, obs_format=obs_format, seed=seed, wait_s=wait_s, **policy_kwargs)
+
+
+def _load_policy(cfg: DeployConfig, api_key: str | None) -> Any:
+    """In-process for simulated time (deterministic); `load_wallclock_policy` on the wall clock."""
+    extra_kw = {"cfg_scale": cfg.cfg_scale} if cfg.cfg_scale is not None else {}
+    if cfg.latency is not None:
+        return load_any_policy(cfg.policy, api_key=api_key, obs_format=cfg.obs_format, seed=cfg.seed,
+                               wait_s=cfg.wait_for_server, **extra_kw)
+    return load_wallclock_policy(cfg.policy, inference=cfg.inference, on_death=cfg.on_inference_death,
+                                 seed=cfg.seed, api_key=api_key, obs_format=cfg.obs_format,
+                                 wait_s=cfg.wait_for_server, **extra_kw)
+
+
+def check_action_dim(robot: Any, policy: Any) -> None:
+    """Refuse, before any motion, a policy whose actions do not fit the robot."""
+    robot_dim = getattr(robot, "action_dim", None)
+    policy_dim = policy.metadata.action_dim
+    if robot_dim is not None and policy_dim and int(robot_dim) != int(policy_dim):
+        raise ValueError(f"policy action_dim {policy_dim} does not match the robot's {robot_dim} "
+                         f"({type(robot).__name__}); refusing to move")
 
 
 OUTAGE_KEYS = ("held_ticks", "failures", "outages", "reconnects", "dropped_chunks")
@@ -92,46 +139,66 @@ def run_deploy(cfg: DeployConfig) -> dict[str, Any]:
     """Run `cfg.episodes` episodes and return (and optionally write) the result summary."""
     api_key = cfg.api_key or os.environ.get("CHI0_API_KEY")
     check_cfg_scale(cfg.policy, cfg.cfg_scale)
-    extra_kw = {"cfg_scale": cfg.cfg_scale} if cfg.cfg_scale is not None else {}
-    policy = load_any_policy(cfg.policy, api_key=api_key, obs_format=cfg.obs_format, seed=cfg.seed,
-                             wait_s=cfg.wait_for_server, **extra_kw)
+    cameras = parse_camera_spec(cfg.cameras)
+    policy = _load_policy(cfg, api_key)
     indicator, note = resolve_indicator(policy, cfg.indicator)
     print(f"deploy: {note}", flush=True)
     episodes: list[dict[str, Any]] = []
-    for e in range(cfg.episodes):
-        kw = env_kwargs_for(policy) if cfg.robot.startswith("sim:") else {}
-        if kw and cfg.steps is not None:
-            kw["max_steps"] = cfg.steps  # the task's own limit would cut a longer run short
-        robot = make_robot(cfg.robot, seed=cfg.seed + e, **kw)
-        steps = cfg.steps if cfg.steps is not None else (env_step_limit(robot) or 400)
-        bar = progress(total=steps, desc=f"deploy {cfg.robot} episode {e + 1}/{cfg.episodes}", unit="tick")
-        try:
-            robot.reset(seed=cfg.seed + e)
-            res: RunResult
-            ticking = TickProgress(robot, bar)
-            if cfg.latency is not None:
-                res = run_episode(policy, ticking, replace(cfg.episode(), max_steps=steps, indicator=indicator))
-            else:
-                safety = robot_safety(robot, policy_action_dim(policy), cfg.max_delta)
-                buffer = make_buffer(cfg.buffer, **cfg.buffer_params)
-                res = AsyncRuntime(policy, ticking, buffer, safety=safety, rate_hz=cfg.rate,
-                                   inference_rate_hz=cfg.inference_rate, indicator=indicator,
-                                   realtime_priority=cfg.realtime_priority).run(
-                    max_steps=steps)
-            episodes.append({"episode": e, "seed": cfg.seed + e, **res.summary()})
-        finally:
-            bar.close()
-            if isinstance(robot, SimRobot):
-                robot.close()
-    if hasattr(policy, "close"):
-        policy.close()
+    stopped: str | None = None
+    try:
+        for e in range(cfg.episodes):
+            kw = env_kwargs_for(policy) if cfg.robot.startswith("sim:") else {}
+            if kw and cfg.steps is not None:
+                kw["max_steps"] = cfg.steps  # the task's own limit would cut a longer run short
+            if cameras:
+                kw["cameras"] = cameras
+            if cfg.prompt:
+                kw["prompt"] = cfg.prompt
+            robot = make_robot(cfg.robot, seed=cfg.seed + e, **kw)
+            steps = cfg.steps if cfg.steps is not None else (env_step_limit(robot) or 400)
+            bar = progress(total=steps, desc=f"deploy {cfg.robot} episode {e + 1}/{cfg.episodes}", unit="tick")
+            try:
+                check_action_dim(robot, policy)
+                robot.reset(seed=cfg.seed + e)
+                res: RunResult
+                ticking = TickProgress(robot, bar)
+                if cfg.latency is not None:
+                    res = run_episode(policy, ticking, replace(cfg.episode(), max_steps=steps, indicator=indicator))
+                else:
+                    safety = robot_safety(robot, policy_action_dim(policy), cfg.max_delta)
+                    buffer: Any = make_buffer(cfg.buffer, **cfg.buffer_params)
+                    if hasattr(policy, "lost"):
+                        buffer = HoldOnLossBuffer(buffer, policy.lost)
+                    try:
+                        res = AsyncRuntime(policy, ticking, buffer, safety=safety, rate_hz=cfg.rate,
+                                           inference_rate_hz=cfg.inference_rate, indicator=indicator,
+                                           realtime_priority=cfg.realtime_priority).run(
+                            max_steps=steps)
+                    except RuntimeError as exc:
+                        if not isinstance(exc.__cause__, InferenceDied):
+                            raise
+                        stopped = str(exc.__cause__)
+                        print(f"deploy: {stopped}", file=sys.stderr)
+                        break
+                driver = {k: res.info[k] for k in ("stale_ticks", "clamped") if k in res.info}  # real-robot drivers
+                episodes.append({"episode": e, "seed": cfg.seed + e, **res.summary(), **driver})
+            finally:
+                bar.close()
+                if hasattr(robot, "close"):
+                    robot.close()
+    finally:
+        if hasattr(policy, "close"):
+            policy.close()
     result: dict[str, Any] = {
         "config": {k: v for k, v in asdict(cfg).items() if k != "api_key"},
         "clock": "simulated" if cfg.latency is not None else "wall",
         "indicator": indicator or "none",
+        "inference": ("child_process" if hasattr(policy, "lost") else
+                      "server" if cfg.policy.startswith(("ws://", "wss://")) else "in_process"),
+        "stopped": stopped,
         "episodes": episodes,
-        "success_rate": float(np.mean([bool(ep.get("is_success", False)) for ep in episodes])),
-        "mean_score": float(np.mean([float(ep.get("score", 0.0)) for ep in episodes])),
+        "success_rate": float(np.mean([bool(ep.get("is_success", False)) for ep in episodes])) if episodes else 0.0,
+        "mean_score": float(np.mean([float(ep.get("score", 0.0)) for ep in episodes])) if episodes else 0.0,
         "outage": outage_totals(episodes),
     }
     out = Path(cfg.out or default_out("deploy"))
