@@ -6,7 +6,8 @@ import argparse
 import json
 
 from chi0.cli.perturb import add_perturb, parse_perturb
-from chi0.eval.records import log_trial
+from chi0.eval.compare import claim_verdict, compare_variants
+from chi0.eval.records import log_trial, read_records
 from chi0.eval.report import report_from_files
 from chi0.eval.rubrics import RubricSet, builtin_rubrics, load_rubric
 from chi0.eval.sim import SimTrialConfig, run_sim_trials
@@ -54,6 +55,16 @@ def _run_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_compare(args: argparse.Namespace) -> int:
+    records = [r for path in args.records for r in read_records(path)]
+    comps = compare_variants(records, args.a, args.b, task=args.task)
+    for c in comps:
+        print(c.format())
+    print(f"eval compare: {args.a} better than {args.b} on every metric: {claim_verdict(comps)} "
+          f"(paired over {comps[0].n_trials} trial seeds)")
+    return 0
+
+
 def _run_rubrics(args: argparse.Namespace) -> int:
     rubrics = [load_rubric(p) for p in args.files] if args.files else list(builtin_rubrics().values())
     for r in rubrics:
@@ -69,7 +80,8 @@ def _run_sim(args: argparse.Namespace) -> int:
                             seed=args.seed, variant=args.variant, init=args.init, obs=args.obs,
                             max_delta=args.max_delta, perturbations=parse_perturb(args.perturb),
                             max_steps=args.max_steps, failure_state=args.failure_state, video=args.video,
-                            indicator=args.indicator, cfg_scale=args.cfg_scale)
+                            indicator=args.indicator, cfg_scale=args.cfg_scale,
+                            batch=1 if args.one_at_a_time else args.batch)
     result = run_sim_trials(args.policy, args.out, config)
     print(result["summary"])
     return 0
@@ -104,6 +116,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     rp.add_argument("--no-plots", action="store_true", help="skip the PNG charts")
     rp.set_defaults(handler=_run_report)
 
+    cp = g.add_parser("compare", help="paired comparison of two variants: difference, 95 % CI, detectable difference")
+    cp.add_argument("records", nargs="+", help="JSONL trial record files (trials paired by their seed)")
+    cp.add_argument("--a", required=True, help="variant claimed better")
+    cp.add_argument("--b", required=True, help="variant it is compared against")
+    cp.add_argument("--task", default=None, help="only this task's trials")
+    cp.set_defaults(handler=_run_compare)
+
     rb = g.add_parser("rubrics", help="list the shipped rubrics, or validate rubric JSON files")
     rb.add_argument("files", nargs="*", help="rubric JSON files to validate and show")
     rb.set_defaults(handler=_run_rubrics)
@@ -129,6 +148,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_perturb(sm, "--perturbations")
     sm.add_argument("--failure-state", default=None, help="start every trial in this designed failure state")
     sm.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the task's)")
+    sm.add_argument("--batch", type=int, default=SimTrialConfig.batch,
+                    help="environments run in lockstep, one batched policy call per tick (default %(default)s)")
+    sm.add_argument("--one-at-a-time", action="store_true",
+                    help="run trials one after another (--batch 1): the same records, slower")
     sm.add_argument("--indicator", choices=("positive", "negative", "none"), default=None,
                     help="advantage indicator (default: positive for an advantage-conditioned checkpoint, else none)")
     sm.add_argument("--cfg-scale", type=float, default=None, metavar="W",

@@ -21,12 +21,13 @@ from chi0.data import merge_datasets, open_dataset, select_episodes, with_column
 from chi0.data.augment import MirrorConfig, TimeScaleConfig, mirror_dataset, time_scale_dataset
 from chi0.deploy.evidence import compare_buffers
 from chi0.deploy.jobs import load_any_policy
-from chi0.eval.sim import SimTrialConfig, run_sim_trials
+from chi0.eval.sim import SimTrialConfig
 from chi0.eval.summary import summarise_records
 from chi0.recipe.config import BUFFERS, VARIANTS, RecipeConfig
-from chi0.recipe.parallel import run_parallel
+from chi0.recipe.parallel import fan_out, run_parallel
 from chi0.recipe.parts import make_deploy_runner, train_checkpoint
 from chi0.recipe.runner import Step
+from chi0.recipe.trials import run_trial_jobs
 from chi0.sim import TASKS
 from chi0.sim import collect as sim_collect
 from chi0.train import TrainConfig
@@ -86,7 +87,7 @@ def _ma(cfg: RecipeConfig, dataset: Path, out: Path, ood_val: Path, *, strategie
 
 def _train_all(cfg: RecipeConfig, jobs: list[tuple[Any, ...]]) -> list[Path]:
     """Train `(dataset, out, TrainConfig)` jobs in `cfg.workers` processes (finished ones are reused)."""
-    return [Path(p) for p in run_parallel(train_checkpoint, jobs, workers=cfg.workers, threads=cfg.threads)]
+    return [Path(p) for p in run_parallel(train_checkpoint, jobs, **fan_out(cfg))]
 
 
 # ---------------------------------------------------------------- steps
@@ -255,8 +256,7 @@ def step_buffers(cfg: RecipeConfig):
         kwargs = {"task": cfg.task, "delays": list(cfg.buffer_delays), "episodes": cfg.buffer_trials,
                   "seed": cfg.seed + 30_000, "max_steps": cfg.max_steps or 400, "policy_seed": cfg.seed,
                   "env_kwargs": {"perturbations": _perturbations(cfg)}}
-        per_buffer = run_parallel(_buffer_cells, [(ckpt, b, dict(kwargs)) for b in BUFFERS], workers=cfg.workers,
-                                  threads=cfg.threads)
+        per_buffer = run_parallel(_buffer_cells, [(ckpt, b, dict(kwargs)) for b in BUFFERS], **fan_out(cfg))
         cells = [c for rows in per_buffer for c in rows]
         write_result(folder / "deploy_compare.json", "deploy_compare", {"policy": ckpt, "cells": cells, **kwargs})
         return {"table": str(folder / "deploy_compare.json"), "policy": ckpt, "cells": cells}
@@ -289,30 +289,19 @@ def grid_models(prev: dict[str, Any]) -> dict[str, dict[str, Any]]:
     return models
 
 
-def _trials_job(checkpoint: str, records: str, config: Any) -> str:
-    """Run one model's simulated trials into `records` (a worker-process job; all or nothing)."""
-    final = Path(records)
-    if not final.is_file():
-        tmp = final.with_suffix(".partial")
-        tmp.unlink(missing_ok=True)
-        run_sim_trials(checkpoint, tmp, config)
-        tmp.replace(final)
-    return str(final)
-
-
 def step_evaluate(cfg: RecipeConfig):
     def run(folder: Path, prev: dict[str, Any]) -> dict[str, Any]:
         specs = grid_models(prev)
-        jobs: dict[tuple[str, str, str | None], tuple[str, str, Any]] = {}
+        jobs: dict[tuple[str, str, str | None], tuple[str, Path, Any]] = {}
         for name, spec in specs.items():
             key = (spec["checkpoint"], spec["buffer"], spec["indicator"])
             if key not in jobs:  # the same model run the same way is evaluated once
                 records = folder / (name.replace("/", "__").replace("+", "_") + ".jsonl")
-                jobs[key] = (spec["checkpoint"], str(records), SimTrialConfig(
+                jobs[key] = (spec["checkpoint"], records, SimTrialConfig(
                     task=cfg.task, buffer=spec["buffer"], latency=cfg.latency, trials=cfg.trials,
                     seed=cfg.seed + 40_000, variant=name, perturbations=_perturbations(cfg),
                     max_steps=cfg.max_steps, indicator=spec["indicator"], request_every=cfg.request_every))
-        done = run_parallel(_trials_job, list(jobs.values()), workers=cfg.workers, threads=cfg.threads)
+        done = run_trial_jobs(list(jobs.values()), cfg)
         summaries = {key: summarise_records(path) for key, path in zip(jobs, done)}
         results = {name: {**spec, **summaries[(spec["checkpoint"], spec["buffer"], spec["indicator"])]}
                    for name, spec in specs.items()}
