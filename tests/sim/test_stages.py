@@ -71,6 +71,7 @@ def test_a_real_drop_is_recorded_as_a_regression_with_its_reason() -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.evidence  # ≈ 25 min for the six tasks on one quiet core: `pytest -m evidence tests/sim/test_stages.py`
 @pytest.mark.parametrize("task", ["transfer_cube", "insertion", "handover_bin", "transfer_cube_mirrored",
                                   "insertion_mirrored", "handover_bin_mirrored"])
 def test_stage_labels_clean_over_200_seeds(task: str) -> None:
