@@ -33,7 +33,8 @@ from typing import Any
 
 import torch
 
-from chi0.arithmetic.evaluator import STATS_PREFIX, State, fixed_batches
+from chi0.arithmetic.evaluator import STATS_PREFIX, State, fixed_batches, fixed_noise_and_time
+from chi0.data import ChunkDataset
 
 LossFunction = Callable[[dict[str, torch.Tensor], list[dict[str, Any]], "LossContext"], Any]
 
@@ -100,8 +101,6 @@ class HookLossEvaluator:
 
     def __init__(self, fn: LossFunction, batches: Sequence[Mapping[str, Any]], *, checkpoint: str | os.PathLike[str],
                  format: str, seed: int = 0, name: str = "") -> None:
-        from chi0.arithmetic.evaluator import fixed_noise_and_time
-
         self.fn = fn
         self.name = name or getattr(fn, "__qualname__", repr(fn))
         self.batches = [dict(b) for b in batches]
@@ -185,8 +184,6 @@ def hook_evaluator(spec: str | LossFunction, checkpoint: str | os.PathLike[str],
                    seed: int = 0) -> HookLossEvaluator:
     """The evaluator of `chi0 merge --loss`: fixed batches of `val_root` cut to the checkpoint's chunk length
     (or `chunk_length`) with its cameras, scored by the loss function `spec`."""
-    from chi0.data import ChunkDataset
-
     fn = load_loss_function(spec) if isinstance(spec, str) else spec
     length, cams = checkpoint_batch_spec(checkpoint)
     length = chunk_length or length

@@ -31,6 +31,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from chi0.utils import write_json
+
 STAT_RE = re.compile(r"^(mean|std|min|max|count|q\d{2,3})$")
 QUANTILE_RE = re.compile(r"^q(\d{2,3})$")
 NORM_STATS_NAME = "norm_stats.json"
@@ -235,8 +237,6 @@ def mix_norm_stats_json(paths: Sequence[Path], alpha: Sequence[float]) -> dict:
 def mix_assets(roots: Sequence[Path], alpha: Sequence[float], target: Path) -> list[str]:
     """Rewrite every `target/assets/<asset_id>/norm_stats.json` (copied from the first candidate) as the
     α-mixture of the candidates' files; returns the relative paths rewritten."""
-    from chi0.utils import write_json
-
     written = []
     assets = target / "assets"
     if not assets.is_dir():

@@ -16,6 +16,7 @@ import torch
 
 from chi0.arithmetic.checkpoint import Checkpoint, open_checkpoint
 from chi0.arithmetic.evaluator import STATS_PREFIX, TorchLossEvaluator, fixed_batches
+from chi0.arithmetic.loss_hook import hook_evaluator
 from chi0.arithmetic.strategies import MergeProblem
 from chi0.data import ChunkDataset
 from chi0.policy import load_checkpoint
@@ -60,8 +61,6 @@ def build_problem(candidates: Sequence[str | os.PathLike[str] | Checkpoint], *,
     chi0's own loss (chi0 checkpoints)."""
     ckpts = [c if isinstance(c, Checkpoint) else open_checkpoint(c) for c in candidates]
     if evaluator is None and val is not None and loss is not None:
-        from chi0.arithmetic.loss_hook import hook_evaluator
-
         evaluator = hook_evaluator(loss, ckpts[0].path, val, format=ckpts[0].format, chunk_length=chunk_length,
                                    batch_size=batch_size, num_batches=num_batches, seed=seed)
     elif evaluator is None and val is not None:

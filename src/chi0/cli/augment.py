@@ -35,7 +35,7 @@ def _sim_info_mirror():
     """The simulator's episode-metadata mirror (initial state, task) when the simulator is installed: the
     mirrored episodes of `chi0 sim collect` data then replay with `chi0 data replay`."""
     try:
-        from chi0.sim.mirror import mirror_sim_info
+        from chi0.sim.mirror import mirror_sim_info  # optional [sim] extra: plain mirroring without it
     except ImportError:
         return None
     return mirror_sim_info

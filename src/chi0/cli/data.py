@@ -11,6 +11,7 @@ from typing import Any
 
 from chi0.cli.augment import add_commands
 from chi0.data import merge_datasets, open_dataset, select_episodes, split_dataset
+from chi0.data.view import view_episode
 from chi0.utils import summary_line, write_result
 
 
@@ -117,8 +118,6 @@ def _replay(args: argparse.Namespace) -> int:
 
 
 def _view(args: argparse.Namespace) -> int:
-    from chi0.data.view import view_episode
-
     t0 = time.perf_counter()
     res = view_episode(args.path, args.episode, out=args.out, serve=args.serve, web_port=args.web_port)
     if args.serve:

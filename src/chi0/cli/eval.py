@@ -6,6 +6,7 @@ import argparse
 import json
 
 from chi0.cli.perturb import add_perturb, parse_perturb
+from chi0.deploy.buffers import BUFFERS
 from chi0.eval.compare import claim_verdict, compare_variants
 from chi0.eval.records import log_trial, read_records
 from chi0.eval.report import report_from_files
@@ -130,8 +131,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     sm = g.add_parser("sim", help="run simulated trials of a policy and append trial records")
     sm.add_argument("--policy", required=True, help="chi0 checkpoint folder or ws://HOST:PORT policy server")
     sm.add_argument("--task", default="transfer_cube")
-    from chi0.deploy.buffers import BUFFERS
-
     sm.add_argument("--buffer", default="smoothing", metavar="NAME",
                     help=f"action buffer: {' | '.join(BUFFERS)} (aggregate:FN picks the aggregate function; "
                          "default: %(default)s)")

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from chi0.data.dataset import open_dataset
 from chi0.keys import camera_name
 from chi0.utils import get_logger, progress
 
@@ -93,8 +94,6 @@ def view_episode(root: str | os.PathLike[str], episode: int = 0, *, out: str | o
     """Log one episode and write it to `out` (default `<dataset>_episode_<N>.rrd` beside the dataset), or
     serve it to the web viewer (`serve=True`: the servers run in this process until it exits; the CLI waits
     for Ctrl-C). Returns what was logged (`serving`: the gRPC address the viewer connects to)."""
-    from chi0.data import open_dataset
-
     rr = _rerun()
     ds = open_dataset(root)
     if not 0 <= episode < ds.num_episodes:

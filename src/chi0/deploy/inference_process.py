@@ -106,7 +106,7 @@ def _child_main(conn: Any, cfg: dict[str, Any]) -> None:
     # imported here, after the scheduling settings: only the child loads torch's threads and the model
     import torch
 
-    from chi0.policy import load_policy
+    from chi0.policy import load_policy  # in the child only, as torch above
 
     torch.set_num_threads(int(cfg["torch_threads"]))
 

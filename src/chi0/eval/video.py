@@ -14,6 +14,8 @@ from typing import Any
 
 import numpy as np
 
+from chi0.data.video import VideoFileWriter
+
 VIDEO_SIZE = (240, 320)  # H, W (even, for yuv420p)
 
 
@@ -27,8 +29,6 @@ class RecordingRobot:
     """A simulated robot that films itself: every other attribute is the wrapped robot's."""
 
     def __init__(self, robot: Any, path: Path, *, camera: str = "top", size: tuple[int, int] = VIDEO_SIZE) -> None:
-        from chi0.data.video import VideoFileWriter
-
         self._robot = robot
         self._env = getattr(robot.env, "unwrapped", robot.env)
         self._camera = camera

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from chi0.sim.tasks import BIN_CENTER, BIN_FLOOR_T, BIN_HALF, BIN_WALL_H, BIN_WALL_T
+
 CONTROL_HZ = 50
 PHYSICS_DT = 0.002
 N_SUBSTEPS = 10  # 50 Hz control over a 2 ms physics step, as dm_control computes for gym-aloha
@@ -104,8 +106,6 @@ def _add_bin_scene(spec: mujoco.MjSpec, x_sign: float) -> None:
     """handover_bin: gym-aloha's transfer-cube scene plus two more cubes (same size, mass and contact
     parameters as its red one) and an open bin (floor plate + four walls) on the receiver's side.
     The bin is static, at x_sign × the original task's position (the mirrored task has it at -x)."""
-    from chi0.sim.tasks import BIN_CENTER, BIN_FLOOR_T, BIN_HALF, BIN_WALL_H, BIN_WALL_T
-
     red = spec.geom("red_box")
     for name, rgba in _CUBE_COLOURS.items():
         body = spec.worldbody.add_body(name=name, pos=[0.0, 0.5, 0.05])

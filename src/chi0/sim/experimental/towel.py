@@ -21,6 +21,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from chi0.sim.expert import ArmController, ArmPlan, rot_y, rot_z
 from chi0.sim.model import (
     ARM_SIDES,
     N_SUBSTEPS,
@@ -290,8 +291,6 @@ class TowelFoldExpert:
     PITCH = np.deg2rad(80.0)
 
     def __init__(self, scene: TowelScene) -> None:
-        from chi0.sim.expert import ArmController
-
         self.scene = scene
         self.ctl = {s: ArmController(scene, s) for s in ARM_SIDES}  # duck-typed: .model/.data/.arms
         self.own = {"left": "near_left", "right": "near_right"}
@@ -301,15 +300,11 @@ class TowelFoldExpert:
         self.fold_target: dict[str, np.ndarray] | None = None
 
     def _rot(self, side: str, target: np.ndarray) -> np.ndarray:
-        from chi0.sim.expert import rot_y, rot_z
-
         base = self.scene.data.xpos[self.scene.arms[side].base_body]
         d = target - base
         return rot_z(float(np.arctan2(d[1], d[0]))) @ rot_y(self.PITCH)
 
     def act(self) -> np.ndarray:
-        from chi0.sim.expert import ArmPlan
-
         sc = self.scene
         v = sc.verts()
         corner = {k: v[sc.corner_ids[k]] for k in CORNERS}
