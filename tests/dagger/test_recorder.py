@@ -83,8 +83,11 @@ def test_sigkill_leaves_every_finished_episode(tmp_path, kill_after):
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
         # drain what it printed before dying
-        for line in proc.stdout.read().splitlines():
-            saved = int(line.split()[1])
+        # (only complete "saved N" lines: a kill can cut the last one short)
+        for line in proc.stdout.read().split("\n")[:-1]:  # the part after the last newline is unfinished
+            parts = line.split()
+            if len(parts) == 2 and parts[0] == "saved" and parts[1].isdigit():
+                saved = int(parts[1])
     finally:
         if proc.poll() is None:
             proc.kill()
