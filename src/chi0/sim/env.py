@@ -85,11 +85,7 @@ class AlohaSimEnv(gym.Env):
             raise ValueError(f"max_steps={self.max_steps}: expected >= 1")
         self.render_mode = "rgb_array"
 
-        self.model = load_model(self.spec_task.base, self.spec_task.mirrored)
-        self.data = mujoco.MjData(self.model)
-        self.arms = {side: arm_index(self.model, side) for side in ARM_SIDES}
-        self.objects = {name: object_index(self.model, name) for name in self.spec_task.objects}
-        self.reader = SceneReader(self.model, self.spec_task, self.arms, self.objects)
+        self._build_scene()
         self._base_friction = self.model.geom_friction.copy()
         self._base_priority = self.model.geom_priority.copy()
         self._renderer: mujoco.Renderer | None = None
@@ -97,7 +93,7 @@ class AlohaSimEnv(gym.Env):
         lo = np.concatenate([np.r_[self.arms[s].jnt_range[:, 0], 0.0] for s in ARM_SIDES]).astype(np.float32)
         hi = np.concatenate([np.r_[self.arms[s].jnt_range[:, 1], 1.0] for s in ARM_SIDES]).astype(np.float32)
         self.action_space = spaces.Box(lo, hi, dtype=np.float32)
-        env_dim = 7 * len(self.objects)
+        env_dim = self.environment_state_dim()
         obs_spaces: dict[str, spaces.Space] = {
             "observation.state": spaces.Box(-np.inf, np.inf, (ACTION_DIM,), np.float32)}
         if self.exposes_environment_state:
@@ -112,12 +108,26 @@ class AlohaSimEnv(gym.Env):
         self._perturb_rng = _perturbation_stream(seed, self._rng)
         self._seed = seed
         self.step_count = 0
-        self.tracker = Tracker(self.spec_task)
+        self.tracker = self._new_tracker()
         self.facts: Facts | None = None
         self._slip_left = 0
         self._done_success = False
         self.last_action = np.zeros(ACTION_DIM, dtype=np.float32)
         self.episode_seed: int | None = None
+
+    def _build_scene(self) -> None:
+        """Model, data, arm and object indices and the scene reader (a deformable task builds its own)."""
+        self.model = load_model(self.spec_task.base, self.spec_task.mirrored)
+        self.data = mujoco.MjData(self.model)
+        self.arms = {side: arm_index(self.model, side) for side in ARM_SIDES}
+        self.objects = {name: object_index(self.model, name) for name in self.spec_task.objects}
+        self.reader = SceneReader(self.model, self.spec_task, self.arms, self.objects)
+
+    def _new_tracker(self) -> Tracker:
+        return Tracker(self.spec_task)
+
+    def environment_state_dim(self) -> int:
+        return 7 * len(self.spec_task.objects)
 
     # ----------------------------------------------------------------- state
     @property
@@ -145,6 +155,15 @@ class AlohaSimEnv(gym.Env):
         mujoco.mj_forward(self.model, self.data)
 
     def _default_state(self) -> None:
+        self._reset_arms()
+        d = self.data
+        for name, pose in sample_object_poses(self.spec_task, self.init, self._rng).items():
+            ob = self.objects[name]
+            d.qpos[ob.qpos:ob.qpos + 7] = pose
+        mujoco.mj_forward(self.model, d)
+
+    def _reset_arms(self) -> None:
+        """Reset the physics; arms at gym-aloha's start pose plus the init's joint noise."""
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         noise = arm_start_noise(self.init, self._rng)
@@ -157,10 +176,6 @@ class AlohaSimEnv(gym.Env):
             d.ctrl[arm.ctrl[:6]] = q
             d.ctrl[arm.ctrl[6]] = START_FINGER
             d.ctrl[arm.ctrl[7]] = -START_FINGER
-        for name, pose in sample_object_poses(self.spec_task, self.init, self._rng).items():
-            ob = self.objects[name]
-            d.qpos[ob.qpos:ob.qpos + 7] = pose
-        mujoco.mj_forward(m, d)
 
     # ----------------------------------------------------------------- gym API
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -189,7 +204,7 @@ class AlohaSimEnv(gym.Env):
 
                 apply_failure_state(self, name, self._rng)
         self.step_count = 0
-        self.tracker = Tracker(self.spec_task)
+        self.tracker = self._new_tracker()
         self.facts = self.reader.read(self.data)
         self.tracker.update(self.facts)
         self.tracker.steps_in_stage = 0
@@ -344,7 +359,12 @@ def make_env(task: str, *, obs: str = "state", init: str = "default",
     object poses). Off by default: a pixel policy sees cameras and joints, as on a robot. State
     mode always gives it (the low-dimensional benchmark, like robomimic's low_dim).
     """
-    return AlohaSimEnv(task, obs=obs, init=init, perturbations=perturbations, seed=seed,
+    cls = AlohaSimEnv
+    if get_task(task).base == "towel_fold":
+        from chi0.sim.towel_env import TowelFoldEnv  # cycle broken on purpose: towel_env subclasses AlohaSimEnv
+
+        cls = TowelFoldEnv
+    return cls(task, obs=obs, init=init, perturbations=perturbations, seed=seed,
                        image_size=image_size, cameras=cameras, max_steps=max_steps, out_of_range=out_of_range,
                        privileged=privileged)
 

@@ -558,4 +558,8 @@ def make_expert(env: AlohaSimEnv) -> Expert:
         return TransferCubeExpert(inner)
     if inner.spec_task.base == "handover_bin":
         return HandoverBinExpert(inner)
+    if inner.spec_task.base == "towel_fold":
+        from chi0.sim.towel_expert import TowelFoldExpert  # cycle broken on purpose: it subclasses Expert
+
+        return TowelFoldExpert(inner)
     return InsertionExpert(inner)

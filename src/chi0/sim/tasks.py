@@ -9,6 +9,9 @@ Stages (ground truth for Stage Advantage):
 - transfer_cube: 0 pick (reach, grasp, lift), 1 hand over (meet, receiver grasps, picker releases).
 - insertion: 0 grasp (both arms reach and grasp), 1 lift-and-align (both lifted, peg brought in
   line with the socket), 2 insert (peg pushed along the socket axis onto the pin).
+- towel_fold (garment, MuJoCo flexcomp; chi0.sim.towel): 0 grasp two adjacent corners (one per
+  arm), 1 lift and spread the towel, 2 fold it in half onto the far edge, 3 release and smooth.
+  The mirrored task places the towel at mirrored x (right of centre -> left of centre).
 - handover_bin (long horizon): three cubes, each picked by the picker, handed over, and dropped by
   the receiver into a bin on its side. Per cube k (0, 1, 2): stage 2k pick and hand over, stage
   2k+1 carry to the bin and release (6 stages).
@@ -63,10 +66,17 @@ _BIN_MILESTONES = {"grasp_1": 10, "handover_1": 10, "binned_1": 13, "grasp_2": 1
                    "binned_2": 13, "grasp_3": 10, "handover_3": 10, "binned_3": 14}
 
 
+# towel_fold: both near corners pinned, lifted and spread, laid on the far corners, released and settled
+_TOWEL_MILESTONES = {"grasp": 25, "lift": 20, "fold": 30, "release": 25}
+
+
 def _spec(name: str) -> TaskSpec:
     mirrored = name.endswith("_mirrored")
     base = name.removesuffix("_mirrored")
     a, b = ("right", "left") if not mirrored else ("left", "right")
+    if base == "towel_fold":  # no rigid objects: the towel's descriptor is the environment state
+        return TaskSpec(name, base, mirrored, (), {"left_corner": "left", "right_corner": "right"},
+                        dict(_TOWEL_MILESTONES), 4, 1750, (330, 230, 350, 120))
     if base == "transfer_cube":
         return TaskSpec(name, base, mirrored, ("box",), {"picker": a, "receiver": b},
                         dict(_TRANSFER_MILESTONES), 2, 400, (60, 90))
@@ -85,10 +95,14 @@ TASK_PROMPTS: dict[str, str] = {
     "insertion_mirrored": "Grasp the peg with the left arm and the socket with the right arm, then insert the peg.",
     "handover_bin": "Pick up each cube with the right arm, hand it over to the left arm, and drop it in the bin.",
     "handover_bin_mirrored": "Pick up each cube with the left arm, hand it over to the right arm, and drop it in the bin.",
+    "towel_fold": "Grasp the two near corners of the towel, lift and spread it, fold it in half onto the far edge, "
+                  "and release it.",
+    "towel_fold_mirrored": "Grasp the two near corners of the towel, lift and spread it, fold it in half onto the far "
+                           "edge, and release it.",
 }
 
 TASKS: tuple[str, ...] = ("transfer_cube", "insertion", "transfer_cube_mirrored", "insertion_mirrored",
-                          "handover_bin", "handover_bin_mirrored")
+                          "handover_bin", "handover_bin_mirrored", "towel_fold", "towel_fold_mirrored")
 TASK_SPECS: dict[str, TaskSpec] = {t: _spec(t) for t in TASKS}
 MILESTONES: dict[str, dict[str, int]] = {t: s.milestones for t, s in TASK_SPECS.items()}
 NUM_STAGES: dict[str, int] = {t: s.num_stages for t, s in TASK_SPECS.items()}
