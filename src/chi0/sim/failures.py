@@ -29,6 +29,8 @@ FAILURE_STATES["handover_bin"] = ("cube_dropped", "missed_grasp", "cube_rotated"
 FAILURE_STATES["transfer_cube_mirrored"] = FAILURE_STATES["transfer_cube"]
 FAILURE_STATES["insertion_mirrored"] = FAILURE_STATES["insertion"]
 FAILURE_STATES["handover_bin_mirrored"] = FAILURE_STATES["handover_bin"]
+FAILURE_STATES["towel_fold"] = FAILURE_STATES["towel_fold_mirrored"] = (
+    "corner_slipped", "one_corner_held", "towel_twisted", "fold_misaligned")  # chi0.sim.towel_failures
 
 _REST = REST_Z
 _CLEAR = 0.07  # handover_bin: a displaced cube is put at least this far from the other cubes
@@ -213,5 +215,10 @@ def apply_failure_state(env, name: str, rng: np.random.Generator) -> None:
     names = FAILURE_STATES[env.task]
     if name not in names:
         raise KeyError(f"unknown failure state {name!r} for task {env.task}; expected one of {', '.join(names)}")
-    _APPLY[env.spec_task.base][name](env, rng)
+    if env.spec_task.base == "towel_fold":
+        from chi0.sim.towel_failures import TOWEL_APPLY  # cycle broken on purpose: it runs the towel expert
+
+        TOWEL_APPLY[name](env, rng)
+    else:
+        _APPLY[env.spec_task.base][name](env, rng)
     mujoco.mj_forward(env.model, env.data)

@@ -27,6 +27,7 @@ import numpy as np
 from chi0.data.augment import mirror_arms, mirror_poses
 from chi0.keys import ACTION_KEY, ENV_KEY, STATE_KEY
 from chi0.sim.model import START_ARM_QPOS, arm_index, load_model
+from chi0.sim.towel import DESCRIPTOR_SIZE, is_towel_state, mirror_descriptor, mirror_towel_vertices
 
 _PROBE_LOCAL = np.array([[0.0, 0.0, 0.0], [0.13, 0.0, 0.0], [0.1, 0.0, 0.05]])  # in the arm's symmetry plane
 _REFLECT = np.diag([-1.0, 1.0, 1.0])
@@ -73,12 +74,16 @@ def mirror_physics_state(state: dict[str, Any], signs: np.ndarray | None = None)
     qpos = np.asarray(state["qpos"], dtype=np.float64)
     qvel = np.asarray(state["qvel"], dtype=np.float64)
     ctrl = np.asarray(state["ctrl"], dtype=np.float64)
-    out_q = np.r_[qpos[8:16] * arm_s, qpos[:8] * arm_s, mirror_poses(qpos[16:])]
-    vel_obj = qvel[16:].copy()
-    for k in range(len(vel_obj) // 6):
-        vel_obj[6 * k] *= -1  # linear x
-        vel_obj[6 * k + 4] *= -1  # angular y (pseudo-vector)
-        vel_obj[6 * k + 5] *= -1  # angular z
+    if is_towel_state(qpos[16:]):  # towel_fold: vertex slides, not free-joint poses
+        out_q = np.r_[qpos[8:16] * arm_s, qpos[:8] * arm_s, mirror_towel_vertices(qpos[16:])]
+        vel_obj = mirror_towel_vertices(qvel[16:])
+    else:
+        out_q = np.r_[qpos[8:16] * arm_s, qpos[:8] * arm_s, mirror_poses(qpos[16:])]
+        vel_obj = qvel[16:].copy()
+        for k in range(len(vel_obj) // 6):
+            vel_obj[6 * k] *= -1  # linear x
+            vel_obj[6 * k + 4] *= -1  # angular y (pseudo-vector)
+            vel_obj[6 * k + 5] *= -1  # angular z
     out_v = np.r_[qvel[8:16] * arm_s, qvel[:8] * arm_s, vel_obj]
     out_c = np.r_[ctrl[8:16] * arm_s, ctrl[:8] * arm_s]
     return {"qpos": out_q, "qvel": out_v, "ctrl": out_c}
@@ -96,7 +101,8 @@ def mirror_episode(episode: dict[str, Any], signs: np.ndarray | None = None) -> 
         if key in episode:
             out[key] = mirror_arms(np.asarray(episode[key]), arm_signs)
     if ENV_KEY in episode:
-        out[ENV_KEY] = mirror_poses(np.asarray(episode[ENV_KEY]))
+        env = np.asarray(episode[ENV_KEY])
+        out[ENV_KEY] = mirror_descriptor(env) if env.shape[-1] == DESCRIPTOR_SIZE else mirror_poses(env)
     if "initial_state" in episode and episode["initial_state"] is not None:
         out["initial_state"] = mirror_physics_state(episode["initial_state"], signs)
     return out

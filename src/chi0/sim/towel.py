@@ -19,6 +19,7 @@ Why these modelling choices (measured, see docs/sim.md "towel_fold"):
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -41,6 +42,7 @@ PAIR_TOL = 0.03
 AREA_RANGE = (0.40, 0.65)
 SETTLED_HEIGHT = 0.03
 CLEAR_HEIGHT = 0.06
+DESCRIPTOR_SIZE = 15  # xyz of the four corners and of the centroid
 RASTER_HALF = 0.4  # m: the covered-area raster spans the table this far around the towel's rest centre  # both TCPs this high above the table: the arms have let go and backed off
 
 
@@ -265,3 +267,26 @@ def folded(g: FoldGeometry) -> bool:
 def info_notes() -> dict[str, Any]:
     return {"grasp_pin": "simplified grasp: a gripper closing with a towel vertex between its finger pads pins "
                          "that vertex to the pad tips with an equality constraint until it opens"}
+
+
+@functools.cache
+def _default_towel() -> Towel:
+    return Towel(build_model(TowelConfig()), TowelConfig())
+
+
+def is_towel_state(values: np.ndarray) -> bool:
+    """Whether a physics-state tail (qpos[16:] or qvel[16:]) is the default towel's vertex slides."""
+    return np.asarray(values).shape[-1] == 3 * TowelConfig().grid ** 2
+
+
+def mirror_towel_vertices(values: np.ndarray) -> np.ndarray:
+    """Mirror the default towel's [3·N] vertex slides (qpos or qvel) through x = 0."""
+    return _default_towel().mirror_vertex_state(values)
+
+
+def mirror_descriptor(values: np.ndarray) -> np.ndarray:
+    """Mirror `[..., 15]` cloth descriptors through x = 0: left and right corners swap, x flips."""
+    v = np.array(values, dtype=np.float32, copy=True).reshape(*np.shape(values)[:-1], 5, 3)
+    v = v[..., [1, 0, 3, 2, 4], :]  # near_left <-> near_right, far_left <-> far_right, centroid
+    v[..., 0] *= -1.0
+    return v.reshape(np.shape(values))

@@ -26,7 +26,8 @@ from chi0.sim.towel import CLEAR_HEIGHT, CORNERS, PAIR_TOL, FoldGeometry, Towel,
 LIFTED_Z = 0.05  # a held corner this high is lifted
 LAID_Z = 0.02  # and this low is laid down
 FOLD_BEGUN = 0.8  # held corners closer than this × size to their partners: the fold has begun
-SLIP_Z = 0.03  # a pin lost with the corner this high is a slip, not a release
+SLIP_Z = 0.03
+GRASP_NEAR_Z = 0.08  # a gripper closing with its TCP lower than this is a grasp attempt  # a pin lost with the corner this high is a slip, not a release
 # (left-arm corner, right-arm corner) -> their partners across the fold, for each edge of the towel
 EDGES = {("near_left", "near_right"): ("far_left", "far_right"),
          ("far_left", "far_right"): ("near_left", "near_right"),
@@ -149,10 +150,12 @@ class TowelTracker:
 
     def note_gripper(self, data: mujoco.MjData, arms: dict[str, Any], objects: Any,
                      gripper_cmd: dict[str, float]) -> None:
-        """Count a grasp attempt per arm each time its gripper command closes (a re-grasp is a retry)."""
+        """Count a grasp attempt per arm each time its gripper command closes near the table (a re-grasp
+        is a retry; the start pose's nearly closed fingers, high above, are not)."""
         for side, g in gripper_cmd.items():
             now_open = g > 0.5
-            if self._gripper_open.get(side, True) and not now_open:
+            near = tcp_pose(data, arms[side])[0][2] < GRASP_NEAR_Z
+            if self._gripper_open.get(side, True) and not now_open and near:
                 self.attempts[side] = self.attempts.get(side, 0) + 1
             self._gripper_open[side] = now_open
 

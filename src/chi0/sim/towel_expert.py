@@ -27,7 +27,7 @@ RETRACT_Z = 0.12
 PITCH = np.deg2rad(80.0)
 APPROACH_SPEED, DESCEND_SPEED, LIFT_SPEED, CARRY_SPEED, RETRACT_SPEED = 0.07, 0.025, 0.025, 0.035, 0.04
 DWELL_GRASP, DWELL_SPREAD, DWELL_LAID = 20, 30, 30  # control steps held still (0.4-0.6 s)
-LAY_TOL = 0.008  # m: a carried corner is laid when this close (xy) to its target
+LAY_TOL = 0.012  # m: a carried corner is laid when this close (xy) to its target
 PLACED_TOL = 0.6 * PAIR_TOL  # a loose corner this close to its partner needs no more work
 FULL_FOLD = 0.10  # m: a corner farther than this from its partner needs the two-arm fold
 ADJUST_LIFT = 0.04
@@ -173,7 +173,9 @@ class TowelFoldExpert(Expert):
             others = [x for x in ARM_SIDES if x != s] if full else []
             if self.lay[s] > DWELL_LAID and all(self.lay[x] > DWELL_LAID for x in others):
                 return ArmPlan(tcp, self._rot(s, tcp), OPEN, speed=0.02)
-            return hold_here
+            # hold it down, still closing in on the goal (the arm lags its reference by a few mm)
+            low = np.r_[tcp[:2] - d_xy, GRASP_TCP_Z - 0.004]
+            return ArmPlan(low, self._rot(s, low), CLOSED, speed=0.01)
         frac = float(np.clip(dist / edge, 0.0, 1.0))
         step_xy = goal if dist < 0.05 else corner[:2] - 0.06 * d_xy / dist
         z = 0.008 + (top - 0.008) * np.sin(np.pi / 2 * frac) if dist > 0.015 else 0.008
