@@ -32,6 +32,7 @@ PLACED_TOL = 0.6 * PAIR_TOL  # a loose corner this close to its partner needs no
 FULL_FOLD = 0.10  # m: a corner farther than this from its partner needs the two-arm fold
 ADJUST_LIFT = 0.04
 LAID_NEAR_Z = 0.03
+STUCK_LOW = 150  # control steps low over the towel without reaching the goal: lay it where it is
 MISS_AFTER, MISS_BACKOFF = 40, 25  # steps closed without a pin before backing off, and for how long
 
 
@@ -53,6 +54,7 @@ class TowelFoldExpert(Expert):
         self.lifted = False
         self.target: dict[str, np.ndarray] = {}
         self.lift_xy: dict[str, np.ndarray] = {}
+        self.low = {s: 0 for s in ARM_SIDES}
 
     # ----------------------------------------------------------------- what to grasp
     def _choose_edge(self, corners: dict[str, np.ndarray]) -> tuple[str, str]:
@@ -162,14 +164,16 @@ class TowelFoldExpert(Expert):
             # ahead of the arriving corner, so aiming at where it is now would chase it.
             self.target[s] = partner[:2].copy()
         goal = self.target[s]
-        if corner[2] < LAID_NEAR_Z and float(np.linalg.norm(corner[:2] - partner[:2])) < 0.03:
+        low = tcp[2] < GRASP_TCP_Z + 0.006
+        if corner[2] < LAID_NEAR_Z:
             goal = partner[:2]  # the last centimetres, low over the towel: aim at where the partner is now
+        self.low[s] = self.low[s] + 1 if low else 0
         d_xy = corner[:2] - goal
         dist = float(np.linalg.norm(d_xy))
         edge = self.towel.cfg.size
         top = LIFT_Z if full else ADJUST_LIFT
-        if dist < LAY_TOL and tcp[2] < GRASP_TCP_Z + 0.006:
-            self.lay[s] += 1
+        if low and (dist < LAY_TOL or self.low[s] > STUCK_LOW):  # laid (or as near as it gets: let the
+            self.lay[s] += 1                                      # loose-corner adjustment finish it)
             others = [x for x in ARM_SIDES if x != s] if full else []
             if self.lay[s] > DWELL_LAID and all(self.lay[x] > DWELL_LAID for x in others):
                 return ArmPlan(tcp, self._rot(s, tcp), OPEN, speed=0.02)
