@@ -29,6 +29,7 @@ from chi0.sim.operators import OPERATORS, Operator, assign_operators, parse_mixt
 from chi0.sim.perturb import as_perturbations
 from chi0.sim.stages import ground_truth_stages
 from chi0.sim.tasks import NUM_STAGES, TASK_PROMPTS, get_task
+from chi0.sim.towel import CORNERS
 from chi0.utils import progress, write_result
 from chi0.utils.gl import ensure_headless_gl
 
@@ -184,6 +185,8 @@ def operator_table(results: list[dict[str, Any]]) -> dict[str, dict[str, float]]
 def features_for(config: CollectConfig) -> dict[str, dict[str, Any]]:
     spec = get_task(config.task)
     env_names = [f"{o}_{c}" for o in spec.objects for c in ("x", "y", "z", "qw", "qx", "qy", "qz")]
+    if spec.base == "towel_fold":  # the cloth descriptor (chi0.sim.towel): four corners and the centroid
+        env_names = [f"{p}_{c}" for p in (*CORNERS, "centroid") for c in ("x", "y", "z")]
     feats: dict[str, dict[str, Any]] = {
         "observation.state": {"dtype": "float32", "shape": [14], "names": JOINT_NAMES},
         "observation.environment_state": {"dtype": "float32", "shape": [len(env_names)], "names": env_names},

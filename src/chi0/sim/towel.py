@@ -157,15 +157,26 @@ class Towel:
         return data.flexvert_xpos.copy()
 
     def place(self, data: mujoco.MjData, off: np.ndarray, yaw: float = 0.0, tilt: float = 0.0,
-              lift: float = 0.0) -> None:
-        """Set the vertex slides so the flat grid is rotated by `yaw`, tilted about x and shifted."""
+              lift: float = 0.0, flap: tuple[float, float] | None = None) -> None:
+        """Set the vertex slides so the grid is rotated by `yaw`, tilted about x and shifted.
+
+        `flap` = (angle, offset): the part of the towel beyond the line at `offset` (m from the
+        centre) along direction `angle` is folded back over that line, lying 1 cm above the rest
+        (a corner or edge flipped over: what a dropped towel looks like)."""
         local = self.rest - np.array([*self.cfg.centre, 0.0])
+        if flap is not None:
+            n = np.array([np.cos(flap[0]), np.sin(flap[0])])
+            depth = local[:, :2] @ n - flap[1]
+            over = depth > 0
+            local = local.copy()
+            local[over, :2] -= 2 * depth[over, None] * n[None, :]
+            local[over, 2] += 0.01
         c, s = np.cos(yaw), np.sin(yaw)
         x, y = c * local[:, 0] - s * local[:, 1], s * local[:, 0] + c * local[:, 1]
         z = np.sin(tilt) * y + lift
         y = np.cos(tilt) * y
         target = np.stack([x + off[0], y + off[1], local[:, 2] + z], axis=1)
-        data.qpos[self.qpos_slice] = (target - local).reshape(-1)
+        data.qpos[self.qpos_slice] = (target - (self.rest - np.array([*self.cfg.centre, 0.0]))).reshape(-1)
         data.qvel[self.dof_slice] = 0.0
 
     def mirror_vertex_state(self, q: np.ndarray) -> np.ndarray:

@@ -36,8 +36,11 @@ EDGES = {("near_left", "near_right"): ("far_left", "far_right"),
 # init distribution: (x range of the shift in the ORIGINAL frame, y half-range, yaw half-range)
 TOWEL_INITS = {"default": ((0.0, 0.03), 0.02, 0.0), "wide": ((-0.03, 0.06), 0.05, np.deg2rad(15)),
                "ood": ((-0.02, 0.05), 0.03, np.pi)}
-OOD_TILT = (0.6, 1.2)  # rad: the ood towel is tilted, raised and dropped (it lands crumpled)
-OOD_LIFT = 0.15
+# ood: a corner or edge flipped over (beyond a random line 0-60 % of the half size from the centre),
+# tilted, raised and dropped: it lands crumpled
+OOD_FLAP = (0.0, 0.6)
+OOD_TILT = (0.1, 0.4)  # rad
+OOD_LIFT = 0.06
 OOD_SETTLE_STEPS = 60
 
 
@@ -192,8 +195,10 @@ class TowelFoldEnv(AlohaSimEnv):
         yaw = s * rng.uniform(-yaw_half, yaw_half) if yaw_half > 0 else 0.0
         m, d = self.model, self.data
         if self.init == "ood":
-            tilt = rng.uniform(*OOD_TILT)
-            self.towel.place(d, off, yaw, tilt=tilt, lift=OOD_LIFT)
+            angle = rng.uniform(-np.pi, np.pi)
+            angle = angle if s > 0 else np.pi - angle  # the mirror image of the fold line's direction
+            flap = (angle, rng.uniform(*OOD_FLAP) * self.towel_config.size / 2)
+            self.towel.place(d, off, yaw, tilt=rng.uniform(*OOD_TILT), lift=OOD_LIFT, flap=flap)
             mujoco.mj_forward(m, d)
             for _ in range(OOD_SETTLE_STEPS):
                 mujoco.mj_step(m, d, nstep=10)
