@@ -9,6 +9,8 @@ implementation, pixels at the same 96×128 size). On a shared machine compare th
     .venv/bin/python benchmarks/bench_sim.py                 # 100 episodes/task + 20/failure family
     .venv/bin/python benchmarks/bench_sim.py --episodes 20 --recovery-episodes 4 --workers 2
     .venv/bin/python benchmarks/bench_sim.py --episodes 0 --recovery-episodes 0   # speed only
+
+towel_fold's expert quality (its episodes are ~20 s each) is benchmarks/bench_towel.py's.
 """
 
 from __future__ import annotations
@@ -162,8 +164,11 @@ def main() -> int:
     bin_actions = _expert_actions("handover_bin", 600)
     bin_raw = raw_mujoco_rate(args.seconds, bin_actions, task="handover_bin")
     bin_state = env_rate("state", args.seconds, bin_actions, task="handover_bin")
+    # the garment task (flexcomp towel, 81 vertices): its expert's first 20 s, grasp, lift and fold included
+    towel_actions = _expert_actions("towel_fold", 1000)
     cpu = _cpu_rates({"transfer_cube": _replayer("transfer_cube", actions),
-                      "handover_bin": _replayer("handover_bin", bin_actions)})
+                      "handover_bin": _replayer("handover_bin", bin_actions),
+                      "towel_fold": _replayer("towel_fold", towel_actions)})
     fig.update({
         "raw_mujoco_steps_per_s": round(raw, 1),
         "state_steps_per_s": round(state, 1), "state_vs_raw_mujoco": round(state / raw, 3),
@@ -176,8 +181,10 @@ def main() -> int:
         "handover_bin_state_vs_raw_mujoco": round(bin_state / bin_raw, 3),
         "state_steps_per_cpu_s": {k: round(v, 1) for k, v in cpu.items()},
         "handover_bin_vs_transfer_cube_per_cpu_s": round(cpu["handover_bin"] / cpu["transfer_cube"], 3),
+        "towel_fold_vs_transfer_cube_per_cpu_s": round(cpu["towel_fold"] / cpu["transfer_cube"], 3),
         "targets_met": {"state_ge_500": state >= 500, "pixels_ge_40": pixels >= 40,
-                        "handover_bin_state_ge_500_per_core": cpu["handover_bin"] >= 500},
+                        "handover_bin_state_ge_500_per_core": cpu["handover_bin"] >= 500,
+                        "towel_fold_state_ge_100_per_core": cpu["towel_fold"] >= 100},
     })
     t0 = time.perf_counter()
     success, recovery, retries, seconds = {}, {}, {}, {}

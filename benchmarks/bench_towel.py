@@ -17,7 +17,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
-from bench_sim import _cpu_rates, _expert_actions, _replayer  # noqa: E402  (the sibling benchmark's helpers)
+from bench_sim import _cpu_rates, _expert_actions, _replayer  # the sibling benchmark's helpers
 
 
 def _summary(res: list, control_hz: float = 50.0) -> dict[str, float]:

@@ -361,12 +361,12 @@ def make_env(task: str, *, obs: str = "state", init: str = "default",
     """
     cls = AlohaSimEnv
     if get_task(task).base == "towel_fold":
-        from chi0.sim.towel_env import TowelFoldEnv  # cycle broken on purpose: towel_env subclasses AlohaSimEnv
+        # cycle broken on purpose: towel_env subclasses AlohaSimEnv
+        from chi0.sim.towel_env import TowelFoldEnv
 
         cls = TowelFoldEnv
-    return cls(task, obs=obs, init=init, perturbations=perturbations, seed=seed,
-                       image_size=image_size, cameras=cameras, max_steps=max_steps, out_of_range=out_of_range,
-                       privileged=privileged)
+    return cls(task, obs=obs, init=init, perturbations=perturbations, seed=seed, image_size=image_size,
+               cameras=cameras, max_steps=max_steps, out_of_range=out_of_range, privileged=privileged)
 
 
 PERTURBATION_STREAM = 0x5EED_9E27

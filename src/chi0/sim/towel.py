@@ -247,9 +247,9 @@ class Towel:
         a, b = a[keep], b[keep]
         pts = tri[:, 0, None] + a[None, :, None] * (tri[:, 1] - tri[:, 0])[:, None] \
             + b[None, :, None] * (tri[:, 2] - tri[:, 0])[:, None]
-        # mark cells of a fixed raster over the table (a bincount, not np.unique's sort: 8× faster)
+        # mark cells of a fixed raster over the table (not np.unique's sort: that was 80 % of a step)
         lo = np.array([self.cfg.centre[0] - RASTER_HALF, self.cfg.centre[1] - RASTER_HALF])
-        n = int(round(2 * RASTER_HALF / cell))
+        n = round(2 * RASTER_HALF / cell)
         ij = np.clip(np.floor((pts.reshape(-1, 2) - lo) / cell).astype(np.int64), 0, n - 1)
         hit = np.zeros(n * n, dtype=bool)
         hit[ij[:, 0] * n + ij[:, 1]] = True

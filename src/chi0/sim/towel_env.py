@@ -20,8 +20,17 @@ import numpy as np
 from chi0.sim.env import AlohaSimEnv
 from chi0.sim.model import ARM_SIDES, arm_index, tcp_pose
 from chi0.sim.tasks import TaskSpec
-from chi0.sim.towel import CLEAR_HEIGHT, CORNERS, PAIR_TOL, FoldGeometry, Towel, TowelConfig, build_model, \
-    folded, info_notes
+from chi0.sim.towel import (
+    CLEAR_HEIGHT,
+    CORNERS,
+    PAIR_TOL,
+    FoldGeometry,
+    Towel,
+    TowelConfig,
+    build_model,
+    folded,
+    info_notes,
+)
 
 LIFTED_Z = 0.05  # a held corner this high is lifted
 LAID_Z = 0.02  # and this low is laid down

@@ -85,7 +85,7 @@ class TowelFoldExpert(Expert):
         v = d.flexvert_xpos
         corners = {c: v[self.towel.corner_ids[c]].copy() for c in CORNERS}
         pins = {s: self.towel.pinned(d, s) for s in ARM_SIDES}
-        if self.edge is None or all(p is None for p in pins.values()) and not self.target:
+        if self.edge is None or (all(p is None for p in pins.values()) and not self.target):
             self.edge = self._choose_edge(corners)
         key = self._edge_key(self.edge)
         partners = dict(zip(key, EDGES[key], strict=True))
