@@ -53,18 +53,20 @@ def _open_gripper(env, side: str) -> None:
     env.data.ctrl[arm.ctrl[7]] = -GRIPPER_POS_OPEN
 
 
-def _run_expert_until(env, done: Callable[[object], bool]) -> object:
-    """Step the expert (no perturbations) until `done(expert)`; the steps are not part of the episode."""
+def _run_expert_until(env, done: Callable[[object], bool], expert: object | None = None,
+                      max_prefix: int = _MAX_PREFIX) -> object:
+    """Step the expert (no perturbations) until `done(expert)`; the steps are not part of the episode.
+    `expert`: carry on with this one (its memory intact) instead of a fresh one."""
     saved = env.perturbations
     env.perturbations = Perturbations()
     try:
         env.facts = env.reader.read(env.data)
-        expert = make_expert(env)
-        for _ in range(_MAX_PREFIX):
+        expert = expert or make_expert(env)
+        for _ in range(max_prefix):
             if done(expert):
                 return expert
             env.step(expert.act())
-        raise RuntimeError(f"{env.task}: the expert did not reach the failure point within {_MAX_PREFIX} steps")
+        raise RuntimeError(f"{env.task}: the expert did not reach the failure point within {max_prefix} steps")
     finally:
         env.perturbations = saved
 

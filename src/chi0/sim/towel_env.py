@@ -19,7 +19,7 @@ import numpy as np
 
 from chi0.sim.env import AlohaSimEnv
 from chi0.sim.model import ARM_SIDES, arm_index, tcp_pose
-from chi0.sim.tasks import TaskSpec
+from chi0.sim.scoring import Tracker
 from chi0.sim.towel import (
     CLEAR_HEIGHT,
     CORNERS,
@@ -117,34 +117,13 @@ def towel_stage(f: TowelFacts, size: float) -> int:
 
 
 @dataclass
-class TowelTracker:
-    """Sticky milestones, score, stage and retries for one towel episode (scoring.Tracker's interface)."""
+class TowelTracker(Tracker):
+    """The rigid tasks' Tracker (score, retries, stage progress) on towel facts: milestones from
+    `towel_conditions`, stages from `towel_stage`, drops from slipped corners, attempts per arm."""
 
-    spec: TaskSpec
-    size: float
-    reached: list[str] = field(default_factory=list)
-    stage: int = 0
-    steps_in_stage: int = 0
-    attempts: dict[str, int] = field(default_factory=dict)
-    succeeded: bool = False
-    drops: list[str] = field(default_factory=list)
-    observed: set[str] = field(default_factory=set)
-    _gripper_open: dict[str, bool] = field(default_factory=dict)
+    size: float = 0.24
 
-    @property
-    def score(self) -> int:
-        return int(sum(self.spec.milestones[m] for m in self.reached))
-
-    @property
-    def retries(self) -> int:
-        return int(sum(max(0, n - 1) for n in self.attempts.values()))
-
-    @property
-    def stage_progress(self) -> float:
-        s = self.spec.num_stages
-        return self.stage / s + min(self.steps_in_stage / self.spec.nominal_stage_steps[self.stage], 0.99) / s
-
-    def update(self, f: TowelFacts) -> None:
+    def update(self, f: TowelFacts) -> None:  # type: ignore[override]
         cond = towel_conditions(f)
         self.observed.update(n for n, held in cond.items() if held)
         self.succeeded = cond["release"]
@@ -186,7 +165,7 @@ class TowelFoldEnv(AlohaSimEnv):
         self.reader = TowelReader(self.towel, self.arms)
 
     def _new_tracker(self) -> TowelTracker:
-        return TowelTracker(self.spec_task, self.towel_config.size)
+        return TowelTracker(self.spec_task, size=self.towel_config.size)
 
     def environment_state_dim(self) -> int:
         return 15

@@ -16,8 +16,8 @@ from collections.abc import Callable
 
 import numpy as np
 
+from chi0.sim.failures import _run_expert_until as run_expert_until
 from chi0.sim.model import ARM_SIDES, GRIPPER_POS_OPEN
-from chi0.sim.perturb import Perturbations
 from chi0.sim.towel_env import TOWEL_INITS, TowelFoldEnv
 from chi0.sim.towel_expert import TowelFoldExpert
 
@@ -28,19 +28,8 @@ MISALIGN = (0.04, 0.07)
 
 def _run_expert_until(env: TowelFoldEnv, done: Callable[[TowelFoldExpert], bool],
                       expert: TowelFoldExpert | None = None) -> TowelFoldExpert:
-    """Step the expert (no perturbations) until `done(expert)`; the steps are not part of the episode."""
-    saved = env.perturbations
-    env.perturbations = Perturbations()
-    try:
-        env.facts = env.reader.read(env.data)
-        expert = expert or TowelFoldExpert(env)
-        for _ in range(MAX_PREFIX):
-            if done(expert):
-                return expert
-            env.step(expert.act())
-        raise RuntimeError(f"{env.task}: the expert did not reach the failure point within {MAX_PREFIX} steps")
-    finally:
-        env.perturbations = saved
+    """The rigid tasks' prefix runner with the towel's longer limit (a fold takes ~1000 steps)."""
+    return run_expert_until(env, done, expert, max_prefix=MAX_PREFIX)
 
 
 def _let_go(env: TowelFoldEnv, side: str) -> None:
