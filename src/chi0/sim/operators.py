@@ -170,6 +170,8 @@ class Operator:
         f = env.facts
         if f is None or env.tracker.succeeded:
             return False
+        if hasattr(f, "carrying"):  # facts that say it themselves (towel_fold: a pinned corner in the air)
+            return f.carrying(side)
         return any(f.grasp[(side, o)] and f.lifted[o] for o in env.objects)
 
     def act(self) -> np.ndarray:

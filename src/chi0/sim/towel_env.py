@@ -63,6 +63,15 @@ class TowelFacts:
     tcp_z: dict[str, float]
     held_edge: tuple[str, str] | None = None  # (left corner, right corner) pinned, one per arm, adjacent
     slipped: list[str] = field(default_factory=list)  # corners that came loose in the air this step
+    pin_z: dict[int, float] = field(default_factory=dict)  # height of each pinned vertex
+
+    def height_of(self, vertex: int) -> float:
+        return self.pin_z.get(vertex, 0.0)
+
+    def carrying(self, side: str) -> bool:
+        """This arm holds a towel vertex above the lifted height (an operator may drop it)."""
+        v = self.pins[side]
+        return v is not None and self.height_of(v) > LIFTED_Z
 
     def partner_dist(self) -> float:
         """Largest xy distance of a held corner to its partner (inf when no edge is held)."""
@@ -88,7 +97,8 @@ class TowelReader:
         held = (by_vertex.get(pins["left"]), by_vertex.get(pins["right"]))
         edge = held if held in EDGES else None
         facts = TowelFacts(pins, corners, t.geometry(data), {s: float(tcp_pose(data, self.arms[s])[0][2])
-                                                              for s in ARM_SIDES}, edge, list(self.slipped))
+                                                              for s in ARM_SIDES}, edge, list(self.slipped),
+                            {p: float(v[p][2]) for p in pins.values() if p is not None})
         self.slipped = []
         return facts
 

@@ -99,6 +99,7 @@ class TowelFoldExpert(Expert):
             tcp, _ = self.ctl[s].measured()
             corner = corners[own[s]]
             if pins[s] is not None and not holds[s]:  # holding the wrong vertex: let go, rise
+                self._approaching[s] = False
                 plans[s] = ArmPlan(tcp + np.array([0.0, 0.0, 0.03]), self._rot(s, tcp), OPEN, speed=0.1)
             elif holds[s]:
                 plans[s] = self._carry(s, tcp, corner, corners[partners[own[s]]], holds, full)
@@ -123,7 +124,11 @@ class TowelFoldExpert(Expert):
         self.lay[s] = 0
         if self.closing[s] > 0 and self.ctl[s].gripper > 0.5:
             self.closing[s] = 0
-        grasp = np.r_[corner[:2], max(corner[2], GRASP_TCP_Z)]
+        if not self._approaching[s]:  # a new approach: an operator's aim may be off (chi0.sim.operators)
+            self._approaching[s] = True
+            err = self.approach_error(s) if self.approach_error is not None else None
+            self.approach_offset[s] = np.zeros(2) if err is None else np.asarray(err, dtype=np.float64)
+        grasp = np.r_[corner[:2] + self.approach_offset[s], max(corner[2], GRASP_TCP_Z)]
         hover = grasp + np.array([0.0, 0.0, HOVER])
         rot = self._rot(s, corner)
         if float(np.linalg.norm((tcp - grasp)[:2])) > 0.01:
@@ -137,6 +142,7 @@ class TowelFoldExpert(Expert):
         self.closing[s] += 1
         if self.closing[s] > MISS_AFTER:
             self.closing[s] = -MISS_BACKOFF
+            self._approaching[s] = False
         return ArmPlan(grasp, rot, CLOSED, speed=0.02)
 
     def _carry(self, s: str, tcp: np.ndarray, corner: np.ndarray, partner: np.ndarray, holds: dict[str, bool],
@@ -144,6 +150,7 @@ class TowelFoldExpert(Expert):
         """Holding the own corner: wait for the other arm, lift and spread, arc over, lay, let go."""
         self.dwell[s] += 1
         self.closing[s] = 0
+        self._approaching[s] = False
         hold_here = ArmPlan(tcp, self._rot(s, tcp), CLOSED, speed=0.02)
         if self.dwell[s] < DWELL_GRASP:
             return hold_here
