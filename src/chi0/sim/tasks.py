@@ -76,7 +76,7 @@ def _spec(name: str) -> TaskSpec:
     a, b = ("right", "left") if not mirrored else ("left", "right")
     if base == "towel_fold":  # no rigid objects: the towel's descriptor is the environment state
         return TaskSpec(name, base, mirrored, (), {"left_corner": "left", "right_corner": "right"},
-                        dict(_TOWEL_MILESTONES), 4, 1750, (330, 230, 350, 120))
+                        dict(_TOWEL_MILESTONES), 4, 1750, (330, 235, 355, 50))
     if base == "transfer_cube":
         return TaskSpec(name, base, mirrored, ("box",), {"picker": a, "receiver": b},
                         dict(_TRANSFER_MILESTONES), 2, 400, (60, 90))
