@@ -24,7 +24,8 @@ def _error(capsys, argv: list[str]) -> str:
     (["demo", "--quick", "--trials", "0"], "trials=0"),
     (["demo", "--seeds", "0,1,1"], "duplicate seed(s) [1]"),
     (["demo", "--seeds", "0,x"], "--seeds '0,x'"),
-    (["demo", "--profile", "huge"], "--profile 'huge': unknown profile; expected one of default, quick"),
+    (["demo", "--profile", "huge"], "--profile 'huge': unknown profile; expected one of default, quick, paper"),
+    (["demo", "--operators", "better:0.5,sloppy:0.5"], "sloppy"),
     (["eval", "sim", "--policy", "p", "--out", "r.jsonl", "--trials", "0"], "trials"),
 ])
 def test_bad_input_is_one_line(capsys, tmp_path, monkeypatch, argv: list[str], needle: str) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 import pytest
@@ -73,3 +74,27 @@ def test_rerun_resumes_without_redoing_steps(quick_run: tuple[Path, dict], capsy
     assert printed.count("already done, reusing") == len(STEP_FUNCTIONS)
     assert (out / "steps.json").read_text() == before
     assert json.dumps(again["claims"]) == json.dumps(payload["claims"])  # NaN-safe comparison
+
+
+def test_published_page_carries_the_command_verdicts_and_its_own_figures(quick_run: tuple[Path, dict],
+                                                                       tmp_path: Path) -> None:
+    from chi0.recipe.publish import publish_results
+
+    out, payload = quick_run
+    page = publish_results(out, tmp_path / "docs" / "results.md", command="chi0 demo --quick")
+    text = page.read_text()
+    assert "`chi0 demo --quick`" in text
+    for claim in payload["claims"]:
+        assert f"**Claim {claim['claim']}**" in text and f"**{claim['verdict']}**" in text
+    links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", text)
+    assert links and all((page.parent / link).is_file() for link in links)  # figures copied beside the page
+    assert all(not link.startswith(str(out)) for link in links)  # never pointing into the run folder
+
+
+def test_publish_refuses_an_unfinished_run(tmp_path: Path) -> None:
+    from chi0.recipe.publish import publish_results
+
+    (tmp_path / "run").mkdir()
+    with pytest.raises(FileNotFoundError, match="no finished report"):
+        publish_results(tmp_path / "run", tmp_path / "results.md", command="chi0 demo")
+    assert not (tmp_path / "results.md").exists()

@@ -9,12 +9,14 @@ import sys
 from chi0.recipe.config import BACKENDS, PROFILES, RecipeConfig, profile_config
 from chi0.recipe.demo import run_demo
 
-_SCALE_FLAGS = ("task", "obs", "seed", "demo_episodes", "heuristic_episodes", "standard_episodes", "train_steps",
+_SCALE_FLAGS = ("task", "obs", "seed", "operators", "demo_episodes", "heuristic_episodes", "standard_episodes", "train_steps",
                 "batch_size", "estimator_steps", "trials", "latency", "buffer_trials", "slip_prob", "workers")
 
 
 def _run(args: argparse.Namespace) -> int:
     overrides = {k: getattr(args, k) for k in _SCALE_FLAGS if getattr(args, k) is not None}
+    if overrides.get("operators") in ("none", "expert"):
+        overrides["operators"] = None  # the flawless scripted expert demonstrates
     if args.seeds is not None:
         overrides["seeds"] = parse_seeds(args.seeds)
     overrides.update(backend=args.backend, address=args.address)

@@ -6,6 +6,8 @@ import dataclasses
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+from chi0.sim.operators import parse_mixture
+
 # The ablation grid: which pillars each variant uses.
 VARIANTS: dict[str, tuple[str, ...]] = {
     "baseline": (),
@@ -31,6 +33,10 @@ class RecipeConfig:
     obs: str = "state"
     seed: int = 0
     # data
+    operators: str | None = field(default="better:0.3,okay:0.4,worse:0.3",
+                                  metadata={"help": "operator mixture of the demos; none: the flawless expert"})
+    """Who demonstrates (`chi0.sim.operators` mixture): uneven human quality is where χ0 starts.
+    None: the flawless scripted expert."""
     demo_episodes: int = 40
     heuristic_episodes: int = 12  # half are the OOD validation set, half join the TDA training data
     standard_episodes: int = 6
@@ -53,11 +59,11 @@ class RecipeConfig:
     advantage_interval: int = 50
     advantage_top: float = 0.3
     # evaluation
-    trials: int = 10
+    trials: int = 50
     latency: int = 8
     request_every: int = 10  # a chunk request every 10 ticks: 5 Hz inference at 50 Hz control
-    buffer_delays: tuple[int, ...] = (0, 4, 8, 12)
-    buffer_trials: int = 5
+    buffer_delays: tuple[int, ...] = (0, 8)  # no delay, and the recipe's injected one
+    buffer_trials: int = 50
     slip_prob: float = 0.01
     action_noise: float = 0.0
     max_steps: int | None = None  # None: the task's episode limit
@@ -83,6 +89,22 @@ class RecipeConfig:
         base.update(overrides)
         return cls(**base).validate()
 
+    @classmethod
+    def paper(cls, **overrides: Any) -> RecipeConfig:
+        """Every step at decisive size on the long-horizon, mixed-operator setting (`--profile paper`).
+
+        handover_bin (three cubes, six stages, ≥ 20 s expert episodes) demonstrated by a mix of
+        better / okay / worse operators; three training seeds; 200 paired trials per model per
+        seed under slips and the 8-step inference delay. Sized for about 4 hours on 2 CPU cores.
+        """
+        base = dict(task="handover_bin", seeds=(0, 1, 2), demo_episodes=60, pretrain_episodes=40,
+                    pretrain_steps=2000, train_steps=1500, heuristic_episodes=16, standard_episodes=8,
+                    estimator_steps=1000, trials=200, buffer_trials=200, buffer_delays=(8,), latency=8,
+                    slip_prob=0.01, trial_shard=50,
+                    merge_strategies=("average", "inverse_loss", "gradient_descent", "greedy"))
+        base.update(overrides)
+        return cls(**base).validate()
+
     def validate(self) -> RecipeConfig:
         if self.demo_episodes < self.n_subsets + 1:
             raise ValueError(f"demo_episodes={self.demo_episodes}: need at least n_subsets+1={self.n_subsets + 1}")
@@ -104,6 +126,11 @@ class RecipeConfig:
             if dup:
                 raise ValueError(f"seeds={','.join(map(str, self.seeds))}: duplicate seed(s) {dup}; "
                                  "each training seed runs once")
+        if self.operators is not None:
+            try:
+                parse_mixture(self.operators)
+            except KeyError as exc:  # an unknown profile name is a bad value like any other here
+                raise ValueError(exc.args[0]) from None
         if self.trial_shard < 1:
             raise ValueError(f"trial_shard={self.trial_shard}: need >= 1")
         if self.backend not in BACKENDS:
@@ -128,6 +155,7 @@ class RecipeConfig:
 PROFILES = {
     "default": lambda **overrides: RecipeConfig(**overrides).validate(),
     "quick": RecipeConfig.quick,
+    "paper": RecipeConfig.paper,
 }
 """Named recipe sizes (`chi0 demo --profile NAME`)."""
 

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from chi0.recipe.config import RecipeConfig
+from chi0.recipe.eta import RecipeClock
 from chi0.recipe.pipeline import build_steps
 from chi0.recipe.report import write_recipe_report
 from chi0.recipe.runner import StepRunner
@@ -33,8 +34,10 @@ def run_demo(out: str | os.PathLike[str], config: RecipeConfig | None = None) ->
     write_json(config_path, cfg.to_json())
     t0 = time.perf_counter()
 
+    clock = RecipeClock(cfg)
+
     def announce(i: int, n: int, name: str, skipped: bool) -> None:
-        state = "already done, reusing" if skipped else "running"
+        state = "already done, reusing" if skipped else f"running ({clock.line()})"
         print(f"[{i + 1}/{n}] {name}: {state}", flush=True)
 
     seeds = cfg.training_seeds
@@ -46,7 +49,7 @@ def run_demo(out: str | os.PathLike[str], config: RecipeConfig | None = None) ->
         if len(seeds) > 1:
             print(f"== training seed {seed} ({k + 1}/{len(seeds)}) in {folder}", flush=True)
         runner = StepRunner(folder, build_steps(seed_cfg))
-        outputs_by_seed.append(runner.run(on_step=announce))
+        outputs_by_seed.append(runner.run(on_step=announce, on_done=clock.finished))
         for name, sec in runner.seconds().items():
             seconds[name] = seconds.get(name, 0.0) + sec
     payload = write_recipe_report(outputs_by_seed, out, config=cfg.to_json(), seconds=seconds, seeds=list(seeds))

@@ -31,7 +31,7 @@ from chi0.recipe.trials import run_trial_jobs
 from chi0.sim import TASKS
 from chi0.sim import collect as sim_collect
 from chi0.train import TrainConfig
-from chi0.utils import get_logger, write_result
+from chi0.utils import get_logger, read_json, write_result
 
 log = get_logger(__name__)
 
@@ -116,10 +116,11 @@ def step_demos(cfg: RecipeConfig):
         out = folder / "demos"
         if not (out / "meta" / "info.json").is_file():
             sim_collect.collect(out, sim_collect.CollectConfig(task=cfg.task, episodes=cfg.demo_episodes, obs=cfg.obs, seed=cfg.seed,
-                                       workers=cfg.workers, overwrite=True))
-
+                                       workers=cfg.workers, operators=cfg.operators, overwrite=True))
         ds = open_dataset(out)
-        return {"demos": str(out), "episodes": ds.num_episodes, "frames": ds.num_frames}
+        collected = read_json(out / "meta" / "chi0_collect.json")
+        return {"demos": str(out), "episodes": ds.num_episodes, "frames": ds.num_frames,
+                "attempted": collected.get("episodes", ds.num_episodes), "operators": collected.get("operators")}
 
     return run
 
@@ -313,7 +314,7 @@ def step_evaluate(cfg: RecipeConfig):
 # The config fields each step's result depends on (a change reruns that step and every later one).
 STEP_FIELDS: dict[str, tuple[str, ...]] = {
     "pretrain": ("task", "obs", "seed", "pretrain_task", "pretrain_episodes", "pretrain_steps", "batch_size"),
-    "demos": ("demo_episodes",),
+    "demos": ("demo_episodes", "operators"),
     "heuristic_dagger": ("heuristic_episodes",),
     "model_arithmetic": ("train_steps", "batch_size", "n_subsets", "merge_strategies", "merge_val_batches",
                          "gd_iterations"),

@@ -120,6 +120,18 @@ def _grid_by_seed(outputs_by_seed: list[dict[str, Any]], seeds: list[int]) -> li
     return [*lines, ""]
 
 
+def _demo_lines(demos: dict[str, Any], config: dict[str, Any]) -> list[str]:
+    """Who demonstrated: the data every pillar starts from (seed 0's collection)."""
+    kept, tried = demos.get("episodes"), demos.get("attempted", demos.get("episodes"))
+    table = demos.get("operators")
+    if not table:
+        return [f"Demonstrations: {kept} episodes from the flawless scripted expert.", ""]
+    per = "; ".join(f"{name} {row['episodes']} episodes, success {100 * row['success_rate']:.0f} %, "
+                    f"{row['mean_seconds']:.1f} s" for name, row in table.items())
+    return [f"Demonstrations: operators `{config.get('operators')}`, {kept} successful episodes kept of {tried} "
+            f"attempted ({per}).", ""]
+
+
 def write_recipe_report(outputs: dict[str, Any] | list[dict[str, Any]], out_dir: Path, *, config: dict[str, Any],
                         seconds: dict[str, float], seeds: list[int] | None = None) -> dict[str, Any]:
     """Write `report.md`, `report.json` and figures into `out_dir`; return the JSON payload.
@@ -147,6 +159,7 @@ def write_recipe_report(outputs: dict[str, Any] | list[dict[str, Any]], out_dir:
              f"Task `{config['task']}`, {config['obs']} observations, {seed_text}; "
              f"{config['trials']} trials per model per seed, injected inference delay {config['latency']} control "
              f"steps, slip probability {config['slip_prob']}. Total time {sum(seconds.values()):.0f} s.", ""]
+    lines += _demo_lines(outputs["demos"], config)
     lines += _claim_lines(claims)
     if many:
         lines += _per_seed_lines(claims, seeds)

@@ -62,8 +62,10 @@ class StepRunner:
             raise ValueError(f"{self.record_path}: expected a JSON object of finished steps")
         return record
 
-    def run(self, on_step: Callable[[int, int, str, bool], None] | None = None) -> dict[str, dict[str, Any]]:
-        """Run every step; return each step's outputs. `on_step(i, n, name, skipped)` reports progress."""
+    def run(self, on_step: Callable[[int, int, str, bool], None] | None = None,
+            on_done: Callable[[str, float | None], None] | None = None) -> dict[str, dict[str, Any]]:
+        """Run every step; return each step's outputs. `on_step(i, n, name, skipped)` reports a step
+        starting (or reused); `on_done(name, seconds)` one finished (seconds None: reused)."""
         self.work.mkdir(parents=True, exist_ok=True)
         record = self._load()
         outputs: dict[str, dict[str, Any]] = {}
@@ -77,6 +79,8 @@ class StepRunner:
                 outputs[step.name] = done["outputs"]
                 if on_step:
                     on_step(i, len(self.steps), step.name, True)
+                if on_done:
+                    on_done(step.name, None)
                 continue
             invalidated = True  # later steps depend on this one: recompute them too
             step_dir = self.work / step.name
@@ -97,6 +101,8 @@ class StepRunner:
                 record.pop(later.name, None)
             write_json(self.record_path, record)
             log.info("step %s finished in %.1fs", step.name, elapsed)
+            if on_done:
+                on_done(step.name, elapsed)
         return outputs
 
     def seconds(self) -> dict[str, float]:

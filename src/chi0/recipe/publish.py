@@ -1,0 +1,99 @@
+"""Turn a finished recipe run into a page for a repository (e.g. docs/results.md).
+
+A run folder holds gigabytes of datasets and checkpoints and must not be committed; its report is
+what readers need. `publish_results` copies the report's figures next to the page, rewrites their
+links, and adds what a reader of a committed page cannot get from the run folder: the exact
+command, the machine, the wall time, a one-line verdict per claim, and (when given) the rollout
+media of every grid variant.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import re
+import shutil
+from pathlib import Path
+from typing import Any
+
+from chi0.utils import atomic_write_text, read_json
+
+_IMAGE = re.compile(r"!\[([^\]]*)\]\(([^)]+)\)")
+
+
+def _machine() -> str:
+    return f"{platform.machine()}, {os.cpu_count()} CPU cores, Python {platform.python_version()}"
+
+
+def _verdict_lines(claims: list[dict[str, Any]]) -> list[str]:
+    lines = []
+    for c in claims:
+        detectable = [x["mdd"] for x in c.get("comparisons", [])
+                      if x.get("metric") == "success_rate" and x.get("mdd") is not None]
+        tail = ""
+        if c["verdict"] == "inconclusive" and detectable:
+            tail = f" — this run could detect success-rate differences of about {min(detectable):.0f} points or more"
+        lines.append(f"- **Claim {c['claim']}** ({c['text']}): **{c['verdict']}**{tail}.")
+    return lines
+
+
+def _media_lines(media: dict[str, Any], page_dir: Path, media_dir: Path) -> list[str]:
+    lines = ["## What the trials look like", "",
+             "One success and one failure per grid variant, re-run from the seeded trials.", "",
+             "| variant | success | failure |", "|---|---|---|"]
+    for variant, examples in media.items():
+        cells = []
+        for kind in ("success", "failure"):
+            ex = examples.get(kind) if isinstance(examples, dict) else None
+            if not ex or not ex.get("path"):
+                cells.append("— (none in this run)")
+                continue
+            src = Path(ex["path"])
+            dst = media_dir / f"{variant.replace('/', '_').replace('+', '_')}_{kind}{src.suffix}"
+            if src.resolve() != dst.resolve():
+                shutil.copyfile(src, dst)
+            cells.append(f"![{variant} {kind}]({os.path.relpath(dst, page_dir)}) seed {ex.get('seed')}")
+        lines.append(f"| {variant} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
+
+
+def publish_results(run_dir: str | os.PathLike[str], page: str | os.PathLike[str], *, command: str,
+                    media: dict[str, Any] | None = None, notes: str | None = None) -> Path:
+    """Write `page` from the finished run in `run_dir`; figures go to `<page stem>/` beside it.
+
+    `command`: the exact command that made the run. `media`: {variant: {"success"|"failure": {"path",
+    "seed"}}} (e.g. from `chi0.recipe.media`). `notes`: hand-written analysis kept above the tables.
+    """
+    run_dir, page = Path(run_dir), Path(page)
+    report_md, report_json = run_dir / "report.md", run_dir / "report.json"
+    for path in (report_md, report_json):
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no finished report in {run_dir} (run `chi0 demo` there to the end)")
+    payload = read_json(report_json)
+    page.parent.mkdir(parents=True, exist_ok=True)
+    assets = page.parent / page.stem
+    assets.mkdir(exist_ok=True)
+
+    def relink(match: re.Match[str]) -> str:
+        alt, target = match.group(1), match.group(2)
+        src = run_dir / target
+        if not src.is_file():
+            return match.group(0)
+        shutil.copyfile(src, assets / src.name)
+        return f"![{alt}]({os.path.relpath(assets / src.name, page.parent)})"
+
+    body = _IMAGE.sub(relink, report_md.read_text()).splitlines()
+    if body and body[0].startswith("# "):
+        body = body[1:]
+    seconds = sum(float(v) for v in payload.get("seconds", {}).values())
+    lines = ["# χ0 on the simulated benchmark: results", "",
+             f"Made by `{command}` on {_machine()}; {seconds / 3600:.1f} h of recipe steps; "
+             f"finished {payload.get('finished_at', 'n/a')}, chi0 {payload.get('chi0_version', 'n/a')}.", "",
+             "## Verdicts", "", *_verdict_lines(payload["claims"]), ""]
+    if notes:
+        lines += [notes.strip(), ""]
+    if media:
+        lines += _media_lines(media, page.parent, assets)
+    lines += ["## The run's report", "", *body]
+    atomic_write_text(page, "\n".join(lines) + "\n")
+    return page

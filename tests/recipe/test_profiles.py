@@ -1,0 +1,64 @@
+"""The recipe's named sizes and its ETA: what each profile promises, and an ETA that learns the machine."""
+
+from __future__ import annotations
+
+import pytest
+
+from chi0.recipe.config import PROFILES, RecipeConfig, profile_config
+from chi0.recipe.eta import RecipeClock, format_duration, step_costs
+from chi0.recipe.pipeline import STEP_FUNCTIONS
+from chi0.sim import TASKS
+from chi0.sim.tasks import get_task
+
+
+def test_default_profile_is_decisive_and_starts_from_uneven_operators() -> None:
+    cfg = profile_config("default")
+    assert cfg.trials >= 50 and cfg.buffer_trials >= 50
+    assert cfg.operators and set(dict(p.split(":") for p in cfg.operators.split(","))) == {"better", "okay", "worse"}
+    assert cfg.latency in cfg.buffer_delays and 0 in cfg.buffer_delays  # claim 6 at the delay; TDA at no delay
+
+
+def test_paper_profile_is_the_long_horizon_mixed_operator_setting() -> None:
+    cfg = profile_config("paper")
+    assert cfg.task in TASKS and get_task(cfg.task).max_steps >= 1000  # ≥ 20 s at 50 Hz
+    assert cfg.operators
+    assert len(cfg.training_seeds) >= 3
+    assert cfg.trials >= 200 and cfg.buffer_trials >= 200
+    assert cfg.latency == 8 and cfg.latency in cfg.buffer_delays and cfg.slip_prob > 0
+
+
+def test_profile_overrides_apply_and_are_validated() -> None:
+    assert profile_config("paper", trials=7).trials == 7
+    with pytest.raises(ValueError, match="trials=0"):
+        profile_config("paper", trials=0)
+    with pytest.raises(ValueError, match="sloppy"):
+        RecipeConfig(operators="better:0.5,sloppy:0.5").validate()
+
+
+def test_every_step_has_a_cost_and_bigger_profiles_cost_more() -> None:
+    costs = {name: step_costs(make()) for name, make in PROFILES.items()}
+    for per_step in costs.values():
+        assert set(per_step) == set(STEP_FUNCTIONS) and all(v > 0 for v in per_step.values())
+    total = {name: sum(c.values()) * len(PROFILES[name]().training_seeds) for name, c in costs.items()}
+    assert total["quick"] < total["default"] < total["paper"]
+
+
+def test_eta_rescales_by_the_measured_speed_and_ignores_reused_steps() -> None:
+    cfg = RecipeConfig.quick()
+    clock = RecipeClock(cfg)
+    prior = clock.eta_s()
+    assert prior > 0
+    first = next(iter(STEP_FUNCTIONS))
+    clock.finished(first, None)  # reused from an earlier run: no speed information
+    assert clock.eta_s() < prior
+    left = clock.eta_s()
+    cost = step_costs(cfg)["demos"] / cfg.workers
+    clock.finished("demos", 4 * cost)  # this machine runs 4x slower than the model says
+    expected = (left - cost) * 4
+    assert clock.eta_s() == pytest.approx(expected)
+    assert "ETA" in clock.line() and "% of the run done" in clock.line()
+
+
+def test_format_duration() -> None:
+    assert format_duration(59.6) == "1 min 00 s"
+    assert format_duration(3 * 3600 + 125) == "3 h 02 min"
