@@ -34,7 +34,7 @@ def _outputs(folder: Path, seed: int, rates: dict[str, float]) -> dict:
     for buffer, rate in (("sync", 0.2), ("temporal_ensembling", 0.3), ("rtc", 0.3), ("smoothing", 0.3),
                          ("smoothing+rtc", 0.3)):
         cells.append({"buffer": buffer, "delay": 8, "trials": [
-            {"seed": 5000 + i, "success": bool(u[i] < rate), "score": None, "retries": 0, "duration_s": 8.0}
+            {"seed": 5000 + i, "success": bool(u[i] < rate), "score": 100.0 * bool(u[i] < rate), "retries": 0, "duration_s": 8.0}
             for i in range(N)]})
     return {"evaluate": {"models": models},
             "model_arithmetic": {"validation": {"ood": val, "in_domain": val}},
@@ -118,3 +118,21 @@ def test_report_over_seeds_shows_each_seed(tmp_path: Path) -> None:
     assert "SR seed 3" in md
     assert payload["seeds"] == [3, 5]
     assert payload["models"]["grid/chi0"]["trials"] == 2 * N  # pooled over both seeds
+
+
+def test_score_decides_where_no_trial_fully_succeeds(tmp_path: Path) -> None:
+    """A long task where every variant fails on every trial: success cannot decide, task score can."""
+    out = _outputs(tmp_path, 0, RATES)
+    u = np.random.default_rng(7).random(N)
+    for name, spec in out["evaluate"]["models"].items():
+        path = Path(spec["records"])
+        path.unlink()
+        level = 60.0 if name == "grid/chi0" else 20.0
+        append_records(path, [TrialRecord(task="t", variant=name, success=False, duration_s=30.0, retries=0,
+                                          seed=1000 + i, score=level + 10.0 * u[i]) for i in range(N)])
+    claims = _by_claim(evaluate_claims(out))
+    assert claims[7]["verdict"] == "inconclusive"  # 0 vs 0 successes
+    chi0_score = next(c for c in claims[7]["score_comparisons"] if "χ0" in c["label"])
+    assert chi0_score["status"] == "holds" and chi0_score["diff"] == pytest.approx(40.0)
+    assert claims[3]["score_verdict"] == "inconclusive"  # greedy and average: same scores
+    assert all(len(c["score_comparisons"]) > 0 for c in claims.values())

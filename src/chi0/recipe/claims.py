@@ -50,6 +50,7 @@ class _Seeds:
         self.runs = list(outputs_by_seed)
         self.first = self.runs[0]
         self._cache: dict[str, list[TrialRecord]] = {}
+        self.score_log: list[Comparison] = []
 
     def models(self) -> dict[str, Any]:
         return self.first["evaluate"]["models"]
@@ -64,24 +65,29 @@ class _Seeds:
         return out
 
     def sr(self, label: str, a: str, b: str) -> Comparison:
-        return compare_records(label, "success_rate", self.records(a), self.records(b))
+        return self.pair(label, self.records(a), self.records(b))
+
+    def pair(self, label: str, a: list[list[TrialRecord]], b: list[list[TrialRecord]]) -> Comparison:
+        """Success A vs B; the same pair on task score is kept for the claim's secondary verdict."""
+        self.score_log.append(compare_records(label.replace("SR ", "score ", 1), "average_score", a, b))
+        return compare_records(label, "success_rate", a, b)
 
 
-def _group_sample(seeds: _Seeds, group_a: list[str], group_b: list[str]) -> list[PairedSample]:
-    """Per seed: per trial, mean success of the variants in group A minus that of group B (paired)."""
+def _group_sample(seeds: _Seeds, group_a: list[str], group_b: list[str], metric: str = "success") -> list[PairedSample]:
+    """Per seed: per trial, mean success (or score) of the variants in group A minus that of group B (paired)."""
     samples = []
     for s in range(len(seeds.runs)):
         def per_trial(names: list[str], s: int = s) -> np.ndarray:
             recs = [seeds.records(n)[s] for n in names]
             ref = recs[0]
-            rows = [np.array([r.success for r in pair_records(ref, other, where=n)[1]], float)
+            rows = [np.array([getattr(r, metric) for r in pair_records(ref, other, where=n)[1]], float)
                     for n, other in zip(names, recs)]
             return np.mean(rows, axis=0)
 
         ref_a = seeds.records(group_a[0])[s]
         ref_b = seeds.records(group_b[0])[s]
         pair_records(ref_a, ref_b, where=f"{group_a[0]} vs {group_b[0]}")  # same trial seeds on both sides
-        samples.append(PairedSample(per_trial(group_a), per_trial(group_b), scale=100.0))
+        samples.append(PairedSample(per_trial(group_a), per_trial(group_b), scale=100.0 if metric == "success" else 1.0))
     return samples
 
 
@@ -121,8 +127,14 @@ def evaluate_claims(outputs: dict[str, Any] | Sequence[dict[str, Any]]) -> list[
     claims: list[dict[str, Any]] = []
 
     def add(n: int, comps: list[Comparison], **extra: Any) -> None:
+        # secondary: the same trial pairs on task score (milestone credit), which still separates
+        # variants on a long task where few trials reach full success
+        score = list(seeds.score_log)
+        seeds.score_log.clear()
         claims.append({"claim": n, "text": CLAIMS[n], "verdict": claim_verdict(comps),
-                       "comparisons": [c.to_dict() for c in comps], **extra})
+                       "comparisons": [c.to_dict() for c in comps],
+                       "score_verdict": claim_verdict(score) if score else None,
+                       "score_comparisons": [c.to_dict() for c in score], **extra})
 
     # 1: success in simulation; OOD validation loss (lower is better) reported beside it
     comps = [seeds.sr(f"SR {st} > {ref.split('/')[-1]}", f"ma/ood/{st}", ref)
@@ -174,8 +186,8 @@ def evaluate_claims(outputs: dict[str, Any] | Sequence[dict[str, Any]]) -> list[
         at = {c["buffer"] for c in cells_by_seed[0]}
 
     def buf(a: str, b: str) -> Comparison:
-        return compare_records(f"SR {a} > {b}", "success_rate", [_buffer_records(c, a, delay) for c in cells_by_seed],
-                               [_buffer_records(c, b, delay) for c in cells_by_seed])
+        return seeds.pair(f"SR {a} > {b}", [_buffer_records(c, a, delay) for c in cells_by_seed],
+                          [_buffer_records(c, b, delay) for c in cells_by_seed])
 
     comps = []
     if {"smoothing", "temporal_ensembling", "rtc", "smoothing+rtc"} <= at:
@@ -190,6 +202,9 @@ def evaluate_claims(outputs: dict[str, Any] | Sequence[dict[str, Any]]) -> list[
     comps = [compare_paired(f"mean SR with {k + 1} pillar(s) > with {k}", "success_rate",
                             _group_sample(seeds, by_count[k + 1], by_count[k]))
              for k in sorted(by_count)[:-1]]
+    seeds.score_log += [compare_paired(f"mean score with {k + 1} pillar(s) > with {k}", "average_score",
+                                       _group_sample(seeds, by_count[k + 1], by_count[k], metric="score"))
+                        for k in sorted(by_count)[:-1]]
     chi0 = seeds.sr("SR χ0 > baseline", "grid/chi0", "grid/baseline")
     comps.append(chi0)
     ratio = chi0.a / chi0.b if chi0.b > 0 else float("inf") if chi0.a > 0 else float("nan")

@@ -80,8 +80,8 @@ def _fmt_ci(c: dict[str, Any]) -> str:
 
 
 def _claim_lines(claims: list[dict[str, Any]]) -> list[str]:
-    lines = ["## Claims", "", "| # | claim | verdict | comparisons: A vs B, Δ = A − B [95 % CI], detectable Δ |",
-             "|---|---|---|---|"]
+    lines = ["## Claims", "", "| # | claim | verdict (success) | by task score | comparisons: A vs B, Δ = A − B "
+             "[95 % CI], detectable Δ |", "|---|---|---|---|---|"]
     for c in claims:
         ev = "; ".join(f"{x['label']}: {_fmt(x['a'], 3)} vs "
                        f"{_fmt(x['b'], 3)}, {_fmt_ci(x)}, ≥ {_fmt(x['mdd'], 3)} (**{x['status']}**)"
@@ -90,13 +90,18 @@ def _claim_lines(claims: list[dict[str, Any]]) -> list[str]:
             ev += f"; by OOD validation loss: {c['loss_verdict']}"
         if "chi0_over_baseline" in c:
             ev += f"; χ0 / baseline success = {_fmt(c['chi0_over_baseline'], 3)}×"
-        lines.append(f"| {c['claim']} | {c['text']} | **{c['verdict']}** | {ev} |")
+        score = c.get("score_verdict")
+        score_ev = ", ".join(f"{_fmt_ci(x)} ({x['status']})" for x in c.get("score_comparisons", []))
+        score_cell = f"**{score}**: {score_ev}" if score else "—"
+        lines.append(f"| {c['claim']} | {c['text']} | **{c['verdict']}** | {score_cell} | {ev} |")
     lines += ["", "Paired comparisons (trial i of every variant has the same seed: same start, same perturbation "
               "draws). Success: exact McNemar interval on one training seed; score, throughput, retries and "
               "pooled groups: paired bootstrap; several training seeds: hierarchical bootstrap (seeds, then "
               "trials). A comparison *holds* when its 95 % interval excludes 0 in the claimed direction and "
               "*fails* when it excludes 0 the other way; *supported* = all hold, *contradicted* = one fails, "
-              "else *inconclusive*. *Detectable Δ*: the difference this run finds with 80 % power.", ""]
+              "else *inconclusive*. *Detectable Δ*: the difference this run finds with 80 % power. *By task "
+              "score*: the same paired trials compared on milestone credit (0–100), the secondary verdict that "
+              "still separates variants when few trials of a long task reach full success.", ""]
     return lines
 
 
@@ -122,6 +127,8 @@ def _grid_by_seed(outputs_by_seed: list[dict[str, Any]], seeds: list[int]) -> li
 
 def _demo_lines(demos: dict[str, Any], config: dict[str, Any]) -> list[str]:
     """Who demonstrated: the data every pillar starts from (seed 0's collection)."""
+    if not demos:
+        return []
     kept, tried = demos.get("episodes"), demos.get("attempted", demos.get("episodes"))
     table = demos.get("operators")
     if not table:
@@ -159,7 +166,7 @@ def write_recipe_report(outputs: dict[str, Any] | list[dict[str, Any]], out_dir:
              f"Task `{config['task']}`, {config['obs']} observations, {seed_text}; "
              f"{config['trials']} trials per model per seed, injected inference delay {config['latency']} control "
              f"steps, slip probability {config['slip_prob']}. Total time {sum(seconds.values()):.0f} s.", ""]
-    lines += _demo_lines(outputs["demos"], config)
+    lines += _demo_lines(outputs.get("demos", {}), config)
     lines += _claim_lines(claims)
     if many:
         lines += _per_seed_lines(claims, seeds)
