@@ -95,12 +95,14 @@ class RecipeConfig:
 
         handover_bin (three cubes, six stages, ≥ 20 s expert episodes) demonstrated by a mix of
         better / okay / worse operators; three training seeds; 200 paired trials per model per
-        seed under slips and the 8-step inference delay. Sized for about 4 hours on 2 CPU cores.
+        seed under slips and the 8-step inference delay, each trial capped at 25 s (the expert takes
+        20 s; a pilot policy that failed at 30 s failed identically at 60 s: stuck, not slow).
+        Sized for about 4 hours on 2 CPU cores.
         """
-        base = dict(task="handover_bin", seeds=(0, 1, 2), demo_episodes=60, pretrain_episodes=40,
+        base = dict(task="handover_bin", seeds=(0, 1, 2), demo_episodes=80, pretrain_episodes=40,
                     pretrain_steps=2000, train_steps=1500, heuristic_episodes=16, standard_episodes=8,
                     estimator_steps=1000, trials=200, buffer_trials=200, buffer_delays=(8,), latency=8,
-                    slip_prob=0.01, trial_shard=50,
+                    slip_prob=0.01, trial_shard=50, max_steps=1250,
                     merge_strategies=("average", "inverse_loss", "gradient_descent", "greedy"))
         base.update(overrides)
         return cls(**base).validate()
