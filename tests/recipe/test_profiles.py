@@ -15,7 +15,7 @@ def test_default_profile_is_decisive_and_starts_from_uneven_operators() -> None:
     cfg = profile_config("default")
     assert cfg.trials >= 50 and cfg.buffer_trials >= 50
     assert cfg.operators and set(dict(p.split(":") for p in cfg.operators.split(","))) == {"better", "okay", "worse"}
-    assert cfg.latency in cfg.buffer_delays and 0 in cfg.buffer_delays  # claim 6 at the delay; TDA at no delay
+    assert cfg.latency in cfg.buffer_delays  # claim 6 compares the buffers at the recipe's delay
 
 
 def test_paper_profile_is_the_long_horizon_mixed_operator_setting() -> None:

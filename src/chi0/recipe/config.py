@@ -50,8 +50,7 @@ class RecipeConfig:
     train_steps: int = 600
     batch_size: int = 64
     n_subsets: int = 4
-    merge_strategies: tuple[str, ...] = ("average", "inverse_loss", "gradient_descent",
-                                         "adaptive_gradient_descent", "greedy", "greedy_soup")
+    merge_strategies: tuple[str, ...] = ("average", "inverse_loss", "gradient_descent", "greedy", "greedy_soup")
     merge_val_batches: int = 4
     gd_iterations: int = 20
     estimator_steps: int = 600
@@ -62,7 +61,7 @@ class RecipeConfig:
     trials: int = 50
     latency: int = 8
     request_every: int = 10  # a chunk request every 10 ticks: 5 Hz inference at 50 Hz control
-    buffer_delays: tuple[int, ...] = (0, 8)  # no delay, and the recipe's injected one
+    buffer_delays: tuple[int, ...] = (8,)  # the recipe's injected delay (claim 6)
     buffer_trials: int = 50
     slip_prob: float = 0.01
     action_noise: float = 0.0
