@@ -177,9 +177,11 @@ def bench_jitter(policy, ckpt: Path, ticks: int, load: str, realtime: bool, roun
             for name, _, _ in modes:
                 dt = np.concatenate(periods[name])
                 jit = np.abs(dt - period) * 1000
+                per_round = [float(np.percentile(np.abs(d - period) * 1000, 99)) for d in periods[name]]
                 out[f"jitter_{name}{suffix}"] = {
                     "jitter_p50_ms": float(np.percentile(jit, 50)), "jitter_p99_ms": float(np.percentile(jit, 99)),
-                    "jitter_max_ms": float(jit.max()), "rate_hz": float(1.0 / dt.mean()), **extra[name]}
+                    "jitter_max_ms": float(jit.max()), "rate_hz": float(1.0 / dt.mean()),
+                    "jitter_p99_ms_per_round": per_round, **extra[name]}
     finally:
         client.close()
         child.close()
