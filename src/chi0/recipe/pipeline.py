@@ -63,16 +63,40 @@ def _base(prev: dict[str, Any]) -> str | None:
     return prev["pretrain"]["base"]
 
 
-def _with_intervention(root: Path, out: Path, value: int) -> Path:
-    """The same dataset with a constant per-frame `intervention` column, so it merges with DAgger data."""
+NO_OPERATOR = -1
+"""`operator_index` of frames no simulated operator made (DAgger recoveries, policy rollouts)."""
+
+
+def _with_constants(root: Path, out: Path, values: dict[str, int]) -> Path:
+    """The same dataset with constant per-frame int64 columns it lacks (`out`), so that it merges
+    with datasets that have them; `root` itself when it lacks none."""
     if (out / "meta" / "info.json").is_file():
         return out
     ds = open_dataset(root)
-    if "intervention" in ds.features:
+    missing = {k: v for k, v in values.items() if k not in ds.features}
+    if not missing:
         return root
-    cols = {"intervention": ({"dtype": "int64", "shape": [1], "names": None},
-                             [np.full(n, value, dtype=np.int64) for n in ds.episode_lengths])}
+    cols = {k: ({"dtype": "int64", "shape": [1], "names": None},
+                [np.full(n, v, dtype=np.int64) for n in ds.episode_lengths]) for k, v in missing.items()}
     return Path(with_columns(root, out, cols, overwrite=True))
+
+
+def _with_intervention(root: Path, out: Path, value: int) -> Path:
+    """The same dataset with a constant per-frame `intervention` column, so it merges with DAgger data."""
+    return _with_constants(root, out, {"intervention": value})
+
+
+def _merge_aligned(roots: list[Path], out: Path, folder: Path) -> Path:
+    """`merge_datasets` of `roots` after giving each the per-frame tag columns another one has:
+    demos from operators carry `operator_index`, DAgger data carry `intervention`."""
+    if (out / "meta" / "info.json").is_file():
+        return out
+    fills = {"intervention": 1, "operator_index": NO_OPERATOR}
+    present = {k for r in roots for k in open_dataset(r).features if k in fills}
+    aligned = [_with_constants(r, folder / f"{out.name}_in{i}", {k: fills[k] for k in present})
+               for i, r in enumerate(roots)]
+    merge_datasets(aligned, out, overwrite=True)
+    return out
 
 
 def _ma(cfg: RecipeConfig, dataset: Path, out: Path, ood_val: Path, *, strategies: tuple[str, ...],
@@ -198,12 +222,8 @@ def step_tda_data(cfg: RecipeConfig):
                     policy=load_any_policy(baseline, seed=cfg.seed),
                     runner=make_deploy_runner(TDA_BUFFER, cfg.latency, request_every=cfg.request_every))
         demos_i = _with_intervention(Path(ma["full_data"]), folder / "demos_intervention", 1)
-        plus_heuristic = folder / "demos_heuristic"
-        if not (plus_heuristic / "meta" / "info.json").is_file():
-            merge_datasets([demos_i, Path(hd["heuristic_train"])], plus_heuristic, overwrite=True)
-        dagger_all = folder / "demos_dagger"
-        if not (dagger_all / "meta" / "info.json").is_file():
-            merge_datasets([plus_heuristic, standard], dagger_all, overwrite=True)
+        plus_heuristic = _merge_aligned([demos_i, Path(hd["heuristic_train"])], folder / "demos_heuristic", folder)
+        dagger_all = _merge_aligned([plus_heuristic, standard], folder / "demos_dagger", folder)
         mirrored = folder / "demos_dagger_mirror"
         if not (mirrored / "meta" / "info.json").is_file():
             mirror_dataset(dagger_all, mirrored, config=MirrorConfig(ratio=cfg.mirror_ratio, merge=True,
