@@ -7,9 +7,10 @@
    `chi0 serve` subprocess — against the same loop with no inference, without and with another
    process keeping one core busy (`--load`) — target p99 ≤ 1 ms without real-time priority.
 3. Server round trip for the reference observation (14-d state + three 224×224 images) against a
-   bare websocket echo server replying with bytes of the same size.
+   bare websocket echo server replying with bytes of the same size, rounds interleaved — target ≤ 1.2×.
 
 Usage: .venv/bin/python benchmarks/bench_deploy.py [--quick] [--load both|on|off] [--realtime] [--only-jitter]
+       .venv/bin/python benchmarks/bench_deploy.py --only-roundtrip [--rounds-roundtrip 7]
 """
 
 from __future__ import annotations
@@ -189,7 +190,12 @@ def bench_jitter(policy, ckpt: Path, ticks: int, load: str, realtime: bool, roun
     return out
 
 
-def bench_roundtrip(reps: int) -> dict:
+def bench_roundtrip(reps: int, rounds: int = 7) -> dict:
+    """Median round trip of the reference observation through `PolicyServer` (a `ReplayPolicy`, so
+    the figure is the server's own cost) against a bare websocket echo answering bytes of the reply's
+    size. Both servers stay up and `rounds` rounds alternate between them (which one goes first
+    alternates too), so a burst of someone else's load on a shared machine hits both alike; the
+    figure is the median of the per-round ratios, with their spread."""
     from websockets.asyncio.server import serve
     from websockets.sync.client import connect
 
@@ -210,7 +216,7 @@ def bench_roundtrip(reps: int) -> dict:
             await ws.send(echo_reply)
 
     loop = asyncio.new_event_loop()
-    holder: dict = {}
+    holder: dict = {"ready": threading.Event()}
 
     def run_echo():
         async def main():
@@ -219,36 +225,46 @@ def bench_roundtrip(reps: int) -> dict:
             await holder["server"].wait_closed()
         loop.run_until_complete(main())
 
-    holder["ready"] = threading.Event()
     th = threading.Thread(target=run_echo, daemon=True)
     th.start()
     holder["ready"].wait(10)
-    port = next(iter(holder["server"].sockets)).getsockname()[1]
+    echo_url = f"ws://127.0.0.1:{next(iter(holder['server'].sockets)).getsockname()[1]}"
+    server = PolicyServer(ReplayPolicy(chunk), ServerConfig(port=0)).start()
 
-    def time_rt(url: str) -> float:
-        with connect(url, compression=None, max_size=None) as ws:
+    def time_rt(ws) -> float:
+        ts = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            ws.send(request)
             ws.recv()
-            for _ in range(5):
-                ws.send(request)
-                ws.recv()
-            ts = []
-            for _ in range(reps):
-                t0 = time.perf_counter()
-                ws.send(request)
-                ws.recv()
-                ts.append(time.perf_counter() - t0)
+            ts.append(time.perf_counter() - t0)
         return 1000 * statistics.median(ts)
 
-    echo_ms = time_rt(f"ws://127.0.0.1:{port}")
-    loop.call_soon_threadsafe(holder["server"].close)
-    th.join(5)
-    server = PolicyServer(ReplayPolicy(chunk), ServerConfig(port=0)).start()
+    echo_ms: list[float] = []
+    chi0_ms: list[float] = []
     try:
-        chi0_ms = time_rt(server.url)
+        with connect(echo_url, compression=None, max_size=None) as e_ws, \
+                connect(server.url, compression=None, max_size=None) as c_ws:
+            for ws in (e_ws, c_ws):
+                ws.recv()
+                for _ in range(20):  # warm-up
+                    ws.send(request)
+                    ws.recv()
+            for r in range(rounds):
+                pair = [(e_ws, echo_ms), (c_ws, chi0_ms)]
+                for ws, out in pair if r % 2 == 0 else pair[::-1]:
+                    out.append(time_rt(ws))
     finally:
         server.stop()
-    return {"request_bytes": len(request), "roundtrip_echo_ms": echo_ms, "roundtrip_chi0_ms": chi0_ms,
-            "server_overhead_ms": chi0_ms - echo_ms, "server_vs_echo_ratio": chi0_ms / echo_ms}
+        loop.call_soon_threadsafe(holder["server"].close)
+        th.join(5)
+    ratios = [c / e for c, e in zip(chi0_ms, echo_ms)]
+    echo_med, chi0_med = statistics.median(echo_ms), statistics.median(chi0_ms)
+    return {"request_bytes": len(request), "roundtrip_rounds": rounds, "roundtrip_reps_per_round": reps,
+            "roundtrip_echo_ms": echo_med, "roundtrip_chi0_ms": chi0_med,
+            "server_overhead_ms": chi0_med - echo_med, "server_vs_echo_ratio": statistics.median(ratios),
+            "server_vs_echo_ratio_min": min(ratios), "server_vs_echo_ratio_max": max(ratios),
+            "server_vs_echo_ratios": [round(x, 3) for x in ratios]}
 
 
 def main() -> None:
@@ -258,9 +274,16 @@ def main() -> None:
                     help="jitter runs with another process keeping one core busy: both (default), on, off")
     ap.add_argument("--realtime", action="store_true", help="also run in-process and serve at SCHED_FIFO 10")
     ap.add_argument("--only-jitter", action="store_true", help="skip the integrate and round-trip figures")
+    ap.add_argument("--only-roundtrip", action="store_true", help="only the server round-trip figures")
     ap.add_argument("--rounds", type=int, default=1, help="jitter: interleaved rounds per mode, periods pooled")
+    ap.add_argument("--rounds-roundtrip", type=int, default=7,
+                    help="round trip: interleaved rounds of server and echo; the ratio is the median of theirs")
     args = ap.parse_args()
     figures: dict = {"bench": "deploy"}
+    if args.only_roundtrip:
+        figures.update(bench_roundtrip(20 if args.quick else 200, 3 if args.quick else args.rounds_roundtrip))
+        print(json.dumps(figures))
+        return
     if not args.only_jitter:
         figures.update(bench_integrate(300 if args.quick else 3000))
     with tempfile.TemporaryDirectory() as tmp:
@@ -268,7 +291,7 @@ def main() -> None:
         figures.update(bench_jitter(policy, Path(tmp) / "ckpt", 200 if args.quick else 1000, args.load,
                                     args.realtime, args.rounds))
     if not args.only_jitter:
-        figures.update(bench_roundtrip(20 if args.quick else 200))
+        figures.update(bench_roundtrip(20 if args.quick else 200, 3 if args.quick else args.rounds_roundtrip))
     print(json.dumps(figures))
 
 

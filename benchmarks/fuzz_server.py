@@ -20,7 +20,8 @@ compared with its p99 measured alone just before (target ≤ 2×; during the fuz
 behind the fuzzer's valid requests on the one policy worker, reported separately); the server process's RSS is sampled throughout against the bound
 documented in docs/deploy.md.
 
-Usage: .venv/bin/python benchmarks/fuzz_server.py [--frames 10000] [--seed 0] [--quick]
+Usage: .venv/bin/python benchmarks/fuzz_server.py [--frames 10000] [--seed 0] [--quick] [--attack-rounds 5]
+       .venv/bin/python benchmarks/fuzz_server.py --attack-only [--attack-rounds 5]   # the latency figure alone
 """
 
 from __future__ import annotations
@@ -172,7 +173,7 @@ while True:  # a frame over the server's limit closes the connection (1009): rec
                 sent += 1
                 refused += isinstance(reply, str) and "elements" in reply
                 print(sent, refused, flush=True)
-        except ConnectionClosed:
+        except (ConnectionClosed, OSError):  # closed with 1009, or reset while still sending
             sent += 1
             refused += 1
             print(sent, refused, flush=True)
@@ -191,6 +192,47 @@ def p99(xs: list[float]) -> float:
     return float(np.percentile(xs, 99)) * 1000 if xs else float("nan")
 
 
+def _start_attacker(url: str, bomb_mib: float) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-c", ATTACKER, url, str(bomb_mib)], stdout=subprocess.PIPE, text=True)
+
+
+def _stop_attacker(attack: subprocess.Popen) -> tuple[int, int]:
+    """Kill the attacker; (bombs sent, bombs refused) from its last progress line."""
+    attack.kill()
+    lines = (attack.communicate(timeout=30)[0] or "").split()
+    return (int(lines[-2]), int(lines[-1])) if len(lines) >= 2 else (0, 0)
+
+
+def attack_rounds(url: str, server: subprocess.Popen, args: argparse.Namespace) -> dict:
+    """The good client's p99 alone and with the attacker flooding, `--attack-rounds` times interleaved
+    (alone, attacked, alone, attacked, ...), so a burst of other load on a shared machine hits both
+    alike; the figure is the median of the per-round ratios, with their spread."""
+    good = GoodClient(int(url.rsplit(":", 1)[1]))
+    good.run(n=20)  # warm-up
+    alone, attacked, ratios, bombs, refused = [], [], [], 0, 0
+    rss_idle, rss_peak = proc_rss_mb(server.pid), 0.0
+    for _ in range(args.attack_rounds):
+        alone.append(p99(good.run(n=args.baseline_requests)))
+        attack = _start_attacker(url, args.bomb_mib)
+        time.sleep(2.0)  # let the flood start
+        times = []
+        while len(times) < args.baseline_requests:
+            times += good.run(n=1)
+            rss_peak = max(rss_peak, proc_rss_mb(server.pid))
+        attacked.append(p99(times))
+        sent, ref = _stop_attacker(attack)
+        bombs, refused = bombs + sent, refused + ref
+        ratios.append(attacked[-1] / alone[-1])
+    return {"attack_rounds": args.attack_rounds, "requests_per_phase": args.baseline_requests,
+            "attacker_bomb_mib": args.bomb_mib, "attacker_bombs": bombs, "attacker_bombs_refused": refused,
+            "good_p99_unloaded_ms": [round(x, 2) for x in alone], "good_p99_under_attack_ms": [round(x, 2) for x in attacked],
+            "good_p99_ratios": [round(x, 3) for x in ratios], "good_p99_ratio": round(statistics.median(ratios), 3),
+            "good_p99_ratio_min": round(min(ratios), 3), "good_p99_ratio_max": round(max(ratios), 3),
+            "good_latency_bound_held": bool(statistics.median(ratios) <= 2.0), "good_client_errors": good.errors,
+            "good_client_non_finite": good.non_finite,
+            "server_rss_idle_mb": round(rss_idle, 1), "server_rss_peak_mb": round(rss_peak, 1)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=10_000)
@@ -199,6 +241,9 @@ def main() -> None:
     ap.add_argument("--bomb-mib", type=float, default=31.0,
                     help="attacker frame size in MiB (31: issue 17's; the server's limit is 8)")
     ap.add_argument("--quick", action="store_true", help="1000 frames (smoke run)")
+    ap.add_argument("--attack-only", action="store_true",
+                    help="only the good client's latency under attack, in --attack-rounds interleaved rounds")
+    ap.add_argument("--attack-rounds", type=int, default=5)
     args = ap.parse_args()
     n_frames = 1000 if args.quick else args.frames
     with tempfile.TemporaryDirectory() as tmp:
@@ -206,7 +251,8 @@ def main() -> None:
         server, port = _serve_subprocess(Path(tmp) / "ckpt")
         url = f"ws://127.0.0.1:{port}"
         try:
-            result = run_fuzz(url, server, n_frames, args)
+            result = (attack_rounds(url, server, args) if args.attack_only
+                      else {**run_fuzz(url, server, n_frames, args), "attack": attack_rounds(url, server, args)})
         finally:
             server.terminate()
             server.wait(30)
@@ -219,8 +265,7 @@ def run_fuzz(url: str, server: subprocess.Popen, n_frames: int, args: argparse.N
     good = GoodClient(port)
     baseline = list(good.run(n=args.baseline_requests))
     stop = threading.Event()
-    attack = subprocess.Popen([sys.executable, "-c", ATTACKER, url, str(args.bomb_mib)], stdout=subprocess.PIPE,
-                              text=True)
+    attack = _start_attacker(url, args.bomb_mib)
     rss_peak = [rss_idle]
 
     def sample_rss() -> None:
@@ -282,9 +327,7 @@ def run_fuzz(url: str, server: subprocess.Popen, n_frames: int, args: argparse.N
     good.stop()
     for th in threads:
         th.join(90)
-    attack.kill()
-    lines = (attack.communicate(timeout=30)[0] or "").split()
-    bombs, refused = (int(lines[-2]), int(lines[-1])) if len(lines) >= 2 else (0, 0)
+    bombs, refused = _stop_attacker(attack)
     during = list(good.times)
     try:
         healthy = urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=10).read() == b"OK\n"

@@ -20,6 +20,9 @@ def run(capsys, *argv: str) -> tuple[int, str]:
 
 @pytest.mark.parametrize("argv, flag", [
     (["train", "--dataset", "d", "--out", "o", "--lr", "nan"], "--lr"),
+    (["train", "--dataset", "d", "--out", "o", "--lr", "inf"], "--lr"),
+    (["train", "--dataset", "d", "--out", "o", "--lr", "0"], "--lr"),
+    (["train", "--dataset", "d", "--out", "o", "--lr", "-1e-4"], "--lr"),
     (["train", "--dataset", "d", "--out", "o", "--steps", "0"], "--steps"),
     (["sim", "collect", "--task", "transfer_cube", "--out", "o", "--image-size", "0x0"], "--image-size"),
     (["sim", "collect", "--task", "transfer_cube", "--out", "o", "--episodes", "0"], "--episodes"),

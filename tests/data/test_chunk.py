@@ -82,3 +82,35 @@ def test_disk_cache_identical_and_reused(synthetic, tmp_path):
     again = ChunkDataset(synthetic, 4, cache_dir=tmp_path / "cache")  # a new process would see the same files
     again[0]
     assert again.cache.hits == 1 and again.cache.misses == 0
+
+
+def test_disk_cache_removes_what_a_killed_run_left(synthetic, tmp_path, caplog):
+    """A run SIGKILLed while creating the frame memmap leaves a `.tmp-*` file the size of every
+    decoded frame; the next run proves its owner dead and removes it, and says so."""
+    import logging
+    import signal
+    import subprocess
+    import sys
+
+    cache = tmp_path / "cache"
+    child = (
+        "import os, signal, sys, numpy as np\n"
+        "from chi0.data import ChunkDataset\n"
+        "real = np.lib.format.open_memmap\n"
+        "def killed(path, *a, **k):\n"
+        "    real(path, *a, **k).flush()\n"
+        "    os.kill(os.getpid(), signal.SIGKILL)  # killed with the temporary file on disk\n"
+        "np.lib.format.open_memmap = killed\n"
+        "ChunkDataset(sys.argv[1], 4, cache_dir=sys.argv[2])\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", child, str(synthetic), str(cache)], stderr=subprocess.PIPE)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == -signal.SIGKILL, err.decode()[-500:]
+    left = [p for p in cache.rglob("*") if ".tmp" in p.name]
+    assert left, "the killed run left no temporary file (the test would prove nothing)"
+    with caplog.at_level(logging.WARNING, logger="chi0.utils.atomic"):
+        again = ChunkDataset(synthetic, 4, cache_dir=cache)
+    assert again[0]["observation.images.top"].shape[0] == 3
+    assert not [p for p in cache.rglob("*") if ".tmp" in p.name]
+    assert any("left by a killed run" in r.getMessage() and f"process {proc.pid} " in r.getMessage()
+               for r in caplog.records)

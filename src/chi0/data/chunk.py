@@ -22,6 +22,7 @@ import torch
 from chi0.data.dataset import Dataset, EpisodeIndexError, open_dataset
 from chi0.data.format import DEFAULT_FEATURES, is_scalar
 from chi0.data.stats import Stats
+from chi0.utils.atomic import remove_stale_leftovers
 from chi0.utils.images import image_to_tensor
 
 SKIP_EXTRA = set(DEFAULT_FEATURES) | {"observation.state", "observation.environment_state", "action"}
@@ -56,6 +57,19 @@ class FrameCache:
             self.bytes -= old.nbytes
 
 
+def _create_zeroed(final: Path, shape: tuple[int, ...]) -> None:
+    """A zero-filled uint8 .npy at `final`, never half-made: built as `.tmp-<name>.<pid>.npy` (a
+    file the size of every decoded frame) and renamed; a killed run's one is removed by the next
+    run (`remove_stale_leftovers`, which logs it) once its PID is gone."""
+    tmp = final.with_name(f".tmp-{final.name}.{os.getpid()}.npy")
+    try:
+        np.lib.format.open_memmap(tmp, mode="w+", dtype=np.uint8, shape=shape).flush()
+        os.replace(tmp, final)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
 class DiskFrameCache:
     """Decoded frames in one uint8 memmap per camera ([num_frames, H, W, 3]) under `cache_dir`.
 
@@ -80,12 +94,11 @@ class DiskFrameCache:
         for key in keys:
             shape = (ds.num_frames, *ds.features[key]["shape"])
             data, flags = self.dir / f"{key}.u8", self.dir / f"{key}.filled"
+            for path in (data, flags):  # what a run killed while creating these left (its PID is gone)
+                remove_stale_leftovers(path)
             if not data.exists() or not flags.exists():
-                np.lib.format.open_memmap(data.with_suffix(".tmp.npy"), mode="w+", dtype=np.uint8, shape=shape).flush()
-                os.replace(data.with_suffix(".tmp.npy"), data)
-                np.lib.format.open_memmap(flags.with_suffix(".tmp.npy"), mode="w+", dtype=np.uint8,
-                                          shape=(ds.num_episodes,)).flush()
-                os.replace(flags.with_suffix(".tmp.npy"), flags)
+                _create_zeroed(data, shape)
+                _create_zeroed(flags, (ds.num_episodes,))
             self._frames[key] = np.load(data, mmap_mode="r+")
             self._filled[key] = np.load(flags, mmap_mode="r+")
             if self._frames[key].shape != shape:

@@ -20,13 +20,14 @@ from __future__ import annotations
 
 import functools
 import struct
+import threading
 from dataclasses import dataclass
 from typing import Any
 
 import msgpack
 import numpy as np
 
-__all__ = ["DecodeError", "DecodeLimits", "packb", "unpackb"]
+__all__ = ["DecodeError", "DecodeLimitError", "DecodeLimits", "FrameLayout", "packb", "unpackb"]
 
 _ALLOWED_KINDS = frozenset("biuf")  # bool, signed, unsigned, float — never object/void/complex
 _ELEMENT_BYTES = 64  # rough CPython cost of one decoded element (an int, a dict slot, a list slot)
@@ -34,6 +35,12 @@ _ELEMENT_BYTES = 64  # rough CPython cost of one decoded element (an int, a dict
 
 class DecodeError(ValueError):
     """The bytes are not a valid openpi-protocol message (or exceed a decoding limit)."""
+
+
+class DecodeLimitError(DecodeError):
+    """The message crossed a `DecodeLimits` cap (elements, depth, decoded bytes): it may be valid,
+    only too costly under these limits — a server decoding under a tight budget can retry it under
+    its full limits elsewhere."""
 
 
 @dataclass(frozen=True)
@@ -69,9 +76,21 @@ def _encode(obj: Any) -> Any:
     raise TypeError(f"cannot encode {type(obj).__name__} in an openpi message")
 
 
+_PACKERS = threading.local()
+
+
 def packb(obj: Any) -> bytes:
-    """Encode `obj` (dicts, lists, str, numbers, numpy arrays/scalars) as openpi does."""
-    return msgpack.packb(obj, default=_encode, use_bin_type=True)
+    """Encode `obj` (dicts, lists, str, numbers, numpy arrays/scalars) as openpi does.
+
+    One reused `msgpack.Packer` per thread: `msgpack.packb` builds a packer (and its buffer) per call."""
+    packer = getattr(_PACKERS, "packer", None)
+    if packer is None:
+        packer = _PACKERS.packer = msgpack.Packer(default=_encode, use_bin_type=True)
+    try:
+        return packer.pack(obj)
+    except BaseException:
+        _PACKERS.packer = None  # a failed pack may leave partial bytes in the buffer
+        raise
 
 
 @functools.lru_cache(maxsize=64)
@@ -135,8 +154,7 @@ _NDARRAY_KEYS = (b"__ndarray__", "__ndarray__")
 _NPGENERIC_KEYS = (b"__npgeneric__", "__npgeneric__")
 _HASHABLE_KEYS = (str, bytes, int, float, bool, type(None))
 
-_ND_HEAD = b"\xc4\x0b__ndarray__\xc3"
-_ND_DATA = b"\xc4\x04data"
+_ND_HEAD_DATA = b"\xc4\x0b__ndarray__\xc3\xc4\x04data"
 _ND_DTYPE = b"\xc4\x05dtype"
 _ND_SHAPE = b"\xc4\x05shape"
 
@@ -146,6 +164,9 @@ _F32, _F64 = struct.Struct(">f"), struct.Struct(">d")
 _FIXED = {0xCA: _F32, 0xCB: _F64, 0xCC: _U8, 0xCD: _U16, 0xCE: _U32, 0xCF: _U64,
           0xD0: _I8, 0xD1: _I16, 0xD2: _I32, 0xD3: _I64}
 _SIZE_UINT = {0xCC: _U8, 0xCD: _U16, 0xCE: _U32}
+_BIN_LEN = {0xC4: _U8, 0xC5: _U16, 0xC6: _U32}
+_DTYPES = {raw.encode(): np.dtype(raw) for raw in ("|u1", "<f4", "<f8", "|b1", "<i8", "<i4", "<u2", "<i2", "<f2")}
+"""The dtype strings observations use, as they appear in the frame (anything else: `_dtype_of`)."""
 _LEN = {0xC4: _U8, 0xC5: _U16, 0xC6: _U32, 0xD9: _U8, 0xDA: _U16, 0xDB: _U32,
         0xDC: _U16, 0xDD: _U32, 0xDE: _U16, 0xDF: _U32}
 
@@ -153,15 +174,20 @@ _LEN = {0xC4: _U8, 0xC5: _U16, 0xC6: _U32, 0xD9: _U8, 0xDA: _U16, 0xDB: _U32,
 class _Decoder:
     """One message's walk: position, element and byte budgets; `value()` decodes one object."""
 
-    __slots__ = ("budget_bytes", "budget_elements", "buf", "end", "limits", "pos")
+    __slots__ = ("arrays", "budget_bytes", "budget_elements", "buf", "end", "limits", "pos", "raw")
 
     def __init__(self, data: bytes | bytearray | memoryview, limits: DecodeLimits) -> None:
-        self.buf = memoryview(data).cast("B") if not isinstance(data, bytes) else memoryview(data)
+        # Walk an immutable `bytes` (indexing, `startswith` and `struct` are fastest on it, and array
+        # views into it are read-only); bin values and array data are views through `buf`.
+        self.raw = data if type(data) is bytes else bytes(data)
+        self.buf = memoryview(self.raw)
         self.pos = 0
-        self.end = len(self.buf)
+        self.end = len(self.raw)
         self.limits = limits
         self.budget_elements = limits.max_elements
         self.budget_bytes = limits.max_decoded_bytes
+        self.arrays: list[tuple[np.ndarray, int]] = []
+        """Every array the fast path built, with the offset of its data (for `FrameLayout`)."""
 
     def _take(self, n: int) -> int:
         start = self.pos
@@ -175,12 +201,12 @@ class _Decoder:
         self.budget_elements -= n
         self.budget_bytes -= n * _ELEMENT_BYTES + nbytes
         if self.budget_elements < 0:
-            raise DecodeError(f"message has more than {self.limits.max_elements} elements")
+            raise DecodeLimitError(f"message has more than {self.limits.max_elements} elements")
         if self.budget_bytes < 0:
-            raise DecodeError(f"message would decode to more than {self.limits.max_decoded_bytes} bytes")
+            raise DecodeLimitError(f"message would decode to more than {self.limits.max_decoded_bytes} bytes")
 
     def value(self, depth: int) -> Any:
-        buf, pos = self.buf, self.pos
+        buf, pos = self.raw, self.pos
         if pos >= self.end:
             raise DecodeError(f"malformed msgpack: truncated message: ends at offset {pos} where a value should start")
         b = buf[pos]
@@ -215,7 +241,7 @@ class _Decoder:
         n = size.unpack_from(buf, self._take(size.size))[0]
         if b <= 0xC6:
             start = self._take(n)
-            return buf[start: start + n]  # bin: a view into the frame (zero-copy)
+            return self.buf[start: start + n]  # bin: a view into the frame (zero-copy)
         if b <= 0xDB:
             return self._str(n)
         if b <= 0xDD:
@@ -226,31 +252,32 @@ class _Decoder:
         """Fast path for the exact bytes openpi's packer writes for an array (None: not that layout).
 
         `{b"__ndarray__": True, b"data": <bin>, b"dtype": <fixstr>, b"shape": [<fixint>...]}` is read
-        with a handful of slices instead of eleven generic values; anything else takes the general path.
+        with a few `startswith` checks on the frame instead of eleven generic values; anything else
+        takes the general path. The array is built directly over the frame's bytes (no copy).
         """
-        buf, pos, end = self.buf, self.pos, self.end
-        if depth >= self.limits.max_depth or buf[pos: pos + 14] != _ND_HEAD or buf[pos + 14: pos + 20] != _ND_DATA:
+        raw, pos, end = self.raw, self.pos, self.end
+        if depth >= self.limits.max_depth or not raw.startswith(_ND_HEAD_DATA, pos):
             return None
         p = pos + 20
         if p + 5 > end:
             return None
-        tag = buf[p]
-        size = _LEN.get(tag) if tag in (0xC4, 0xC5, 0xC6) else None
+        tag = raw[p]
+        size = _BIN_LEN.get(tag)
         if size is None:
             return None
-        n = size.unpack_from(buf, p + 1)[0]
+        n = size.unpack_from(raw, p + 1)[0]
         data_start = p + 1 + size.size
         p = data_start + n
-        if p > end or buf[p: p + 7] != _ND_DTYPE or p + 8 > end:
+        if p + 8 > end or not raw.startswith(_ND_DTYPE, p):
             return None
-        slen = buf[p + 7] - 0xA0
+        slen = raw[p + 7] - 0xA0
         if not 0 <= slen <= 8:
             return None
-        dt_raw = str(buf[p + 8: p + 8 + slen], "ascii", "replace")
+        dt_raw = raw[p + 8: p + 8 + slen]
         p += 8 + slen
-        if buf[p: p + 7] != _ND_SHAPE or p + 8 > end:
+        if p + 8 > end or not raw.startswith(_ND_SHAPE, p):
             return None
-        ndim = buf[p + 7] - 0x90
+        ndim = raw[p + 7] - 0x90
         if not 0 <= ndim <= 8:
             return None
         p += 8
@@ -258,7 +285,7 @@ class _Decoder:
         for _ in range(ndim):  # sizes as openpi writes them: fixint, uint8, uint16 or uint32
             if p >= end:
                 return None
-            tag = buf[p]
+            tag = raw[p]
             if tag <= 0x7F:
                 shape.append(tag)
                 p += 1
@@ -266,30 +293,35 @@ class _Decoder:
             size = _SIZE_UINT.get(tag)
             if size is None or p + 1 + size.size > end:
                 return None
-            shape.append(size.unpack_from(buf, p + 1)[0])
+            shape.append(size.unpack_from(raw, p + 1)[0])
             p += 1 + size.size
         self._count(9 + ndim)
         self.pos = p
-        dt = _dtype_of(dt_raw)
+        dt = _DTYPES.get(dt_raw) or _dtype_of(str(dt_raw, "ascii", "replace"))
         count = 1
         for s in shape:
             count *= s
         if count * dt.itemsize != n:
             raise DecodeError(f"ndarray: shape {shape} of dtype {dt.str} needs {count * dt.itemsize} bytes, got {n}")
-        return np.frombuffer(buf[data_start: data_start + n], dtype=dt).reshape(shape)
+        arr = np.ndarray(shape, dt, raw, data_start)  # over immutable bytes: a read-only view, no copy
+        self.arrays.append((arr, data_start))
+        return arr
 
     def _str(self, n: int) -> str:
         if n > 64:  # short strings (keys, prompts) are covered by the per-element allowance
             self._count(0, n)
-        start = self._take(n)
+        raw, start = self.raw, self.pos
+        if n > self.end - start:
+            self._take(n)  # raises: truncated
+        self.pos = start + n
         try:
-            return str(self.buf[start: self.pos], "utf-8")
+            return raw[start: self.pos].decode()
         except UnicodeDecodeError as exc:
             raise DecodeError(f"malformed msgpack: string at offset {start} is not UTF-8 ({exc.reason})") from None
 
     def _list(self, n: int, depth: int) -> list[Any]:
         if depth >= self.limits.max_depth:
-            raise DecodeError(f"message nests deeper than {self.limits.max_depth} levels")
+            raise DecodeLimitError(f"message nests deeper than {self.limits.max_depth} levels")
         if n > self.end - self.pos:  # every item needs at least one byte
             raise DecodeError(f"malformed msgpack: truncated message: a list of {n} items at offset {self.pos} cannot fit")
         self._count(n)
@@ -297,12 +329,13 @@ class _Decoder:
         out = [value(depth + 1) for _ in range(n)]
         for i, item in enumerate(out):
             if type(item) is memoryview:
+                self._count(0, len(item))  # a bin value outside an array is copied out of the frame
                 out[i] = bytes(item)
         return out
 
     def _map(self, n: int, depth: int) -> Any:
         if depth >= self.limits.max_depth:
-            raise DecodeError(f"message nests deeper than {self.limits.max_depth} levels")
+            raise DecodeLimitError(f"message nests deeper than {self.limits.max_depth} levels")
         if 2 * n > self.end - self.pos:
             raise DecodeError(f"malformed msgpack: truncated message: a map of {n} entries at offset {self.pos} cannot fit")
         self._count(2 * n)
@@ -321,15 +354,122 @@ class _Decoder:
             return _npgeneric(out)
         for key, item in out.items():
             if type(item) is memoryview:
+                self._count(0, len(item))
                 out[key] = bytes(item)
         return out
 
 
+class _Slot:
+    """Where array number `index` goes in a `FrameLayout` skeleton."""
+
+    __slots__ = ("index",)
+
+    def __init__(self, index: int) -> None:
+        self.index = index
+
+
+class _NotALayout(Exception):
+    pass
+
+
+def _skeleton(value: Any, slots: dict[int, int]) -> Any:
+    kind = type(value)
+    if kind is dict:
+        return {k: _skeleton(v, slots) for k, v in value.items()}
+    if kind is list:
+        return [_skeleton(v, slots) for v in value]
+    if kind is np.ndarray:
+        if id(value) not in slots:  # an array the fast path did not build (its offset is unknown)
+            raise _NotALayout
+        return _Slot(slots[id(value)])
+    return value  # str, bytes, numbers, None, numpy scalars: immutable, shared between frames
+
+
+def _rebuild(skeleton: Any, arrays: list[np.ndarray]) -> Any:
+    kind = type(skeleton)
+    if kind is dict:
+        return {k: _rebuild(v, arrays) for k, v in skeleton.items()}
+    if kind is list:
+        return [_rebuild(v, arrays) for v in skeleton]
+    if kind is _Slot:
+        return arrays[skeleton.index]
+    return skeleton
+
+
+class FrameLayout:
+    """The layout of one connection's previous frame, so the next frame like it decodes in microseconds.
+
+    A client sends the same observation structure every time; only the array payloads change. A
+    frame of the previous one's length whose bytes outside those payloads are all the same has,
+    byte for byte, the same msgpack structure (payload bytes are opaque to the parser: their lengths
+    sit in the headers) — so the same decoded value, element count and depth, with new array views.
+    `unpackb(..., layout=)` then compares a few hundred header bytes and builds the views instead of
+    walking the message; any other frame is decoded in full and becomes the new layout.
+    """
+
+    MAX_HEADER_BYTES = 64 * 1024
+    """Frames with more bytes outside array payloads than this are not kept as a layout."""
+
+    __slots__ = ("_arrays", "_flat", "_flat_slots", "_gaps", "_length", "_limits", "_skeleton", "hits")
+
+    def __init__(self) -> None:
+        self._length = -1
+        self._limits: DecodeLimits | None = None
+        self._gaps: list[tuple[int, bytes]] = []
+        self._arrays: list[tuple[int, tuple[int, ...], np.dtype]] = []
+        self._skeleton: Any = None
+        self._flat: dict[Any, Any] | None = None
+        self._flat_slots: list[tuple[Any, int]] = []
+        self.hits = 0
+        """Frames decoded from the layout (for tests and benchmarks)."""
+
+    def decode(self, raw: bytes, limits: DecodeLimits) -> tuple[bool, Any]:
+        """(True, value) when `raw` matches the layout (decoded under the same limits), else (False, None)."""
+        if len(raw) != self._length or (limits is not self._limits and limits != self._limits):
+            return False, None
+        for start, gap in self._gaps:
+            if not raw.startswith(gap, start):
+                return False, None
+        self.hits += 1
+        arrays = [np.ndarray(shape, dt, raw, off) for off, shape, dt in self._arrays]
+        if self._flat is not None:  # a map of scalars and arrays (the usual observation): no recursion
+            out = self._flat.copy()
+            for key, index in self._flat_slots:
+                out[key] = arrays[index]
+            return True, out
+        return True, _rebuild(self._skeleton, arrays)
+
+    def learn(self, raw: bytes, value: Any, arrays: list[tuple[np.ndarray, int]], limits: DecodeLimits) -> None:
+        self._length = -1  # no layout unless this one is complete
+        regions = sorted(arrays, key=lambda item: item[1])  # (array, data offset) in frame order
+        gaps, prev = [], 0
+        for arr, off in regions:
+            gaps.append((prev, raw[prev:off]))
+            prev = off + arr.nbytes
+        gaps.append((prev, raw[prev:]))
+        if sum(len(g) for _, g in gaps) > self.MAX_HEADER_BYTES:
+            return
+        try:
+            skeleton = _skeleton(value, {id(arr): i for i, (arr, _) in enumerate(regions)})
+        except _NotALayout:
+            return
+        self._gaps, self._skeleton, self._limits = gaps, skeleton, limits
+        self._arrays = [(off, arr.shape, arr.dtype) for arr, off in regions]
+        self._flat, self._flat_slots = None, []
+        if type(skeleton) is dict and not any(type(v) in (dict, list) for v in skeleton.values()):
+            # array keys hold None in `_flat` (so a copy keeps a full decode's key order) until filled in
+            self._flat = {k: (None if type(v) is _Slot else v) for k, v in skeleton.items()}
+            self._flat_slots = [(k, v.index) for k, v in skeleton.items() if type(v) is _Slot]
+        self._length = len(raw)
+
+
 def unpackb(data: bytes | bytearray | memoryview, *, limits: DecodeLimits | None = None,
-            max_depth: int | None = None) -> Any:
+            max_depth: int | None = None, layout: FrameLayout | None = None) -> Any:
     """Decode one message within `limits`; raise `DecodeError` for anything malformed or too costly.
 
-    Arrays come back as read-only numpy views into `data` (which they keep alive).
+    Arrays come back as read-only numpy views into `data` (which they keep alive; a `bytearray` or
+    `memoryview` is copied to `bytes` once first). Crossing a limit raises `DecodeLimitError`.
+    With `layout` (one per connection), a frame laid out like the previous one skips the walk.
     """
     if not isinstance(data, bytes | bytearray | memoryview):
         raise DecodeError(f"expected a binary frame, got {type(data).__name__}")
@@ -337,13 +477,20 @@ def unpackb(data: bytes | bytearray | memoryview, *, limits: DecodeLimits | None
     if max_depth is not None:
         limits = DecodeLimits(max_depth=max_depth, max_elements=limits.max_elements,
                               max_decoded_bytes=limits.max_decoded_bytes)
+    if layout is not None and type(data) is bytes:
+        hit, out = layout.decode(data, limits)
+        if hit:
+            return out
     dec = _Decoder(data, limits)
     if dec.end == 0:
         raise DecodeError("malformed msgpack: empty frame")
     try:
         out = dec.value(0)
     except RecursionError:
-        raise DecodeError("message nests too deeply") from None
+        raise DecodeLimitError("message nests too deeply") from None
     if dec.pos != dec.end:
         raise DecodeError(f"malformed msgpack: extra bytes after the message: {dec.end - dec.pos} at offset {dec.pos}")
-    return bytes(out) if type(out) is memoryview else out
+    out = bytes(out) if type(out) is memoryview else out
+    if layout is not None:
+        layout.learn(dec.raw, out, dec.arrays, limits)
+    return out

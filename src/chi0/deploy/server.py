@@ -9,15 +9,22 @@ Where chi0 is stricter than openpi: it binds to loopback unless told otherwise, 
 API key from the `Authorization: Api-Key <key>` header (401 at the handshake), caps message size
 (websockets closes oversized frames with 1009), validates every observation against the policy's
 metadata, and a bad request only costs that request: the connection stays open and other clients
-are never affected. Decoding, validation, the policy call and encoding of the reply run one
-request at a time in a worker thread, so the event loop keeps answering health checks and
-handshakes while a chunk computes, and no request can hold the loop.
+are never affected. Policy calls run one at a time on a worker thread, so the event loop keeps
+answering health checks and handshakes while a chunk computes. Only bounded work runs on the loop:
+decoding and validating a frame of at most `inline_max_bytes` within `inline_max_elements` elements
+(an observation costs microseconds; a thread hand-off costs more), and a policy measured fast
+(`inline_policy_ms`) while the worker is idle. Larger or element-heavy frames are decoded on the
+worker under the full limits, so no request can hold the loop. A connection sends the same layout
+every time; its previous frame's layout (`codec.FrameLayout`) lets the next one skip the msgpack walk.
 
 Hostile or careless clients are bounded (see `ServerConfig`): decoding stops at the first crossed
 element/depth/byte limit (`chi0.deploy.codec.DecodeLimits`), every numeric input is checked for
 NaN/inf after the cast to the policy's dtype and every action chunk before it is sent (a text
 error frame instead), and connections are closed — with the reason logged — when idle, when a
-frame stays incomplete, or refused (HTTP 503) beyond a connection cap.
+frame stays incomplete, or refused (HTTP 503) beyond a connection cap. A frame announced larger
+than the size limit is answered with close 1009 and never read: the connection stops being read
+and is dropped a second later (reading and discarding an attacker's 31 MiB bombs cost the CPU the
+policy needs).
 
 Observations may use LeRobot keys (`observation.state`, `observation.images.<cam>`, `task`) or
 openpi's (`state`, `images: {cam: CHW|HWC}`, `prompt`). chi0 extensions: `prefix` `[P, A]`,
@@ -31,20 +38,22 @@ import asyncio
 import contextlib
 import hmac
 import http
+import math
 import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
 from websockets.asyncio.server import Server, ServerConnection, serve
-from websockets.exceptions import ConnectionClosed
+from websockets.exceptions import ConnectionClosed, PayloadTooBig
 from websockets.http11 import Request, Response
 
 from chi0 import __version__
-from chi0.deploy.codec import DecodeError, DecodeLimits, packb, unpackb
+from chi0.deploy.codec import DecodeError, DecodeLimitError, DecodeLimits, FrameLayout, packb, unpackb
 from chi0.keys import IMAGE_PREFIX, camera_key
 from chi0.policy.protocol import check_delay, check_indicator, check_prefix
 from chi0.utils import get_logger
@@ -81,10 +90,29 @@ class ServerConfig:
     max_connections: int = 32
     """Open connections at most (TCP level); beyond it handshakes get HTTP 503. With the frame limit
     this bounds buffered request memory to about max_connections × max_message_bytes."""
+    inline_max_bytes: int = 1024 * 1024
+    """Frames up to this size are decoded and validated on the event loop, within `inline_max_elements`
+    (a thread hand-off costs more than decoding an observation); larger frames, and frames that
+    cross that budget, are decoded on the worker thread under the full limits. 0: never inline."""
+    inline_max_elements: int = 256
+    """Element budget of an inline decode: bounds how long any one frame can hold the event loop
+    (an observation has a few dozen elements)."""
+    inline_policy_ms: float = 1.0
+    """Run the policy on the event loop, saving two thread hand-offs, when each of its last
+    `INLINE_POLICY_CALLS` calls took under this many milliseconds and the worker is idle (a replay
+    or scripted policy); a slower call sends the next ones back to the worker. 0: never."""
 
     def decode_limits(self) -> DecodeLimits:
         return DecodeLimits(max_depth=self.max_depth, max_elements=self.max_elements,
                             max_decoded_bytes=self.max_decoded_bytes)
+
+    def inline_decode_limits(self) -> DecodeLimits:
+        return DecodeLimits(max_depth=self.max_depth, max_elements=min(self.max_elements, self.inline_max_elements),
+                            max_decoded_bytes=min(self.max_decoded_bytes, self.inline_max_bytes))
+
+
+INLINE_POLICY_CALLS = 16
+"""How many consecutive fast policy calls make a policy count as fast enough to run inline."""
 
 
 POLICY_DTYPE = np.dtype(np.float32)
@@ -96,6 +124,23 @@ class PolicyOutputError(RuntimeError):
     """The policy produced something that must not be sent (non-finite or mis-shaped actions)."""
 
 
+def to_policy_dtype(value: np.ndarray) -> np.ndarray:
+    """A writeable `POLICY_DTYPE` copy; float64 beyond float32's range becomes ±inf silently here and
+    is refused by `check_finite_inputs` with the key named (no RuntimeWarning in the log)."""
+    if value.dtype == POLICY_DTYPE:
+        return value.copy()
+    with np.errstate(over="ignore", invalid="ignore"):
+        return value.astype(POLICY_DTYPE)
+
+
+def all_finite(values: np.ndarray) -> bool:
+    """Whether a float array holds no NaN/inf, in one numpy call: its float64 sum is finite exactly
+    then (NaN and ±inf propagate, inf − inf is NaN; finite float32/float64 values of any realistic
+    count cannot overflow a float64 sum... except float64 near 1.8e308, which the cast to float32
+    has already turned into inf)."""
+    return math.isfinite(values.sum(dtype=np.float64))
+
+
 def check_finite_inputs(obs: Mapping[str, Any], kwargs: Mapping[str, Any]) -> None:
     """Raise `RequestError` naming the key if any float input is NaN/inf as `POLICY_DTYPE`.
 
@@ -103,9 +148,9 @@ def check_finite_inputs(obs: Mapping[str, Any], kwargs: Mapping[str, Any]) -> No
     inputs (images) are finite by construction.
     """
     for key, value in (*obs.items(), *kwargs.items()):
-        if isinstance(value, np.ndarray) and value.dtype.kind == "f":
-            cast = value if value.dtype == POLICY_DTYPE else value.astype(POLICY_DTYPE)
-            if not np.isfinite(cast).all():
+        if type(value) is np.ndarray and value.dtype.kind == "f":
+            cast = value if value.dtype == POLICY_DTYPE else to_policy_dtype(value)
+            if not all_finite(cast):
                 bad = int(np.size(cast) - np.count_nonzero(np.isfinite(cast)))
                 raise RequestError(f"{key}: {bad} value(s) NaN or inf as {POLICY_DTYPE} (the policy's dtype)")
 
@@ -115,13 +160,15 @@ def check_actions(chunk: Any) -> np.ndarray:
     actions = np.asarray(chunk, dtype=np.float32)
     if actions.ndim != 2:
         raise PolicyOutputError(f"policy returned actions of shape {list(actions.shape)}, expected [H, A]")
-    if not np.isfinite(actions).all():
+    if not all_finite(actions):
         bad = int(actions.size - np.count_nonzero(np.isfinite(actions)))
         raise PolicyOutputError(f"policy returned {bad} of {actions.size} action values NaN or inf; not sent")
     return actions
 
 
 def _as_array(value: Any, key: str, *, kinds: str, ndim: int) -> np.ndarray:
+    if type(value) is np.ndarray and value.dtype.kind in kinds and value.ndim == ndim:  # the usual case
+        return value
     if isinstance(value, list):
         try:
             value = np.asarray(value)
@@ -136,6 +183,9 @@ def _as_array(value: Any, key: str, *, kinds: str, ndim: int) -> np.ndarray:
     return value
 
 
+_OPENPI_KEYS = {"state": "observation.state", "prompt": "task"}
+
+
 def normalize_observation(msg: Any, metadata: Any) -> tuple[dict[str, Any], dict[str, Any]]:
     """Turn a decoded request into (LeRobot observation, predict_chunk kwargs), validating it.
 
@@ -146,21 +196,19 @@ def normalize_observation(msg: Any, metadata: Any) -> tuple[dict[str, Any], dict
         raise RequestError(f"request: expected a map (observation dict), got {type(msg).__name__}")
     obs: dict[str, Any] = {}
     for key, value in msg.items():
-        if not isinstance(key, str):
+        if type(key) is not str and not isinstance(key, str):
             raise RequestError(f"request: keys must be strings, got {key!r}")
-        if key == "state":
-            obs["observation.state"] = value
-        elif key == "prompt":
-            obs["task"] = value
+        if key.startswith("observation"):
+            if key.startswith("observation/"):  # openpi's flat LIBERO/DROID style
+                key = "observation." + key.split("/", 1)[1].replace("/", ".")
+            obs[key] = value
         elif key == "images":
             if not isinstance(value, Mapping):
                 raise RequestError(f"images: expected a map camera -> array, got {type(value).__name__}")
             for cam, img in value.items():
                 obs[camera_key(cam)] = img
-        elif key.startswith("observation/"):  # openpi's flat LIBERO/DROID style
-            obs["observation." + key.split("/", 1)[1].replace("/", ".")] = value
         else:
-            obs[key] = value
+            obs[_OPENPI_KEYS.get(key, key)] = value
     kwargs: dict[str, Any] = {}
     state_dim = getattr(metadata, "state_dim", None)
     if "observation.state" not in obs:
@@ -170,15 +218,13 @@ def normalize_observation(msg: Any, metadata: Any) -> tuple[dict[str, Any], dict
         st = _as_array(obs["observation.state"], "observation.state", kinds="biuf", ndim=1)
         if state_dim and st.shape[0] != state_dim:
             raise RequestError(f"observation.state: expected shape [{state_dim}], got {list(st.shape)}")
-        if not np.isfinite(st.astype(np.float64)).all():
-            raise RequestError("observation.state: contains NaN or inf")
-        obs["observation.state"] = st.astype(np.float32)
+        obs["observation.state"] = to_policy_dtype(st)  # NaN/inf (also after the cast): check_finite_inputs
     if "observation.environment_state" in obs:
         es = _as_array(obs["observation.environment_state"], "observation.environment_state", kinds="biuf", ndim=1)
-        obs["observation.environment_state"] = es.astype(np.float32)
+        obs["observation.environment_state"] = to_policy_dtype(es)
     for key in [k for k in obs if k.startswith(IMAGE_PREFIX)]:
         img = _as_array(obs[key], key, kinds="u", ndim=3)
-        if img.dtype != np.uint8:
+        if img.dtype.itemsize != 1:  # kind "u" and one byte: uint8
             raise RequestError(f"{key}: expected uint8, got {img.dtype}")
         if img.shape[-1] != 3 and img.shape[0] == 3:
             img = np.ascontiguousarray(img.transpose(1, 2, 0))
@@ -195,7 +241,9 @@ def normalize_observation(msg: Any, metadata: Any) -> tuple[dict[str, Any], dict
     action_dim = getattr(metadata, "action_dim", None)
     try:  # the policy layer's own checks: what the server accepts, the policy accepts
         if obs.get("prefix") is not None:
-            kwargs["prefix"] = check_prefix(_as_array(obs.pop("prefix"), "prefix", kinds="biuf", ndim=2), action_dim)
+            with np.errstate(over="ignore", invalid="ignore"):  # overflow to inf: refused with the key named
+                kwargs["prefix"] = check_prefix(_as_array(obs.pop("prefix"), "prefix", kinds="biuf", ndim=2),
+                                                action_dim)
         else:
             obs.pop("prefix", None)
         if "delay" in obs:
@@ -230,6 +278,9 @@ class _Worker:
     def __init__(self) -> None:
         self._jobs: queue.SimpleQueue[tuple[Callable[[], Any], asyncio.AbstractEventLoop, asyncio.Future] | None]
         self._jobs = queue.SimpleQueue()
+        self.pending = 0
+        """Jobs submitted and not yet settled; read and written on the event loop thread only, so 0
+        there means the worker runs nothing (its last job returned before settling)."""
         self._thread = threading.Thread(target=self._run, name="chi0-serve-worker", daemon=True)
         self._thread.start()
 
@@ -241,11 +292,16 @@ class _Worker:
             except BaseException as exc:  # handed back to the awaiting coroutine
                 result, error = None, exc
             with contextlib.suppress(RuntimeError):  # the loop closed while this ran (server stopping)
-                loop.call_soon_threadsafe(_settle, fut, result, error)
+                loop.call_soon_threadsafe(self._settle, fut, result, error)
+
+    def _settle(self, fut: asyncio.Future, result: Any, error: BaseException | None) -> None:
+        self.pending -= 1
+        _settle(fut, result, error)
 
     def submit(self, fn: Callable[[], Any]) -> asyncio.Future:
         loop = asyncio.get_running_loop()
         fut = loop.create_future()
+        self.pending += 1
         self._jobs.put((fn, loop, fut))
         return fut
 
@@ -263,24 +319,48 @@ def _settle(fut: asyncio.Future, result: Any, error: BaseException | None) -> No
         fut.set_exception(error)
 
 
+OVERSIZED_DROP_S = 1.0
+"""How long a connection that announced an oversized frame is kept (not read) after its 1009 close
+frame went out, so a well-behaved client can read the code before the connection is dropped."""
+
+
 class _GuardedConnection(ServerConnection):
-    """A server connection that knows when its pending request began arriving (for the frame timeout)
-    and keeps the server's open-connection count (for the connection cap)."""
+    """A server connection that knows when its pending request began arriving (for the frame timeout),
+    keeps the server's open-connection count (for the connection cap), and never reads the rest of
+    an oversized frame."""
 
     open_count = 0  # replaced per server by a subclass attribute
+    on_limit: Callable[[str, ServerConnection, str], None] | None = None  # the server's `_closed`
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         type(self).open_count += 1
         self.partial_since: float | None = None
         self.last_request = time.monotonic()
+        self.oversized = False
         super().connection_made(transport)
 
     def connection_lost(self, exc: Exception | None) -> None:
         type(self).open_count -= 1
         super().connection_lost(exc)
 
+    def _drop_oversized(self) -> None:
+        """The frame header announced more than `max_size`: websockets has sent close 1009 and would
+        now read and discard the rest (31 MiB of an attacker's bomb, over and over, costing this
+        process the CPU the policy needs). Stop reading instead — the sender blocks once the socket
+        buffers fill — and drop the connection shortly after."""
+        self.oversized = True
+        self.transport.pause_reading()
+        asyncio.get_running_loop().call_later(OVERSIZED_DROP_S, self.transport.abort)
+        if self.on_limit is not None:
+            self.on_limit("message_size", self, "frame larger than the message size limit; closed (1009), not read")
+
     def data_received(self, data: bytes) -> None:
+        if self.oversized:  # bytes already read before reading paused
+            return
         super().data_received(data)
+        if isinstance(getattr(self.protocol, "parser_exc", None), PayloadTooBig):
+            self._drop_oversized()
+            return
         # Incomplete = bytes of a frame still buffered, or a fragmented message still open. Control
         # frames (keepalive pings from openpi's client) are complete on arrival and never count.
         protocol = self.protocol
@@ -301,15 +381,19 @@ class PolicyServer:
         self.metadata = metadata_dict(policy)
         self._packed_metadata = packb(self.metadata)
         self._limits = self.config.decode_limits()
+        self._inline_limits = self.config.inline_decode_limits()
+        self._policy_ms: deque[float] = deque(maxlen=INLINE_POLICY_CALLS)
+        """Durations of the latest policy calls: whether the policy is fast enough to run inline."""
         self._server: Server | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
         self._worker: _Worker | None = None
-        self._connection_type = type("_Connection", (_GuardedConnection,), {"open_count": 0})
+        self._connection_type = type("_Connection", (_GuardedConnection,), {"open_count": 0, "on_limit": self._closed})
         self.requests = 0
         self.errors = 0
         self.closed_reasons: dict[str, int] = {}
-        """How many connections each limit closed or refused ("idle", "frame", "max_connections")."""
+        """How many connections each limit closed or refused ("idle", "frame", "max_connections",
+        "message_size")."""
 
     # -- HTTP stage: health check, connection cap and API key --------------------------------------
     def _process_request(self, connection: ServerConnection, request: Request) -> Response | None:
@@ -335,33 +419,80 @@ class PolicyServer:
         peer = getattr(ws, "remote_address", None)
         log.warning("connection %s: %s (limit: %s)", peer, detail, reason)
 
-    # -- one request (runs on the worker thread) ------------------------------------------------------
-    def _answer(self, frame: bytes | str, prev_total: float | None) -> bytes | str:
+    # -- one request ---------------------------------------------------------------------------------
+    # A request is decoded + validated (`_prepare`), then the policy runs and the reply is encoded
+    # (`_infer`). Small frames are prepared on the event loop under a tight element budget; large
+    # ones, and slow policies, go to the worker thread (see `_handle`). Every failure becomes a text
+    # frame, wherever it happens: `_guard`.
+    def _guard(self, fn: Callable[[], Any]) -> Any:
         try:
-            if isinstance(frame, str):
-                raise RequestError("expected a binary msgpack frame, got a text frame")
-            with np.errstate(over="ignore", invalid="ignore"):  # overflow to inf is reported just below
-                obs, kwargs = normalize_observation(unpackb(frame, limits=self._limits), self.policy.metadata)
-            check_finite_inputs(obs, kwargs)
-            t0 = time.monotonic()
-            chunk = self.policy.predict_chunk(obs, **kwargs)
-            infer_s = time.monotonic() - t0
-            actions = check_actions(chunk)
-            timing = {"infer_ms": infer_s * 1000.0}
-            if prev_total is not None:
-                timing["prev_total_ms"] = prev_total * 1000.0
-            return packb({"actions": actions, "server_timing": timing})
-        except (DecodeError, RequestError) as exc:
-            self.errors += 1
+            return fn()
+        except Exception as exc:  # a bad request, or the policy failed on this one; the server lives on
+            return self._error_reply(exc)
+
+    def _error_reply(self, exc: Exception) -> str:
+        self.errors += 1
+        if isinstance(exc, DecodeError | RequestError):
             return f"bad request: {exc}"
-        except PolicyOutputError as exc:
-            self.errors += 1
+        if isinstance(exc, PolicyOutputError):
             log.warning("%s", exc)
             return f"policy error: {exc}"
-        except Exception as exc:  # the policy failed on this request; the server lives on
-            self.errors += 1
-            log.exception("policy error")
-            return f"policy error: {type(exc).__name__}: {exc}"
+        log.error("policy error", exc_info=exc)
+        return f"policy error: {type(exc).__name__}: {exc}"
+
+    def _prepare(self, frame: bytes | str, limits: DecodeLimits,
+                 layout: FrameLayout | None) -> tuple[dict[str, Any], dict[str, Any]]:
+        if isinstance(frame, str):
+            raise RequestError("expected a binary msgpack frame, got a text frame")
+        obs, kwargs = normalize_observation(unpackb(frame, limits=limits, layout=layout), self.policy.metadata)
+        check_finite_inputs(obs, kwargs)
+        return obs, kwargs
+
+    def _infer(self, obs: dict[str, Any], kwargs: dict[str, Any], prev_total: float | None) -> bytes:
+        t0 = time.monotonic()
+        try:
+            chunk = self.policy.predict_chunk(obs, **kwargs)
+        finally:
+            self._policy_ms.append((time.monotonic() - t0) * 1000.0)
+        actions = check_actions(chunk)
+        timing = {"infer_ms": self._policy_ms[-1]}
+        if prev_total is not None:
+            timing["prev_total_ms"] = prev_total * 1000.0
+        return packb({"actions": actions, "server_timing": timing})
+
+    def _answer(self, frame: bytes | str, prev_total: float | None, layout: FrameLayout | None = None) -> bytes | str:
+        """The whole request on the calling thread (the worker's path), under the full limits."""
+        return self._guard(lambda: self._infer(*self._prepare(frame, self._limits, layout), prev_total))
+
+    def _policy_is_fast(self) -> bool:
+        limit = self.config.inline_policy_ms
+        return bool(limit) and len(self._policy_ms) == INLINE_POLICY_CALLS and max(self._policy_ms) < limit
+
+    async def _handle(self, frame: bytes | str, prev_total: float | None, layout: FrameLayout) -> bytes | str:
+        """Answer one request, keeping what can be long or large off the event loop.
+
+        On the loop: decoding a frame of at most `inline_max_bytes` within `inline_max_elements`
+        elements (bounded work: microseconds for an observation), and a policy measured fast while
+        the worker is idle (so policy calls never overlap). Everything else — a frame too large or
+        with too many elements for that budget, any policy not known to be fast — runs on the worker.
+        `layout` is the connection's previous frame layout (`FrameLayout`): a frame laid out like
+        it is decoded without walking the message.
+        """
+        assert self._worker is not None
+        cfg = self.config
+        if not (isinstance(frame, bytes) and len(frame) <= cfg.inline_max_bytes):
+            return await self._worker.submit(lambda: self._answer(frame, prev_total, layout))
+        try:
+            prepared = self._prepare(frame, self._inline_limits, layout)
+        except DecodeLimitError as exc:
+            if self._inline_limits == self._limits:  # the full limits were crossed: final
+                return self._error_reply(exc)
+            return await self._worker.submit(lambda: self._answer(frame, prev_total, layout))
+        except Exception as exc:  # malformed or invalid: answered as the worker would
+            return self._error_reply(exc)
+        if self._worker.pending == 0 and self._policy_is_fast():
+            return self._guard(lambda: self._infer(*prepared, prev_total))
+        return await self._worker.submit(lambda: self._guard(lambda: self._infer(*prepared, prev_total)))
 
     # -- one connection ----------------------------------------------------------------------------
     async def _watchdog(self, ws: _GuardedConnection, busy: list[bool]) -> None:
@@ -394,6 +525,7 @@ class PolicyServer:
         try:
             await ws.send(self._packed_metadata)
             prev_total: float | None = None
+            layout = FrameLayout()
             while True:
                 try:
                     frame = await ws.recv()
@@ -401,7 +533,7 @@ class PolicyServer:
                     return
                 start = time.monotonic()
                 busy[0] = True
-                reply = await self._worker.submit(lambda f=frame, p=prev_total: self._answer(f, p))
+                reply = await self._handle(frame, prev_total, layout)
                 self.requests += 1
                 try:
                     await ws.send(reply)
