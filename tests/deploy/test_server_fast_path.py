@@ -77,6 +77,52 @@ def test_layout_is_not_reused_under_other_limits():
         unpackb(frame, layout=layout, limits=DecodeLimits(max_elements=20))
 
 
+@pytest.mark.parametrize("openpi", [False, True])
+def test_reused_layout_and_plan_still_check_every_value(openpi):
+    """Frames laid out alike skip the structural checks, never the value checks: NaN/inf in the
+    state, a CHW image still transposed from the new pixels, a new prefix checked."""
+    server = serve()
+    try:
+        with connect(server.url, max_size=None) as ws:
+            ws.recv(timeout=10)
+
+            def request(state: float, pixel: int) -> bytes:
+                img = np.full((3, 8, 8), pixel, np.uint8)  # CHW: transposed by the server
+                if openpi:
+                    msg = {"state": np.full(14, state, np.float64), "images": {"top": img}, "prompt": "p"}
+                else:
+                    msg = {"observation.state": np.full(14, state, np.float64), "observation.images.top": img,
+                           "task": "p", "prefix": np.full((2, 14), pixel / 10, np.float32), "delay": 2}
+                return packb(msg)
+
+            seen = []
+            orig = server.policy.predict_chunk
+
+            def spy(obs, **kw):
+                seen.append((obs["observation.state"].copy(), obs["observation.images.top"].copy(), kw))
+                return orig(obs, **kw)
+
+            server.policy.predict_chunk = spy
+            for i in range(5):
+                assert not isinstance(ask(ws, request(0.1 * i, i)), str)
+            for bad in (np.nan, np.inf, 1e300):  # 1e300: finite float64, inf as float32
+                reply = ask(ws, request(bad, 7))
+                assert isinstance(reply, str) and "observation.state" in reply and "NaN or inf" in reply, reply
+            assert not isinstance(ask(ws, request(0.9, 9)), str)  # and the connection goes on
+            if not openpi:
+                bad_prefix = packb({**unpackb(request(0.5, 5)), "prefix": np.full((2, 14), np.inf, np.float32)})
+                assert "prefix" in ask(ws, bad_prefix)
+    finally:
+        server.stop()
+    assert len(seen) == 6
+    for i, (state, img, kw) in enumerate(seen):
+        value, pixel = (0.1 * i, i) if i < 5 else (0.9, 9)
+        assert state.dtype == np.float32 and np.allclose(state, value) and state.flags.writeable
+        assert img.shape == (8, 8, 3) and (img == pixel).all()
+        if not openpi:
+            assert kw["delay"] == 2 and np.allclose(kw["prefix"], pixel / 10)
+
+
 def test_fast_policy_runs_inline_and_a_slow_one_on_the_worker():
     server = serve()
     try:
@@ -116,9 +162,9 @@ def test_element_heavy_and_large_frames_are_decoded_off_the_loop():
     seen = []
     orig = server._answer
 
-    def spy(frame, prev, layout=None):
+    def spy(frame, prev, cache=None):
         seen.append(threading.current_thread().name)
-        return orig(frame, prev, layout)
+        return orig(frame, prev, cache)
 
     server._answer = spy
     try:

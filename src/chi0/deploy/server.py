@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import hmac
 import http
 import math
@@ -58,7 +59,8 @@ from chi0.keys import IMAGE_PREFIX, camera_key
 from chi0.policy.protocol import check_delay, check_indicator, check_prefix
 from chi0.utils import get_logger
 
-__all__ = ["PolicyServer", "RequestError", "ServerConfig", "check_finite_inputs", "normalize_observation"]
+__all__ = ["ObservationPlan", "PolicyServer", "RequestError", "ServerConfig", "check_finite_inputs",
+           "normalize_observation", "plan_observation"]
 
 log = get_logger(__name__)
 
@@ -186,29 +188,89 @@ def _as_array(value: Any, key: str, *, kinds: str, ndim: int) -> np.ndarray:
 _OPENPI_KEYS = {"state": "observation.state", "prompt": "task"}
 
 
+def _float_vector(value: Any) -> np.ndarray:
+    return to_policy_dtype(np.asarray(value) if isinstance(value, list) else value)
+
+
+def _hwc_image(value: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(value.transpose(1, 2, 0))
+
+
+def _checked_prefix(value: Any, action_dim: int | None) -> np.ndarray:
+    try:
+        with np.errstate(over="ignore", invalid="ignore"):  # overflow to inf: refused with the key named
+            return check_prefix(_as_array(value, "prefix", kinds="biuf", ndim=2), action_dim)
+    except RequestError:
+        raise
+    except ValueError as exc:
+        raise RequestError(str(exc)) from None
+
+
+class ObservationPlan:
+    """How `normalize_observation` turned one request into (observation, kwargs): for every output
+    key, where in the request it came from and what was done to it.
+
+    Every check that plan made depends only on the request's structure — keys, dtypes, shapes,
+    strings and numbers — never on array contents, so it holds for any request of the same
+    `codec.FrameLayout` (whose bytes outside the array payloads are identical): `apply` replays
+    the plan on such a request without redoing the checks. Value checks (NaN/inf) stay per request.
+    """
+
+    __slots__ = ("steps",)
+
+    def __init__(self, steps: list[tuple[bool, str, tuple[Any, ...] | None, Any]]) -> None:
+        self.steps = steps
+        """(into kwargs?, key, source path in the request or None for a constant, transform or constant)"""
+
+    def apply(self, msg: Mapping[Any, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+        obs: dict[str, Any] = {}
+        kwargs: dict[str, Any] = {}
+        for to_kwargs, key, path, fn in self.steps:
+            if path is None:
+                value = fn
+            else:
+                value = msg[path[0]] if len(path) == 1 else msg[path[0]][path[1]]
+                if fn is not None:
+                    value = fn(value)
+            (kwargs if to_kwargs else obs)[key] = value
+        return obs, kwargs
+
+
 def normalize_observation(msg: Any, metadata: Any) -> tuple[dict[str, Any], dict[str, Any]]:
     """Turn a decoded request into (LeRobot observation, predict_chunk kwargs), validating it.
 
     Accepts LeRobot or openpi key names; checks `observation.state` against `state_dim`, each
     metadata camera as uint8 `[H, W, 3]` (CHW is transposed), and the RTC/indicator extensions.
     """
+    return plan_observation(msg, metadata).apply(msg)
+
+
+def plan_observation(msg: Any, metadata: Any) -> ObservationPlan:
+    """Validate a decoded request's structure and return the plan that normalises it (see
+    `ObservationPlan`); `RequestError` names the first problem."""
     if not isinstance(msg, Mapping):
         raise RequestError(f"request: expected a map (observation dict), got {type(msg).__name__}")
     obs: dict[str, Any] = {}
+    source: dict[str, tuple[Any, ...]] = {}
+    transform: dict[str, Any] = {}
     for key, value in msg.items():
         if type(key) is not str and not isinstance(key, str):
             raise RequestError(f"request: keys must be strings, got {key!r}")
         if key.startswith("observation"):
+            dest = key
             if key.startswith("observation/"):  # openpi's flat LIBERO/DROID style
-                key = "observation." + key.split("/", 1)[1].replace("/", ".")
-            obs[key] = value
+                dest = "observation." + key.split("/", 1)[1].replace("/", ".")
         elif key == "images":
             if not isinstance(value, Mapping):
                 raise RequestError(f"images: expected a map camera -> array, got {type(value).__name__}")
             for cam, img in value.items():
                 obs[camera_key(cam)] = img
+                source[camera_key(cam)] = (key, cam)
+            continue
         else:
-            obs[_OPENPI_KEYS.get(key, key)] = value
+            dest = _OPENPI_KEYS.get(key, key)
+        obs[dest] = value
+        source[dest] = (key,)
     kwargs: dict[str, Any] = {}
     state_dim = getattr(metadata, "state_dim", None)
     if "observation.state" not in obs:
@@ -218,19 +280,20 @@ def normalize_observation(msg: Any, metadata: Any) -> tuple[dict[str, Any], dict
         st = _as_array(obs["observation.state"], "observation.state", kinds="biuf", ndim=1)
         if state_dim and st.shape[0] != state_dim:
             raise RequestError(f"observation.state: expected shape [{state_dim}], got {list(st.shape)}")
-        obs["observation.state"] = to_policy_dtype(st)  # NaN/inf (also after the cast): check_finite_inputs
+        transform["observation.state"] = _float_vector  # NaN/inf (also after the cast): check_finite_inputs
     if "observation.environment_state" in obs:
-        es = _as_array(obs["observation.environment_state"], "observation.environment_state", kinds="biuf", ndim=1)
-        obs["observation.environment_state"] = to_policy_dtype(es)
+        _as_array(obs["observation.environment_state"], "observation.environment_state", kinds="biuf", ndim=1)
+        transform["observation.environment_state"] = _float_vector
     for key in [k for k in obs if k.startswith(IMAGE_PREFIX)]:
         img = _as_array(obs[key], key, kinds="u", ndim=3)
         if img.dtype.itemsize != 1:  # kind "u" and one byte: uint8
             raise RequestError(f"{key}: expected uint8, got {img.dtype}")
-        if img.shape[-1] != 3 and img.shape[0] == 3:
-            img = np.ascontiguousarray(img.transpose(1, 2, 0))
-        if img.shape[-1] != 3:
-            raise RequestError(f"{key}: expected [H, W, 3] or [3, H, W], got {list(img.shape)}")
-        obs[key] = img
+        shape = img.shape
+        if shape[-1] != 3 and shape[0] == 3:
+            transform[key] = _hwc_image
+            shape = (*shape[1:], shape[0])
+        if shape[-1] != 3:
+            raise RequestError(f"{key}: expected [H, W, 3] or [3, H, W], got {list(shape)}")
     for cam in getattr(metadata, "cameras", ()) or ():
         if camera_key(cam) not in obs:
             raise RequestError(f"observation.images.{cam}: missing (the policy uses camera {cam!r})")
@@ -238,14 +301,12 @@ def normalize_observation(msg: Any, metadata: Any) -> tuple[dict[str, Any], dict
     if not isinstance(task, str):
         raise RequestError(f"task: expected a string, got {type(task).__name__}")
     obs["task"] = task
-    action_dim = getattr(metadata, "action_dim", None)
     try:  # the policy layer's own checks: what the server accepts, the policy accepts
-        if obs.get("prefix") is not None:
-            with np.errstate(over="ignore", invalid="ignore"):  # overflow to inf: refused with the key named
-                kwargs["prefix"] = check_prefix(_as_array(obs.pop("prefix"), "prefix", kinds="biuf", ndim=2),
-                                                action_dim)
-        else:
-            obs.pop("prefix", None)
+        prefix = obs.pop("prefix", None)
+        if prefix is not None:
+            transform["prefix"] = functools.partial(_checked_prefix, action_dim=getattr(metadata, "action_dim", None))
+            transform["prefix"](prefix)  # its shape is checked now (its values again per request)
+            kwargs["prefix"] = prefix
         if "delay" in obs:
             kwargs["delay"] = check_delay(obs.pop("delay"))
         if "indicator" in obs:
@@ -254,7 +315,16 @@ def normalize_observation(msg: Any, metadata: Any) -> tuple[dict[str, Any], dict
         raise
     except ValueError as exc:
         raise RequestError(str(exc)) from None
-    return obs, kwargs
+    steps: list[tuple[bool, str, tuple[Any, ...] | None, Any]] = []
+    for to_kwargs, values in ((False, obs), (True, kwargs)):
+        for key, value in values.items():
+            if key in transform or key == "prefix":  # a source value and what is done to it
+                steps.append((to_kwargs, key, source[key], transform.get(key)))
+            elif isinstance(value, str | int | type(None)) and not isinstance(value, bool | np.ndarray):
+                steps.append((to_kwargs, key, None, value))  # task, delay, indicator: immutable constants
+            else:
+                steps.append((to_kwargs, key, source[key], None))  # passed through as sent
+    return ObservationPlan(steps)
 
 
 def metadata_dict(policy: Any) -> dict[str, Any]:
@@ -322,6 +392,17 @@ def _settle(fut: asyncio.Future, result: Any, error: BaseException | None) -> No
 OVERSIZED_DROP_S = 1.0
 """How long a connection that announced an oversized frame is kept (not read) after its 1009 close
 frame went out, so a well-behaved client can read the code before the connection is dropped."""
+
+
+class _RequestCache:
+    """Per connection: its previous frame's layout and the observation plan made for that layout.
+    Used by one request at a time (the connection's handler awaits each), on the loop or the worker."""
+
+    __slots__ = ("layout", "plan")
+
+    def __init__(self) -> None:
+        self.layout = FrameLayout()
+        self.plan: ObservationPlan | None = None
 
 
 class _GuardedConnection(ServerConnection):
@@ -441,10 +522,19 @@ class PolicyServer:
         return f"policy error: {type(exc).__name__}: {exc}"
 
     def _prepare(self, frame: bytes | str, limits: DecodeLimits,
-                 layout: FrameLayout | None) -> tuple[dict[str, Any], dict[str, Any]]:
+                 cache: _RequestCache | None) -> tuple[dict[str, Any], dict[str, Any]]:
         if isinstance(frame, str):
             raise RequestError("expected a binary msgpack frame, got a text frame")
-        obs, kwargs = normalize_observation(unpackb(frame, limits=limits, layout=layout), self.policy.metadata)
+        if cache is None:
+            obs, kwargs = normalize_observation(unpackb(frame, limits=limits), self.policy.metadata)
+        else:
+            hits = cache.layout.hits
+            msg = unpackb(frame, limits=limits, layout=cache.layout)
+            if cache.layout.hits == hits:  # decoded in full: the layout (if any) is this frame's now
+                cache.plan = None
+            if cache.plan is None:
+                cache.plan = plan_observation(msg, self.policy.metadata)
+            obs, kwargs = cache.plan.apply(msg)
         check_finite_inputs(obs, kwargs)
         return obs, kwargs
 
@@ -460,34 +550,34 @@ class PolicyServer:
             timing["prev_total_ms"] = prev_total * 1000.0
         return packb({"actions": actions, "server_timing": timing})
 
-    def _answer(self, frame: bytes | str, prev_total: float | None, layout: FrameLayout | None = None) -> bytes | str:
+    def _answer(self, frame: bytes | str, prev_total: float | None, cache: _RequestCache | None = None) -> bytes | str:
         """The whole request on the calling thread (the worker's path), under the full limits."""
-        return self._guard(lambda: self._infer(*self._prepare(frame, self._limits, layout), prev_total))
+        return self._guard(lambda: self._infer(*self._prepare(frame, self._limits, cache), prev_total))
 
     def _policy_is_fast(self) -> bool:
         limit = self.config.inline_policy_ms
         return bool(limit) and len(self._policy_ms) == INLINE_POLICY_CALLS and max(self._policy_ms) < limit
 
-    async def _handle(self, frame: bytes | str, prev_total: float | None, layout: FrameLayout) -> bytes | str:
+    async def _handle(self, frame: bytes | str, prev_total: float | None, cache: _RequestCache) -> bytes | str:
         """Answer one request, keeping what can be long or large off the event loop.
 
         On the loop: decoding a frame of at most `inline_max_bytes` within `inline_max_elements`
         elements (bounded work: microseconds for an observation), and a policy measured fast while
         the worker is idle (so policy calls never overlap). Everything else — a frame too large or
         with too many elements for that budget, any policy not known to be fast — runs on the worker.
-        `layout` is the connection's previous frame layout (`FrameLayout`): a frame laid out like
-        it is decoded without walking the message.
+        `cache` holds the connection's previous frame layout and observation plan: a frame laid out
+        like it is decoded and normalised without walking or re-checking its structure.
         """
         assert self._worker is not None
         cfg = self.config
         if not (isinstance(frame, bytes) and len(frame) <= cfg.inline_max_bytes):
-            return await self._worker.submit(lambda: self._answer(frame, prev_total, layout))
+            return await self._worker.submit(lambda: self._answer(frame, prev_total, cache))
         try:
-            prepared = self._prepare(frame, self._inline_limits, layout)
+            prepared = self._prepare(frame, self._inline_limits, cache)
         except DecodeLimitError as exc:
             if self._inline_limits == self._limits:  # the full limits were crossed: final
                 return self._error_reply(exc)
-            return await self._worker.submit(lambda: self._answer(frame, prev_total, layout))
+            return await self._worker.submit(lambda: self._answer(frame, prev_total, cache))
         except Exception as exc:  # malformed or invalid: answered as the worker would
             return self._error_reply(exc)
         if self._worker.pending == 0 and self._policy_is_fast():
@@ -525,7 +615,7 @@ class PolicyServer:
         try:
             await ws.send(self._packed_metadata)
             prev_total: float | None = None
-            layout = FrameLayout()
+            cache = _RequestCache()
             while True:
                 try:
                     frame = await ws.recv()
@@ -533,7 +623,7 @@ class PolicyServer:
                     return
                 start = time.monotonic()
                 busy[0] = True
-                reply = await self._handle(frame, prev_total, layout)
+                reply = await self._handle(frame, prev_total, cache)
                 self.requests += 1
                 try:
                     await ws.send(reply)
