@@ -16,12 +16,10 @@ Usage: .venv/bin/python benchmarks/bench_deploy.py [--quick] [--load both|on|off
 from __future__ import annotations
 
 import argparse
-import asyncio
 import contextlib
 import json
 import statistics
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -38,7 +36,6 @@ from chi0.deploy import (
 )
 from chi0.deploy.client import WebsocketPolicy
 from chi0.deploy.codec import packb
-from chi0.deploy.server import PolicyServer, ServerConfig
 
 H, A, K = 50, 14, 8
 
@@ -190,46 +187,51 @@ def bench_jitter(policy, ckpt: Path, ticks: int, load: str, realtime: bool, roun
     return out
 
 
+ROUNDTRIP_SERVERS = """
+import asyncio, sys, threading
+import numpy as np
+from websockets.asyncio.server import serve
+from chi0.deploy import ReplayPolicy
+from chi0.deploy.server import PolicyServer, ServerConfig
+chunk = np.random.default_rng(0).standard_normal((1, 50, 14)).astype(np.float32)
+echo_reply = b"\\x00" * int(sys.argv[1])
+
+async def echo(ws):
+    await ws.send(b"meta")
+    async for _ in ws:
+        await ws.send(echo_reply)
+
+async def main():
+    server = await serve(echo, "127.0.0.1", 0, compression=None, max_size=None)
+    policy = PolicyServer(ReplayPolicy(chunk), ServerConfig(port=0)).start()
+    print(next(iter(server.sockets)).getsockname()[1], policy.port, flush=True)
+    await asyncio.get_running_loop().run_in_executor(None, sys.stdin.read)  # until the parent closes stdin
+
+asyncio.run(main())
+"""
+
+
 def bench_roundtrip(reps: int, rounds: int = 7) -> dict:
     """Median round trip of the reference observation through `PolicyServer` (a `ReplayPolicy`, so
     the figure is the server's own cost) against a bare websocket echo answering bytes of the reply's
-    size. Both servers stay up and `rounds` rounds alternate between them (which one goes first
-    alternates too), so a burst of someone else's load on a shared machine hits both alike; the
-    figure is the median of the per-round ratios, with their spread."""
-    from websockets.asyncio.server import serve
-    from websockets.sync.client import connect
+    size. Both servers run in one child process (as `chi0 serve` runs in its own: the client's threads
+    never contend for the servers' GIL) and stay up; `rounds` rounds alternate between them (which
+    goes first alternates too), so a burst of someone else's load hits both alike. The figure is the
+    median of the per-round ratios, with their spread."""
+    import subprocess
+    import sys
 
-    from chi0.deploy import ReplayPolicy
+    from websockets.sync.client import connect
 
     rng = np.random.default_rng(0)
     obs = {"observation.state": rng.standard_normal(A).astype(np.float32), "task": "fold the towel"}
     for cam in ("top_head", "hand_left", "hand_right"):
         obs[f"observation.images.{cam}"] = rng.integers(0, 255, (224, 224, 3), dtype=np.uint8)
-    chunk = rng.standard_normal((1, H, A)).astype(np.float32)
+    chunk = rng.standard_normal((H, A)).astype(np.float32)
     request = packb(obs)
-    reply_size = len(packb({"actions": chunk[0], "server_timing": {"infer_ms": 0.01, "prev_total_ms": 0.01}}))
-    echo_reply = b"\x00" * reply_size
-
-    async def echo(ws):
-        await ws.send(b"meta")
-        async for _ in ws:
-            await ws.send(echo_reply)
-
-    loop = asyncio.new_event_loop()
-    holder: dict = {"ready": threading.Event()}
-
-    def run_echo():
-        async def main():
-            holder["server"] = await serve(echo, "127.0.0.1", 0, compression=None, max_size=None)
-            holder["ready"].set()
-            await holder["server"].wait_closed()
-        loop.run_until_complete(main())
-
-    th = threading.Thread(target=run_echo, daemon=True)
-    th.start()
-    holder["ready"].wait(10)
-    echo_url = f"ws://127.0.0.1:{next(iter(holder['server'].sockets)).getsockname()[1]}"
-    server = PolicyServer(ReplayPolicy(chunk), ServerConfig(port=0)).start()
+    reply_size = len(packb({"actions": chunk, "server_timing": {"infer_ms": 0.01, "prev_total_ms": 0.01}}))
+    servers = subprocess.Popen([sys.executable, "-c", ROUNDTRIP_SERVERS, str(reply_size)], stdin=subprocess.PIPE,
+                               stdout=subprocess.PIPE, text=True)
 
     def time_rt(ws) -> float:
         ts = []
@@ -243,11 +245,12 @@ def bench_roundtrip(reps: int, rounds: int = 7) -> dict:
     echo_ms: list[float] = []
     chi0_ms: list[float] = []
     try:
-        with connect(echo_url, compression=None, max_size=None) as e_ws, \
-                connect(server.url, compression=None, max_size=None) as c_ws:
+        echo_port, chi0_port = servers.stdout.readline().split()
+        with connect(f"ws://127.0.0.1:{echo_port}", compression=None, max_size=None) as e_ws, \
+                connect(f"ws://127.0.0.1:{chi0_port}", compression=None, max_size=None) as c_ws:
             for ws in (e_ws, c_ws):
                 ws.recv()
-                for _ in range(20):  # warm-up
+                for _ in range(20):  # warm-up (the server also learns that the replay policy is fast)
                     ws.send(request)
                     ws.recv()
             for r in range(rounds):
@@ -255,9 +258,11 @@ def bench_roundtrip(reps: int, rounds: int = 7) -> dict:
                 for ws, out in pair if r % 2 == 0 else pair[::-1]:
                     out.append(time_rt(ws))
     finally:
-        server.stop()
-        loop.call_soon_threadsafe(holder["server"].close)
-        th.join(5)
+        servers.stdin.close()
+        try:
+            servers.wait(10)
+        except subprocess.TimeoutExpired:
+            servers.kill()
     ratios = [c / e for c, e in zip(chi0_ms, echo_ms)]
     echo_med, chi0_med = statistics.median(echo_ms), statistics.median(chi0_ms)
     return {"request_bytes": len(request), "roundtrip_rounds": rounds, "roundtrip_reps_per_round": reps,

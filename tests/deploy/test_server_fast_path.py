@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 from websockets.sync.client import connect
 
-from chi0.deploy import ReplayPolicy
 from chi0.deploy.codec import DecodeLimitError, DecodeLimits, FrameLayout, packb, unpackb
-from chi0.deploy.server import PolicyServer, ServerConfig
+
+from .test_server_hardening import ask, serve
 
 
 def observation(state: float = 0.1, *, task: str = "t", cams: int = 3, size: int = 32) -> dict:
@@ -24,16 +24,6 @@ def observation(state: float = 0.1, *, task: str = "t", cams: int = 3, size: int
     for i in range(cams):
         obs[f"observation.images.cam{i}"] = rng.integers(0, 255, (size, size, 3), dtype=np.uint8)
     return obs
-
-
-def serve(policy=None, **cfg) -> PolicyServer:
-    policy = policy or ReplayPolicy(np.zeros((1, 10, 14), np.float32))
-    return PolicyServer(policy, ServerConfig(host="127.0.0.1", port=0, **cfg)).start()
-
-
-def ask(ws, payload: bytes):
-    ws.send(payload)
-    return ws.recv(timeout=30)
 
 
 def test_layout_decodes_the_next_frame_like_a_full_decode():
