@@ -318,7 +318,7 @@ def plan_observation(msg: Any, metadata: Any) -> ObservationPlan:
     steps: list[tuple[bool, str, tuple[Any, ...] | None, Any]] = []
     for to_kwargs, values in ((False, obs), (True, kwargs)):
         for key, value in values.items():
-            if key in transform or key == "prefix":  # a source value and what is done to it
+            if key in transform:  # a source value and what is done to it
                 steps.append((to_kwargs, key, source[key], transform.get(key)))
             elif isinstance(value, str | int | type(None)) and not isinstance(value, bool | np.ndarray):
                 steps.append((to_kwargs, key, None, value))  # task, delay, indicator: immutable constants
