@@ -11,8 +11,13 @@ from __future__ import annotations
 import argparse
 import math
 from collections.abc import Callable
+from typing import Any
+
+from chi0.utils.backend import BACKENDS
 
 __all__ = [
+    "add_backend_args",
+    "backend_args",
     "byte_size",
     "finite_float",
     "image_size",
@@ -104,3 +109,21 @@ def byte_size(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be at least 1 byte, got {text!r}")
     return int(value)
+
+
+def add_backend_args(p: argparse.ArgumentParser, what: str) -> None:
+    """`--backend local|ray` and `--address HOST:PORT` for a command whose `what` fan out as tasks.
+
+    Every command that fans out independent jobs takes the same two flags, so a user who learned
+    `chi0 demo --backend ray` can run `chi0 eval sim` or `chi0 sim collect` on the same cluster.
+    """
+    p.add_argument("--backend", default="local", choices=BACKENDS,
+                   help=f"where {what} run: local process pool, or Ray (pip install 'chi0[ray]'); "
+                        "results do not depend on it")
+    p.add_argument("--address", default=None, metavar="HOST:PORT",
+                   help="Ray cluster to join (--backend ray); default: a local Ray instance")
+
+
+def backend_args(args: argparse.Namespace) -> dict[str, Any]:
+    """`backend=` and `address=` from the flags `add_backend_args` added."""
+    return {"backend": args.backend, "address": args.address}

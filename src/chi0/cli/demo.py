@@ -6,7 +6,8 @@ import argparse
 import dataclasses
 import sys
 
-from chi0.recipe.config import BACKENDS, PROFILES, RecipeConfig, profile_config
+from chi0.cli.args import add_backend_args, backend_args
+from chi0.recipe.config import PROFILES, RecipeConfig, profile_config
 from chi0.recipe.demo import run_demo
 
 _SCALE_FLAGS = ("task", "obs", "seed", "demo_episodes", "heuristic_episodes", "standard_episodes", "train_steps",
@@ -17,7 +18,7 @@ def _run(args: argparse.Namespace) -> int:
     overrides = {k: getattr(args, k) for k in _SCALE_FLAGS if getattr(args, k) is not None}
     if args.seeds is not None:
         overrides["seeds"] = parse_seeds(args.seeds)
-    overrides.update(backend=args.backend, address=args.address)
+    overrides.update(backend_args(args))
     profile = "quick" if args.quick else args.profile
     cfg = profile_config(profile, **overrides)
     out = args.out or ("runs/demo" if profile == "default" else f"runs/demo-{profile}")
@@ -45,10 +46,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default=None, help="work folder, resumable (default runs/demo or runs/demo-<profile>)")
     p.add_argument("--seeds", default=None, metavar="S,S,...",
                    help="training seeds: the recipe runs once per seed and the claims pool them (e.g. 0,1,2)")
-    p.add_argument("--backend", default="local", choices=BACKENDS,
-                   help="where trainings and trial shards run (ray: pip install 'chi0[ray]')")
-    p.add_argument("--address", default=None, metavar="HOST:PORT",
-                   help="Ray cluster to join (--backend ray); default: a local Ray instance")
+    add_backend_args(p, "trainings and trial shards")
     defaults = RecipeConfig()
     for name in _SCALE_FLAGS:
         field = next(f for f in dataclasses.fields(RecipeConfig) if f.name == name)

@@ -5,13 +5,15 @@ from __future__ import annotations
 import argparse
 import json
 
+from chi0.cli.args import add_backend_args, backend_args, positive_int
 from chi0.cli.perturb import add_perturb, parse_perturb
 from chi0.deploy.buffers import BUFFERS
 from chi0.eval.compare import claim_verdict, compare_variants
 from chi0.eval.records import log_trial, read_records
 from chi0.eval.report import report_from_files
 from chi0.eval.rubrics import RubricSet, builtin_rubrics, load_rubric
-from chi0.eval.sim import SimTrialConfig, run_sim_trials
+from chi0.eval.shards import run_sim_trials_on
+from chi0.eval.sim import SimTrialConfig
 
 
 def _bool(text: str) -> bool:
@@ -83,7 +85,7 @@ def _run_sim(args: argparse.Namespace) -> int:
                             max_steps=args.max_steps, failure_state=args.failure_state, video=args.video,
                             indicator=args.indicator, cfg_scale=args.cfg_scale,
                             batch=1 if args.one_at_a_time else args.batch)
-    result = run_sim_trials(args.policy, args.out, config)
+    result = run_sim_trials_on(args.policy, args.out, config, workers=args.workers, **backend_args(args))
     print(result["summary"])
     return 0
 
@@ -151,6 +153,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="environments run in lockstep, one batched policy call per tick (default %(default)s)")
     sm.add_argument("--one-at-a-time", action="store_true",
                     help="run trials one after another (--batch 1): the same records, slower")
+    sm.add_argument("--workers", type=positive_int, default=1,
+                    help="split the trials into this many shards run in parallel on --backend "
+                         "(default 1: all in this process); the same records")
+    add_backend_args(sm, "trial shards")
     sm.add_argument("--indicator", choices=("positive", "negative", "none"), default=None,
                     help="advantage indicator (default: positive for an advantage-conditioned checkpoint, else none)")
     sm.add_argument("--cfg-scale", type=float, default=None, metavar="W",

@@ -67,9 +67,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-    except (ValueError, FileNotFoundError, FileExistsError, KeyError, PermissionError, ConnectionError) as exc:
-        # Library errors already name the file/key/shape (a ConnectionError: the server that is not
-        # answering); show them without a traceback.
+    except (ValueError, FileNotFoundError, FileExistsError, KeyError, PermissionError, ConnectionError,
+            ImportError) as exc:
+        # Library errors already name the file/key/shape (a ConnectionError: the server or Ray cluster
+        # that is not answering; an ImportError: the optional extra to install); no traceback.
         print(f"chi0: error: {exc}", file=sys.stderr)
         return 1
     return int(code or 0)

@@ -6,7 +6,7 @@ import argparse
 import json
 import os
 
-from chi0.cli.args import image_size, positive_int
+from chi0.cli.args import add_backend_args, backend_args, image_size, positive_int
 from chi0.cli.perturb import add_perturb, parse_perturb
 from chi0.sim import FAILURE_STATES, MILESTONES, NUM_STAGES, TASKS, aloha_mirror_sign_map
 from chi0.sim.collect import CollectConfig, collect
@@ -19,7 +19,8 @@ def _collect(args: argparse.Namespace) -> int:
     cfg = CollectConfig(task=args.task, episodes=args.episodes, obs=args.obs, init=args.init, seed=args.seed,
                         failure_state=args.failure_state, perturbations=parse_perturb(args.perturb),
                         image_size=args.image_size, cameras=tuple(args.cameras.split(",")),
-                        max_steps=args.max_steps, workers=args.workers, only_success=args.only_success,
+                        max_steps=args.max_steps, workers=args.workers, **backend_args(args),
+                        only_success=args.only_success,
                         video_codec=args.video_codec, overwrite=args.overwrite,
                         extra_steps_after_success=args.extra_steps, operators=args.operators,
                         keep_failures=True if args.keep_failures else None, privileged=args.privileged)
@@ -69,6 +70,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--max-steps", type=positive_int, default=None, help="episode time limit (control steps at 50 Hz)")
     c.add_argument("--workers", type=positive_int, default=max(1, min(4, (os.cpu_count() or 1))),
                    help="processes simulating episodes in parallel")
+    add_backend_args(c, "episodes")
     c.add_argument("--extra-steps", type=int, default=10,
                    help="frames recorded after success (the expert keeps acting: release, retreat)")
     c.add_argument("--only-success", action="store_true", help="write only successful episodes")

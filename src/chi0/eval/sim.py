@@ -167,13 +167,18 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
         if env is None:
             for robot in robots:
                 robot.close()
+    return trials_result(out, cfg, records)
+
+
+def trials_result(out: Path, cfg: SimTrialConfig, records: list[TrialRecord], **facts: Any) -> dict[str, Any]:
+    """The job result of a run's `records` (also written to `<out stem>.result.json`), with its summary line."""
     successes = sum(r.success for r in records)
     figures = {"trials": len(records), "successes": successes, "success_rate": 100.0 * successes / len(records),
                "mean_retries": sum(r.retries for r in records) / len(records),
                "sim_seconds": sum(r.duration_s for r in records)}
     line = summary_line("eval sim", task=cfg.task, variant=cfg.label, **figures)
     result_path = out.with_name(out.stem + ".result.json")
-    write_result(result_path, "eval.sim", {"records": str(out), "config": asdict(cfg), **figures,
+    write_result(result_path, "eval.sim", {"records": str(out), "config": asdict(cfg), **figures, **facts,
                                            "summary": line})
     return {"records": str(out), "result": str(result_path), **figures, "summary": line}
 

@@ -30,6 +30,7 @@ from chi0.sim.perturb import as_perturbations
 from chi0.sim.stages import ground_truth_stages
 from chi0.sim.tasks import NUM_STAGES, TASK_PROMPTS, get_task
 from chi0.utils import progress, write_result
+from chi0.utils.backend import BACKENDS, make_backend, values
 from chi0.utils.gl import ensure_headless_gl
 
 OPERATOR_TIME_FACTOR = 2
@@ -57,6 +58,10 @@ class CollectConfig:
     cameras: tuple[str, ...] = ("top",)
     max_steps: int | None = None
     workers: int = 1
+    backend: str = "local"
+    """Where episodes are simulated: "local" (a process pool of `workers`) or "ray" (`chi0.utils.backend`)."""
+    address: str | None = None
+    """Ray cluster HOST:PORT (backend "ray"); None starts a local Ray instance."""
     only_success: bool = False
     video_codec: str = "av1"
     extra_steps_after_success: int = 10
@@ -76,6 +81,10 @@ class CollectConfig:
             raise ValueError(f"episodes={self.episodes}: expected >= 1")
         if self.workers < 1:
             raise ValueError(f"workers={self.workers}: expected >= 1")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend={self.backend!r}: expected one of {', '.join(BACKENDS)}")
+        if self.address is not None and self.backend != "ray":
+            raise ValueError(f"--address {self.address}: only meaningful with --backend ray")
         if self.failure_state not in (None, "all") and self.failure_state not in FAILURE_STATES[spec.name]:
             raise KeyError(f"unknown failure state {self.failure_state!r} for task {self.task}; expected "
                            f"'all' or one of {', '.join(FAILURE_STATES[spec.name])}")
@@ -209,8 +218,15 @@ def _worker(args: tuple[CollectConfig, int]) -> dict[str, Any]:
 
 
 def iter_episodes(config: CollectConfig) -> Iterator[dict[str, Any]]:
-    """Episodes in index order, simulated in `config.workers` processes."""
+    """Episodes in index order, simulated in `config.workers` processes (or as Ray tasks)."""
     jobs = [(config, i) for i in range(config.episodes)]
+    if config.backend == "ray":
+        # rounds of a few tasks per worker: episodes stream to the writer instead of piling up in memory
+        runner = make_backend("ray", address=config.address, workers=config.workers)
+        per_round = 4 * config.workers
+        for start in range(0, len(jobs), per_round):
+            yield from values(runner.run(run_episode, jobs[start:start + per_round], retries=1))
+        return
     if config.workers == 1:
         for job in jobs:
             yield _worker(job)
@@ -229,6 +245,8 @@ def collect(out: str | os.PathLike[str], config: CollectConfig) -> dict[str, Any
     score, retries, frames, and the config.
     """
     config.validate()
+    if config.backend == "ray":  # Ray missing or its address silent: fail before the dataset exists
+        make_backend("ray", address=config.address, workers=config.workers)
     out = Path(out)
     t0 = time.perf_counter()
     writer = create_dataset(out, fps=CONTROL_HZ, features=features_for(config), robot_type="aloha",
