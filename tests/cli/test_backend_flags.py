@@ -3,8 +3,6 @@ Ray address named within 30 s before any work starts."""
 
 from __future__ import annotations
 
-import json
-import os
 import socket
 import time
 from pathlib import Path

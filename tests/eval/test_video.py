@@ -35,3 +35,25 @@ def test_first_k_trials_are_filmed_next_to_the_records(tmp_path):
 def test_negative_video_count_is_rejected(tmp_path):
     with pytest.raises(ValueError, match="video"):
         run_sim_trials(HoldPolicy(), tmp_path / "r.jsonl", SimTrialConfig(video=-1))
+
+
+def test_gif_clips_film_every_nth_tick_at_the_asked_size(tmp_path):
+    from PIL import Image
+
+    out = tmp_path / "trials.jsonl"
+    run_sim_trials(HoldPolicy(), out, SimTrialConfig(task="transfer_cube", buffer="sync", trials=1, seed=5,
+                                                     max_steps=18, video=1, variant="hold", video_format="gif",
+                                                     video_size=(48, 64), video_every=4))
+    record = read_records(out)[0]
+    assert record.extra["video"].endswith("trials.hold.seed5.gif")
+    with Image.open(record.extra["video"]) as im:
+        assert im.format == "GIF" and im.size == (64, 48)
+        assert im.n_frames == 1 + 18 // 4  # the reset, then ticks 4, 8, 12, 16
+        assert im.info["duration"] == 80  # 50 Hz / 4: real time
+    assert not list(tmp_path.glob(".*.tmp*"))
+
+
+def test_unknown_video_format_is_rejected(tmp_path):
+    with pytest.raises(ValueError, match="video format 'webm'"):
+        run_sim_trials(HoldPolicy(), tmp_path / "r.jsonl", SimTrialConfig(task="transfer_cube", trials=1, max_steps=2,
+                                                                          video=1, video_format="webm"))

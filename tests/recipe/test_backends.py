@@ -34,7 +34,10 @@ def _lines(folder: Path) -> list[list[str]]:
 def local_records(tmp_path_factory: pytest.TempPathFactory, tiny_checkpoint: Path) -> list[list[str]]:  # noqa: F811
     folder = tmp_path_factory.mktemp("local")
     run_trial_jobs(_jobs(tiny_checkpoint, folder), RecipeConfig(workers=2, trial_shard=2))
-    assert sorted(p.name for p in folder.iterdir()) == ["smooth.jsonl", "sync.jsonl"]  # shards merged, removed
+    # shards merged and removed; each model keeps one result with its whole config, as an unsharded run
+    assert sorted(p.name for p in folder.iterdir()) == ["smooth.jsonl", "smooth.result.json", "sync.jsonl",
+                                                        "sync.result.json"]
+    assert json.loads((folder / "smooth.result.json").read_text())["config"]["trials"] == 4
     return _lines(folder)
 
 

@@ -17,15 +17,6 @@ from chi0.recipe.pipeline import STEP_FUNCTIONS
 pytestmark = [pytest.mark.slow, pytest.mark.sim]
 
 
-@pytest.fixture(scope="module")
-def quick_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
-    from chi0.recipe.demo import run_demo
-
-    out = tmp_path_factory.mktemp("demo")
-    payload = run_demo(out, RecipeConfig.quick())
-    return out, payload
-
-
 def test_report_has_every_claim_and_grid_variant(quick_run: tuple[Path, dict]) -> None:
     out, _payload = quick_run
     on_disk = json.loads((out / "report.json").read_text())

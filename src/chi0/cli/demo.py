@@ -6,9 +6,10 @@ import argparse
 import dataclasses
 import sys
 
-from chi0.cli.args import add_backend_args, backend_args
+from chi0.cli.args import add_backend_args, backend_args, image_size, positive_int
 from chi0.recipe.config import PROFILES, RecipeConfig, profile_config
 from chi0.recipe.demo import run_demo
+from chi0.recipe.media import EXAMPLE_KINDS, render_examples
 
 _SCALE_FLAGS = ("task", "obs", "seed", "demo_episodes", "heuristic_episodes", "standard_episodes", "train_steps",
                 "batch_size", "estimator_steps", "trials", "latency", "buffer_trials", "slip_prob", "workers")
@@ -27,6 +28,18 @@ def _run(args: argparse.Namespace) -> int:
     except (ConnectionError, ImportError) as exc:  # unreachable Ray address, Ray not installed
         print(f"chi0: error: {exc}", file=sys.stderr)
         return 1
+    return 0
+
+
+def _media(args: argparse.Namespace) -> int:
+    kinds = tuple(k.strip() for k in args.kinds.split(",") if k.strip())
+    result = render_examples(args.run, args.media_out, per_variant=kinds, fmt=args.format, size=args.size,
+                             every=args.every)
+    for ex in result["examples"]:
+        where = ex["path"] or "no such trial in the records"
+        flag = "" if ex["matches"] in (True, None) else "  (re-run differs from its record!)"
+        print(f"  {ex['variant']:14s} {ex['kind']:8s} seed {ex['seed']}: {where}{flag}")
+    print(result["summary"])
     return 0
 
 
@@ -55,3 +68,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                        help=f"default {getattr(defaults, name)!r}" + (f" ({field.metadata['help']})"
                                                                        if "help" in field.metadata else ""))
     p.set_defaults(handler=_run)
+    sub_demo = p.add_subparsers(dest="demo_command", metavar="[media]")
+    m = sub_demo.add_parser("media", help="GIFs of one success and one failure per grid variant of a finished run")
+    m.add_argument("run", help="a finished chi0 demo folder (e.g. runs/demo)")
+    m.add_argument("--out", dest="media_out", required=True, help="folder for the clips and media.json")
+    m.add_argument("--kinds", default=",".join(EXAMPLE_KINDS), help="examples per variant (default %(default)s)")
+    m.add_argument("--format", default="gif", choices=("gif", "mp4"))
+    m.add_argument("--size", type=image_size, default=(96, 128), help="HxW frames (default 96x128)")
+    m.add_argument("--every", type=positive_int, default=4, help="film every N-th control tick (default 4)")
+    m.set_defaults(handler=_media)

@@ -74,7 +74,7 @@ def run_sharded(jobs: list[tuple[str, Path, Any]], *, shard: int, workers: int =
     if todo:
         runner = make_backend(backend, address=address, workers=workers, threads=threads)
         outcomes = dict(zip((s[1] for s in todo), runner.run(_trials_job, todo, retries=1)))
-    for (_ckpt, rec, _conf), model in zip(jobs, shards):
+    for (_ckpt, rec, conf), model in zip(jobs, shards):
         target = Path(rec)
         if target.is_file():
             continue
@@ -91,6 +91,8 @@ def run_sharded(jobs: list[tuple[str, Path, Any]], *, shard: int, workers: int =
         tmp.unlink(missing_ok=True)
         append_records(tmp, records)
         tmp.replace(target)
+        if len(model) > 1:  # the model's own result (its whole config), as one unsharded run writes
+            trials_result(target, conf, records, shards=len(model))
         for _c, shard_path, _conf in model:
             shard_file = Path(shard_path)
             if shard_file != target:  # merged: the shard files and their job results go

@@ -29,7 +29,7 @@ from chi0.deploy.ticks import env_step_limit
 from chi0.eval.batched import noise_streams, run_lockstep
 from chi0.eval.records import TrialRecord, append_record
 from chi0.eval.rubrics import find_rubric
-from chi0.eval.video import RecordingRobot, video_path
+from chi0.eval.video import VIDEO_FORMATS, VIDEO_SIZE, RecordingRobot, video_path
 from chi0.sim import MILESTONES, make_env
 from chi0.utils import get_logger, progress, summary_line, write_result
 
@@ -59,7 +59,13 @@ class SimTrialConfig:
     cfg_scale: float | None = None
     """Classifier-free guidance weight β for advantage-conditioned policies (None: plain conditioning)."""
     video: int = 0
-    """Render the first `video` trials to MP4 files beside the records (chi0.eval.video)."""
+    """Render the first `video` trials to video files beside the records (chi0.eval.video)."""
+    video_format: str = "mp4"
+    """"mp4" (H.264 at the control rate) or "gif" (small looping clips a report can embed)."""
+    video_size: tuple[int, int] | None = None
+    """Video frame (height, width); None: 240×320."""
+    video_every: int = 1
+    """Film every `video_every`-th control tick (GIFs stay small with 4)."""
     batch: int = 32
     """Environments run in lockstep, their chunk requests answered by one batched policy call
     (`chi0.eval.batched`); 1 = one trial at a time (the same records, slower)."""
@@ -100,6 +106,8 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
         raise ValueError(f"latency: must be >= 0 control steps, got {cfg.latency}")
     if cfg.video < 0:
         raise ValueError(f"video: must be >= 0 trials, got {cfg.video}")
+    if cfg.video and cfg.video_format not in VIDEO_FORMATS:
+        raise ValueError(f"video format {cfg.video_format!r}: expected one of {', '.join(VIDEO_FORMATS)}")
     if cfg.batch < 1:
         raise ValueError(f"batch: must be >= 1 environment (1 = one trial at a time), got {cfg.batch}")
     make_buffer(cfg.buffer)  # unknown buffer names fail before any env is built
@@ -134,7 +142,9 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
     def reset(robot: SimRobot, index: int) -> Any:
         trial_robot: Any = robot
         if index < cfg.video:
-            trial_robot = filming[index] = RecordingRobot(robot, video_path(out, cfg.label, seeds[index]))
+            trial_robot = filming[index] = RecordingRobot(
+                robot, video_path(out, cfg.label, seeds[index], cfg.video_format), every=cfg.video_every,
+                size=tuple(cfg.video_size or VIDEO_SIZE), fmt=cfg.video_format)
         trial_robot.reset(seed=seeds[index], options=options)
         reseed = getattr(pol, "reseed", None)
         if callable(reseed):  # noise of trial i depends on its seed only, not on earlier trials
