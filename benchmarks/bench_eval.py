@@ -1,15 +1,19 @@
-"""Benchmark of simulated trials: trials/s batched (`chi0.eval.batched`) vs one trial at a time.
+"""Benchmark of simulated trials: trials/s batched (`chi0.eval.batched`), in-process and with env workers, vs one at a time.
 Prints ONE JSON line.
 
-Both runners evaluate the same policy (the recipe's default `PolicyConfig`, untrained weights
+Three runners evaluate the same policy (the recipe's default `PolicyConfig`, untrained weights
 seeded 0: speed depends on the architecture, not on the weights) with the same settings (the
 recipe's evaluation: smoothing buffer, injected delay 8 ticks, a request every 10 ticks, state
-observations, the task's episode limit) in this process. Rounds interleave the two runners, so a
-machine shared with other work slows both alike; `speedup` is the ratio of total trials/s (wall
-clock), `speedup_cpu_time` the same ratio in this process's CPU time (what contention from other
-processes does not inflate; with one torch thread the two agree on an idle machine).
-The records of the trials both runners ran (the first `--sequential-trials` seeds) are compared
-too, and `same_records` says whether they are identical.
+observations, the task's episode limit) in this process: `sequential` (one trial at a time),
+`inprocess` (`--batch` envs in lockstep, stepped here) and `workers` (the same, the envs stepped in
+`--env-workers` processes, `chi0.eval.env_workers`). Rounds interleave the runners, so a machine
+shared with other work slows them alike. `speedup` is the ratio of total trials/s (wall clock) of
+the runner `run_sim_trials` picks by default here (`auto_env_workers`) over `sequential`;
+`speedup_cpu_time` the same ratio in CPU time of this process and its env workers (what contention
+from other processes does not inflate). `workers_vs_inprocess` compares the two batched runners;
+`load` is the 1-minute load average before and after. The records of the trials every runner ran
+(the first `--sequential-trials` seeds) are compared too, and `same_records` says whether they are
+identical.
 
     .venv/bin/python benchmarks/bench_eval.py                          # 3 rounds, 32 batched + 4 sequential trials each
     .venv/bin/python benchmarks/bench_eval.py --rounds 1 --batch 16 --request-every 0   # back-to-back requests
@@ -43,6 +47,12 @@ def _policy(seed: int):
     return FlowPolicyAdapter(FlowMatchingPolicy(PolicyConfig(), stats=stats), seed=seed)
 
 
+def _cpu_seconds() -> float:
+    """CPU time of this process and of its finished children (the env workers, joined at each run's end)."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--task", default="transfer_cube")
@@ -55,11 +65,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-steps", type=int, default=None, help="episode limit (default: the task's)")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch threads (1: small models run fastest on one thread; 2 oversubscribe a shared 2-core box)")
+    ap.add_argument("--env-workers", type=int, default=2, help="processes of the `workers` runner")
     args = ap.parse_args(argv)
 
     os.environ.setdefault("CHI0_NO_PROGRESS", "1")
     import torch
 
+    from chi0.eval.env_workers import auto_env_workers
     from chi0.eval.records import read_records
     from chi0.eval.sim import SimTrialConfig, run_sim_trials
 
@@ -67,41 +79,54 @@ def main(argv: list[str] | None = None) -> int:
     policy = _policy(0)
     base = dict(task=args.task, buffer=args.buffer, latency=args.latency, seed=0, obs="state",
                 request_every=args.request_every or None, max_steps=args.max_steps)
-    times = {"batched": 0.0, "sequential": 0.0}
-    cpu = {"batched": 0.0, "sequential": 0.0}
-    counts = {"batched": 0, "sequential": 0}
-    steps = {"batched": 0, "sequential": 0}
+    modes = {"inprocess": dict(batch=args.batch, env_workers=0),
+             "workers": dict(batch=args.batch, env_workers=args.env_workers),
+             "sequential": dict(batch=1)}
+    times = dict.fromkeys(modes, 0.0)
+    cpu = dict.fromkeys(modes, 0.0)
+    counts = dict.fromkeys(modes, 0)
+    steps = dict.fromkeys(modes, 0)
     same = True
+    load_before = os.getloadavg()[0]
+    limit = args.max_steps or 400  # transfer_cube's and handover_bin's episode limit
+    default = ("workers" if auto_env_workers(args.batch, delay=args.latency, env_steps=args.batch * limit)
+               else "inprocess")
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(args.rounds):
-            order = ("batched", "sequential") if r % 2 == 0 else ("sequential", "batched")
+            order = list(modes)[r % len(modes):] + list(modes)[:r % len(modes)]
             for mode in order:
-                n = args.batch if mode == "batched" else args.sequential_trials
-                cfg = SimTrialConfig(trials=n, batch=args.batch if mode == "batched" else 1, **base)
+                n = args.sequential_trials if mode == "sequential" else args.batch
+                cfg = SimTrialConfig(trials=n, **modes[mode], **base)
                 out = Path(tmp) / f"{mode}-{r}.jsonl"
-                t0, c0 = time.perf_counter(), time.process_time()
+                t0, c0 = time.perf_counter(), _cpu_seconds()
                 with contextlib.redirect_stdout(sys.stderr):  # stdout carries the one JSON line only
                     run_sim_trials(policy, out, cfg)
                 times[mode] += time.perf_counter() - t0
-                cpu[mode] += time.process_time() - c0
+                cpu[mode] += _cpu_seconds() - c0
                 counts[mode] += n
                 steps[mode] += sum(int(rec.extra["steps"]) for rec in read_records(out))
             k = args.sequential_trials
-            batched = [asdict(x) for x in read_records(Path(tmp) / f"batched-{r}.jsonl")][:k]
             single = [asdict(x) for x in read_records(Path(tmp) / f"sequential-{r}.jsonl")]
-            same &= batched == single[: len(batched)]
+            for mode in ("inprocess", "workers"):
+                same &= [asdict(x) for x in read_records(Path(tmp) / f"{mode}-{r}.jsonl")][:k] == single[:k]
     rate = {m: counts[m] / times[m] for m in times}
     cpu_rate = {m: counts[m] / cpu[m] for m in cpu}
     line = {
         "bench": "eval",
         "task": args.task, "buffer": args.buffer, "latency": args.latency,
         "request_every": args.request_every or None, "batch": args.batch, "rounds": args.rounds,
-        "threads": args.threads, "cpus": os.cpu_count(),
+        "threads": args.threads, "env_workers": args.env_workers, "cpus": os.cpu_count(),
+        "load": [round(load_before, 2), round(os.getloadavg()[0], 2)],
         "trials": counts, "mean_steps": {m: steps[m] / max(1, counts[m]) for m in steps},
-        "batched_trials_per_s": round(rate["batched"], 4),
-        "sequential_trials_per_s": round(rate["sequential"], 4),
-        "speedup": round(rate["batched"] / rate["sequential"], 2),
-        "speedup_cpu_time": round(cpu_rate["batched"] / cpu_rate["sequential"], 2),
+        "trials_per_s": {m: round(v, 4) for m, v in rate.items()},
+        "cpu_trials_per_s": {m: round(v, 4) for m, v in cpu_rate.items()},
+        "default_runner": default,
+        "speedup": round(rate[default] / rate["sequential"], 2),
+        "speedup_cpu_time": round(cpu_rate[default] / cpu_rate["sequential"], 2),
+        "speedup_inprocess": round(rate["inprocess"] / rate["sequential"], 2),
+        "speedup_workers": round(rate["workers"] / rate["sequential"], 2),
+        "workers_vs_inprocess": round(rate["workers"] / rate["inprocess"], 2),
+        "workers_vs_inprocess_cpu_time": round(cpu_rate["workers"] / cpu_rate["inprocess"], 2),
         "target_speedup": 10.0,
         "same_records": bool(same),
     }

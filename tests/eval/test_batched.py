@@ -198,3 +198,78 @@ def test_cli_batched_default_and_one_at_a_time_flag_agree(tmp_path: Path) -> Non
     assert json.loads((tmp_path / "b.result.json").read_text())["config"]["batch"] == 2
     assert json.loads((tmp_path / "s.result.json").read_text())["config"]["batch"] == 1
     assert _records(tmp_path / "b.jsonl") == _records(tmp_path / "s.jsonl")
+
+
+# environments stepped in worker processes: blocking and delayed buffers (the delayed ones step while
+# the policy computes), pixels, perturbations; 5 trials on 3 envs in 2 workers (resets mid-run)
+WORKER_CASES = [("transfer_cube", "sync", 0, None), ("transfer_cube", "smoothing", 0, None),
+                ("transfer_cube", "smoothing+rtc", 3, None), ("transfer_cube", "temporal_ensembling", 3, None),
+                ("handover_bin", "smoothing", 4, {"slip_prob": 0.2, "action_noise": 0.05})]
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize(("task", "buffer", "latency", "perturbations"), WORKER_CASES)
+def test_envs_in_worker_processes_give_the_same_records(tmp_path: Path, task: str, buffer: str, latency: int,
+                                                        perturbations: dict | None) -> None:
+    policy = _adapter(chunk=12)
+    cfg = dict(task=task, buffer=buffer, latency=latency, trials=5, seed=21, max_steps=30,
+               perturbations=perturbations)
+    run_sim_trials(policy, tmp_path / "w.jsonl", SimTrialConfig(batch=3, env_workers=2, **cfg))
+    run_sim_trials(policy, tmp_path / "s.jsonl", SimTrialConfig(batch=1, **cfg))
+    workers = _records(tmp_path / "w.jsonl")
+    assert [r["seed"] for r in workers] == [21, 22, 23, 24, 25]
+    assert workers == _records(tmp_path / "s.jsonl")
+
+
+@pytest.mark.sim
+def test_pixel_envs_in_worker_processes_give_the_same_records(tmp_path: Path) -> None:
+    policy = _pixel_adapter()
+    cfg = dict(task="transfer_cube", buffer="smoothing", latency=2, trials=3, seed=4, max_steps=15)
+    run_sim_trials(policy, tmp_path / "w.jsonl", SimTrialConfig(batch=3, env_workers=2, **cfg))
+    run_sim_trials(policy, tmp_path / "s.jsonl", SimTrialConfig(batch=1, **cfg))
+    assert _records(tmp_path / "w.jsonl") == _records(tmp_path / "s.jsonl")
+
+
+def test_env_worker_choice(monkeypatch) -> None:
+    from chi0.eval.env_workers import auto_env_workers
+
+    monkeypatch.delenv("CHI0_TASK_WORKER", raising=False)
+    monkeypatch.setattr("os.cpu_count", lambda: 2)
+    monkeypatch.setattr("os.getloadavg", lambda: (0.1, 0.1, 0.1))  # an idle 2-core machine
+    assert auto_env_workers(32) == 2
+    assert auto_env_workers(32, delay=0) == 2
+    assert auto_env_workers(4) == 1  # with a delay one worker overlaps the simulator with the policy
+    assert auto_env_workers(4, delay=0) == 0  # without one, a single worker only adds round trips
+    assert auto_env_workers(32, env_steps=5_000) == 0  # too short to earn back the workers' start
+    assert auto_env_workers(32, video=True) == 0  # the camera renders in this process
+    monkeypatch.setattr("os.getloadavg", lambda: (1.6, 1.6, 1.6))  # this process and 0.6 of others
+    assert auto_env_workers(32) == 1
+    monkeypatch.setattr("os.getloadavg", lambda: (3.2, 3.2, 3.2))
+    assert auto_env_workers(32) == 0  # no core free of other work
+    monkeypatch.setattr("os.getloadavg", lambda: (0.1, 0.1, 0.1))
+    monkeypatch.setattr("os.cpu_count", lambda: 1)
+    assert auto_env_workers(32) == 0
+    monkeypatch.setattr("os.cpu_count", lambda: 2)
+    monkeypatch.setenv("CHI0_TASK_WORKER", "1")  # inside a backend task: the shards fill the cores
+    assert auto_env_workers(32) == 0
+
+
+@pytest.mark.sim
+def test_consecutive_runs_reuse_their_env_workers(tmp_path: Path) -> None:
+    from chi0.eval import env_workers
+
+    policy = _adapter(chunk=12)
+    cfg = SimTrialConfig(task="transfer_cube", buffer="smoothing", latency=2, trials=4, seed=8, max_steps=20,
+                         batch=4, env_workers=2)
+    run_sim_trials(policy, tmp_path / "a.jsonl", cfg)
+    hosts = env_workers._shared["hosts"]
+    run_sim_trials(policy, tmp_path / "b.jsonl", cfg)
+    assert env_workers._shared["hosts"] is hosts and hosts.alive()
+    assert _records(tmp_path / "a.jsonl") == _records(tmp_path / "b.jsonl")
+    env_workers.close_shared_hosts()
+    assert not hosts.alive()
+
+
+def test_negative_env_workers_is_rejected(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="env_workers"):
+        run_sim_trials("unused", tmp_path / "r.jsonl", SimTrialConfig(env_workers=-1))

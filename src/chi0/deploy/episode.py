@@ -370,6 +370,7 @@ class SimulatedEpisode:
         self._next_request = 0
         self._fresh = False
         self._asking = False
+        self._asked_at = 0
 
     def begin_tick(self) -> ChunkRequest | None:
         """Land the chunk due at this tick; the request to make now, if any."""
@@ -382,6 +383,7 @@ class SimulatedEpisode:
             delay_est = self._est.delay_steps(1.0) if self._est.median_s is not None else cfg.delay
             self.requests += 1
             self._asking = True
+            self._asked_at = buffer.t  # the observation's step, whether `execute` runs before the answer or not
             return ChunkRequest(self.robot.observe(), prefix, delay_est, cfg.indicator)
         return None
 
@@ -394,9 +396,9 @@ class SimulatedEpisode:
         if cfg.request_every:
             self._next_request = t + cfg.request_every
         if cfg.delay == 0:
-            self._fresh |= self.step.land(chunk, self.buffer.t)
+            self._fresh |= self.step.land(chunk, self._asked_at)
         else:
-            self._in_flight = (t + cfg.delay, self.buffer.t, chunk)  # checked when it lands
+            self._in_flight = (t + cfg.delay, self._asked_at, chunk)  # checked when it lands
 
     def fail(self, exc: BaseException) -> None:
         """The policy was unreachable for this tick's request: hold, retry with backoff (`OutageTracker`)."""
@@ -408,9 +410,26 @@ class SimulatedEpisode:
 
     def end_tick(self) -> bool:
         """Execute this tick's action; True once the episode is over (done or out of steps)."""
-        if self._asking:
+        self.execute()
+        return self.advance()
+
+    @property
+    def acts_before_answer(self) -> bool:
+        """With an injected delay the answer of this tick lands `delay` ticks later, so this tick's
+        action is already fixed at `begin_tick`: `execute` may run before the policy answers (a
+        lockstep runner overlaps the simulator with the policy call that way)."""
+        return self.config.delay > 0
+
+    def execute(self) -> None:
+        """Pop this tick's action and command the robot (the first half of `end_tick`)."""
+        if self._asking and not self.acts_before_answer:
             raise RuntimeError(f"tick {self.t}: the request of this tick was neither answered nor failed")
         self._fresh = self.step.act(self.buffer.pop(), self._fresh)
+
+    def advance(self) -> bool:
+        """Close the tick (the second half of `end_tick`): True once the episode is over."""
+        if self._asking:
+            raise RuntimeError(f"tick {self.t}: the request of this tick was neither answered nor failed")
         self.t += 1
         if (self.config.stop_on_done and getattr(self.robot, "done", False)) or self.t >= self.config.max_steps:
             self.finished = True

@@ -80,7 +80,8 @@ def answer_requests(policy: Any, requests: Sequence[ChunkRequest], streams: Sequ
 
 
 def run_lockstep(policy: Any, robots: Sequence[Any], seeds: Sequence[int], config: EpisodeConfig,
-                 on_result: Callable[[int, RunResult], None], *, reset: Callable[[Any, int], Any]) -> None:
+                 on_result: Callable[[int, RunResult], None], *, reset: Callable[[Any, int], Any],
+                 dispatch: Callable[[], None] | None = None) -> None:
     """Run one episode per seed on a pool of `robots`, all advancing one tick at a time.
 
     `reset(robot, index)` prepares a pool robot for trial `index` (the env reset with
@@ -88,6 +89,12 @@ def run_lockstep(policy: Any, robots: Sequence[Any], seeds: Sequence[int], confi
     a video recorder); each finished trial is handed to `on_result(index, result)` in the order
     trials finish. A robot whose trial ended takes the next trial at once, so up to `len(robots)`
     trials share each policy call.
+
+    `dispatch`: the robots' envs live in worker processes (`chi0.eval.env_workers`) whose `act`
+    only queues the step; `dispatch()` sends the queued steps, which then run in the workers
+    while this process goes on. With an injected delay a tick's action does not depend on its
+    answer (it lands `delay` ticks later), so the actions are executed and dispatched BEFORE the
+    policy call and the simulator overlaps it; without delay, right after it.
     """
     if not robots:
         raise ValueError("run_lockstep: needs at least one robot")
@@ -109,6 +116,14 @@ def run_lockstep(policy: Any, robots: Sequence[Any], seeds: Sequence[int], confi
 
     for slot in range(len(robots)):
         start(slot)
+    early = dispatch is not None and config.delay > 0
+
+    def execute(live: list[tuple[int, Any]]) -> None:
+        for _, (_, episode, _) in live:
+            episode.execute()
+        if dispatch is not None:
+            dispatch()
+
     while any(s is not None for s in slots):
         live = [(s, slot) for s, slot in enumerate(slots) if slot is not None]
         asks: list[tuple[int, ChunkRequest]] = []
@@ -116,6 +131,8 @@ def run_lockstep(policy: Any, robots: Sequence[Any], seeds: Sequence[int], confi
             request = episode.begin_tick()
             if request is not None:
                 asks.append((s, request))
+        if early:
+            execute(live)
         if asks:
             streams = [slots[s][2] for s, _ in asks] if batched else None  # type: ignore[index]
             for (s, _), answer in zip(asks, answer_requests(policy, [r for _, r in asks], streams)):
@@ -124,7 +141,9 @@ def run_lockstep(policy: Any, robots: Sequence[Any], seeds: Sequence[int], confi
                     episode.fail(answer)
                 else:
                     episode.answer(answer)
+        if not early:
+            execute(live)
         for s, (index, episode, _) in live:
-            if episode.end_tick():
+            if episode.advance():  # reads whether the robot is done: waits for its step
                 on_result(index, episode.result())
                 start(s)

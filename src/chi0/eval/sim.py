@@ -27,6 +27,7 @@ from chi0.deploy.jobs import load_any_policy
 from chi0.deploy.robot import SimRobot
 from chi0.deploy.ticks import env_step_limit
 from chi0.eval.batched import noise_streams, run_lockstep
+from chi0.eval.env_workers import auto_env_workers, close_shared_hosts, hosted_robots
 from chi0.eval.records import TrialRecord, append_record
 from chi0.eval.rubrics import find_rubric
 from chi0.eval.video import VIDEO_FORMATS, VIDEO_SIZE, RecordingRobot, video_path
@@ -69,6 +70,9 @@ class SimTrialConfig:
     batch: int = 32
     """Environments run in lockstep, their chunk requests answered by one batched policy call
     (`chi0.eval.batched`); 1 = one trial at a time (the same records, slower)."""
+    env_workers: int | None = None
+    """Processes the lockstep environments step in (`chi0.eval.env_workers`); 0 = in this process;
+    None = `auto_env_workers` (in-process wherever workers measured slower). The same records."""
 
     @property
     def label(self) -> str:
@@ -108,6 +112,10 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
         raise ValueError(f"video: must be >= 0 trials, got {cfg.video}")
     if cfg.video and cfg.video_format not in VIDEO_FORMATS:
         raise ValueError(f"video format {cfg.video_format!r}: expected one of {', '.join(VIDEO_FORMATS)}")
+    if cfg.env_workers is not None and cfg.env_workers < 0:
+        raise ValueError(f"env_workers: must be >= 0 processes (0 = in this process), got {cfg.env_workers}")
+    if cfg.env_workers and cfg.video:
+        raise ValueError("video: filmed trials step in this process; use env_workers=0 (or None) with video")
     if cfg.batch < 1:
         raise ValueError(f"batch: must be >= 1 environment (1 = one trial at a time), got {cfg.batch}")
     make_buffer(cfg.buffer)  # unknown buffer names fail before any env is built
@@ -128,9 +136,19 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
     # scripted policy is asked row by row anyway, and its noise, if any, is not per trial)
     can_batch = noise_streams(pol, []) is not None
     n_envs = 1 if env is not None or not can_batch else min(cfg.batch, cfg.trials)
-    envs = [env] if env is not None else [make_env(cfg.task, **env_kwargs) for _ in range(n_envs)]
-    robots = [SimRobot(cfg.task, env=e, seed=cfg.seed) for e in envs]
-    step_bound = cfg.max_steps or env_step_limit(envs[0]) or 2000
+    workers = 0 if n_envs == 1 else cfg.env_workers
+    first = env if env is not None else make_env(cfg.task, **env_kwargs)  # bad settings fail here, not in a worker
+    step_bound = cfg.max_steps or env_step_limit(first) or 2000
+    if workers is None:
+        workers = auto_env_workers(n_envs, delay=cfg.latency, env_steps=cfg.trials * step_bound,
+                                   video=cfg.video > 0)
+    hosts = None
+    if workers > 0:
+        first.close()
+        hosts, robots = hosted_robots(cfg.task, n_envs, workers, env_kwargs, seed=cfg.seed)
+    else:
+        envs = [first] + [make_env(cfg.task, **env_kwargs) for _ in range(n_envs - 1)]
+        robots = [SimRobot(cfg.task, env=e, seed=cfg.seed) for e in envs]
     out = Path(out)
     policy_name = type(policy).__name__ if hasattr(policy, "predict_chunk") else str(policy)
     records: list[TrialRecord] = []
@@ -169,7 +187,8 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
             for i in range(cfg.trials):
                 finished(i, run_episode(pol, reset(robots[0], i), episode))  # fresh buffer and safety layer
         else:
-            run_lockstep(pol, robots, seeds, episode, finished, reset=reset)
+            run_lockstep(pol, robots, seeds, episode, finished, reset=reset,
+                         dispatch=None if hosts is None else hosts.dispatch)
     finally:
         bar.close()
         for recorder in filming.values():  # trials that did not finish leave no half video
@@ -177,6 +196,8 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
         if env is None:
             for robot in robots:
                 robot.close()
+        if hosts is not None and not hosts.alive():  # a run that stopped part-way leaves no half-stepped envs
+            close_shared_hosts()
     return trials_result(out, cfg, records)
 
 

@@ -72,6 +72,135 @@ def _worker(conn: Any, env_kwargs: dict[str, Any]) -> None:
         conn.close()
 
 
+def _host(conn: Any, env_kwargs: dict[str, Any], count: int) -> None:
+    """A worker process hosting `count` envs; each message steps or resets several of them at once.
+
+    Replies carry exactly what `env.reset` / `env.step` returned, so a caller that replays them
+    sees what the env would have given it in its own process.
+    """
+    envs = [make_env(**env_kwargs) for _ in range(count)]
+    try:
+        while True:
+            cmd, arg = conn.recv()
+            if cmd == "step":  # [(env, action)] -> [(obs, reward, terminated, truncated, info)]
+                conn.send([envs[i].step(action) for i, action in arg])
+            elif cmd == "reset":  # (env, seed, options) -> (obs, info)
+                i, seed, options = arg
+                conn.send(envs[i].reset(seed=seed, options=options))
+            elif cmd == "spaces":
+                conn.send((envs[0].action_space, dict(getattr(envs[0], "metadata", {}) or {})))
+            elif cmd == "close":
+                break
+    except (EOFError, BrokenPipeError, KeyboardInterrupt):
+        pass
+    finally:
+        for env in envs:
+            env.close()
+        conn.close()
+
+
+class EnvHosts:
+    """`n_envs` envs spread over `workers` spawned processes, stepped in bulk without waiting.
+
+    `step_async(env, action)` only queues; `dispatch()` sends every worker its queued steps at
+    once (they run in parallel, while the caller does other work, e.g. the policy call); `result(env)`
+    waits for that env's reply. Env `k` lives in worker `k % workers`.
+    """
+
+    def __init__(self, task: str, n_envs: int, workers: int, **env_kwargs: Any) -> None:
+        if n_envs < 1 or workers < 1:
+            raise ValueError(f"EnvHosts: need n_envs >= 1 and workers >= 1, got {n_envs}, {workers}")
+        kwargs = {"task": task, **env_kwargs}
+        self.workers = min(workers, n_envs)
+        if kwargs.get("obs") == "pixels":
+            ensure_headless_gl()  # children inherit the GL choice
+        ctx = mp.get_context("spawn")
+        self.conns: list[Any] = []
+        self.procs: list[Any] = []
+        for w in range(self.workers):
+            parent, child = ctx.Pipe()
+            count = len(range(w, n_envs, self.workers))
+            proc = ctx.Process(target=_host, args=(child, kwargs, count), daemon=True)
+            proc.start()
+            child.close()
+            self.conns.append(parent)
+            self.procs.append(proc)
+        self.n_envs = n_envs
+        self._queued: list[list[tuple[int, np.ndarray]]] = [[] for _ in range(self.workers)]
+        self._queued_envs: list[list[int]] = [[] for _ in range(self.workers)]
+        self._in_flight: list[list[list[int]]] = [[] for _ in range(self.workers)]  # envs of each sent message
+        self._replies: dict[int, Any] = {}
+        self.conns[0].send(("spaces", None))
+        self.action_space, self.metadata = self._recv(0)
+
+    def _where(self, env: int) -> tuple[int, int]:
+        return env % self.workers, env // self.workers
+
+    def _recv(self, w: int) -> Any:
+        try:
+            return self.conns[w].recv()
+        except EOFError:
+            raise RuntimeError(f"env worker {w} (pid {self.procs[w].pid}) died; exit code "
+                               f"{self.procs[w].exitcode}") from None
+
+    def reset(self, env: int, seed: int | None, options: dict[str, Any] | None) -> Any:
+        """Reset one env now (a step of it still pending is collected and dropped first)."""
+        self.result(env)
+        w, local = self._where(env)
+        self._drain(w)  # replies arrive in order: none may be outstanding before the reset's
+        self.conns[w].send(("reset", (local, seed, options)))
+        return self._recv(w)
+
+    def step_async(self, env: int, action: np.ndarray) -> None:
+        w, local = self._where(env)
+        self._queued[w].append((local, action))
+        self._queued_envs[w].append(env)
+
+    def dispatch(self) -> None:
+        """Send every worker the steps queued for it; they run while this process goes on."""
+        for w, queued in enumerate(self._queued):
+            if queued:
+                self.conns[w].send(("step", queued))
+                self._in_flight[w].append(self._queued_envs[w])
+                self._queued[w], self._queued_envs[w] = [], []
+
+    def _drain(self, w: int, until: int | None = None) -> None:
+        """Receive worker `w`'s outstanding replies in order (stop once `until`'s has arrived)."""
+        while self._in_flight[w]:
+            envs = self._in_flight[w].pop(0)
+            for e, reply in zip(envs, self._recv(w)):
+                self._replies[e] = reply
+            if until is not None and until in envs:
+                return
+
+    def result(self, env: int) -> Any | None:
+        """The reply to `env`'s last step (None if it has none pending); waits for its worker."""
+        if env in self._replies:
+            return self._replies.pop(env)
+        w, _ = self._where(env)
+        if env in self._queued_envs[w]:
+            self.dispatch()
+        if not any(env in envs for envs in self._in_flight[w]):
+            return None
+        self._drain(w, until=env)
+        return self._replies.pop(env)
+
+    def alive(self) -> bool:
+        """Every worker still runs and nothing is outstanding (safe to hand to the next run)."""
+        return (bool(self.procs) and all(p.is_alive() for p in self.procs) and not self._replies
+                and not any(self._queued) and not any(self._in_flight))
+
+    def close(self) -> None:
+        for c in self.conns:
+            with contextlib.suppress(BrokenPipeError, OSError):
+                c.send(("close", None))
+        for p in self.procs:
+            p.join(timeout=5)
+            if p.is_alive():
+                p.terminate()
+        self.conns, self.procs = [], []
+
+
 class _Local:
     """Same protocol as a worker, in this process (num_workers=0)."""
 

@@ -58,6 +58,8 @@ def _init_worker(threads: int) -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
     # Workers' own bars would interleave on the parent's terminal line; the parent shows one bar over jobs.
     os.environ["CHI0_NO_PROGRESS"] = "1"
+    # Tasks already fill the cores: jobs inside one (e.g. batched trials) must not fan out again.
+    os.environ["CHI0_TASK_WORKER"] = "1"
     torch.set_num_threads(threads)
 
 
