@@ -48,9 +48,20 @@ def _policy(seed: int):
 
 
 def _cpu_seconds() -> float:
-    """CPU time of this process and of its finished children (the env workers, joined at each run's end)."""
+    """CPU time of this process, its finished children, and the env workers still alive (kept between
+    runs by `chi0.eval.env_workers.shared_hosts`, so not yet counted as finished children; Linux /proc)."""
+    from chi0.eval import env_workers
+
     t = os.times()
-    return t.user + t.system + t.children_user + t.children_system
+    total = t.user + t.system + t.children_user + t.children_system
+    hosts = env_workers._shared["hosts"]
+    for proc in (hosts.procs if hosts is not None else []):
+        try:
+            fields = Path(f"/proc/{proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
+    return total
 
 
 def main(argv: list[str] | None = None) -> int:

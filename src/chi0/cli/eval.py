@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from chi0.cli.args import add_backend_args, backend_args, positive_int
+from chi0.cli.args import add_backend_args, backend_args, int_at_least, positive_int
 from chi0.cli.perturb import add_perturb, parse_perturb
 from chi0.deploy.buffers import BUFFERS
 from chi0.eval.compare import claim_verdict, compare_variants
@@ -84,7 +84,7 @@ def _run_sim(args: argparse.Namespace) -> int:
                             max_delta=args.max_delta, perturbations=parse_perturb(args.perturb),
                             max_steps=args.max_steps, failure_state=args.failure_state, video=args.video,
                             indicator=args.indicator, cfg_scale=args.cfg_scale,
-                            batch=1 if args.one_at_a_time else args.batch)
+                            batch=1 if args.one_at_a_time else args.batch, env_workers=args.env_workers)
     result = run_sim_trials_on(args.policy, args.out, config, workers=args.workers, **backend_args(args))
     print(result["summary"])
     return 0
@@ -151,6 +151,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     sm.add_argument("--max-steps", type=int, default=None, help="episode step limit (default: the task's)")
     sm.add_argument("--batch", type=int, default=SimTrialConfig.batch,
                     help="environments run in lockstep, one batched policy call per tick (default %(default)s)")
+    sm.add_argument("--env-workers", type=int_at_least(0), default=None, metavar="N",
+                    help="step the lockstep environments in N worker processes (0: in this process; default: "
+                         "workers only where cores are free and the run is long enough to pay; the same records)")
     sm.add_argument("--one-at-a-time", action="store_true",
                     help="run trials one after another (--batch 1): the same records, slower")
     sm.add_argument("--workers", type=positive_int, default=1,

@@ -130,8 +130,12 @@ class EnvHosts:
         self._queued_envs: list[list[int]] = [[] for _ in range(self.workers)]
         self._in_flight: list[list[list[int]]] = [[] for _ in range(self.workers)]  # envs of each sent message
         self._replies: dict[int, Any] = {}
-        self.conns[0].send(("spaces", None))
-        self.action_space, self.metadata = self._recv(0)
+        try:
+            self.conns[0].send(("spaces", None))
+            self.action_space, self.metadata = self._recv(0)
+        except BaseException:
+            self.close()  # the other workers must not wait for commands forever
+            raise
 
     def _where(self, env: int) -> tuple[int, int]:
         return env % self.workers, env // self.workers
