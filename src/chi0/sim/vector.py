@@ -72,6 +72,17 @@ def _worker(conn: Any, env_kwargs: dict[str, Any]) -> None:
         conn.close()
 
 
+def _stop_workers(conns: list[Any], procs: list[Any]) -> None:
+    """Ask every worker to close its envs and exit; terminate one that does not within 5 s."""
+    for c in conns:
+        with contextlib.suppress(BrokenPipeError, OSError):
+            c.send(("close", None))
+    for p in procs:
+        p.join(timeout=5)
+        if p.is_alive():
+            p.terminate()
+
+
 def _host(conn: Any, env_kwargs: dict[str, Any], count: int) -> None:
     """A worker process hosting `count` envs; each message steps or resets several of them at once.
 
@@ -195,13 +206,7 @@ class EnvHosts:
                 and not any(self._queued) and not any(self._in_flight))
 
     def close(self) -> None:
-        for c in self.conns:
-            with contextlib.suppress(BrokenPipeError, OSError):
-                c.send(("close", None))
-        for p in self.procs:
-            p.join(timeout=5)
-            if p.is_alive():
-                p.terminate()
+        _stop_workers(self.conns, self.procs)
         self.conns, self.procs = [], []
 
 
@@ -263,13 +268,7 @@ class SimPool:
         return len(self.conns)
 
     def close(self) -> None:
-        for c in self.conns:
-            with contextlib.suppress(BrokenPipeError, OSError):
-                c.send(("close", None))
-        for p in self.procs:
-            p.join(timeout=5)
-            if p.is_alive():
-                p.terminate()
+        _stop_workers(self.conns, self.procs)
         self.conns, self.procs = [], []
 
     def __enter__(self) -> SimPool:
