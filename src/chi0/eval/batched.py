@@ -13,10 +13,11 @@ sampling noise from its own generator seeded with the trial seed (`noise_stream(
 `reseed(seed)` gives the one-at-a-time loop). A row's chunk does not depend on which other rows
 share the call, so batched and one-at-a-time runs give the same records for the same seeds.
 
-Environments are stepped in-process, one after another: on the 2-core machines this targets,
-worker processes would compete with the batched policy call for the same cores, so they could at
-best halve the simulator's part (about 1 ms per control step); benchmarks/bench_eval.py measures
-the whole and docs/eval.md says where the time goes.
+Environments are stepped in-process, one after another, or in worker processes
+(`chi0.eval.env_workers`, `dispatch` below), where their steps overlap the policy call. Workers do
+not lower a trial's CPU cost, they spread it over free cores, so by default they are used only
+where cores are free; benchmarks/bench_eval.py measures all three runners and docs/eval.md says
+where the time goes.
 """
 
 from __future__ import annotations
