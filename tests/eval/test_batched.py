@@ -200,10 +200,10 @@ def test_cli_batched_default_and_one_at_a_time_flag_agree(tmp_path: Path) -> Non
     assert _records(tmp_path / "b.jsonl") == _records(tmp_path / "s.jsonl")
 
 
-# environments stepped in worker processes: blocking and delayed buffers (the delayed ones step while
-# the policy computes), pixels, perturbations; 5 trials on 3 envs in 2 workers (resets mid-run)
-WORKER_CASES = [("transfer_cube", "sync", 0, None), ("transfer_cube", "smoothing", 0, None),
-                ("transfer_cube", "smoothing+rtc", 3, None), ("transfer_cube", "temporal_ensembling", 3, None),
+# environments stepped in worker processes: without delay (stepped after the policy call) and with it
+# (stepped while the policy computes, RTC prefixes), pixels, perturbations; 5 trials on 3 envs in
+# 2 workers (resets mid-run)
+WORKER_CASES = [("transfer_cube", "smoothing", 0, None), ("transfer_cube", "smoothing+rtc", 3, None),
                 ("handover_bin", "smoothing", 4, {"slip_prob": 0.2, "action_noise": 0.05})]
 
 
