@@ -73,7 +73,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     sub_demo = p.add_subparsers(dest="demo_command", metavar="[media]")
     m = sub_demo.add_parser("media", help="GIFs of one success and one failure per grid variant of a finished run")
     m.add_argument("run", help="a finished chi0 demo folder (e.g. runs/demo)")
-    m.add_argument("--out", dest="media_out", required=True, help="folder for the clips and media.json")
+    m.add_argument("--out", dest="media_out", metavar="DIR", required=True, help="folder for the clips and media.json")
     m.add_argument("--kinds", default=",".join(EXAMPLE_KINDS), help="examples per variant (default %(default)s)")
     m.add_argument("--format", default="gif", choices=("gif", "mp4"))
     m.add_argument("--size", type=image_size, default=(96, 128), help="HxW frames (default 96x128)")
