@@ -1,11 +1,11 @@
 """Evidence that the operator profiles differ in quality: success, duration and retries per profile.
 
 Runs `--episodes` state-mode episodes per profile (seeds 0..N-1, the same initial states for
-every profile) through `chi0.sim.collect.run_episode`, appending one JSON line per episode to
+every profile, interleaved seed by seed) through `chi0.sim.collect.run_episode`, appending one JSON line per episode to
 `--out` (resumable: finished (task, profile, seed) rows are skipped on a rerun). Prints a
 markdown table and ONE JSON line of figures at the end.
 
-    nohup .venv/bin/python benchmarks/operator_evidence.py --task transfer_cube --episodes 100 \\
+    nohup nice -n 10 .venv/bin/python benchmarks/operator_evidence.py --task transfer_cube --episodes 100 \\
         --out runs/operators_tc.jsonl > runs/operators_tc.log 2>&1 &
 """
 
@@ -49,7 +49,8 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     done = _done(out)
-    todo = [(name, i) for name in OPERATORS for i in range(args.episodes)
+    # seed-major order: a run cut short still has (nearly) as many episodes of every profile
+    todo = [(name, i) for i in range(args.episodes) for name in OPERATORS
             if (args.task, name, i) not in done]
     with out.open("a") as fh:
         for name, i in progress(todo, desc=f"operators {args.task}", unit="episode"):

@@ -31,3 +31,24 @@ def test_rollout_parallel_matches_in_process() -> None:
 def test_expert_rollouts_in_process() -> None:
     res = expert_rollouts("transfer_cube", [0, 1], num_workers=0)
     assert [r.episode for r in res] == [0, 1] and all(r.success for r in res)
+
+
+def test_expert_rollouts_with_operators_match_sim_collect() -> None:
+    """Same operator per episode, same seeding, same time limit as `sim collect --operators`."""
+    from chi0.sim.collect import CollectConfig, run_episode
+
+    mix = "better:0.5,worse:0.5"
+    res = expert_rollouts("transfer_cube", [0, 1, 2, 3], num_workers=2, operators=mix)
+    assert [r.operator for r in res] == ["better", "worse", "better", "worse"]
+    for r in res:
+        ep = run_episode(CollectConfig(task="transfer_cube", episodes=4, operators=mix, seed=0,
+                                       extra_steps_after_success=0), r.episode)["info"]
+        assert (r.success, r.score, r.retries, r.steps) == (ep["success"], ep["score"], ep["retries"],
+                                                            round(ep["seconds"] * 50))
+        assert r.operator == ep["operator"] and r.operator_log == {k: ep[k] for k in r.operator_log}
+        assert set(r.operator_log) >= {"operator", "operator_speed", "operator_drops", "operator_pauses"}
+    worse = [r for r in res if r.operator == "worse"]
+    assert all(r.operator_log["operator_speed"] < 0.75 for r in worse)  # the worse profile's pace
+    assert expert_rollouts("transfer_cube", [0], num_workers=0)[0].operator is None
+    with pytest.raises(KeyError, match="unknown profile 'best'"):
+        expert_rollouts("transfer_cube", [0], num_workers=0, operators="best:1")

@@ -174,7 +174,9 @@ class _Episode:
 
     def step(self, action: np.ndarray, intervention: int) -> None:
         frame = _frame(self.obs, action, intervention, self.prompt, self.keys)
-        stage = int(self.info.get("stage", 0) or 0)
+        # the detector's raw reading: `_label_progress` cleans it with hindsight, which the live
+        # (debounced, hence lagging) `info["stage"]` cannot match
+        stage = int(self.info.get("stage_raw", self.info.get("stage", 0)) or 0)
         self.stages.append(stage)
         for name in STAGE_COLUMNS:
             if name in self.recorder.features:

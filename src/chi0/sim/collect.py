@@ -25,14 +25,13 @@ from chi0.sim.env import make_env
 from chi0.sim.expert import Expert, make_expert
 from chi0.sim.failures import FAILURE_STATES
 from chi0.sim.model import CONTROL_HZ
-from chi0.sim.operators import OPERATORS, Operator, assign_operators, parse_mixture
+from chi0.sim.operators import OPERATOR_TIME_FACTOR, OPERATORS, Operator, assign_operators, parse_mixture
 from chi0.sim.perturb import as_perturbations
 from chi0.sim.stages import ground_truth_stages
 from chi0.sim.tasks import NUM_STAGES, TASK_PROMPTS, get_task
 from chi0.utils import progress, write_result
 from chi0.utils.gl import ensure_headless_gl
 
-OPERATOR_TIME_FACTOR = 2
 JOINT_NAMES = [f"{side}_{j}" for side in ("left", "right") for j in
                ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper")]
 

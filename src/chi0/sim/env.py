@@ -304,8 +304,10 @@ class AlohaSimEnv(gym.Env):
 
     def _info(self) -> dict[str, Any]:
         t = self.tracker
+        # `stage` is debounced live (chi0.sim.stages.LiveStages); `stage_raw` is the detector's
+        # reading, which post-hoc labelling cleans with hindsight (no lag)
         return {"is_success": bool(self._done_success), "score": t.score, "stage": t.stage,
-                "stage_progress": float(t.stage_progress), "milestones": list(t.reached),
+                "stage_raw": t.raw_stage, "stage_progress": float(t.stage_progress), "milestones": list(t.reached),
                 "retries": t.retries, "step": self.step_count, "drops": list(t.drops)}
 
     def render_camera(self, camera: str, size: tuple[int, int] | None = None) -> np.ndarray:

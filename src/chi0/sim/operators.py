@@ -28,6 +28,9 @@ from chi0.sim.expert import Expert
 from chi0.sim.model import ARM_SIDES, CONTROL_HZ
 
 DT = 1.0 / CONTROL_HZ
+OPERATOR_TIME_FACTOR = 2
+"""Operators are slower than the expert: without an explicit limit their episodes get this many
+times the task's `max_steps` (in `sim collect` and `expert_rollouts` alike)."""
 
 
 @dataclass(frozen=True)

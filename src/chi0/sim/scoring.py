@@ -13,6 +13,7 @@ import mujoco
 import numpy as np
 
 from chi0.sim.model import ArmIndex, ObjectIndex, tcp_pose
+from chi0.sim.stages import LiveStages
 from chi0.sim.tasks import BIN_FLOOR_T, BIN_HALF, BIN_WALL_T, LIFT_MARGIN, PEG_HALF, REST_Z, TaskSpec
 
 _REST = REST_Z
@@ -217,12 +218,18 @@ def stage_of(spec: TaskSpec, f: Facts) -> int:
 
 @dataclass
 class Tracker:
-    """Sticky milestones, score, online stage progress and retry counts for one episode."""
+    """Sticky milestones, score, online stage progress and retry counts for one episode.
+
+    `raw_stage` is the scene's stage at the last update, contact flicker and all; `stage` is
+    that reading debounced live by `LiveStages` (the post-hoc label rules, applied causally).
+    """
 
     spec: TaskSpec
     reached: list[str] = field(default_factory=list)
     stage: int = 0
     steps_in_stage: int = 0
+    raw_stage: int = 0
+    live: LiveStages = field(default_factory=LiveStages)
     attempts: dict[tuple[str, str], int] = field(default_factory=dict)
     observed: set[str] = field(default_factory=set)  # milestones whose condition actually held at some step
     succeeded: bool = False  # the goal held (with its prerequisites seen) at the last update
@@ -266,11 +273,9 @@ class Tracker:
                 # return to an earlier stage in the post-hoc labels, chi0.sim.stages).
                 self.airborne.discard(obj)
                 self.drops.append(obj)
-        st = stage_of(self.spec, f)
-        if st == self.stage:
-            self.steps_in_stage += 1
-        else:
-            self.stage, self.steps_in_stage = st, 0
+        self.raw_stage = stage_of(self.spec, f)
+        self.stage = self.live.update(self.raw_stage, self.drops)
+        self.steps_in_stage = self.live.steps_in_stage
 
     def note_gripper(self, data: mujoco.MjData, arms: dict[str, ArmIndex], objects: dict[str, ObjectIndex],
                      gripper_cmd: dict[str, float]) -> None:

@@ -17,6 +17,17 @@ is known:
 
 The result is a list of `StageSegment`s covering the episode; between explained regressions
 the stages never decrease.
+
+**Live** (`LiveStages`, behind the env's `info["stage"]`): the same two rules, applied causally,
+one step at a time. A new stage is reported once the detector has read it for `min_run`
+consecutive steps (a shorter run is flicker and never shows), and a lower one only when a drop
+was seen since the reported segment began; the segment then counts from the frame its run
+started, so `info["stage_progress"]` catches up with the time already spent in it. The price of
+not seeing the future is a lag: a transition shows `min_run - 1` steps after the post-hoc label
+places it (more when flicker interrupts the new run). The first segment is provisional until
+the detector has held it `min_run` steps, so a start-of-episode blip gives way in either
+direction. Post-hoc labels are built from the raw readings (`info["stage_raw"]`), never from the
+live stage, so the lag does not reach the datasets.
 """
 
 from __future__ import annotations
@@ -111,6 +122,53 @@ def ground_truth_stages(stages: Sequence[int] | np.ndarray, drops: Sequence[tupl
     for seg in out:
         labels[seg.start:seg.end] = seg.stage
     return labels, out
+
+
+class LiveStages:
+    """The post-hoc rules (debounce, monotone unless a drop explains it) as a causal filter.
+
+    `update(raw, drops)` takes the detector's stage after a step and the objects that landed on
+    the table at that step, and returns the stage to report. See the module docstring for the
+    lag this costs.
+    """
+
+    def __init__(self, min_run: int = DEFAULT_MIN_RUN) -> None:
+        self.min_run = int(min_run)
+        self.frame = -1
+        self.stage = 0
+        self.start = 0  # first frame of the reported segment (back-dated to its raw run's start)
+        self.reason = ""  # why the reported segment went backwards ("" otherwise)
+        self.settled = False  # the first segment is provisional until its raw run lasts min_run steps
+        self._raw: int | None = None
+        self._raw_start = 0
+        self._last_drop: tuple[int, str] | None = None
+
+    @property
+    def steps_in_stage(self) -> int:
+        return self.frame - self.start
+
+    def update(self, raw: int, drops: Sequence[str] = ()) -> int:
+        self.frame += 1
+        t, raw = self.frame, int(raw)
+        if drops:
+            self._last_drop = (t, str(drops[0]))
+        if raw != self._raw:
+            self._raw, self._raw_start = raw, t
+        if t == 0:
+            self.stage, self.start = raw, 0
+        run = t - self._raw_start + 1
+        if raw == self.stage:
+            self.settled = self.settled or run >= self.min_run
+        elif run >= self.min_run:
+            if raw > self.stage or not self.settled:
+                self._enter(raw, "")
+            elif self._last_drop is not None and self._last_drop[0] >= self.start:
+                dt, obj = self._last_drop
+                self._enter(raw, f"{obj} dropped at frame {dt}")
+        return self.stage
+
+    def _enter(self, stage: int, reason: str) -> None:
+        self.stage, self.start, self.reason, self.settled = stage, self._raw_start, reason, True
 
 
 def check_segments(segments: Sequence[StageSegment], length: int) -> None:

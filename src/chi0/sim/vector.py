@@ -10,14 +10,15 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from chi0.sim.env import make_env
-from chi0.sim.expert import make_expert
+from chi0.sim.env import AlohaSimEnv, make_env
+from chi0.sim.expert import Expert, make_expert
+from chi0.sim.operators import OPERATOR_TIME_FACTOR, Operator, assign_operators, parse_mixture
 from chi0.sim.tasks import TASK_PROMPTS, get_task
 from chi0.utils.gl import ensure_headless_gl
 
@@ -34,35 +35,42 @@ class EpisodeResult:
     steps: int
     milestones: list[str] = field(default_factory=list)
     failure_state: str | None = None
+    operator: str | None = None  # the operator profile that drove the expert (None: the flawless expert)
+    operator_log: dict[str, Any] = field(default_factory=dict)  # what it did: speed, pauses, drops, ...
 
     def to_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
 
 
+def _expert_episode(env: AlohaSimEnv, seed: int, options: dict[str, Any] | None,
+                    operator: str | None) -> tuple[dict[str, Any], int, dict[str, Any]]:
+    """One whole episode of the expert (driven by `operator`, if any, as `sim collect` does):
+    (last info, steps, the operator's log)."""
+    env.reset(seed=seed, options=options)
+    actor: Expert | Operator = make_expert(env)
+    if operator is not None:
+        actor = Operator(actor, operator, seed=seed)
+    steps = 0
+    while True:
+        _, _, term, trunc, info = env.step(actor.act())
+        steps += 1
+        if term or trunc:
+            break
+    return info, steps, actor.log.to_info() if isinstance(actor, Operator) else {}
+
+
 def _worker(conn: Any, env_kwargs: dict[str, Any]) -> None:
     env = make_env(**env_kwargs)
-    expert = None
     try:
         while True:
             cmd, arg = conn.recv()
             if cmd == "reset":
                 seed, options = arg
-                obs, info = env.reset(seed=seed, options=options)
-                expert = None
-                conn.send((obs, info))
+                conn.send(env.reset(seed=seed, options=options))
             elif cmd == "step":
                 conn.send(env.step(arg))
             elif cmd == "expert_episode":
-                seed, options = arg
-                env.reset(seed=seed, options=options)
-                expert = make_expert(env)
-                steps = 0
-                while True:
-                    _, _, term, trunc, info = env.step(expert.act())
-                    steps += 1
-                    if term or trunc:
-                        break
-                conn.send((info, steps))
+                conn.send(_expert_episode(env, *arg))
             elif cmd == "close":
                 break
     except (EOFError, BrokenPipeError, KeyboardInterrupt):
@@ -86,15 +94,7 @@ class _Local:
         elif cmd == "step":
             self._reply = self.env.step(arg)
         elif cmd == "expert_episode":
-            self.env.reset(seed=arg[0], options=arg[1])
-            ex = make_expert(self.env)
-            steps = 0
-            while True:
-                _, _, term, trunc, info = self.env.step(ex.act())
-                steps += 1
-                if term or trunc:
-                    break
-            self._reply = (info, steps)
+            self._reply = _expert_episode(self.env, *arg)
         elif cmd == "close":
             self.env.close()
 
@@ -214,10 +214,21 @@ def rollout(task: str, act_fn: ActFn, seeds: Sequence[int], *, num_workers: int 
 
 
 def expert_rollouts(task: str, seeds: Sequence[int], *, num_workers: int = 2,
-                    failure_state: str | Sequence[str] | None = None, **env_kwargs: Any) -> list[EpisodeResult]:
-    """The scripted expert on each seed, episodes simulated entirely inside the workers."""
+                    failure_state: str | Sequence[str] | None = None,
+                    operators: str | Mapping[str, float] | None = None, **env_kwargs: Any) -> list[EpisodeResult]:
+    """The scripted expert on each seed, episodes simulated entirely inside the workers.
+
+    `operators` ("better:0.3,okay:0.4,worse:0.3", as `chi0 sim collect --operators`): each episode is
+    driven by an operator profile, assigned over the seeds in the mixture's proportions and seeded
+    by the episode seed, exactly as collection assigns them; without an explicit `max_steps` the
+    episodes get `OPERATOR_TIME_FACTOR` times the task's limit (operators are slower).
+    """
     seeds = [int(s) for s in seeds]
     failures = _failures(failure_state, len(seeds))
+    mixture = parse_mixture(operators)
+    profiles: list[str | None] = list(assign_operators(mixture, len(seeds))) if mixture else [None] * len(seeds)
+    if mixture and env_kwargs.get("max_steps") is None:
+        env_kwargs["max_steps"] = OPERATOR_TIME_FACTOR * get_task(task).max_steps
     results: list[EpisodeResult | None] = [None] * len(seeds)
     with SimPool(task, num_workers, **env_kwargs) as pool:
         queue = list(range(len(seeds)))
@@ -226,17 +237,18 @@ def expert_rollouts(task: str, seeds: Sequence[int], *, num_workers: int = 2,
             for slot in range(pool.size):
                 if slot not in busy and queue:
                     ep = queue.pop(0)
-                    pool.conns[slot].send(("expert_episode", (seeds[ep], _options(failures[ep]))))
+                    pool.conns[slot].send(("expert_episode", (seeds[ep], _options(failures[ep]), profiles[ep])))
                     busy[slot] = ep
             if num_workers <= 0:
                 ready = list(busy)
             else:
                 ready = [s for s in busy if pool.conns[s].poll(0.01)]
             for slot in ready:
-                info, steps = pool.conns[slot].recv()
+                info, steps, log = pool.conns[slot].recv()
                 ep = busy.pop(slot)
                 results[ep] = EpisodeResult(ep, seeds[ep], bool(info["is_success"]), int(info["score"]),
-                                            int(info["retries"]), steps, list(info["milestones"]), failures[ep])
+                                            int(info["retries"]), steps, list(info["milestones"]), failures[ep],
+                                            profiles[ep], log)
     return [r for r in results if r is not None]
 
 
