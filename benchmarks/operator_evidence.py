@@ -3,7 +3,9 @@
 Runs `--episodes` state-mode episodes per profile (seeds 0..N-1, the same initial states for
 every profile, interleaved seed by seed) through `chi0.sim.collect.run_episode`, appending one JSON line per episode to
 `--out` (resumable: finished (task, profile, seed) rows are skipped on a rerun). Prints a
-markdown table and ONE JSON line of figures at the end.
+markdown table and ONE JSON line of figures at the end: `ordered` (success better > okay > worse,
+episode seconds and retries the other way) and `separated` (each step in success rate larger than
+twice its standard error).
 
     nohup nice -n 10 .venv/bin/python benchmarks/operator_evidence.py --task transfer_cube --episodes 100 \\
         --out runs/operators_tc.jsonl > runs/operators_tc.log 2>&1 &
@@ -32,6 +34,10 @@ def _done(path: Path) -> set[tuple[str, str, int]]:
             continue  # a line cut by an interrupted run: redone
         out.add((row["task"], row["operator"], int(row["seed"])))
     return out
+
+
+def _se(x: np.ndarray) -> float:
+    return float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else 0.0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -67,25 +73,32 @@ def main(argv: list[str] | None = None) -> int:
     rows = [json.loads(line) for line in out.read_text().splitlines() if line.strip()]
     rows = [r for r in rows if r["task"] == args.task and r["seed"] < args.episodes]
     table = {}
-    print(f"| {args.task} profile | episodes | success | seconds (mean ± SE) | retries | drops |")
-    print("|---|---|---|---|---|---|")
+    print(f"| {args.task} profile | episodes | success | seconds (mean ± SE) | seconds, successes | retries | drops |")
+    print("|---|---|---|---|---|---|---|")
     for name in OPERATORS:
         sel = [r for r in rows if r["operator"] == name]
         if not sel:
             continue
         sr = np.array([r["success"] for r in sel], dtype=float)
         sec = np.array([r["seconds"] for r in sel])
+        won = sec[sr > 0]
         ret = np.array([r["retries"] for r in sel], dtype=float)
         drops = np.array([r["drops"] for r in sel], dtype=float)
-        se = lambda x: float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else 0.0  # noqa: E731
-        table[name] = {"episodes": len(sel), "success_rate": float(sr.mean()), "success_se": se(sr),
-                       "seconds": float(sec.mean()), "seconds_se": se(sec), "retries": float(ret.mean()),
-                       "retries_se": se(ret), "drops": float(drops.mean())}
-        print(f"| {name} | {len(sel)} | {100 * sr.mean():.0f} ± {100 * se(sr):.0f} % | {sec.mean():.1f} ± "
-              f"{se(sec):.1f} | {ret.mean():.2f} ± {se(ret):.2f} | {drops.mean():.2f} |")
-    ordered = all(table[a]["success_rate"] >= table[b]["success_rate"] and table[a]["seconds"] < table[b]["seconds"]
-                  for a, b in itertools.pairwise(OPERATORS) if a in table and b in table)
-    print(json.dumps({"task": args.task, "obs": "state", "operators": table, "ordered": ordered}))
+        table[name] = {"episodes": len(sel), "success_rate": float(sr.mean()), "success_se": _se(sr),
+                       "seconds": float(sec.mean()), "seconds_se": _se(sec),
+                       "success_seconds": float(won.mean()) if len(won) else None, "success_seconds_se": _se(won),
+                       "retries": float(ret.mean()), "retries_se": _se(ret), "drops": float(drops.mean())}
+        won_text = f"{won.mean():.1f} ± {_se(won):.1f}" if len(won) else "–"
+        print(f"| {name} | {len(sel)} | {100 * sr.mean():.0f} ± {100 * _se(sr):.0f} % | {sec.mean():.1f} ± "
+              f"{_se(sec):.1f} | {won_text} | {ret.mean():.2f} ± {_se(ret):.2f} | {drops.mean():.2f} |")
+    pairs = [(table[a], table[b]) for a, b in itertools.pairwise(OPERATORS) if a in table and b in table]
+    ordered = all(a["success_rate"] > b["success_rate"] and a["seconds"] < b["seconds"] and a["retries"] < b["retries"]
+                  for a, b in pairs)
+    # "clearly": each step down in success rate exceeds twice its standard error
+    separated = all(a["success_rate"] - b["success_rate"] > 2 * np.hypot(a["success_se"], b["success_se"])
+                    for a, b in pairs)
+    print(json.dumps({"task": args.task, "obs": "state", "operators": table, "ordered": ordered,
+                      "separated": separated}))
     return 0
 
 
