@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from chi0.sim.collect import CollectConfig, run_episode
-from chi0.sim.stages import StageSegment, check_segments, debounce, ground_truth_stages
+from chi0.sim.stages import StageSegment, check_labels, check_segments, debounce, ground_truth_stages
 
 
 def test_one_frame_flicker_is_absorbed() -> None:
@@ -42,16 +42,19 @@ def test_check_segments_rejects_gaps_and_unexplained_regressions() -> None:
 
 
 def _assert_labels_clean(ep: dict) -> None:
-    stages = ep["stage_index"]
-    segs = [StageSegment(**d) for d in ep["info"]["stage_segments"]]
-    check_segments(segs, len(stages))
-    for seg in segs:
-        assert np.all(stages[seg.start:seg.end] == seg.stage)
-        assert seg.reason or seg.start == 0 or seg.length >= 5
-    # progress falls only at explained regressions
-    falls = np.flatnonzero(np.diff(ep["stage_progress_gt"]) < 0) + 1
-    starts = {s.start for s in segs if s.reason}
-    assert set(falls.tolist()) <= starts
+    check_labels(ep["stage_index"], [StageSegment(**d) for d in ep["info"]["stage_segments"]],
+                 ep["stage_progress_gt"])
+
+
+def test_check_labels_rejects_flicker_and_unexplained_progress_falls() -> None:
+    segs = [StageSegment(0, 0, 10), StageSegment(1, 10, 12), StageSegment(2, 12, 30)]
+    with pytest.raises(ValueError, match="shorter than 5"):
+        check_labels(np.repeat([0, 1, 2], [10, 2, 18]), segs, np.linspace(0, 1, 30))
+    segs = [StageSegment(0, 0, 10), StageSegment(1, 10, 30)]
+    progress = np.r_[np.linspace(0, 0.5, 10), np.linspace(0.5, 1, 20)]
+    progress[20] = 0.1
+    with pytest.raises(ValueError, match=r"falls at frames \[20\]"):
+        check_labels(np.repeat([0, 1], [10, 20]), segs, progress)
 
 
 def test_transfer_cube_seed_5_has_no_flicker() -> None:
@@ -71,7 +74,8 @@ def test_a_real_drop_is_recorded_as_a_regression_with_its_reason() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.evidence  # ≈ 25 min for the six tasks on one quiet core: `pytest -m evidence tests/sim/test_stages.py`
+@pytest.mark.evidence  # `pytest -m evidence --timeout=0 tests/sim/test_stages.py`; per-seed figures, resumable:
+# benchmarks/stage_labels_evidence.py (the same protocol and checks)
 @pytest.mark.parametrize("task", ["transfer_cube", "insertion", "handover_bin", "transfer_cube_mirrored",
                                   "insertion_mirrored", "handover_bin_mirrored"])
 def test_stage_labels_clean_over_200_seeds(task: str) -> None:

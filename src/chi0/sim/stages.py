@@ -185,3 +185,21 @@ def check_segments(segments: Sequence[StageSegment], length: int) -> None:
         pos, prev = seg.end, seg
     if pos != length:
         raise ValueError(f"stage segments end at frame {pos}, the episode has {length}")
+
+
+def check_labels(stage_index: np.ndarray, segments: Sequence[StageSegment], stage_progress_gt: np.ndarray,
+                 min_run: int = DEFAULT_MIN_RUN) -> None:
+    """Raise ValueError unless an episode's labels are clean: `segments` tile it (`check_segments`),
+    `stage_index` follows them, only the first or an explained segment is shorter than `min_run`,
+    and `stage_progress_gt` falls only where an explained regression starts."""
+    stage_index = np.asarray(stage_index).reshape(-1)
+    check_segments(segments, len(stage_index))
+    for seg in segments:
+        if np.any(stage_index[seg.start:seg.end] != seg.stage):
+            raise ValueError(f"stage labels: stage_index differs from {seg}")
+        if not seg.reason and seg.start != 0 and seg.length < min_run:
+            raise ValueError(f"stage labels: {seg} is shorter than {min_run} frames (flicker)")
+    falls = set((np.flatnonzero(np.diff(np.asarray(stage_progress_gt).reshape(-1)) < 0) + 1).tolist())
+    unexplained = sorted(falls - {seg.start for seg in segments if seg.reason})
+    if unexplained:
+        raise ValueError(f"stage labels: stage_progress_gt falls at frames {unexplained} without a regression")
