@@ -74,8 +74,9 @@ def test_a_real_drop_is_recorded_as_a_regression_with_its_reason() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.evidence  # `pytest -m evidence --timeout=0 tests/sim/test_stages.py`; per-seed figures, resumable:
+@pytest.mark.evidence  # `pytest -m evidence tests/sim/test_stages.py`; per-seed figures, resumable:
 # benchmarks/stage_labels_evidence.py (the same protocol and checks)
+@pytest.mark.timeout(3600)  # a handover_bin task took 29 min on the shared machine (the suite's default is 600 s)
 @pytest.mark.parametrize("task", ["transfer_cube", "insertion", "handover_bin", "transfer_cube_mirrored",
                                   "insertion_mirrored", "handover_bin_mirrored"])
 def test_stage_labels_clean_over_200_seeds(task: str) -> None:
