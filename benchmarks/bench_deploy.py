@@ -7,20 +7,19 @@
    `chi0 serve` subprocess — against the same loop with no inference, without and with another
    process keeping one core busy (`--load`) — target p99 ≤ 1 ms without real-time priority.
 3. Server round trip for the reference observation (14-d state + three 224×224 images) against a
-   bare websocket echo server replying with bytes of the same size.
+   bare websocket echo server replying with bytes of the same size, rounds interleaved — target ≤ 1.2×.
 
 Usage: .venv/bin/python benchmarks/bench_deploy.py [--quick] [--load both|on|off] [--realtime] [--only-jitter]
+       .venv/bin/python benchmarks/bench_deploy.py --only-roundtrip [--rounds-roundtrip 7]
 """
 
 from __future__ import annotations
 
 import argparse
-import asyncio
 import contextlib
 import json
 import statistics
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -37,7 +36,6 @@ from chi0.deploy import (
 )
 from chi0.deploy.client import WebsocketPolicy
 from chi0.deploy.codec import packb
-from chi0.deploy.server import PolicyServer, ServerConfig
 
 H, A, K = 50, 14, 8
 
@@ -177,9 +175,11 @@ def bench_jitter(policy, ckpt: Path, ticks: int, load: str, realtime: bool, roun
             for name, _, _ in modes:
                 dt = np.concatenate(periods[name])
                 jit = np.abs(dt - period) * 1000
+                per_round = [float(np.percentile(np.abs(d - period) * 1000, 99)) for d in periods[name]]
                 out[f"jitter_{name}{suffix}"] = {
                     "jitter_p50_ms": float(np.percentile(jit, 50)), "jitter_p99_ms": float(np.percentile(jit, 99)),
-                    "jitter_max_ms": float(jit.max()), "rate_hz": float(1.0 / dt.mean()), **extra[name]}
+                    "jitter_max_ms": float(jit.max()), "rate_hz": float(1.0 / dt.mean()),
+                    "jitter_p99_ms_per_round": per_round, **extra[name]}
     finally:
         client.close()
         child.close()
@@ -189,66 +189,89 @@ def bench_jitter(policy, ckpt: Path, ticks: int, load: str, realtime: bool, roun
     return out
 
 
-def bench_roundtrip(reps: int) -> dict:
-    from websockets.asyncio.server import serve
-    from websockets.sync.client import connect
+ROUNDTRIP_SERVERS = """
+import asyncio, sys, threading
+import numpy as np
+from websockets.asyncio.server import serve
+from chi0.deploy import ReplayPolicy
+from chi0.deploy.server import PolicyServer, ServerConfig
+chunk = np.random.default_rng(0).standard_normal((1, 50, 14)).astype(np.float32)
+echo_reply = b"\\x00" * int(sys.argv[1])
 
-    from chi0.deploy import ReplayPolicy
+async def echo(ws):
+    await ws.send(b"meta")
+    async for _ in ws:
+        await ws.send(echo_reply)
+
+async def main():
+    server = await serve(echo, "127.0.0.1", 0, compression=None, max_size=None)
+    policy = PolicyServer(ReplayPolicy(chunk), ServerConfig(port=0)).start()
+    print(next(iter(server.sockets)).getsockname()[1], policy.port, flush=True)
+    await asyncio.get_running_loop().run_in_executor(None, sys.stdin.read)  # until the parent closes stdin
+
+asyncio.run(main())
+"""
+
+
+def bench_roundtrip(reps: int, rounds: int = 7) -> dict:
+    """Median round trip of the reference observation through `PolicyServer` (a `ReplayPolicy`, so
+    the figure is the server's own cost) against a bare websocket echo answering bytes of the reply's
+    size. Both servers run in one child process (as `chi0 serve` runs in its own: the client's threads
+    never contend for the servers' GIL) and stay up; `rounds` rounds alternate between them (which
+    goes first alternates too), so a burst of someone else's load hits both alike. The figure is the
+    median of the per-round ratios, with their spread."""
+    import subprocess
+    import sys
+
+    from websockets.sync.client import connect
 
     rng = np.random.default_rng(0)
     obs = {"observation.state": rng.standard_normal(A).astype(np.float32), "task": "fold the towel"}
     for cam in ("top_head", "hand_left", "hand_right"):
         obs[f"observation.images.{cam}"] = rng.integers(0, 255, (224, 224, 3), dtype=np.uint8)
-    chunk = rng.standard_normal((1, H, A)).astype(np.float32)
+    chunk = rng.standard_normal((H, A)).astype(np.float32)
     request = packb(obs)
-    reply_size = len(packb({"actions": chunk[0], "server_timing": {"infer_ms": 0.01, "prev_total_ms": 0.01}}))
-    echo_reply = b"\x00" * reply_size
+    reply_size = len(packb({"actions": chunk, "server_timing": {"infer_ms": 0.01, "prev_total_ms": 0.01}}))
+    servers = subprocess.Popen([sys.executable, "-c", ROUNDTRIP_SERVERS, str(reply_size)], stdin=subprocess.PIPE,
+                               stdout=subprocess.PIPE, text=True)
 
-    async def echo(ws):
-        await ws.send(b"meta")
-        async for _ in ws:
-            await ws.send(echo_reply)
-
-    loop = asyncio.new_event_loop()
-    holder: dict = {}
-
-    def run_echo():
-        async def main():
-            holder["server"] = await serve(echo, "127.0.0.1", 0, compression=None, max_size=None)
-            holder["ready"].set()
-            await holder["server"].wait_closed()
-        loop.run_until_complete(main())
-
-    holder["ready"] = threading.Event()
-    th = threading.Thread(target=run_echo, daemon=True)
-    th.start()
-    holder["ready"].wait(10)
-    port = next(iter(holder["server"].sockets)).getsockname()[1]
-
-    def time_rt(url: str) -> float:
-        with connect(url, compression=None, max_size=None) as ws:
+    def time_rt(ws) -> float:
+        ts = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            ws.send(request)
             ws.recv()
-            for _ in range(5):
-                ws.send(request)
-                ws.recv()
-            ts = []
-            for _ in range(reps):
-                t0 = time.perf_counter()
-                ws.send(request)
-                ws.recv()
-                ts.append(time.perf_counter() - t0)
+            ts.append(time.perf_counter() - t0)
         return 1000 * statistics.median(ts)
 
-    echo_ms = time_rt(f"ws://127.0.0.1:{port}")
-    loop.call_soon_threadsafe(holder["server"].close)
-    th.join(5)
-    server = PolicyServer(ReplayPolicy(chunk), ServerConfig(port=0)).start()
+    echo_ms: list[float] = []
+    chi0_ms: list[float] = []
     try:
-        chi0_ms = time_rt(server.url)
+        echo_port, chi0_port = servers.stdout.readline().split()
+        with connect(f"ws://127.0.0.1:{echo_port}", compression=None, max_size=None) as e_ws, \
+                connect(f"ws://127.0.0.1:{chi0_port}", compression=None, max_size=None) as c_ws:
+            for ws in (e_ws, c_ws):
+                ws.recv()
+                for _ in range(20):  # warm-up (the server also learns that the replay policy is fast)
+                    ws.send(request)
+                    ws.recv()
+            for r in range(rounds):
+                pair = [(e_ws, echo_ms), (c_ws, chi0_ms)]
+                for ws, out in pair if r % 2 == 0 else pair[::-1]:
+                    out.append(time_rt(ws))
     finally:
-        server.stop()
-    return {"request_bytes": len(request), "roundtrip_echo_ms": echo_ms, "roundtrip_chi0_ms": chi0_ms,
-            "server_overhead_ms": chi0_ms - echo_ms, "server_vs_echo_ratio": chi0_ms / echo_ms}
+        servers.stdin.close()
+        try:
+            servers.wait(10)
+        except subprocess.TimeoutExpired:
+            servers.kill()
+    ratios = [c / e for c, e in zip(chi0_ms, echo_ms)]
+    echo_med, chi0_med = statistics.median(echo_ms), statistics.median(chi0_ms)
+    return {"request_bytes": len(request), "roundtrip_rounds": rounds, "roundtrip_reps_per_round": reps,
+            "roundtrip_echo_ms": echo_med, "roundtrip_chi0_ms": chi0_med,
+            "server_overhead_ms": chi0_med - echo_med, "server_vs_echo_ratio": statistics.median(ratios),
+            "server_vs_echo_ratio_min": min(ratios), "server_vs_echo_ratio_max": max(ratios),
+            "server_vs_echo_ratios": [round(x, 3) for x in ratios]}
 
 
 def main() -> None:
@@ -258,9 +281,16 @@ def main() -> None:
                     help="jitter runs with another process keeping one core busy: both (default), on, off")
     ap.add_argument("--realtime", action="store_true", help="also run in-process and serve at SCHED_FIFO 10")
     ap.add_argument("--only-jitter", action="store_true", help="skip the integrate and round-trip figures")
+    ap.add_argument("--only-roundtrip", action="store_true", help="only the server round-trip figures")
     ap.add_argument("--rounds", type=int, default=1, help="jitter: interleaved rounds per mode, periods pooled")
+    ap.add_argument("--rounds-roundtrip", type=int, default=7,
+                    help="round trip: interleaved rounds of server and echo; the ratio is the median of theirs")
     args = ap.parse_args()
     figures: dict = {"bench": "deploy"}
+    if args.only_roundtrip:
+        figures.update(bench_roundtrip(20 if args.quick else 200, 3 if args.quick else args.rounds_roundtrip))
+        print(json.dumps(figures))
+        return
     if not args.only_jitter:
         figures.update(bench_integrate(300 if args.quick else 3000))
     with tempfile.TemporaryDirectory() as tmp:
@@ -268,7 +298,7 @@ def main() -> None:
         figures.update(bench_jitter(policy, Path(tmp) / "ckpt", 200 if args.quick else 1000, args.load,
                                     args.realtime, args.rounds))
     if not args.only_jitter:
-        figures.update(bench_roundtrip(20 if args.quick else 200))
+        figures.update(bench_roundtrip(20 if args.quick else 200, 3 if args.quick else args.rounds_roundtrip))
     print(json.dumps(figures))
 
 

@@ -50,8 +50,7 @@ class RecipeConfig:
     train_steps: int = 600
     batch_size: int = 64
     n_subsets: int = 4
-    merge_strategies: tuple[str, ...] = ("average", "inverse_loss", "gradient_descent",
-                                         "adaptive_gradient_descent", "greedy", "greedy_soup")
+    merge_strategies: tuple[str, ...] = ("average", "inverse_loss", "gradient_descent", "greedy", "greedy_soup")
     merge_val_batches: int = 4
     gd_iterations: int = 20
     estimator_steps: int = 600
@@ -62,7 +61,7 @@ class RecipeConfig:
     trials: int = 50
     latency: int = 8
     request_every: int = 10  # a chunk request every 10 ticks: 5 Hz inference at 50 Hz control
-    buffer_delays: tuple[int, ...] = (0, 8)  # no delay, and the recipe's injected one
+    buffer_delays: tuple[int, ...] = (8,)  # the recipe's injected delay (claim 6)
     buffer_trials: int = 50
     slip_prob: float = 0.01
     action_noise: float = 0.0
@@ -95,12 +94,14 @@ class RecipeConfig:
 
         handover_bin (three cubes, six stages, ≥ 20 s expert episodes) demonstrated by a mix of
         better / okay / worse operators; three training seeds; 200 paired trials per model per
-        seed under slips and the 8-step inference delay. Sized for about 4 hours on 2 CPU cores.
+        seed under slips and the 8-step inference delay, each trial capped at 25 s (the expert takes
+        20 s; a pilot policy that failed at 30 s failed identically at 60 s: stuck, not slow).
+        Sized for about 4 hours on 2 CPU cores.
         """
-        base = dict(task="handover_bin", seeds=(0, 1, 2), demo_episodes=60, pretrain_episodes=40,
+        base = dict(task="handover_bin", seeds=(0, 1, 2), demo_episodes=80, pretrain_episodes=40,
                     pretrain_steps=2000, train_steps=1500, heuristic_episodes=16, standard_episodes=8,
                     estimator_steps=1000, trials=200, buffer_trials=200, buffer_delays=(8,), latency=8,
-                    slip_prob=0.01, trial_shard=50,
+                    slip_prob=0.01, trial_shard=50, max_steps=1250,
                     merge_strategies=("average", "inverse_loss", "gradient_descent", "greedy"))
         base.update(overrides)
         return cls(**base).validate()
