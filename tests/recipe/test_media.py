@@ -77,3 +77,20 @@ def test_not_a_run_folder_is_a_clear_error(tmp_path: Path) -> None:
         grid_examples(tmp_path)
     with pytest.raises(ValueError, match="per_variant"):
         grid_examples(tmp_path, ("best",))
+
+
+def test_published_page_embeds_every_rendered_clip(media, quick_run, tmp_path: Path) -> None:
+    from chi0.cli.main import main
+
+    media_dir, payload = media
+    page = tmp_path / "docs" / "results.md"
+    assert main(["demo", "publish", str(quick_run[0]), "--out", str(page), "--command", "chi0 demo --quick",
+                 "--media", str(media_dir)]) == 0
+    text = page.read_text()
+    rendered = [ex for ex in payload["examples"] if ex["path"]]
+    assert rendered
+    for ex in rendered:
+        link = f"{page.stem}/{Path(ex['path']).name}"
+        assert f"]({link})" in text and (page.parent / link).is_file()
+    missing = [ex for ex in payload["examples"] if not ex["path"]]
+    assert text.count("— (no such trial)") == len(missing)

@@ -5,11 +5,14 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+from pathlib import Path
 
 from chi0.cli.args import add_backend_args, backend_args, image_size, positive_int
 from chi0.recipe.config import PROFILES, RecipeConfig, profile_config
 from chi0.recipe.demo import run_demo
 from chi0.recipe.media import EXAMPLE_KINDS, render_examples
+from chi0.recipe.publish import publish_results
+from chi0.utils import read_json, summary_line
 
 _SCALE_FLAGS = ("task", "obs", "seed", "operators", "demo_episodes", "heuristic_episodes", "standard_episodes", "train_steps",
                 "batch_size", "estimator_steps", "trials", "latency", "buffer_trials", "slip_prob", "workers")
@@ -45,6 +48,14 @@ def _media(args: argparse.Namespace) -> int:
     return 0
 
 
+def _publish(args: argparse.Namespace) -> int:
+    media = read_json(Path(args.media) / "media.json") if args.media else None
+    notes = Path(args.notes).read_text() if args.notes else None
+    page = publish_results(args.run, args.page, command=args.command, media=media, notes=notes)
+    print(summary_line("demo publish", run=args.run, page=str(page), media=bool(media)))
+    return 0
+
+
 def parse_seeds(text: str) -> tuple[int, ...]:
     """`--seeds 0,1,2` -> (0, 1, 2); anything else fails naming the flag (duplicates: RecipeConfig)."""
     try:
@@ -70,7 +81,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                        help=f"default {getattr(defaults, name)!r}" + (f" ({field.metadata['help']})"
                                                                        if "help" in field.metadata else ""))
     p.set_defaults(handler=_run)
-    sub_demo = p.add_subparsers(dest="demo_command", metavar="[media]")
+    sub_demo = p.add_subparsers(dest="demo_command", metavar="[media|publish]")
     m = sub_demo.add_parser("media", help="GIFs of one success and one failure per grid variant of a finished run")
     m.add_argument("run", help="a finished chi0 demo folder (e.g. runs/demo)")
     m.add_argument("--out", dest="media_out", metavar="DIR", required=True, help="folder for the clips and media.json")
@@ -79,3 +90,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--size", type=image_size, default=(96, 128), help="HxW frames (default 96x128)")
     m.add_argument("--every", type=positive_int, default=4, help="film every N-th control tick (default 4)")
     m.set_defaults(handler=_media)
+    pub = sub_demo.add_parser("publish", help="a committable results page from a finished run (figures beside it)")
+    pub.add_argument("run", help="a finished chi0 demo folder (e.g. runs/demo-paper)")
+    pub.add_argument("--out", dest="page", required=True, metavar="PAGE.md", help="the page to write (docs/results.md)")
+    pub.add_argument("--command", required=True, help="the exact command that made the run, quoted on the page")
+    pub.add_argument("--media", default=None, metavar="DIR", help="a `chi0 demo media` folder to embed")
+    pub.add_argument("--notes", default=None, metavar="FILE.md", help="hand-written analysis to put above the tables")
+    pub.set_defaults(handler=_publish)

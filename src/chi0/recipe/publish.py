@@ -38,21 +38,28 @@ def _verdict_lines(claims: list[dict[str, Any]]) -> list[str]:
 
 
 def _media_lines(media: dict[str, Any], page_dir: Path, media_dir: Path) -> list[str]:
+    """A variant × (success, failure) table of the clips in `media` (`chi0.recipe.media` payload)."""
+    by_variant: dict[str, dict[str, dict[str, Any]]] = {}
+    for ex in media.get("examples", []):
+        by_variant.setdefault(ex["variant"], {})[ex["kind"]] = ex
+    kinds = list(dict.fromkeys(ex["kind"] for ex in media.get("examples", [])))
     lines = ["## What the trials look like", "",
-             "One success and one failure per grid variant, re-run from the seeded trials.", "",
-             "| variant | success | failure |", "|---|---|---|"]
-    for variant, examples in media.items():
+             f"Per grid variant, the lowest-seed trial of each kind, re-run from its seed with a camera on "
+             f"({'; '.join(kinds)}).", "",
+             "| variant | " + " | ".join(kinds) + " |", "|---|" + "---|" * len(kinds)]
+    for variant, examples in by_variant.items():
         cells = []
-        for kind in ("success", "failure"):
-            ex = examples.get(kind) if isinstance(examples, dict) else None
+        for kind in kinds:
+            ex = examples.get(kind)
             if not ex or not ex.get("path"):
-                cells.append("— (none in this run)")
+                cells.append("— (no such trial)")
                 continue
             src = Path(ex["path"])
-            dst = media_dir / f"{variant.replace('/', '_').replace('+', '_')}_{kind}{src.suffix}"
+            dst = media_dir / src.name
             if src.resolve() != dst.resolve():
                 shutil.copyfile(src, dst)
-            cells.append(f"![{variant} {kind}]({os.path.relpath(dst, page_dir)}) seed {ex.get('seed')}")
+            note = "" if ex.get("matches") in (True, None) else " (re-run differs from its record)"
+            cells.append(f"![{variant} {kind}]({os.path.relpath(dst, page_dir)}) seed {ex.get('seed')}{note}")
         lines.append(f"| {variant} | " + " | ".join(cells) + " |")
     return [*lines, ""]
 
@@ -61,8 +68,9 @@ def publish_results(run_dir: str | os.PathLike[str], page: str | os.PathLike[str
                     media: dict[str, Any] | None = None, notes: str | None = None) -> Path:
     """Write `page` from the finished run in `run_dir`; figures go to `<page stem>/` beside it.
 
-    `command`: the exact command that made the run. `media`: {variant: {"success"|"failure": {"path",
-    "seed"}}} (e.g. from `chi0.recipe.media`). `notes`: hand-written analysis kept above the tables.
+    `command`: the exact command that made the run. `media`: the payload of
+    `chi0.recipe.media.render_examples` (its `media.json`). `notes`: hand-written analysis, kept
+    above the tables.
     """
     run_dir, page = Path(run_dir), Path(page)
     report_md, report_json = run_dir / "report.md", run_dir / "report.json"
