@@ -55,6 +55,11 @@ def _train_overrides(cfg: RecipeConfig, base: str | None, steps: int | None = No
             "init_checkpoint": base}
 
 
+def _collect_backend(cfg: RecipeConfig) -> dict[str, Any]:
+    """Demo collections run where the recipe's other fan-out runs (records do not depend on it)."""
+    return {"backend": cfg.backend, "address": cfg.address}
+
+
 def _train_config(cfg: RecipeConfig, base: str | None) -> Any:
     return TrainConfig(**_train_overrides(cfg, base))
 
@@ -127,7 +132,8 @@ def step_pretrain(cfg: RecipeConfig):
         data = folder / "pretrain_demos"
         if not (data / "meta" / "info.json").is_file():
             sim_collect.collect(data, sim_collect.CollectConfig(task=related, episodes=cfg.pretrain_episodes, obs=cfg.obs,
-                                        seed=cfg.seed + 50_000, workers=cfg.workers, overwrite=True))
+                                        seed=cfg.seed + 50_000, workers=cfg.workers, overwrite=True,
+                                        **_collect_backend(cfg)))
         base = train_checkpoint(data, folder / "base",
                                 TrainConfig(**_train_overrides(cfg, None, steps=cfg.pretrain_steps)))
         return {"base": str(base), "task": related, "dataset": str(data)}
@@ -140,7 +146,8 @@ def step_demos(cfg: RecipeConfig):
         out = folder / "demos"
         if not (out / "meta" / "info.json").is_file():
             sim_collect.collect(out, sim_collect.CollectConfig(task=cfg.task, episodes=cfg.demo_episodes, obs=cfg.obs, seed=cfg.seed,
-                                       workers=cfg.workers, operators=cfg.operators, overwrite=True))
+                                       workers=cfg.workers, operators=cfg.operators, overwrite=True,
+                                       **_collect_backend(cfg)))
         ds = open_dataset(out)
         collected = read_json(out / "meta" / "chi0_collect.json")
         return {"demos": str(out), "episodes": ds.num_episodes, "frames": ds.num_frames,
