@@ -5,9 +5,14 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+from pathlib import Path
 
-from chi0.recipe.config import BACKENDS, PROFILES, RecipeConfig, profile_config
+from chi0.cli.args import add_backend_args, backend_args, image_size, positive_int
+from chi0.recipe.config import PROFILES, RecipeConfig, profile_config
 from chi0.recipe.demo import run_demo
+from chi0.recipe.media import EXAMPLE_KINDS, render_examples
+from chi0.recipe.publish import publish_results
+from chi0.utils import read_json, summary_line
 
 _SCALE_FLAGS = ("task", "obs", "seed", "operators", "demo_episodes", "heuristic_episodes", "standard_episodes", "train_steps",
                 "batch_size", "estimator_steps", "trials", "latency", "buffer_trials", "slip_prob", "workers")
@@ -19,7 +24,7 @@ def _run(args: argparse.Namespace) -> int:
         overrides["operators"] = None  # the flawless scripted expert demonstrates
     if args.seeds is not None:
         overrides["seeds"] = parse_seeds(args.seeds)
-    overrides.update(backend=args.backend, address=args.address)
+    overrides.update(backend_args(args))
     profile = "quick" if args.quick else args.profile
     cfg = profile_config(profile, **overrides)
     out = args.out or ("runs/demo" if profile == "default" else f"runs/demo-{profile}")
@@ -28,6 +33,26 @@ def _run(args: argparse.Namespace) -> int:
     except (ConnectionError, ImportError) as exc:  # unreachable Ray address, Ray not installed
         print(f"chi0: error: {exc}", file=sys.stderr)
         return 1
+    return 0
+
+
+def _media(args: argparse.Namespace) -> int:
+    kinds = tuple(k.strip() for k in args.kinds.split(",") if k.strip())
+    result = render_examples(args.run, args.media_out, per_variant=kinds, fmt=args.format, size=args.size,
+                             every=args.every)
+    for ex in result["examples"]:
+        where = ex["path"] or "no such trial in the records"
+        flag = "" if ex["matches"] in (True, None) else "  (re-run differs from its record!)"
+        print(f"  {ex['variant']:14s} {ex['kind']:8s} seed {ex['seed']}: {where}{flag}")
+    print(result["summary"])
+    return 0
+
+
+def _publish(args: argparse.Namespace) -> int:
+    media = read_json(Path(args.media) / "media.json") if args.media else None
+    notes = Path(args.notes).read_text() if args.notes else None
+    page = publish_results(args.run, args.page, command=args.command, media=media, notes=notes)
+    print(summary_line("demo publish", run=args.run, page=str(page), media=bool(media)))
     return 0
 
 
@@ -47,10 +72,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default=None, help="work folder, resumable (default runs/demo or runs/demo-<profile>)")
     p.add_argument("--seeds", default=None, metavar="S,S,...",
                    help="training seeds: the recipe runs once per seed and the claims pool them (e.g. 0,1,2)")
-    p.add_argument("--backend", default="local", choices=BACKENDS,
-                   help="where trainings and trial shards run (ray: pip install 'chi0[ray]')")
-    p.add_argument("--address", default=None, metavar="HOST:PORT",
-                   help="Ray cluster to join (--backend ray); default: a local Ray instance")
+    add_backend_args(p, "trainings and trial shards")
     defaults = RecipeConfig()
     for name in _SCALE_FLAGS:
         field = next(f for f in dataclasses.fields(RecipeConfig) if f.name == name)
@@ -59,3 +81,19 @@ def register(sub: argparse._SubParsersAction) -> None:
                        help=f"default {getattr(defaults, name)!r}" + (f" ({field.metadata['help']})"
                                                                        if "help" in field.metadata else ""))
     p.set_defaults(handler=_run)
+    sub_demo = p.add_subparsers(dest="demo_command", metavar="[media|publish]")
+    m = sub_demo.add_parser("media", help="GIFs of one success and one failure per grid variant of a finished run")
+    m.add_argument("run", help="a finished chi0 demo folder (e.g. runs/demo)")
+    m.add_argument("--out", dest="media_out", metavar="DIR", required=True, help="folder for the clips and media.json")
+    m.add_argument("--kinds", default=",".join(EXAMPLE_KINDS), help="examples per variant (default %(default)s)")
+    m.add_argument("--format", default="gif", choices=("gif", "mp4"))
+    m.add_argument("--size", type=image_size, default=(96, 128), help="HxW frames (default 96x128)")
+    m.add_argument("--every", type=positive_int, default=4, help="film every N-th control tick (default 4)")
+    m.set_defaults(handler=_media)
+    pub = sub_demo.add_parser("publish", help="a committable results page from a finished run (figures beside it)")
+    pub.add_argument("run", help="a finished chi0 demo folder (e.g. runs/demo-paper)")
+    pub.add_argument("--out", dest="page", required=True, metavar="PAGE.md", help="the page to write (docs/results.md)")
+    pub.add_argument("--command", required=True, help="the exact command that made the run, quoted on the page")
+    pub.add_argument("--media", default=None, metavar="DIR", help="a `chi0 demo media` folder to embed")
+    pub.add_argument("--notes", default=None, metavar="FILE.md", help="hand-written analysis to put above the tables")
+    pub.set_defaults(handler=_publish)

@@ -27,9 +27,10 @@ from chi0.deploy.jobs import load_any_policy
 from chi0.deploy.robot import SimRobot
 from chi0.deploy.ticks import env_step_limit
 from chi0.eval.batched import noise_streams, run_lockstep
+from chi0.eval.env_workers import auto_env_workers, close_shared_hosts, hosted_robots
 from chi0.eval.records import TrialRecord, append_record
 from chi0.eval.rubrics import find_rubric
-from chi0.eval.video import RecordingRobot, video_path
+from chi0.eval.video import VIDEO_FORMATS, VIDEO_SIZE, RecordingRobot, video_path
 from chi0.sim import MILESTONES, make_env
 from chi0.utils import get_logger, progress, summary_line, write_result
 
@@ -59,10 +60,19 @@ class SimTrialConfig:
     cfg_scale: float | None = None
     """Classifier-free guidance weight β for advantage-conditioned policies (None: plain conditioning)."""
     video: int = 0
-    """Render the first `video` trials to MP4 files beside the records (chi0.eval.video)."""
+    """Render the first `video` trials to video files beside the records (chi0.eval.video)."""
+    video_format: str = "mp4"
+    """"mp4" (H.264 at the control rate) or "gif" (small looping clips a report can embed)."""
+    video_size: tuple[int, int] | None = None
+    """Video frame (height, width); None: 240×320."""
+    video_every: int = 1
+    """Film every `video_every`-th control tick (GIFs stay small with 4)."""
     batch: int = 32
     """Environments run in lockstep, their chunk requests answered by one batched policy call
     (`chi0.eval.batched`); 1 = one trial at a time (the same records, slower)."""
+    env_workers: int | None = None
+    """Processes the lockstep environments step in (`chi0.eval.env_workers`); 0 = in this process;
+    None = `auto_env_workers` (in-process wherever workers measured slower). The same records."""
 
     @property
     def label(self) -> str:
@@ -100,6 +110,12 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
         raise ValueError(f"latency: must be >= 0 control steps, got {cfg.latency}")
     if cfg.video < 0:
         raise ValueError(f"video: must be >= 0 trials, got {cfg.video}")
+    if cfg.video and cfg.video_format not in VIDEO_FORMATS:
+        raise ValueError(f"video format {cfg.video_format!r}: expected one of {', '.join(VIDEO_FORMATS)}")
+    if cfg.env_workers is not None and cfg.env_workers < 0:
+        raise ValueError(f"env_workers: must be >= 0 processes (0 = in this process), got {cfg.env_workers}")
+    if cfg.env_workers and cfg.video:
+        raise ValueError("video: filmed trials step in this process; use env_workers=0 (or None) with video")
     if cfg.batch < 1:
         raise ValueError(f"batch: must be >= 1 environment (1 = one trial at a time), got {cfg.batch}")
     make_buffer(cfg.buffer)  # unknown buffer names fail before any env is built
@@ -120,9 +136,19 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
     # scripted policy is asked row by row anyway, and its noise, if any, is not per trial)
     can_batch = noise_streams(pol, []) is not None
     n_envs = 1 if env is not None or not can_batch else min(cfg.batch, cfg.trials)
-    envs = [env] if env is not None else [make_env(cfg.task, **env_kwargs) for _ in range(n_envs)]
-    robots = [SimRobot(cfg.task, env=e, seed=cfg.seed) for e in envs]
-    step_bound = cfg.max_steps or env_step_limit(envs[0]) or 2000
+    workers = 0 if n_envs == 1 else cfg.env_workers
+    first = env if env is not None else make_env(cfg.task, **env_kwargs)  # bad settings fail here, not in a worker
+    step_bound = cfg.max_steps or env_step_limit(first) or 2000
+    if workers is None:
+        workers = auto_env_workers(n_envs, delay=cfg.latency, env_steps=cfg.trials * step_bound,
+                                   video=cfg.video > 0)
+    hosts = None
+    if workers > 0:
+        first.close()
+        hosts, robots = hosted_robots(cfg.task, n_envs, workers, env_kwargs, seed=cfg.seed)
+    else:
+        envs = [first] + [make_env(cfg.task, **env_kwargs) for _ in range(n_envs - 1)]
+        robots = [SimRobot(cfg.task, env=e, seed=cfg.seed) for e in envs]
     out = Path(out)
     policy_name = type(policy).__name__ if hasattr(policy, "predict_chunk") else str(policy)
     records: list[TrialRecord] = []
@@ -134,7 +160,9 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
     def reset(robot: SimRobot, index: int) -> Any:
         trial_robot: Any = robot
         if index < cfg.video:
-            trial_robot = filming[index] = RecordingRobot(robot, video_path(out, cfg.label, seeds[index]))
+            trial_robot = filming[index] = RecordingRobot(
+                robot, video_path(out, cfg.label, seeds[index], cfg.video_format), every=cfg.video_every,
+                size=tuple(cfg.video_size or VIDEO_SIZE), fmt=cfg.video_format)
         trial_robot.reset(seed=seeds[index], options=options)
         reseed = getattr(pol, "reseed", None)
         if callable(reseed):  # noise of trial i depends on its seed only, not on earlier trials
@@ -159,7 +187,8 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
             for i in range(cfg.trials):
                 finished(i, run_episode(pol, reset(robots[0], i), episode))  # fresh buffer and safety layer
         else:
-            run_lockstep(pol, robots, seeds, episode, finished, reset=reset)
+            run_lockstep(pol, robots, seeds, episode, finished, reset=reset,
+                         dispatch=None if hosts is None else hosts.dispatch)
     finally:
         bar.close()
         for recorder in filming.values():  # trials that did not finish leave no half video
@@ -167,13 +196,20 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
         if env is None:
             for robot in robots:
                 robot.close()
+        if hosts is not None and not hosts.alive():  # a run that stopped part-way leaves no half-stepped envs
+            close_shared_hosts()
+    return trials_result(out, cfg, records)
+
+
+def trials_result(out: Path, cfg: SimTrialConfig, records: list[TrialRecord], **facts: Any) -> dict[str, Any]:
+    """The job result of a run's `records` (also written to `<out stem>.result.json`), with its summary line."""
     successes = sum(r.success for r in records)
     figures = {"trials": len(records), "successes": successes, "success_rate": 100.0 * successes / len(records),
                "mean_retries": sum(r.retries for r in records) / len(records),
                "sim_seconds": sum(r.duration_s for r in records)}
     line = summary_line("eval sim", task=cfg.task, variant=cfg.label, **figures)
     result_path = out.with_name(out.stem + ".result.json")
-    write_result(result_path, "eval.sim", {"records": str(out), "config": asdict(cfg), **figures,
+    write_result(result_path, "eval.sim", {"records": str(out), "config": asdict(cfg), **figures, **facts,
                                            "summary": line})
     return {"records": str(out), "result": str(result_path), **figures, "summary": line}
 

@@ -10,14 +10,15 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from chi0.sim.env import make_env
-from chi0.sim.expert import make_expert
+from chi0.sim.env import AlohaSimEnv, make_env
+from chi0.sim.expert import Expert, make_expert
+from chi0.sim.operators import OPERATOR_TIME_FACTOR, Operator, assign_operators, parse_mixture
 from chi0.sim.tasks import TASK_PROMPTS, get_task
 from chi0.utils.gl import ensure_headless_gl
 
@@ -34,35 +35,42 @@ class EpisodeResult:
     steps: int
     milestones: list[str] = field(default_factory=list)
     failure_state: str | None = None
+    operator: str | None = None  # the operator profile that drove the expert (None: the flawless expert)
+    operator_log: dict[str, Any] = field(default_factory=dict)  # what it did: speed, pauses, drops, ...
 
     def to_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
 
 
+def _expert_episode(env: AlohaSimEnv, seed: int, options: dict[str, Any] | None,
+                    operator: str | None) -> tuple[dict[str, Any], int, dict[str, Any]]:
+    """One whole episode of the expert (driven by `operator`, if any, as `sim collect` does):
+    (last info, steps, the operator's log)."""
+    env.reset(seed=seed, options=options)
+    actor: Expert | Operator = make_expert(env)
+    if operator is not None:
+        actor = Operator(actor, operator, seed=seed)
+    steps = 0
+    while True:
+        _, _, term, trunc, info = env.step(actor.act())
+        steps += 1
+        if term or trunc:
+            break
+    return info, steps, actor.log.to_info() if isinstance(actor, Operator) else {}
+
+
 def _worker(conn: Any, env_kwargs: dict[str, Any]) -> None:
     env = make_env(**env_kwargs)
-    expert = None
     try:
         while True:
             cmd, arg = conn.recv()
             if cmd == "reset":
                 seed, options = arg
-                obs, info = env.reset(seed=seed, options=options)
-                expert = None
-                conn.send((obs, info))
+                conn.send(env.reset(seed=seed, options=options))
             elif cmd == "step":
                 conn.send(env.step(arg))
             elif cmd == "expert_episode":
-                seed, options = arg
-                env.reset(seed=seed, options=options)
-                expert = make_expert(env)
-                steps = 0
-                while True:
-                    _, _, term, trunc, info = env.step(expert.act())
-                    steps += 1
-                    if term or trunc:
-                        break
-                conn.send((info, steps))
+                conn.send(_expert_episode(env, *arg))
             elif cmd == "close":
                 break
     except (EOFError, BrokenPipeError, KeyboardInterrupt):
@@ -70,6 +78,144 @@ def _worker(conn: Any, env_kwargs: dict[str, Any]) -> None:
     finally:
         env.close()
         conn.close()
+
+
+def _stop_workers(conns: list[Any], procs: list[Any]) -> None:
+    """Ask every worker to close its envs and exit; terminate one that does not within 5 s."""
+    for c in conns:
+        with contextlib.suppress(BrokenPipeError, OSError):
+            c.send(("close", None))
+    for p in procs:
+        p.join(timeout=5)
+        if p.is_alive():
+            p.terminate()
+
+
+def _host(conn: Any, env_kwargs: dict[str, Any], count: int) -> None:
+    """A worker process hosting `count` envs; each message steps or resets several of them at once.
+
+    Replies carry exactly what `env.reset` / `env.step` returned, so a caller that replays them
+    sees what the env would have given it in its own process.
+    """
+    envs = [make_env(**env_kwargs) for _ in range(count)]
+    try:
+        while True:
+            cmd, arg = conn.recv()
+            if cmd == "step":  # [(env, action)] -> [(obs, reward, terminated, truncated, info)]
+                conn.send([envs[i].step(action) for i, action in arg])
+            elif cmd == "reset":  # (env, seed, options) -> (obs, info)
+                i, seed, options = arg
+                conn.send(envs[i].reset(seed=seed, options=options))
+            elif cmd == "spaces":
+                conn.send((envs[0].action_space, dict(getattr(envs[0], "metadata", {}) or {})))
+            elif cmd == "close":
+                break
+    except (EOFError, BrokenPipeError, KeyboardInterrupt):
+        pass
+    finally:
+        for env in envs:
+            env.close()
+        conn.close()
+
+
+class EnvHosts:
+    """`n_envs` envs spread over `workers` spawned processes, stepped in bulk without waiting.
+
+    `step_async(env, action)` only queues; `dispatch()` sends every worker its queued steps at
+    once (they run in parallel, while the caller does other work, e.g. the policy call); `result(env)`
+    waits for that env's reply. Env `k` lives in worker `k % workers`.
+    """
+
+    def __init__(self, task: str, n_envs: int, workers: int, **env_kwargs: Any) -> None:
+        if n_envs < 1 or workers < 1:
+            raise ValueError(f"EnvHosts: need n_envs >= 1 and workers >= 1, got {n_envs}, {workers}")
+        kwargs = {"task": task, **env_kwargs}
+        self.workers = min(workers, n_envs)
+        if kwargs.get("obs") == "pixels":
+            ensure_headless_gl()  # children inherit the GL choice
+        ctx = mp.get_context("spawn")
+        self.conns: list[Any] = []
+        self.procs: list[Any] = []
+        for w in range(self.workers):
+            parent, child = ctx.Pipe()
+            count = len(range(w, n_envs, self.workers))
+            proc = ctx.Process(target=_host, args=(child, kwargs, count), daemon=True)
+            proc.start()
+            child.close()
+            self.conns.append(parent)
+            self.procs.append(proc)
+        self.n_envs = n_envs
+        self._queued: list[list[tuple[int, np.ndarray]]] = [[] for _ in range(self.workers)]
+        self._queued_envs: list[list[int]] = [[] for _ in range(self.workers)]
+        self._in_flight: list[list[list[int]]] = [[] for _ in range(self.workers)]  # envs of each sent message
+        self._replies: dict[int, Any] = {}
+        try:
+            self.conns[0].send(("spaces", None))
+            self.action_space, self.metadata = self._recv(0)
+        except BaseException:
+            self.close()  # the other workers must not wait for commands forever
+            raise
+
+    def _where(self, env: int) -> tuple[int, int]:
+        return env % self.workers, env // self.workers
+
+    def _recv(self, w: int) -> Any:
+        try:
+            return self.conns[w].recv()
+        except EOFError:
+            raise RuntimeError(f"env worker {w} (pid {self.procs[w].pid}) died; exit code "
+                               f"{self.procs[w].exitcode}") from None
+
+    def reset(self, env: int, seed: int | None, options: dict[str, Any] | None) -> Any:
+        """Reset one env now (a step of it still pending is collected and dropped first)."""
+        self.result(env)
+        w, local = self._where(env)
+        self._drain(w)  # replies arrive in order: none may be outstanding before the reset's
+        self.conns[w].send(("reset", (local, seed, options)))
+        return self._recv(w)
+
+    def step_async(self, env: int, action: np.ndarray) -> None:
+        w, local = self._where(env)
+        self._queued[w].append((local, action))
+        self._queued_envs[w].append(env)
+
+    def dispatch(self) -> None:
+        """Send every worker the steps queued for it; they run while this process goes on."""
+        for w, queued in enumerate(self._queued):
+            if queued:
+                self.conns[w].send(("step", queued))
+                self._in_flight[w].append(self._queued_envs[w])
+                self._queued[w], self._queued_envs[w] = [], []
+
+    def _drain(self, w: int, until: int | None = None) -> None:
+        """Receive worker `w`'s outstanding replies in order (stop once `until`'s has arrived)."""
+        while self._in_flight[w]:
+            envs = self._in_flight[w].pop(0)
+            for e, reply in zip(envs, self._recv(w)):
+                self._replies[e] = reply
+            if until is not None and until in envs:
+                return
+
+    def result(self, env: int) -> Any | None:
+        """The reply to `env`'s last step (None if it has none pending); waits for its worker."""
+        if env in self._replies:
+            return self._replies.pop(env)
+        w, _ = self._where(env)
+        if env in self._queued_envs[w]:
+            self.dispatch()
+        if not any(env in envs for envs in self._in_flight[w]):
+            return None
+        self._drain(w, until=env)
+        return self._replies.pop(env)
+
+    def alive(self) -> bool:
+        """Every worker still runs and nothing is outstanding (safe to hand to the next run)."""
+        return (bool(self.procs) and all(p.is_alive() for p in self.procs) and not self._replies
+                and not any(self._queued) and not any(self._in_flight))
+
+    def close(self) -> None:
+        _stop_workers(self.conns, self.procs)
+        self.conns, self.procs = [], []
 
 
 class _Local:
@@ -86,15 +232,7 @@ class _Local:
         elif cmd == "step":
             self._reply = self.env.step(arg)
         elif cmd == "expert_episode":
-            self.env.reset(seed=arg[0], options=arg[1])
-            ex = make_expert(self.env)
-            steps = 0
-            while True:
-                _, _, term, trunc, info = self.env.step(ex.act())
-                steps += 1
-                if term or trunc:
-                    break
-            self._reply = (info, steps)
+            self._reply = _expert_episode(self.env, *arg)
         elif cmd == "close":
             self.env.close()
 
@@ -130,13 +268,7 @@ class SimPool:
         return len(self.conns)
 
     def close(self) -> None:
-        for c in self.conns:
-            with contextlib.suppress(BrokenPipeError, OSError):
-                c.send(("close", None))
-        for p in self.procs:
-            p.join(timeout=5)
-            if p.is_alive():
-                p.terminate()
+        _stop_workers(self.conns, self.procs)
         self.conns, self.procs = [], []
 
     def __enter__(self) -> SimPool:
@@ -214,10 +346,21 @@ def rollout(task: str, act_fn: ActFn, seeds: Sequence[int], *, num_workers: int 
 
 
 def expert_rollouts(task: str, seeds: Sequence[int], *, num_workers: int = 2,
-                    failure_state: str | Sequence[str] | None = None, **env_kwargs: Any) -> list[EpisodeResult]:
-    """The scripted expert on each seed, episodes simulated entirely inside the workers."""
+                    failure_state: str | Sequence[str] | None = None,
+                    operators: str | Mapping[str, float] | None = None, **env_kwargs: Any) -> list[EpisodeResult]:
+    """The scripted expert on each seed, episodes simulated entirely inside the workers.
+
+    `operators` ("better:0.3,okay:0.4,worse:0.3", as `chi0 sim collect --operators`): each episode is
+    driven by an operator profile, assigned over the seeds in the mixture's proportions and seeded
+    by the episode seed, exactly as collection assigns them; without an explicit `max_steps` the
+    episodes get `OPERATOR_TIME_FACTOR` times the task's limit (operators are slower).
+    """
     seeds = [int(s) for s in seeds]
     failures = _failures(failure_state, len(seeds))
+    mixture = parse_mixture(operators)
+    profiles: list[str | None] = list(assign_operators(mixture, len(seeds))) if mixture else [None] * len(seeds)
+    if mixture and env_kwargs.get("max_steps") is None:
+        env_kwargs["max_steps"] = OPERATOR_TIME_FACTOR * get_task(task).max_steps
     results: list[EpisodeResult | None] = [None] * len(seeds)
     with SimPool(task, num_workers, **env_kwargs) as pool:
         queue = list(range(len(seeds)))
@@ -226,17 +369,18 @@ def expert_rollouts(task: str, seeds: Sequence[int], *, num_workers: int = 2,
             for slot in range(pool.size):
                 if slot not in busy and queue:
                     ep = queue.pop(0)
-                    pool.conns[slot].send(("expert_episode", (seeds[ep], _options(failures[ep]))))
+                    pool.conns[slot].send(("expert_episode", (seeds[ep], _options(failures[ep]), profiles[ep])))
                     busy[slot] = ep
             if num_workers <= 0:
                 ready = list(busy)
             else:
                 ready = [s for s in busy if pool.conns[s].poll(0.01)]
             for slot in ready:
-                info, steps = pool.conns[slot].recv()
+                info, steps, log = pool.conns[slot].recv()
                 ep = busy.pop(slot)
                 results[ep] = EpisodeResult(ep, seeds[ep], bool(info["is_success"]), int(info["score"]),
-                                            int(info["retries"]), steps, list(info["milestones"]), failures[ep])
+                                            int(info["retries"]), steps, list(info["milestones"]), failures[ep],
+                                            profiles[ep], log)
     return [r for r in results if r is not None]
 
 
