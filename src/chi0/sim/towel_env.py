@@ -143,11 +143,9 @@ class TowelTracker(Tracker):
                 self.reached.extend(m for m in names[: i + 1] if m not in self.reached)
         self.reached.sort(key=names.index)
         self.drops = list(f.slipped)
-        st = towel_stage(f, self.size)
-        if st == self.stage:
-            self.steps_in_stage += 1
-        else:
-            self.stage, self.steps_in_stage = st, 0
+        self.raw_stage = towel_stage(f, self.size)
+        self.stage = self.live.update(self.raw_stage, self.drops)  # debounced live, as the rigid tasks'
+        self.steps_in_stage = self.live.steps_in_stage
 
     def note_gripper(self, data: mujoco.MjData, arms: dict[str, Any], objects: Any,
                      gripper_cmd: dict[str, float]) -> None:
