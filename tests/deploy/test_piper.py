@@ -179,7 +179,10 @@ def test_sigint_mid_run_disables_cleanly(tmp_path: Path):
     script = tmp_path / "run.py"
     report = tmp_path / "report.json"
     script.write_text(textwrap.dedent(f"""
-        import json, sys, time
+        import json, signal, sys, time
+        # a test run started in the background by a non-interactive shell inherits SIGINT ignored;
+        # Python then installs no KeyboardInterrupt handler, so restore it as a terminal would have it
+        signal.signal(signal.SIGINT, signal.default_int_handler)
         import numpy as np
         sys.path.insert(0, {str(Path(__file__).resolve().parent)!r})
         from piper_helpers import TowardTarget, fake_rig

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 
 from chi0.cli.args import int_at_least, non_negative_float, positive_float, positive_int
 from chi0.deploy.evidence import compare_buffers, format_table
@@ -24,6 +25,9 @@ def _params(items: list[str]) -> dict:
 
 
 def _run(args: argparse.Namespace) -> int:
+    # SIGINT always means "hold, disable the arms, exit": a deploy started in the background by a
+    # script inherits SIGINT ignored, and `kill -INT` would then leave the robot running
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     if args.compare:
         kind, _, task = args.robot.partition(":")
         if kind != "sim" or not task:
