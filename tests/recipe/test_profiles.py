@@ -23,7 +23,8 @@ def test_paper_profile_is_the_long_horizon_mixed_operator_setting() -> None:
     assert cfg.task in TASKS and get_task(cfg.task).max_steps >= 1000  # ≥ 20 s at 50 Hz
     assert cfg.operators
     assert len(cfg.training_seeds) >= 3
-    assert cfg.trials >= 200 and cfg.buffer_trials >= 200
+    seeds = len(cfg.training_seeds)  # a cell pools its paired trials over the training seeds
+    assert cfg.trials * seeds >= 200 and cfg.buffer_trials * seeds >= 200
     assert cfg.latency == 8 and cfg.latency in cfg.buffer_delays and cfg.slip_prob > 0
 
 

@@ -13,6 +13,7 @@ from chi0.sim.mirror import mirror_episode
 from chi0.sim.replay import replay_actions, replay_dataset
 from chi0.sim.stages import StageSegment, check_segments
 from chi0.sim.towel import CORNERS, PAIR_TOL, TowelConfig, build_model, folded, mirror_descriptor
+from chi0.sim.towel_env import towel_conditions
 
 TASK = "towel_fold"
 
@@ -104,6 +105,34 @@ def test_expert_recovers_from_failure_state(failure: str) -> None:
         if term or trunc:
             break
     assert info["is_success"] and max(info["fold_pair_dist"]) < PAIR_TOL
+
+
+def test_misaligned_fold_holds_still_until_someone_fixes_it() -> None:
+    """A failure state must stay failed by itself: a sheared fold relaxed back within the rule."""
+    env = make_env(TASK)
+    for seed in range(2, 8):
+        env.reset(seed=seed, options={"failure_state": "fold_misaligned"})
+        start = max(env.towel.geometry(env.data).pair_dist)
+        hold = env.current_action()
+        for _ in range(50):  # 1 s with the arms still
+            _, _, _, _, info = env.step(hold)
+        end = max(info["fold_pair_dist"])
+        assert 0.04 <= start <= 0.07 and not info["is_success"]
+        assert end > max(PAIR_TOL, start - 0.01), (seed, start, end)  # no better by itself
+
+
+def test_an_edge_held_with_the_arms_crossed_counts_as_held() -> None:
+    """A towel turned by 180° (ood) puts far_right in the left hand: still two adjacent corners."""
+    env = make_env(TASK)
+    env.reset(seed=0)
+    t = env.towel
+    t.place(env.data, np.zeros(2), float(np.pi))
+    mujoco.mj_forward(env.model, env.data)
+    t.restore_pins(env.data, {"left": t.corner_ids["far_right"], "right": t.corner_ids["far_left"]})
+    facts = env.reader.read(env.data)
+    assert facts.held_edge == ("far_right", "far_left")
+    assert facts.partner_dist() == pytest.approx(env.towel_config.size, abs=0.01)  # flat: a full edge apart
+    assert towel_conditions(facts)["grasp"]
 
 
 def test_failure_states_reset_reproducibly() -> None:

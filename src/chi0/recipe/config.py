@@ -93,16 +93,19 @@ class RecipeConfig:
         """Every step at decisive size on the long-horizon, mixed-operator setting (`--profile paper`).
 
         handover_bin (three cubes, six stages, ≥ 20 s expert episodes) demonstrated by a mix of
-        better / okay / worse operators; three training seeds; 200 paired trials per model per
-        seed under slips and the 8-step inference delay, each trial capped at 25 s (the expert takes
-        20 s; a pilot policy that failed at 30 s failed identically at 60 s: stuck, not slow).
-        Sized for about 4 hours on 2 CPU cores.
+        better / okay / worse operators; three training seeds; 70 paired trials per model per seed
+        (210 paired trials per cell over the seeds, which the hierarchical bootstrap resamples as
+        seeds, then trials) under slips and the 8-step inference delay, each trial capped at 25 s
+        (the expert takes 20 s; a pilot policy that failed at 30 s failed identically at 60 s: stuck,
+        not slow). Sized to finish inside one 3-hour session on 2 CPU cores: a trial of this task
+        costs about 0.7 s of the whole machine, so 200 trials per model per seed would take about
+        3 h for the trials alone.
         """
         base = dict(task="handover_bin", seeds=(0, 1, 2), demo_episodes=80, pretrain_episodes=40,
-                    pretrain_steps=2000, train_steps=1500, heuristic_episodes=16, standard_episodes=8,
-                    estimator_steps=1000, trials=200, buffer_trials=200, buffer_delays=(8,), latency=8,
-                    slip_prob=0.01, trial_shard=50, max_steps=1250,
-                    merge_strategies=("average", "inverse_loss", "gradient_descent", "greedy"))
+                    pretrain_steps=1500, train_steps=1000, heuristic_episodes=16, standard_episodes=8,
+                    estimator_steps=600, trials=70, buffer_trials=70, buffer_delays=(8,), latency=8,
+                    slip_prob=0.01, trial_shard=35, max_steps=1250,
+                    merge_strategies=("average", "gradient_descent", "greedy"))
         base.update(overrides)
         return cls(**base).validate()
 

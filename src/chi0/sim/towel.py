@@ -146,6 +146,8 @@ class Towel:
         xy = self.rest[:, :2]
         sx, sy = np.array([-1, 1, -1, 1]), np.array([-1, -1, 1, 1])
         self.corner_ids = {c: int(np.argmax(sx[k] * xy[:, 0] + sy[k] * xy[:, 1])) for k, c in enumerate(CORNERS)}
+        self.is_corner = np.zeros(len(self.rest), dtype=bool)
+        self.is_corner[list(self.corner_ids.values())] = True
         # the mirror image (x -> -x about the rest centre) of each vertex
         mirrored = self.rest * np.array([-1.0, 1.0, 1.0]) + np.array([2 * cfg.centre[0], 0.0, 0.0])
         self.mirror_perm = np.array([int(np.argmin(np.linalg.norm(self.rest - p, axis=1))) for p in mirrored])
@@ -215,6 +217,10 @@ class Towel:
                 inside = (local[:, 0] > PAD_SPAN[0]) & (local[:, 0] < PAD_SPAN[1]) \
                     & (np.abs(local[:, 1]) < 0.02) & (np.abs(local[:, 2]) < self.cfg.pin_reach)
                 if inside.any():
+                    # A pinch that spans a free corner takes that corner, not the layer under it or a
+                    # bunched neighbour nearer the pad centre (the layers do not collide here).
+                    if (inside & self.is_corner).any():
+                        inside &= self.is_corner
                     v = int(np.argmin(np.where(inside, np.linalg.norm(local, axis=1), np.inf)))
                     m.eq_obj2id[eq] = self.vert_body[v]
                     m.eq_data[eq, 3:6] = 0.0

@@ -38,10 +38,12 @@ FOLD_BEGUN = 0.8  # held corners closer than this × size to their partners: the
 SLIP_Z = 0.03
 GRASP_NEAR_Z = 0.08  # a gripper closing with its TCP lower than this is a grasp attempt  # a pin lost with the corner this high is a slip, not a release
 # (left-arm corner, right-arm corner) -> their partners across the fold, for each edge of the towel
-EDGES = {("near_left", "near_right"): ("far_left", "far_right"),
-         ("far_left", "far_right"): ("near_left", "near_right"),
-         ("near_left", "far_left"): ("near_right", "far_right"),
-         ("near_right", "far_right"): ("near_left", "far_left")}
+# and either arm assignment: a towel turned by more than 90° (ood) puts far_right in the left hand
+FOLD_EDGES = {("near_left", "near_right"): ("far_left", "far_right"),
+          ("far_left", "far_right"): ("near_left", "near_right"),
+          ("near_left", "far_left"): ("near_right", "far_right"),
+          ("near_right", "far_right"): ("near_left", "far_left")}
+EDGES = {**FOLD_EDGES, **{(b, a): (pb, pa) for (a, b), (pa, pb) in FOLD_EDGES.items()}}
 # init distribution: (x range of the shift in the ORIGINAL frame, y half-range, yaw half-range)
 TOWEL_INITS = {"default": ((0.0, 0.03), 0.02, 0.0), "wide": ((-0.03, 0.06), 0.05, np.deg2rad(15)),
                "ood": ((-0.02, 0.05), 0.03, np.pi)}

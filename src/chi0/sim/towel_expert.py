@@ -18,7 +18,7 @@ import numpy as np
 from chi0.sim.expert import CLOSED, OPEN, ArmPlan, Expert, rot_y, rot_z
 from chi0.sim.model import ARM_SIDES
 from chi0.sim.towel import CORNERS, PAIR_TOL
-from chi0.sim.towel_env import EDGES, TowelFoldEnv, towel_stage
+from chi0.sim.towel_env import EDGES, FOLD_EDGES, TowelFoldEnv, towel_stage
 
 GRASP_TCP_Z = 0.026  # the pitched fingertips touch the table with the TCP this high
 HOVER = 0.06
@@ -29,7 +29,8 @@ APPROACH_SPEED, DESCEND_SPEED, LIFT_SPEED, CARRY_SPEED, RETRACT_SPEED = 0.07, 0.
 DWELL_GRASP, DWELL_SPREAD, DWELL_LAID = 20, 30, 30  # control steps held still (0.4-0.6 s)
 LAY_TOL = 0.012  # m: a carried corner is laid when this close (xy) to its target
 PLACED_TOL = 0.6 * PAIR_TOL  # a loose corner this close to its partner needs no more work
-FULL_FOLD = 0.10  # m: a corner farther than this from its partner needs the two-arm fold
+FULL_FOLD = 0.035  # m: a corner farther than this from its partner needs the two-arm lift-carry-lay
+FOLDED = 0.10  # m: a towel whose pairs are all closer than this is folded (if badly): redo the laid edge
 ADJUST_LIFT = 0.04
 LAID_NEAR_Z = 0.03
 STUCK_LOW = 150  # control steps low over the towel without reaching the goal: lay it where it is
@@ -61,19 +62,16 @@ class TowelFoldExpert(Expert):
         """The edge to carry: of a towel already (nearly) folded, the edge laid over; else the edge
         nearest the robot (lowest y), its left-arm corner being the one with the lower x."""
         g = self.towel.geometry(self.env.data)
-        if max(g.pair_dist) < FULL_FOLD:
+        if max(g.pair_dist) < FOLDED:
             return ("near_left", "near_right") if g.axis == "y" else ("near_left", "far_left")
         best = None
-        for a, b in EDGES:
+        for a, b in FOLD_EDGES:
             if corners[a][0] > corners[b][0]:
                 a, b = b, a
             y = (corners[a][1] + corners[b][1]) / 2
             if best is None or y < best[0]:
                 best = (y, (a, b))
         return best[1]
-
-    def _edge_key(self, edge: tuple[str, str]) -> tuple[str, str]:
-        return edge if edge in EDGES else (edge[1], edge[0])
 
     def _rot(self, side: str, target: np.ndarray) -> np.ndarray:
         d = target - self.base_pos(side)
@@ -87,8 +85,7 @@ class TowelFoldExpert(Expert):
         pins = {s: self.towel.pinned(d, s) for s in ARM_SIDES}
         if self.edge is None or (all(p is None for p in pins.values()) and not self.target):
             self.edge = self._choose_edge(corners)
-        key = self._edge_key(self.edge)
-        partners = dict(zip(key, EDGES[key], strict=True))
+        partners = dict(zip(self.edge, EDGES[self.edge], strict=True))
         own = {"left": self.edge[0], "right": self.edge[1]}
         own_id = {s: self.towel.corner_ids[own[s]] for s in ARM_SIDES}
         holds = {s: pins[s] == own_id[s] for s in ARM_SIDES}

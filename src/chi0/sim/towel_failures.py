@@ -7,7 +7,8 @@ seeded generator, so `reset(seed=s, options={"failure_state": name})` is reprodu
 - corner_slipped: during the fold carry, one gripper lets its corner go in mid-air.
 - one_corner_held: early in the lift, one corner comes loose; the other arm still holds its own.
 - towel_twisted: the flat towel lies turned by 25-40° (either way) and shifted.
-- fold_misaligned: the fold was laid 4-7 cm off the far corners and released.
+- fold_misaligned: the fold was laid one vertex row short or long and released: the near corners
+  lie 6 cm off their far partners.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from chi0.sim.towel_expert import TowelFoldExpert
 
 MAX_PREFIX = 1600
 TWIST = (np.deg2rad(25), np.deg2rad(40))
-MISALIGN = (0.04, 0.07)
+MISFOLD_YAW = np.deg2rad(10.0)
 
 
 def _run_expert_until(env: TowelFoldEnv, done: Callable[[TowelFoldExpert], bool],
@@ -70,29 +71,18 @@ def _towel_twisted(env: TowelFoldEnv, rng: np.random.Generator) -> None:
 
 
 def _fold_misaligned(env: TowelFoldEnv, rng: np.random.Generator) -> None:
-    """Fold cleanly, let go, then shear the folded-over half along the crease so its corners lie
-    4-7 cm off their partners (the towel drags along with a carried edge, so aiming the carry off
-    target does not misalign it: the lower half follows the crease)."""
-    ex = _run_expert_until(env, lambda ex: len(ex.target) == 2 or bool(ex.lay["left"] or ex.lay["right"]))
-    _run_expert_until(env, lambda ex: all(p is None for p in env.facts.pins.values()), ex)
-    t = env.towel
-    own = [t.corner_ids[c] for c in ex.edge]
-    centre = np.asarray(env.towel_config.centre)
-    rest = t.rest[:, :2] - centre
-    axis = rest[own].mean(0)  # from the crease toward the carried edge, in the rest frame
-    axis /= np.linalg.norm(axis)
-    depth = rest @ axis  # > 0 on the folded-over half, 0 on the crease row
-    half = env.towel_config.size / 2
-    v = t.verts(env.data)
-    along = np.array([-axis[1], axis[0]])  # the crease direction, in the rest frame
-    cur = v[own[1], :2] - v[own[0], :2]  # ... and now (the towel may have turned)
-    along = along if float(np.dot(cur, along)) >= 0 else -along
-    shift = rng.choice([-1.0, 1.0]) * rng.uniform(*MISALIGN)
-    q = env.data.qpos[t.qpos_slice].reshape(-1, 3).copy()
-    frac = np.clip(depth / half, 0.0, 1.0)
-    q[:, :2] += shift * frac[:, None] * along[None, :]
-    env.data.qpos[t.qpos_slice] = q.reshape(-1)
-    env.data.qvel[t.dof_slice] = 0.0
+    """A fold laid one vertex row short of the far edge or one row beyond it, and released: both
+    near corners rest 2 spacings (6 cm) off their far partners, the towel turned by up to 10°.
+
+    Only a crease along a vertex row is an isometry of the triangulated membrane (no bending
+    stiffness), so only such a fold holds still. A sheared fold (an earlier version) relaxed within
+    the 3 cm rule by itself in 6 of 10 starts, and a crease between rows or askew is drawn to the
+    nearest row within a second (to the middle one, i.e. success, from about 1.5 cm)."""
+    (x_lo, x_hi), y_half, _ = TOWEL_INITS["default"]
+    off = np.array([env.spec_task.x_sign * rng.uniform(x_lo, x_hi), rng.uniform(-y_half, y_half)])
+    yaw = rng.uniform(-MISFOLD_YAW, MISFOLD_YAW)
+    crease = rng.choice([-1.0, 1.0]) * env.towel_config.spacing  # > 0: the near edge laid short
+    env.towel.place(env.data, off, float(yaw), flap=(-np.pi / 2, float(crease)))
 
 
 TOWEL_APPLY: dict[str, Callable[[TowelFoldEnv, np.random.Generator], None]] = {
