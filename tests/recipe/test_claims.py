@@ -115,9 +115,16 @@ def test_report_over_seeds_shows_each_seed(tmp_path: Path) -> None:
     md = (tmp_path / "report" / "report.md").read_text()
     assert "training seeds 3, 5" in md
     assert "## Per training seed" in md and "| seed 3 | seed 5 |" in md
-    assert "SR seed 3" in md
+    assert "seed 3: SR / score" in md
     assert payload["seeds"] == [3, 5]
     assert payload["models"]["grid/chi0"]["trials"] == 2 * N  # pooled over both seeds
+    # the buffers table pools the seeds' episodes too, not just the first seed's
+    for cell in payload["buffers"]:
+        trials = [t for run in runs for c in run["buffers"]["cells"] if c["buffer"] == cell["buffer"]
+                  for t in c["trials"]]
+        assert cell["episodes"] == len(trials) == 2 * len(runs[0]["buffers"]["cells"][0]["trials"])
+        assert cell["success_rate"] == pytest.approx(np.mean([t["success"] for t in trials]))
+    assert "episodes pooled over the seeds" in md and "OOD val loss, mean ± SE over seeds" in md
 
 
 def test_score_decides_where_no_trial_fully_succeeds(tmp_path: Path) -> None:

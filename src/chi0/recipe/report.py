@@ -15,7 +15,7 @@ from chi0.recipe.claims import evaluate_claims
 from chi0.recipe.config import VARIANTS
 from chi0.utils import atomic_write_text, write_result
 from chi0.utils.figures import metric_bars, pyplot, save_png
-from chi0.utils.stats import trial_table
+from chi0.utils.stats import mean_and_se, trial_table
 
 
 def _model_table(models: dict[str, Any], names: list[str], label: dict[str, str] | None = None) -> list[str]:
@@ -72,6 +72,31 @@ def pooled_models(outputs_by_seed: list[dict[str, Any]]) -> dict[str, Any]:
             for name, spec in first.items()}
 
 
+def pooled_buffer_cells(outputs_by_seed: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The buffers table over every training seed: success, score and retries over all episodes
+    (each seed ran the same number), jerk and boundary jump as the mean of the seeds' cell means
+    (their per-episode values are not kept), each with its standard error."""
+    first = outputs_by_seed[0]["buffers"]["cells"]
+    if len(outputs_by_seed) == 1:
+        return first
+    pooled = []
+    for cell in first:
+        same = [next(c for c in run["buffers"]["cells"] if c["buffer"] == cell["buffer"] and c["delay"] == cell["delay"])
+                for run in outputs_by_seed]
+        trials = [t for c in same for t in c.get("trials", [])]
+        row: dict[str, Any] = {"buffer": cell["buffer"], "delay": cell["delay"],
+                               "episodes": len(trials) or sum(int(c.get("episodes", 0)) for c in same)}
+        for key, src in (("success_rate", "success"), ("score", "score"), ("retries", "retries")):
+            vals = [float(t[src]) for t in trials if t.get(src) is not None]
+            if not vals:  # cells made before per-episode outcomes were kept
+                vals = [float(c[key]) for c in same if c.get(key) is not None]
+            row[key], row[key + "_se"] = mean_and_se(vals)
+        for key in ("mean_abs_jerk", "boundary_jump"):
+            row[key], row[key + "_se"] = mean_and_se([float(c[key]) for c in same if c.get(key) == c.get(key)])
+        pooled.append(row)
+    return pooled
+
+
 def _fmt_ci(c: dict[str, Any]) -> str:
     def f(x: Any) -> str:
         return "n/a" if x is None else f"{x:+.3g}"
@@ -118,10 +143,11 @@ def _per_seed_lines(claims: list[dict[str, Any]], seeds: list[int]) -> list[str]
 
 
 def _grid_by_seed(outputs_by_seed: list[dict[str, Any]], seeds: list[int]) -> list[str]:
-    lines = ["| variant | " + " | ".join(f"SR seed {s}" for s in seeds) + " |", "|---|" + "---|" * len(seeds)]
+    lines = ["| variant | " + " | ".join(f"seed {s}: SR / score" for s in seeds) + " |", "|---|" + "---|" * len(seeds)]
     for v in VARIANTS:
-        vals = [run["evaluate"]["models"][f"grid/{v}"]["success_rate"]["mean"] for run in outputs_by_seed]
-        lines.append(f"| {v} | " + " | ".join(_fmt(x, 3) for x in vals) + " |")
+        rows = [run["evaluate"]["models"][f"grid/{v}"] for run in outputs_by_seed]
+        lines.append(f"| {v} | " + " | ".join(
+            f"{_fmt(r['success_rate']['mean'], 3)} / {_fmt((r.get('average_score') or {}).get('mean'), 3)}" for r in rows) + " |")
     return [*lines, ""]
 
 
@@ -155,7 +181,8 @@ def write_recipe_report(outputs: dict[str, Any] | list[dict[str, Any]], out_dir:
     claims = evaluate_claims(runs)
     models = pooled_models(runs)
     grid_png = plot_grid(models, out_dir / "ablation_grid.png")
-    buffers_png = plot_buffers(outputs["buffers"]["cells"], out_dir / "buffers.png")
+    buffer_cells = pooled_buffer_cells(runs)
+    buffers_png = plot_buffers(buffer_cells, out_dir / "buffers.png")
     ma = outputs["model_arithmetic"]
     sa = outputs["stage_advantage"]
 
@@ -174,13 +201,19 @@ def write_recipe_report(outputs: dict[str, Any] | list[dict[str, Any]], out_dir:
     lines += _model_table(models, [f"grid/{v}" for v in VARIANTS], {f"grid/{v}": v for v in VARIANTS})
     if many:
         lines += ["", *_grid_by_seed(runs, seeds)]
-    lines += ["", "## Model Arithmetic", "",
-              "| strategy | OOD val loss | in-domain val loss | α (OOD) |", "|---|---|---|---|"]
+    seeds_col = " | OOD val loss, mean ± SE over seeds" if many else ""
+    lines += ["", "## Model Arithmetic", "", f"Validation losses and α of seed {seeds[0]}"
+              + (", and the OOD loss over every training seed" if many else "") + ".", "",
+              f"| strategy | OOD val loss | in-domain val loss | α (OOD){seeds_col} |", "|---|---|---|---|" + "---|" * many]
     for name, row in ma["validation"]["ood"].items():
         idr = ma["validation"].get("in_domain", {}).get(name, {})
         alpha = row.get("alpha")
         alpha_s = "—" if alpha is None else "[" + ", ".join(f"{a:.2f}" for a in alpha) + "]"
-        lines.append(f"| {name} | {_fmt(row['loss'])} | {_fmt(idr.get('loss'))} | {alpha_s} |")
+        cell = ""
+        if many:
+            m, se = mean_and_se([r["model_arithmetic"]["validation"]["ood"].get(name, {}).get("loss") for r in runs])
+            cell = f" | {_fmt(m)} ± {_fmt(se, 2)}"
+        lines.append(f"| {name} | {_fmt(row['loss'])} | {_fmt(idr.get('loss'))} | {alpha_s}{cell} |")
     ma_models = [k for k in models if k.startswith("ma/")]
     lines += ["", *_model_table(models, ma_models)]
     lines += ["", "## Stage Advantage", "", "| estimator | MSTD ↓ | SFR ↑ | progress ρ ↑ | indicator agreement ↑ |",
@@ -198,17 +231,23 @@ def write_recipe_report(outputs: dict[str, Any] | list[dict[str, Any]], out_dir:
     lines += _model_table(models, ["grid/baseline", "dagger/heuristic", "grid/TDA"],
                           {"grid/baseline": "demos only", "dagger/heuristic": "+ heuristic DAgger",
                            "grid/TDA": "+ DAgger + mirror + time-scale"})
-    lines += ["", f"Buffers with the TDA policy (`{outputs['buffers']['policy']}`):", "",
+    pooled_text = " (each training seed's TDA policy; episodes pooled over the seeds)" if many else ""
+    lines += ["", f"Buffers with the TDA policy (`{outputs['buffers']['policy']}`){pooled_text}:", "",
               f"![buffers]({buffers_png.name})", "",
-              "| buffer | delay | SR | score | retries | mean abs jerk | boundary jump |",
-              "|---|---|---|---|---|---|---|"]
-    for c in outputs["buffers"]["cells"]:
-        lines.append(f"| {c['buffer']} | {c['delay']} | {_fmt(c['success_rate'], 3)} | {_fmt(c['score'], 3)} | "
-                     f"{_fmt(c['retries'], 3)} | {_fmt(c['mean_abs_jerk'], 3)} | {_fmt(c['boundary_jump'], 3)} |")
+              "| buffer | delay | episodes | SR | score | retries | mean abs jerk | boundary jump |",
+              "|---|---|---|---|---|---|---|---|"]
+
+    def pm(c: dict[str, Any], key: str) -> str:
+        se = c.get(key + "_se")
+        return _fmt(c[key], 3) + ("" if se is None or se != se else f" ± {_fmt(se, 2)}")
+
+    for c in buffer_cells:
+        lines.append(f"| {c['buffer']} | {c['delay']} | {c.get('episodes', '—')} | {pm(c, 'success_rate')} | "
+                     f"{pm(c, 'score')} | {pm(c, 'retries')} | {pm(c, 'mean_abs_jerk')} | {pm(c, 'boundary_jump')} |")
     lines += ["", "## Time per step", "", "| step | seconds |", "|---|---|"]
     lines += [f"| {k} | {v:.1f} |" for k, v in seconds.items()]
     atomic_write_text(out_dir / "report.md", "\n".join(lines) + "\n")
-    payload = {"config": config, "seeds": seeds, "claims": claims, "models": models, "buffers": outputs["buffers"]["cells"],
+    payload = {"config": config, "seeds": seeds, "claims": claims, "models": models, "buffers": buffer_cells,
                "model_arithmetic": ma["validation"], "stage_advantage": sa["rows"],
                "tda_frames": outputs["tda_data"]["frames"], "seconds": seconds,
                "figures": [grid_png.name, buffers_png.name]}
