@@ -97,9 +97,10 @@ class RecipeConfig:
         (210 paired trials per cell over the seeds, which the hierarchical bootstrap resamples as
         seeds, then trials) under slips and the 8-step inference delay, each trial capped at 25 s
         (the expert takes 20 s; a pilot policy that failed at 30 s failed identically at 60 s: stuck,
-        not slow). Sized to finish inside one 3-hour session on 2 CPU cores: a trial of this task
-        costs about 0.7 s of the whole machine, so 200 trials per model per seed would take about
-        3 h for the trials alone.
+        not slow). About 2 h 50 min on 2 CPU cores, measured step by step: a training step of this
+        task costs 0.11-0.14 s and a trial about 0.7 s of the whole machine (0.45 s in the buffers
+        table), so 200 trials per model per seed would take about 3 h for the trials alone.
+        `--trials 50 --buffer-trials 50` (150 paired trials per cell) saves about 25 minutes.
         """
         base = dict(task="handover_bin", seeds=(0, 1, 2), demo_episodes=80, pretrain_episodes=40,
                     pretrain_steps=1500, train_steps=1000, heuristic_episodes=16, standard_episodes=8,
