@@ -72,6 +72,21 @@ def test_a_rerun_that_disagrees_with_its_record_is_flagged(quick_run, tmp_path: 
     assert "mismatched=" in result["summary"] and "mismatched=0" not in result["summary"]
 
 
+def test_a_training_seed_still_running_is_skipped_but_the_first_must_be_done(quick_run, tmp_path: Path) -> None:
+    run, _ = quick_run
+    multi = tmp_path / "multi"
+    (multi / "seed_0").mkdir(parents=True)
+    shutil.copyfile(run / "steps.json", multi / "seed_0" / "steps.json")  # its records paths point into `run`
+    (multi / "seed_1").mkdir()
+    (multi / "seed_1" / "steps.json").write_text('{"pretrain": {"fingerprint": "x", "outputs": {}}}')
+    picked = grid_examples(multi)
+    assert picked == grid_examples(run) or all(e.get("training_seed") in (0, None) for e in picked)
+    assert {e.get("training_seed") for e in picked if e["seed"] is not None} <= {0}
+    shutil.copyfile(multi / "seed_1" / "steps.json", multi / "seed_0" / "steps.json")
+    with pytest.raises(ValueError, match="no finished 'evaluate' step"):
+        grid_examples(multi)
+
+
 def test_not_a_run_folder_is_a_clear_error(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match="steps.json"):
         grid_examples(tmp_path)

@@ -80,3 +80,8 @@ def test_cli_operators(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> No
     assert data.open_dataset(out).episode_info(0)["operator"] == "better"
     assert main(["sim", "collect", "--operators", "expert:1", "--out", str(tmp_path / "bad")]) == 1
     assert "unknown profile 'expert'" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_profiles_are_ordered_on_the_towel() -> None:
+    _ordered("towel_fold", 3)

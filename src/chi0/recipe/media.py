@@ -84,7 +84,8 @@ def _comparable(record: TrialRecord) -> dict[str, Any]:
 
 def grid_examples(run_dir: str | os.PathLike[str], per_variant: tuple[str, ...] = EXAMPLE_KINDS
                   ) -> list[dict[str, Any]]:
-    """The trials to show: per grid variant and kind, the lowest-seed matching trial (first training seed first).
+    """The trials to show: per grid variant and kind, the lowest-seed matching trial (first training seed first;
+    a later training seed still being evaluated is skipped, so media can be made while the run goes on).
 
     A trial recorded as a failed run (its worker crashed twice) is never an example: there is no
     rollout to show. A variant without a trial of some kind gets an entry with `seed` None.
@@ -93,12 +94,21 @@ def grid_examples(run_dir: str | os.PathLike[str], per_variant: tuple[str, ...] 
     if bad:
         raise ValueError(f"per_variant {bad}: expected kinds from {', '.join(EXAMPLE_KINDS)}")
     folders = _run_folders(Path(run_dir))
+    grids = {}
+    for training_seed, folder in folders:
+        try:
+            grids[training_seed] = _grid_models(folder)
+        except ValueError:
+            if not grids:  # the first training seed must be finished; later ones may still be running
+                raise
+            log.info("%s: evaluation not finished; its trials are not searched for examples", folder)
+    folders = [(s, f) for s, f in folders if s in grids]
     examples: list[dict[str, Any]] = []
-    for variant in _grid_models(folders[0][1]):
+    for variant in grids[folders[0][0]]:
         for kind in per_variant:
             pick: dict[str, Any] = {"variant": variant, "kind": kind, "seed": None}
             for training_seed, folder in folders:
-                spec = _grid_models(folder)[variant]
+                spec = grids[training_seed][variant]
                 records = [r for r in read_records(spec["records"]) if not (r.extra or {}).get("failed_run")]
                 match = sorted((r for r in records if r.success == (kind == "success")), key=lambda r: r.seed)
                 if match:
