@@ -80,7 +80,7 @@ def test_a_training_seed_still_running_is_skipped_but_the_first_must_be_done(qui
     (multi / "seed_1").mkdir()
     (multi / "seed_1" / "steps.json").write_text('{"pretrain": {"fingerprint": "x", "outputs": {}}}')
     picked = grid_examples(multi)
-    assert picked == grid_examples(run) or all(e.get("training_seed") in (0, None) for e in picked)
+    assert [e["seed"] for e in picked] == [e["seed"] for e in grid_examples(run)]  # seed 0's trials
     assert {e.get("training_seed") for e in picked if e["seed"] is not None} <= {0}
     shutil.copyfile(multi / "seed_1" / "steps.json", multi / "seed_0" / "steps.json")
     with pytest.raises(ValueError, match="no finished 'evaluate' step"):
