@@ -7,7 +7,7 @@ markdown table and ONE JSON line of figures at the end: `ordered` (success bette
 episode seconds and retries the other way) and `separated` (each step in success rate larger than
 twice its standard error).
 
-    nohup nice -n 10 .venv/bin/python benchmarks/operator_evidence.py --task transfer_cube --episodes 100 \\
+    nohup nice -n 10 .venv/bin/python benchmarks/operator_evidence.py --task transfer_cube --episodes 100 --workers 2 \\
         --out runs/operators_tc.jsonl > runs/operators_tc.log 2>&1 &
 """
 
@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import multiprocessing
 import os
 import sys
 from pathlib import Path
@@ -40,15 +41,29 @@ def _se(x: np.ndarray) -> float:
     return float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else 0.0
 
 
+def _episode(job: tuple[str, str, int, int]) -> dict:
+    """One episode's row (a module-level function, so that worker processes can run it)."""
+    from chi0.sim.collect import CollectConfig, run_episode
+
+    task, name, episodes, i = job
+    cfg = CollectConfig(task=task, episodes=episodes, operators={name: 1.0}, seed=0)
+    info = run_episode(cfg, i)["info"]
+    return {"task": task, "operator": name, "seed": info["seed"], "success": info["success"],
+            "seconds": info["seconds"], "retries": info["retries"], "score": info["score"],
+            "drops": info["operator_drops"], "pauses": info["operator_pauses"],
+            "approach_errors": info["operator_approach_errors"], "speed": info["operator_speed"],
+            "stage_regressions": info["stage_regressions"]}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", default="transfer_cube")
     p.add_argument("--episodes", type=int, default=100, help="episodes per profile")
     p.add_argument("--out", required=True, help="JSON-lines file (appended, resumable)")
+    p.add_argument("--workers", type=int, default=1, help="episodes run in this many processes at once")
     args = p.parse_args(argv)
 
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from chi0.sim.collect import CollectConfig, run_episode
     from chi0.sim.operators import OPERATORS
     from chi0.utils import progress
 
@@ -58,15 +73,11 @@ def main(argv: list[str] | None = None) -> int:
     # seed-major order: a run cut short still has (nearly) as many episodes of every profile
     todo = [(name, i) for i in range(args.episodes) for name in OPERATORS
             if (args.task, name, i) not in done]
-    with out.open("a") as fh:
-        for name, i in progress(todo, desc=f"operators {args.task}", unit="episode"):
-            cfg = CollectConfig(task=args.task, episodes=args.episodes, operators={name: 1.0}, seed=0)
-            info = run_episode(cfg, i)["info"]
-            row = {"task": args.task, "operator": name, "seed": info["seed"], "success": info["success"],
-                   "seconds": info["seconds"], "retries": info["retries"], "score": info["score"],
-                   "drops": info["operator_drops"], "pauses": info["operator_pauses"],
-                   "approach_errors": info["operator_approach_errors"], "speed": info["operator_speed"],
-                   "stage_regressions": info["stage_regressions"]}
+    jobs = [(args.task, name, args.episodes, i) for name, i in todo]
+    with out.open("a") as fh, multiprocessing.get_context("spawn").Pool(max(1, args.workers)) as pool:
+        # imap keeps the seed-major order in the file; each row is flushed as soon as it is in order
+        for row in progress(pool.imap(_episode, jobs), total=len(jobs), desc=f"operators {args.task}",
+                            unit="episode"):
             fh.write(json.dumps(row) + "\n")
             fh.flush()
 
