@@ -138,6 +138,13 @@ def test_score_decides_where_no_trial_fully_succeeds(tmp_path: Path) -> None:
         append_records(path, [TrialRecord(task="t", variant=name, success=False, duration_s=30.0, retries=0,
                                           seed=1000 + i, score=level + 10.0 * u[i]) for i in range(N)])
     claims = _by_claim(evaluate_claims(out))
+    from chi0.recipe.report import _range_lines, pooled_models
+
+    floor = " ".join(_range_lines(pooled_models([_full(out)])))
+    assert "Success is at the floor" in floor and f"its {N} trials" in floor and "of 100" in floor
+    assert _range_lines(pooled_models([_full(_outputs(tmp_path / "varied", 0, RATES))])) == []  # 10–90 % SR
+    ceiling = _range_lines(pooled_models([_full(_outputs(tmp_path / "all", 0, dict.fromkeys(RATES, 1.0)))]))
+    assert "Success is at the ceiling" in " ".join(ceiling)
     assert claims[7]["verdict"] == "inconclusive"  # 0 vs 0 successes
     chi0_score = next(c for c in claims[7]["score_comparisons"] if "χ0" in c["label"])
     assert chi0_score["status"] == "holds" and chi0_score["diff"] == pytest.approx(40.0)
