@@ -78,7 +78,7 @@ def test_a_real_drop_is_recorded_as_a_regression_with_its_reason() -> None:
 # benchmarks/stage_labels_evidence.py (the same protocol and checks)
 @pytest.mark.timeout(3600)  # a handover_bin task took 29 min on the shared machine (the suite's default is 600 s)
 @pytest.mark.parametrize("task", ["transfer_cube", "insertion", "handover_bin", "transfer_cube_mirrored",
-                                  "insertion_mirrored", "handover_bin_mirrored"])
+                                  "insertion_mirrored", "handover_bin_mirrored", "towel_fold", "towel_fold_mirrored"])
 def test_stage_labels_clean_over_200_seeds(task: str) -> None:
     """200 seeds per task (state mode, no rendering, ≈ 1.5 min per short task and ≈ 9 min per
     handover_bin task on one core). Every fourth seed runs a worse operator, whose drops exercise
