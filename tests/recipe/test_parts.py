@@ -35,3 +35,50 @@ def test_pooling_sums_the_trials_of_every_run(tmp_path):
     assert heur["transfer_cube"]["success_rate"]["mean"] == pytest.approx(100 * 6 / 8)
     assert heur["frames"] == 135 and heur["frames_per_run"] == [130, 140]
     assert heur["transfer_cube"]["retry_cost"]["mean"] == pytest.approx(2 * 2 / 8)
+
+
+@pytest.mark.sim
+def test_lockstep_buffer_cells_equal_one_at_a_time() -> None:
+    """The recipe's buffers table runs each cell in lockstep on reused robots; its figures must be
+    those of one episode at a time on fresh robots (same seeds, same noise, same slips)."""
+    pytest.importorskip("chi0.sim")
+    import numpy as np
+
+    from chi0.deploy.evidence import compare_buffers
+    from chi0.policy import FlowMatchingPolicy, PolicyConfig
+    from chi0.policy.adapter import FlowPolicyAdapter
+    from chi0.recipe.parts import LockstepCells
+
+    ones = np.ones(14, np.float32)
+    stats = {k: {"mean": 0 * ones, "std": ones, "min": -ones, "max": ones, "q01": -ones, "q99": ones}
+             for k in ("observation.state", "action")}
+    import torch
+
+    torch.manual_seed(0)
+    policy = FlowPolicyAdapter(FlowMatchingPolicy(PolicyConfig(chunk_length=12, num_steps=3), stats=stats), seed=0)
+    kwargs = dict(task="transfer_cube", buffers=["sync", "smoothing+rtc"], delays=[3], episodes=5, seed=21,
+                  max_steps=40, env_kwargs={"perturbations": {"slip_prob": 0.2, "action_noise": 0.01}})
+    alone = compare_buffers(policy, **kwargs)
+    cells = LockstepCells(batch=2)  # 5 episodes on 2 robots: robots are reset to later seeds mid-cell
+    try:
+        together = compare_buffers(policy, run_cell=cells, **kwargs)
+    finally:
+        cells.close()
+    assert len(together["cells"]) == 2
+    for a, b in zip(alone["cells"], together["cells"], strict=True):
+        assert a["trials"] == b["trials"]
+        for key in ("success_rate", "score", "retries", "mean_abs_jerk", "boundary_jump", "steps"):
+            assert a[key] == b[key] or (a[key] != a[key] and b[key] != b[key]), key
+    assert len({c["mean_abs_jerk"] for c in together["cells"]}) == 2  # the buffers really differ
+
+
+def test_lockstep_cells_refuse_a_policy_that_cannot_batch() -> None:
+    from chi0.deploy.episode import EpisodeConfig
+    from chi0.recipe.parts import LockstepCells
+
+    class RowByRow:
+        def predict_chunk(self, obs, **kw):  # pragma: no cover - never called
+            raise AssertionError
+
+    with pytest.raises(TypeError, match="RowByRow: lockstep cells need a policy that batches"):
+        LockstepCells()(RowByRow(), EpisodeConfig(), [0], lambda s: None)

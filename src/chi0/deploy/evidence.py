@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from chi0.deploy.episode import EpisodeConfig, env_kwargs_for, run_episode
+from chi0.deploy.episode import EpisodeConfig, RunResult, env_kwargs_for, run_episode
 from chi0.deploy.robot import SimRobot
 from chi0.policy.protocol import Indicator, Observation, PolicyMetadata
 from chi0.policy.rtc import prefix_weights
@@ -44,6 +44,10 @@ DEFAULT_BUFFERS: tuple[str, ...] = (
     "sync", "naive_async", "temporal_ensembling", "aggregate", "smoothing", "rtc", "smoothing+rtc",
 )
 DEFAULT_DELAYS: tuple[int, ...] = (0, 4, 8, 12)
+
+CellRunner = Callable[[Any, EpisodeConfig, list[int], Callable[[int], Any]], Sequence[RunResult]]
+"""`(policy, config, seeds, make_robot) -> one RunResult per seed, in seed order`: how one buffer ×
+delay cell's episodes run (`make_robot(seed)` builds a robot as `compare_buffers` would)."""
 
 
 def compare_buffers(
@@ -60,13 +64,16 @@ def compare_buffers(
     env_kwargs: dict[str, Any] | None = None,
     out: str | Path | None = None,
     policy_info: dict[str, Any] | None = None,
+    run_cell: CellRunner | None = None,
 ) -> dict[str, Any]:
     """Run every buffer × delay on `episodes` paired episodes; return (and write) the table.
 
     `policy` is a `Policy`, or a callable `(robot, seed) -> Policy` built per episode (re-seeded
     stochastic policies give every strategy identical noise; privileged policies such as
     `ExpertChunkPolicy` need the robot). `robot_factory(seed)` overrides the simulated robot
-    (default: `SimRobot(task)` with the observations the policy needs).
+    (default: `SimRobot(task)` with the observations the policy needs). `run_cell` runs one
+    cell's episodes for a fixed `policy` some other way (the recipe passes the lockstep runner of
+    `chi0.eval.batched`, which must give the same results as one at a time); default: one at a time.
     """
     fixed = hasattr(policy, "predict_chunk")
 
@@ -79,25 +86,32 @@ def compare_buffers(
     cells: list[dict[str, Any]] = []
     grid = [(b, d) for b in buffers for d in delays]
     t0 = time.perf_counter()
+    seeds = [seed + e for e in range(episodes)]
+
+    def one(s: int, config: EpisodeConfig) -> RunResult:
+        robot = get_robot(s)
+        pol = None
+        try:
+            if hasattr(robot, "reset"):
+                robot.reset(seed=s)
+            pol = policy if fixed else policy(robot, s)
+            if fixed and callable(getattr(pol, "reseed", None)):
+                pol.reseed(s)  # every cell's episode e draws the same noise: paired across buffers
+            return run_episode(pol, robot, config)
+        finally:
+            if not fixed and pol is not None and hasattr(pol, "close"):
+                pol.close()
+            if hasattr(robot, "close"):
+                robot.close()
+
     for name, delay in progress(grid, desc="buffers × delays", unit="cell"):
+        config = EpisodeConfig(buffer=name, delay=int(delay), max_steps=max_steps, max_delta=max_delta)
+        if run_cell is not None and fixed:
+            results = list(run_cell(policy, config, seeds, get_robot))
+        else:
+            results = [one(s, config) for s in seeds]
         per_ep: list[dict[str, Any]] = []
-        for e in range(episodes):
-            s = seed + e
-            robot = get_robot(s)
-            pol = None
-            try:
-                if hasattr(robot, "reset"):
-                    robot.reset(seed=s)
-                pol = policy if fixed else policy(robot, s)
-                if fixed and callable(getattr(pol, "reseed", None)):
-                    pol.reseed(s)  # every cell's episode e draws the same noise: paired across buffers
-                res = run_episode(pol, robot, EpisodeConfig(buffer=name, delay=int(delay), max_steps=max_steps,
-                                                            max_delta=max_delta))
-            finally:
-                if not fixed and pol is not None and hasattr(pol, "close"):
-                    pol.close()
-                if hasattr(robot, "close"):
-                    robot.close()
+        for s, res in zip(seeds, results, strict=True):
             summ = res.summary()
             summ["sim_seconds"] = res.steps * res.control_period
             summ["seed"] = s

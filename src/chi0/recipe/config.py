@@ -46,14 +46,16 @@ class RecipeConfig:
     # training: every policy fine-tunes one base pretrained on a related task (None: `<task>_mirrored`)
     pretrain_task: str | None = None
     pretrain_episodes: int = 40
-    pretrain_steps: int = 1500  # 0: no pretraining (policies start from random init)
-    train_steps: int = 600
+    pretrain_steps: int = 1000  # 0: no pretraining (policies start from random init)
+    train_steps: int = 400
     batch_size: int = 64
     n_subsets: int = 4
-    merge_strategies: tuple[str, ...] = ("average", "inverse_loss", "gradient_descent", "greedy", "greedy_soup")
+    merge_strategies: tuple[str, ...] = ("average", "gradient_descent", "greedy")
+    """The paper's strategies (uniform, gradient-descent α, greedy); `chi0.arithmetic` also has
+    `inverse_loss` and `greedy_soup` (the quick profile runs every one)."""
     merge_val_batches: int = 4
     gd_iterations: int = 20
-    estimator_steps: int = 600
+    estimator_steps: int = 450
     estimator_seeds: tuple[int, ...] = (0, 1)
     advantage_interval: int = 50
     advantage_top: float = 0.3
@@ -97,10 +99,12 @@ class RecipeConfig:
         (210 paired trials per cell over the seeds, which the hierarchical bootstrap resamples as
         seeds, then trials) under slips and the 8-step inference delay, each trial capped at 25 s
         (the expert takes 20 s; a pilot policy that failed at 30 s failed identically at 60 s: stuck,
-        not slow). About 2 h 50 min on 2 CPU cores, measured step by step: a training step of this
-        task costs 0.11-0.14 s and a trial about 0.7 s of the whole machine (0.45 s in the buffers
-        table), so 200 trials per model per seed would take about 3 h for the trials alone.
-        `--trials 50 --buffer-trials 50` (150 paired trials per cell) saves about 25 minutes.
+        not slow). About 2 h 30 min on 2 CPU cores: seed 0 of an earlier run, measured step by step,
+        projected 2 h 50 min (a training step of this task costs 0.11-0.14 s, a trial about 0.7 s of
+        the whole machine), and the buffers table has since run in lockstep (2.2-3x faster, about
+        20 minutes less over three seeds); `chi0.recipe.eta` gives 2 h 28 min. The paper run needs a
+        machine to itself for that long. `--trials 50 --buffer-trials 50` (150 paired trials per
+        cell) saves about 20 minutes.
         """
         base = dict(task="handover_bin", seeds=(0, 1, 2), demo_episodes=80, pretrain_episodes=40,
                     pretrain_steps=1500, train_steps=1000, heuristic_episodes=16, standard_episodes=8,

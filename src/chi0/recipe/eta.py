@@ -16,7 +16,7 @@ from chi0.recipe.config import BUFFERS, VARIANTS, RecipeConfig
 from chi0.sim.tasks import get_task
 
 # CPU-seconds per unit, measured on the development machine (one core, 1 torch thread)
-TRAIN_STEP_S = 0.06  # one optimiser step at batch 64 of the default PolicyConfig (data loading included)
+TRAIN_STEP_S = 0.1  # one optimiser step at batch 64 of the default PolicyConfig (data loading included; 0.08-0.13 measured)
 EPISODE_STEP_S = 0.0025  # one control step of an expert collection episode (expert + writer)
 TRIAL_STEP_S = 0.00115  # one control step of a batched simulated trial (sim + its share of the policy; handover_bin, bench_eval in-process)
 

@@ -22,6 +22,7 @@ from chi0.deploy.episode import EpisodeConfig, robot_safety, run_episode
 from chi0.deploy.inference_process import HoldOnLossBuffer
 from chi0.deploy.jobs import load_any_policy
 from chi0.deploy.runtime import AsyncRuntime
+from chi0.eval.batched import noise_streams, run_lockstep
 from chi0.eval.records import read_records
 from chi0.eval.sim import SimTrialConfig, run_sim_trials
 from chi0.eval.summary import summarise_records
@@ -40,6 +41,38 @@ def make_deploy_runner(buffer: str = "smoothing", delay: int = 0, max_delta: flo
                                                         request_every=request_every, max_delta=max_delta))
 
     return run
+
+
+class LockstepCells:
+    """A `compare_buffers` cell runner: a cell's episodes in lockstep (`chi0.eval.batched.run_lockstep`),
+    one batched policy call per request tick, on up to `batch` robots built once and reused by every
+    cell. The same results as one episode at a time (per-trial noise streams; tested), at a fraction
+    of the cost: an env built per episode and a policy call per row dominated the buffers table."""
+
+    def __init__(self, batch: int = 32) -> None:
+        self.batch = max(1, int(batch))
+        self.robots: list[Any] = []
+
+    def __call__(self, policy: Any, config: EpisodeConfig, seeds: list[int],
+                 make_robot: Callable[[int], Any]) -> list[Any]:
+        if noise_streams(policy, []) is None:
+            raise TypeError(f"{type(policy).__name__}: lockstep cells need a policy that batches with per-trial "
+                            "noise streams (predict_chunks + noise_stream); run compare_buffers without run_cell")
+        while len(self.robots) < min(self.batch, len(seeds)):
+            self.robots.append(make_robot(seeds[len(self.robots)]))
+        results: dict[int, Any] = {}
+
+        def reset(robot: Any, index: int) -> Any:
+            robot.reset(seed=seeds[index])
+            return robot
+
+        run_lockstep(policy, self.robots[:len(seeds)], seeds, config, results.__setitem__, reset=reset)
+        return [results[i] for i in range(len(seeds))]
+
+    def close(self) -> None:
+        for robot in self.robots:
+            robot.close()
+        self.robots = []
 
 
 def make_wallclock_runner(buffer: str = "smoothing", max_delta: float | None = 0.05, rate: float | None = None,

@@ -25,7 +25,7 @@ from chi0.eval.sim import SimTrialConfig
 from chi0.eval.summary import summarise_records
 from chi0.recipe.config import BUFFERS, VARIANTS, RecipeConfig
 from chi0.recipe.parallel import fan_out, run_parallel
-from chi0.recipe.parts import make_deploy_runner, train_checkpoint
+from chi0.recipe.parts import LockstepCells, make_deploy_runner, train_checkpoint
 from chi0.recipe.runner import Step
 from chi0.recipe.trials import run_trial_jobs
 from chi0.sim import TASKS
@@ -274,7 +274,12 @@ def step_combinations(cfg: RecipeConfig):
 
 def _buffer_cells(checkpoint: str, buffer: str, kwargs: dict[str, Any]) -> list[dict[str, Any]]:
     """One buffer's rows of the buffers × delays table (a worker-process job)."""
-    table = compare_buffers(load_any_policy(checkpoint, seed=kwargs.pop("policy_seed")), buffers=[buffer], **kwargs)
+    cells = LockstepCells()
+    try:
+        table = compare_buffers(load_any_policy(checkpoint, seed=kwargs.pop("policy_seed")), buffers=[buffer],
+                                run_cell=cells, **kwargs)
+    finally:
+        cells.close()
     return table["cells"]
 
 
