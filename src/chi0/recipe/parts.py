@@ -49,7 +49,7 @@ class LockstepCells:
     cell. The same results as one episode at a time (per-trial noise streams; tested), at a fraction
     of the cost: an env built per episode and a policy call per row dominated the buffers table."""
 
-    def __init__(self, batch: int = 32) -> None:
+    def __init__(self, batch: int = SimTrialConfig.batch) -> None:
         self.batch = max(1, int(batch))
         self.robots: list[Any] = []
 
