@@ -76,13 +76,11 @@ def bench_integrate(reps: int) -> dict:
 def tiny_policy(folder: Path):
     import torch
 
-    from chi0.policy import FlowMatchingPolicy, PolicyConfig, load_policy, save_checkpoint
+    from chi0.policy import FlowMatchingPolicy, PolicyConfig, load_policy, save_checkpoint, unit_stats
 
     torch.set_num_threads(1)
     cfg = PolicyConfig(state_dim=A, action_dim=A, chunk_length=H, num_steps=10)  # the default-size model
-    ones = np.ones(A, np.float32)
-    stats = {k: {"mean": 0 * ones, "std": ones, "min": -ones, "max": ones, "q01": -ones, "q99": ones}
-             for k in ("observation.state", "action")}
+    stats = unit_stats(A)
     save_checkpoint(FlowMatchingPolicy(cfg, stats=stats), folder)
     return load_policy(folder, seed=0)
 

@@ -31,19 +31,15 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-import numpy as np
-
 
 def _policy(seed: int):
     import torch
 
-    from chi0.policy import FlowMatchingPolicy, PolicyConfig
+    from chi0.policy import FlowMatchingPolicy, PolicyConfig, unit_stats
     from chi0.policy.adapter import FlowPolicyAdapter
 
     torch.manual_seed(seed)
-    ones = np.ones(14, np.float32)
-    stats = {key: {"mean": 0 * ones, "std": ones, "min": -ones, "max": ones, "q01": -ones, "q99": ones}
-             for key in ("observation.state", "action")}
+    stats = unit_stats(14)
     return FlowPolicyAdapter(FlowMatchingPolicy(PolicyConfig(), stats=stats), seed=seed)
 
 

@@ -131,12 +131,10 @@ def test_cli_human_dagger_with_keys_on_stdin(tmp_path, monkeypatch):
 
     from chi0.cli.main import main
     from chi0.data import open_dataset
-    from chi0.policy import FlowMatchingPolicy, PolicyConfig, save_checkpoint
+    from chi0.policy import FlowMatchingPolicy, PolicyConfig, save_checkpoint, unit_stats
 
     torch.set_num_threads(1)
-    ones = np.ones(14, np.float32)
-    stats = {k: {"mean": 0 * ones, "std": ones, "min": -ones, "max": ones, "q01": -ones, "q99": ones}
-             for k in ("observation.state", "action")}
+    stats = unit_stats(14)
     ckpt = tmp_path / "ckpt"
     save_checkpoint(FlowMatchingPolicy(PolicyConfig(state_dim=14, action_dim=14, chunk_length=10, dim=32, depth=1,
                                                     heads=2, num_steps=2), stats=stats), ckpt)

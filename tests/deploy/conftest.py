@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 STATE_DIM = ACTION_DIM = 14
@@ -15,15 +14,13 @@ CHUNK = 10
 def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     import torch
 
-    from chi0.policy import FlowMatchingPolicy, PolicyConfig, save_checkpoint
+    from chi0.policy import FlowMatchingPolicy, PolicyConfig, save_checkpoint, unit_stats
 
     torch.set_num_threads(1)
     torch.manual_seed(0)
     cfg = PolicyConfig(state_dim=STATE_DIM, action_dim=ACTION_DIM, chunk_length=CHUNK, dim=32, depth=1, heads=2,
                        num_steps=2)
-    ones = np.ones(STATE_DIM, np.float32)
-    stats = {key: {"mean": 0 * ones, "std": ones, "min": -ones, "max": ones, "q01": -ones, "q99": ones}
-             for key in ("observation.state", "action")}
+    stats = unit_stats(STATE_DIM)
     folder = tmp_path_factory.mktemp("ckpt") / "tiny"
     save_checkpoint(FlowMatchingPolicy(cfg, stats=stats), folder)
     return folder

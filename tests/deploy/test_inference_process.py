@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import signal
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -35,12 +36,25 @@ def test_child_process_returns_the_in_process_chunks(tiny_checkpoint):
         child.close()
 
 
+def _running_on_chunks(buffer: HoldOnLossBuffer, ticks: int = 30, timeout_s: float = 60.0) -> None:
+    """Wait until the loop has run `ticks` ticks since its first chunk and has pending actions now: a
+    fixed delay is not enough on a loaded machine, where the child's first chunks can come late."""
+    deadline, first = time.monotonic() + timeout_s, None
+    while time.monotonic() < deadline:
+        if first is None and len(buffer):
+            first = buffer.t
+        if first is not None and buffer.t >= first + ticks and len(buffer):
+            return
+        time.sleep(0.002)
+
+
 def _run_and_kill(policy: ProcessPolicy, steps: int, kill_at_s: float) -> tuple[list, dict, BaseException | None]:
     robot = KinematicRobot(np.zeros(ACTION_DIM, np.float32), control_rate_hz=50)
     buffer = HoldOnLossBuffer(make_buffer("smoothing"), policy.lost)
     seen: dict = {}
 
     def killer() -> None:
+        _running_on_chunks(buffer)
         os.kill(policy.pid, signal.SIGKILL)
         policy.lost.wait(5)
         seen["tick"] = buffer.t

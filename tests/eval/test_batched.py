@@ -13,16 +13,14 @@ torch = pytest.importorskip("torch")
 
 from chi0.eval.records import read_records  # noqa: E402
 from chi0.eval.sim import SimTrialConfig, run_sim_trials  # noqa: E402
-from chi0.policy import FlowMatchingPolicy, PolicyConfig  # noqa: E402
+from chi0.policy import FlowMatchingPolicy, PolicyConfig, unit_stats  # noqa: E402
 from chi0.policy.adapter import FlowPolicyAdapter  # noqa: E402
 
 DIM = 14
 
 
 def _stats() -> dict:
-    ones = np.ones(DIM, np.float32)
-    return {key: {"mean": 0 * ones, "std": ones, "min": -ones, "max": ones, "q01": -ones, "q99": ones}
-            for key in ("observation.state", "action")}
+    return unit_stats(DIM)
 
 
 def _adapter(*, advantage: bool = False, cfg_scale: float | None = None, train_rtc: int = 0,

@@ -42,17 +42,14 @@ def test_lockstep_buffer_cells_equal_one_at_a_time() -> None:
     """The recipe's buffers table runs each cell in lockstep on reused robots; its figures must be
     those of one episode at a time on fresh robots (same seeds, same noise, same slips)."""
     pytest.importorskip("chi0.sim")
-    import numpy as np
     import torch
 
     from chi0.deploy.evidence import compare_buffers
-    from chi0.policy import FlowMatchingPolicy, PolicyConfig
+    from chi0.policy import FlowMatchingPolicy, PolicyConfig, unit_stats
     from chi0.policy.adapter import FlowPolicyAdapter
     from chi0.recipe.parts import LockstepCells
 
-    ones = np.ones(14, np.float32)
-    stats = {k: {"mean": 0 * ones, "std": ones, "min": -ones, "max": ones, "q01": -ones, "q99": ones}
-             for k in ("observation.state", "action")}
+    stats = unit_stats(14)
     torch.manual_seed(0)
     policy = FlowPolicyAdapter(FlowMatchingPolicy(PolicyConfig(chunk_length=12, num_steps=3), stats=stats), seed=0)
     kwargs = dict(task="transfer_cube", buffers=["sync", "smoothing+rtc"], delays=[3], episodes=5, seed=21,

@@ -13,6 +13,7 @@ from chi0.policy.checkpoint import (
 from chi0.policy.config import PolicyConfig
 from chi0.policy.folder import read_safetensors, write_safetensors
 from chi0.policy.model import FlowMatchingPolicy
+from chi0.policy.normalize import unit_stats
 from chi0.policy.protocol import Indicator, Observation, Policy, PolicyMetadata
 from chi0.policy.rtc import guidance_weight, prefix_weights
 
@@ -37,5 +38,6 @@ __all__ = [
     "save_backbone",
     "save_checkpoint",
     "save_stats",
+    "unit_stats",
     "write_safetensors",
 ]

@@ -27,6 +27,14 @@ def _as_tensor(x: np.ndarray | torch.Tensor | float, dim: int, key: str) -> torc
     return t
 
 
+def unit_stats(dim: int, keys: tuple[str, ...] = ("observation.state", "action")) -> dict[str, dict[str, np.ndarray]]:
+    """Stats under which every mode maps [-1, 1] to itself (mean 0, std 1, range ±1): what an untrained
+    policy carries when there is no dataset to measure, in speed benchmarks and tests."""
+    ones = np.ones(dim, np.float32)
+    one = {"mean": 0 * ones, "std": ones, "min": -ones, "max": ones, "q01": -ones, "q99": ones}
+    return {key: {name: value.copy() for name, value in one.items()} for key in keys}
+
+
 class Normalizer(nn.Module):
     """Maps one feature of width `dim` to a normalised space and back.
 
