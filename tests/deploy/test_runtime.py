@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -157,6 +158,34 @@ def test_wall_clock_loop_ticks_at_rate_with_concurrent_inference():
     elapsed = res.tick_times - res.tick_times[0]
     assert np.all(elapsed >= np.arange(60) * 0.01 - 2e-4)  # tick 0 is stamped a few µs after its deadline
     assert res.summary()["rate_hz"] <= 100.5
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="Linux scheduling policies")
+def test_realtime_priority_is_the_control_threads_only():
+    """SCHED_FIFO for the control thread only: an inference thread that inherited it would starve the
+    machine (and every thread it starts, e.g. torch's pool, would keep it after the run)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except OSError:
+        pytest.skip("no permission to switch to SCHED_FIFO here")
+
+    class Recording(TrajectoryPolicy):
+        def predict_chunk(self, observation, **kw):
+            seen.add(os.sched_getscheduler(0))
+            return super().predict_chunk(observation, **kw)
+
+    seen: set[int] = set()
+    traj = _sine(400, 14)
+    rt = AsyncRuntime(Recording(traj, 50), KinematicRobot(traj[0], control_rate_hz=100), make_buffer("smoothing"),
+                      safety=SafetyLayer(SafetyConfig(max_delta=None)), realtime_priority=1)
+    control = []
+    act = rt.robot.act
+    rt.robot.act = lambda a: (control.append(os.sched_getscheduler(0)), act(a))[1]
+    rt.run(max_steps=30)
+    assert seen == {os.SCHED_OTHER}
+    assert set(control) == {os.SCHED_FIFO}
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER  # restored after the run
 
 
 def test_compare_buffers_table(tmp_path):

@@ -156,8 +156,8 @@ class AsyncRuntime:
         n = 0
         fresh = False
         self._stop.clear()
+        worker.start()  # before the switch: a thread inherits its creator's policy, and inference must not run FIFO
         restore_sched = self._enter_realtime()
-        worker.start()
         try:
             deadline = time.perf_counter()
             for n in range(max_steps):
