@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from chi0.recipe.config import PROFILES, RecipeConfig, profile_config
-from chi0.recipe.eta import RecipeClock, format_duration, step_costs
+from chi0.recipe.eta import TRAIN_STEP_S, RecipeClock, format_duration, step_costs, step_walls
 from chi0.recipe.pipeline import STEP_FUNCTIONS
 from chi0.sim import TASKS
 from chi0.sim.tasks import get_task
@@ -53,11 +53,24 @@ def test_eta_rescales_by_the_measured_speed_and_ignores_reused_steps() -> None:
     clock.finished(first, None)  # reused from an earlier run: no speed information
     assert clock.eta_s() < prior
     left = clock.eta_s()
-    cost = step_costs(cfg)["demos"] / cfg.workers
+    cost = step_walls(cfg)["demos"]
     clock.finished("demos", 4 * cost)  # this machine runs 4x slower than the model says
     expected = (left - cost) * 4
     assert clock.eta_s() == pytest.approx(expected)
     assert "ETA" in clock.line() and "% of the run done" in clock.line()
+
+
+def test_wall_estimates_count_rounds_of_jobs_not_a_flat_share_of_the_workers() -> None:
+    one = RecipeConfig.quick()
+    one.workers = 1
+    assert step_walls(one) == pytest.approx(step_costs(one))  # one process: wall = CPU
+    two = RecipeConfig.quick()
+    two.workers, two.n_subsets = 2, 4
+    train = two.train_steps * TRAIN_STEP_S * two.batch_size / 64  # one fine-tuning
+    merges = step_costs(two)["model_arithmetic"] - 5 * train
+    # 5 trainings on 2 processes: 3 rounds, not 2.5; the pretrain's one training gets no second process
+    assert step_walls(two)["model_arithmetic"] == pytest.approx(3 * train + merges)
+    assert step_walls(two)["pretrain"] > step_costs(two)["pretrain"] / 2
 
 
 def test_format_duration() -> None:

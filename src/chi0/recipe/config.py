@@ -102,7 +102,7 @@ class RecipeConfig:
         not slow). About 2 h 30 min on 2 CPU cores: seed 0 of an earlier run, measured step by step,
         projected 2 h 50 min (a training step of this task costs 0.11-0.14 s, a trial about 0.7 s of
         the whole machine), and the buffers table has since run in lockstep (2.2-3x faster, about
-        20 minutes less over three seeds); `chi0.recipe.eta` gives 2 h 28 min. The paper run needs a
+        20 minutes less over three seeds); `chi0.recipe.eta` gives 2 h 39 min. The paper run needs a
         machine to itself for that long. `--trials 50 --buffer-trials 50` (150 paired trials per
         cell) saves about 20 minutes.
         """

@@ -18,6 +18,7 @@ from chi0.sim.tasks import get_task
 # CPU-seconds per unit, measured on the development machine (one core, 1 torch thread)
 TRAIN_STEP_S = 0.1  # one optimiser step at batch 64 of the default PolicyConfig (data loading included; 0.08-0.13 measured)
 EPISODE_STEP_S = 0.0025  # one control step of an expert collection episode (expert + writer)
+ESTIMATOR_STEP_S = 0.02  # one optimiser step of an advantage estimator (a small MLP: 10-12 s per 600 steps measured)
 TRIAL_STEP_S = 0.00115  # one control step of a batched simulated trial (sim + its share of the policy; handover_bin, bench_eval in-process)
 
 
@@ -25,54 +26,79 @@ def _episode_steps(cfg: RecipeConfig) -> int:
     return int(cfg.max_steps or get_task(cfg.task).max_steps)
 
 
-def step_costs(cfg: RecipeConfig) -> dict[str, float]:
-    """Estimated CPU-seconds of every recipe step for one training seed."""
+def step_parts(cfg: RecipeConfig) -> dict[str, list[tuple[float, int]]]:
+    """Every recipe step for one training seed as `(CPU-seconds, independent jobs)` parts: a part of
+    n jobs runs on min(n, workers) processes, one part after another (a training is one job, a
+    collection's episodes or an evaluation's trial shards are many)."""
     ep = _episode_steps(cfg)
     train = cfg.train_steps * TRAIN_STEP_S * cfg.batch_size / 64
     collect = ep * EPISODE_STEP_S
     trial = ep * TRIAL_STEP_S
     n_strategies = len(cfg.merge_strategies)
     models = len(VARIANTS) + 2 * n_strategies + 4  # grid, both validations, single best, SA and DAgger checks
+    shards = max(1, -(-cfg.trials // max(1, cfg.trial_shard)))
     return {
-        "pretrain": cfg.pretrain_episodes * collect + cfg.pretrain_steps * TRAIN_STEP_S * cfg.batch_size / 64,
-        "demos": cfg.demo_episodes * collect * (1.5 if cfg.operators else 1.0),
-        "heuristic_dagger": cfg.heuristic_episodes * collect * 1.5,
-        "model_arithmetic": (cfg.n_subsets + 1) * train + 2 * n_strategies * cfg.merge_val_batches * 0.5,
-        "stage_advantage": 3 * len(cfg.estimator_seeds) * cfg.estimator_steps * TRAIN_STEP_S + 3 * train,
-        "tda_data": cfg.standard_episodes * trial * 1.5 + 2 * train,
-        "combinations": (1 + 3 * cfg.n_subsets) * train,
-        "buffers": len(BUFFERS) * len(cfg.buffer_delays) * cfg.buffer_trials * trial,
-        "evaluate": models * cfg.trials * trial,
+        "pretrain": [(cfg.pretrain_episodes * collect, cfg.pretrain_episodes),
+                     (cfg.pretrain_steps * TRAIN_STEP_S * cfg.batch_size / 64, 1)],
+        "demos": [(cfg.demo_episodes * collect * (1.5 if cfg.operators else 1.0), cfg.demo_episodes)],
+        "heuristic_dagger": [(cfg.heuristic_episodes * collect * 1.5, 1)],
+        "model_arithmetic": [((cfg.n_subsets + 1) * train, cfg.n_subsets + 1),
+                             (2 * n_strategies * cfg.merge_val_batches * 0.5, 1)],
+        "stage_advantage": [(3 * len(cfg.estimator_seeds) * cfg.estimator_steps * ESTIMATOR_STEP_S, 1), (3 * train, 3)],
+        "tda_data": [(cfg.standard_episodes * trial * 1.5, 1), (2 * train, 2)],
+        "combinations": [(train, 1)] + [(cfg.n_subsets * train, cfg.n_subsets)] * 3,
+        "buffers": [(len(BUFFERS) * len(cfg.buffer_delays) * cfg.buffer_trials * trial, len(BUFFERS))],
+        "evaluate": [(models * cfg.trials * trial, models * shards)],
     }
+
+
+def step_costs(cfg: RecipeConfig) -> dict[str, float]:
+    """Estimated CPU-seconds of every recipe step for one training seed."""
+    return {step: sum(cpu for cpu, _ in parts) for step, parts in step_parts(cfg).items()}
+
+
+def step_walls(cfg: RecipeConfig) -> dict[str, float]:
+    """Estimated wall seconds of every recipe step for one training seed on `cfg.workers` processes:
+    n jobs of equal size take ceil(n / workers) rounds."""
+    workers = max(1, cfg.workers)
+    return {step: sum(cpu / jobs * -(-jobs // workers) for cpu, jobs in parts if jobs > 0)
+            for step, parts in step_parts(cfg).items()}
 
 
 @dataclass
 class RecipeClock:
-    """Progress of a whole run (every seed, every step) in estimated work, and the ETA it implies."""
+    """Progress of a whole run (every seed, every step) in estimated work, and the ETA it implies.
+
+    Progress counts CPU work; the ETA counts wall time, each step's estimate rescaled by how much
+    longer (or shorter) the finished steps took here than their estimates."""
 
     cfg: RecipeConfig
     done: float = 0.0
+    done_wall: float = 0.0
     measured_s: float = 0.0
     estimated_s: float = 0.0
     _costs: dict[str, float] = field(default_factory=dict)
+    _walls: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self._costs = step_costs(self.cfg)
-        self.total = sum(self._costs.values()) * len(self.cfg.training_seeds)
-        self._parallel = max(1, self.cfg.workers)
+        self._walls = step_walls(self.cfg)
+        seeds = len(self.cfg.training_seeds)
+        self.total = sum(self._costs.values()) * seeds
+        self.total_wall = sum(self._walls.values()) * seeds
 
     def finished(self, step: str, seconds: float | None) -> None:
         """Count `step` as done; `seconds` is its measured wall time (None: reused from an earlier run)."""
-        cost = self._costs.get(step, 0.0)
-        self.done += cost
+        self.done += self._costs.get(step, 0.0)
+        self.done_wall += self._walls.get(step, 0.0)
         if seconds is not None:
             self.measured_s += seconds
-            self.estimated_s += cost / self._parallel
+            self.estimated_s += self._walls.get(step, 0.0)
 
     def eta_s(self) -> float:
         """Seconds left: the estimate for what remains, rescaled by how fast the steps run here."""
         scale = self.measured_s / self.estimated_s if self.estimated_s > 0 else 1.0
-        return (self.total - self.done) / self._parallel * scale
+        return max(0.0, self.total_wall - self.done_wall) * scale
 
     def line(self) -> str:
         pct = 100.0 * self.done / self.total if self.total else 100.0
