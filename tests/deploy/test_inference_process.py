@@ -55,6 +55,7 @@ def _run_and_kill(policy: ProcessPolicy, steps: int, kill_at_s: float) -> tuple[
 
     def killer() -> None:
         _running_on_chunks(buffer)
+        seen["kill_tick"] = buffer.t
         os.kill(policy.pid, signal.SIGKILL)
         policy.lost.wait(5)
         seen["tick"] = buffer.t
@@ -74,7 +75,10 @@ def _run_and_kill(policy: ProcessPolicy, steps: int, kill_at_s: float) -> tuple[
 
 
 def test_robot_holds_within_one_tick_and_inference_restarts(tiny_checkpoint):
-    policy = ProcessPolicy(ProcessPolicyConfig(checkpoint=str(tiny_checkpoint), on_death="restart"))
+    # normal scheduling: this test is about holding and restarting; an idle-class child gets no CPU while
+    # other work fills the cores, and then no chunk arrives to hold after
+    policy = ProcessPolicy(ProcessPolicyConfig(checkpoint=str(tiny_checkpoint), on_death="restart", sched="normal",
+                                               nice=0))
     try:
         out, seen, error = _run_and_kill(policy, steps=600, kill_at_s=2.0)
     finally:
@@ -83,7 +87,8 @@ def test_robot_holds_within_one_tick_and_inference_restarts(tiny_checkpoint):
     res = out[0]
     t = seen["tick"]
     assert policy.deaths == 1 and policy.restarts == 1
-    assert not res.held[t - 20:t - 1].all()  # running on chunks before the kill
+    kill = seen["kill_tick"]
+    assert not res.held[kill - 20:kill].all()  # running on chunks before the kill
     assert res.held[t + 1:t + 10].all()  # held from the next tick on
     held_action = res.actions[t + 1]
     np.testing.assert_array_equal(res.actions[t + 1:t + 10], np.repeat(held_action[None], 9, axis=0))
