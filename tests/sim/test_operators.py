@@ -25,12 +25,17 @@ def test_parse_and_assign() -> None:
         parse_mixture("okay:x")
 
 
-def _ordered(task: str, n: int, okay_trouble_between: bool = True) -> None:
+def _rows(task: str, n: int, profiles: tuple[str, ...] = OPERATORS) -> dict[str, dict[str, float]]:
     rows = {}
-    for name in OPERATORS:
+    for name in profiles:
         infos = [run_episode(CollectConfig(task=task, episodes=n, operators={name: 1}), i)["info"] for i in range(n)]
         rows[name] = {"sr": np.mean([r["success"] for r in infos]), "sec": np.mean([r["seconds"] for r in infos]),
                       "trouble": np.mean([r["retries"] + r["operator_drops"] for r in infos])}
+    return rows
+
+
+def _ordered(task: str, n: int, okay_trouble_between: bool = True) -> None:
+    rows = _rows(task, n)
     assert rows["better"]["sec"] < rows["okay"]["sec"] < rows["worse"]["sec"]
     assert rows["better"]["trouble"] <= rows["okay"]["trouble"] <= rows["worse"]["trouble"] or (
         not okay_trouble_between and rows["better"]["trouble"] < min(rows["okay"]["trouble"], rows["worse"]["trouble"]))
@@ -84,6 +89,16 @@ def test_cli_operators(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> No
 
 
 @pytest.mark.slow
+def test_better_and_worse_operators_are_apart_on_the_towel() -> None:
+    """Cloth episodes are long (20-70 simulated seconds), so `make test` checks the two ends on one seed;
+    the three-way order is `-m evidence` below and the 100-episode table in docs/sim.md."""
+    rows = _rows("towel_fold", 1, ("better", "worse"))
+    better, worse = rows["better"], rows["worse"]
+    assert better["sr"] == 1.0
+    assert better["sec"] < worse["sec"] and better["trouble"] < worse["trouble"]
+
+
+@pytest.mark.evidence
 def test_profiles_are_ordered_on_the_towel() -> None:
     """On cloth, okay's and worse's retries overlap at a few seeds (a regrasp can take one try or five);
     better must still be the steadiest. The three-way order over >= 100 episodes is in docs/sim.md."""
