@@ -89,7 +89,7 @@ def test_expert_folds_in_a_long_staged_episode_and_the_mirror_replays() -> None:
 
 @pytest.mark.parametrize("failure", [
     "one_corner_held",
-    # untwisting takes the longest episode of the four (minutes of CPU): its 10-seed row is in docs/sim.md
+    # the suite's slowest recovery test (132 s beside other work, 10x the others); its 10-seed row is in docs/sim.md
     pytest.param("towel_twisted", marks=pytest.mark.evidence),
     pytest.param("corner_slipped", marks=pytest.mark.slow), pytest.param("fold_misaligned", marks=pytest.mark.slow)])
 def test_expert_recovers_from_failure_state(failure: str) -> None:
