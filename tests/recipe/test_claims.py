@@ -138,7 +138,7 @@ def test_score_decides_where_no_trial_fully_succeeds(tmp_path: Path) -> None:
         append_records(path, [TrialRecord(task="t", variant=name, success=False, duration_s=30.0, retries=0,
                                           seed=1000 + i, score=level + 10.0 * u[i]) for i in range(N)])
     claims = _by_claim(evaluate_claims(out))
-    from chi0.recipe.report import _range_lines, pooled_models
+    from chi0.recipe.report import _range_lines, pooled_models, success_bound
 
     floor = " ".join(_range_lines(pooled_models([_full(out)])))
     assert "Success is at the floor" in floor and f"its {N} trials" in floor and "of 100" in floor
@@ -150,3 +150,12 @@ def test_score_decides_where_no_trial_fully_succeeds(tmp_path: Path) -> None:
     assert chi0_score["status"] == "holds" and chi0_score["diff"] == pytest.approx(40.0)
     assert claims[3]["score_verdict"] == "inconclusive"  # greedy and average: same scores
     assert all(len(c["score_comparisons"]) > 0 for c in claims.values())
+    from chi0.recipe.publish import _verdict_lines
+
+    pooled = pooled_models([_full(out)])
+    lines = _verdict_lines(list(claims.values()), success_bound(pooled))
+    assert all("at the success floor" in line and "could detect" not in line for line in lines)
+    claim7 = next(line for line in lines if "**Claim 7**" in line)
+    assert f"by task score: **{claims[7]['score_verdict']}**" in claim7
+    varied = pooled_models([_full(_outputs(tmp_path / "varied2", 0, RATES))])
+    assert success_bound(varied) is None

@@ -99,11 +99,10 @@ class RecipeConfig:
         (210 paired trials per cell over the seeds, which the hierarchical bootstrap resamples as
         seeds, then trials) under slips and the 8-step inference delay, each trial capped at 25 s
         (the expert takes 20 s; a pilot policy that failed at 30 s failed identically at 60 s: stuck,
-        not slow). About 2 h 30 min on 2 CPU cores: seed 0 of an earlier run, measured step by step,
-        projected 2 h 50 min (a training step of this task costs 0.11-0.14 s, a trial about 0.7 s of
-        the whole machine), and the buffers table has since run in lockstep (2.2-3x faster, about
-        20 minutes less over three seeds); `chi0.recipe.eta` gives 2 h 39 min. The paper run needs a
-        machine to itself for that long. `--trials 50 --buffer-trials 50` (150 paired trials per
+        not slow). Measured on 2 CPU cores (2026-12-21, docs/results.md): seed 0 alone about 70 min
+        beside a low-priority test suite; the three seeds in 2 h 23 min with seed 2 in a second
+        process beside seeds 0-1 (`--seeds 2`, then copied into `seed_2/`); `chi0.recipe.eta` gives
+        2 h 39 min for one process. `--trials 50 --buffer-trials 50` (150 paired trials per
         cell) saves about 20 minutes.
         """
         base = dict(task="handover_bin", seeds=(0, 1, 2), demo_episodes=80, pretrain_episodes=40,

@@ -16,6 +16,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+from chi0.recipe.report import success_bound
 from chi0.utils import atomic_write_text, read_json
 
 _IMAGE = re.compile(r"!\[([^\]]*)\]\(([^)]+)\)")
@@ -25,14 +26,20 @@ def _machine() -> str:
     return f"{platform.machine()}, {os.cpu_count()} CPU cores, Python {platform.python_version()}"
 
 
-def _verdict_lines(claims: list[dict[str, Any]]) -> list[str]:
+def _verdict_lines(claims: list[dict[str, Any]], bound: str | None = None) -> list[str]:
+    """One line per claim. At the success floor or ceiling no detectable difference is quoted: with
+    every variant at 0 % (or 100 %) the paired test has no discordant trials to size it from."""
     lines = []
     for c in claims:
         detectable = [x["mdd"] for x in c.get("comparisons", [])
                       if x.get("metric") == "success_rate" and x.get("mdd") is not None]
         tail = ""
-        if c["verdict"] == "inconclusive" and detectable:
+        if bound is not None:
+            tail = f" — every grid variant is at the success {bound}, so success cannot separate them"
+        elif c["verdict"] == "inconclusive" and detectable:
             tail = f" — this run could detect success-rate differences of about {min(detectable):.0f} points or more"
+        if c.get("score_verdict"):
+            tail += f"; by task score: **{c['score_verdict']}**"
         lines.append(f"- **Claim {c['claim']}** ({c['text']}): **{c['verdict']}**{tail}.")
     return lines
 
@@ -97,7 +104,7 @@ def publish_results(run_dir: str | os.PathLike[str], page: str | os.PathLike[str
     lines = ["# χ0 on the simulated benchmark: results", "",
              f"Made by `{command}` on {_machine()}; {seconds / 3600:.1f} h of recipe steps; "
              f"finished {payload.get('finished_at', 'n/a')}, chi0 {payload.get('chi0_version', 'n/a')}.", "",
-             "## Verdicts", "", *_verdict_lines(payload["claims"]), ""]
+             "## Verdicts", "", *_verdict_lines(payload["claims"], success_bound(payload["models"])), ""]
     if notes:
         lines += [notes.strip(), ""]
     if media:

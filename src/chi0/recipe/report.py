@@ -155,6 +155,13 @@ FLOOR_SR = 5.0  # percent: at or below this for every grid variant, success cann
 CEILING_SR = 95.0
 
 
+def success_bound(models: dict[str, Any]) -> str | None:
+    """"floor" when every grid variant succeeds in at most FLOOR_SR % of its trials, "ceiling" when
+    every one in at least CEILING_SR %, else None (read off the pooled figures)."""
+    rates = [models[f"grid/{v}"]["success_rate"]["mean"] for v in VARIANTS]
+    return "floor" if max(rates) <= FLOOR_SR else "ceiling" if min(rates) >= CEILING_SR else None
+
+
 def _range_lines(models: dict[str, Any]) -> list[str]:
     """Say so when every grid variant sits at the floor (or ceiling) of success: the success
     verdicts are then inconclusive by construction, not for want of an effect, and only the
