@@ -166,20 +166,21 @@ def _range_lines(models: dict[str, Any]) -> list[str]:
     """Say so when every grid variant sits at the floor (or ceiling) of success: the success
     verdicts are then inconclusive by construction, not for want of an effect, and only the
     score verdicts can speak. Read off the pooled figures, never typed in."""
-    rates = {v: models[f"grid/{v}"]["success_rate"]["mean"] for v in VARIANTS}
+    bound = success_bound(models)
+    if bound is None:
+        return []
+    rates = [models[f"grid/{v}"]["success_rate"]["mean"] for v in VARIANTS]
     trials = min(int(models[f"grid/{v}"].get("trials") or 0) for v in VARIANTS)
     scores = [(models[f"grid/{v}"].get("average_score") or {}).get("mean") for v in VARIANTS]
     score_text = (f" Mean task score ranges {min(scores):.1f}–{max(scores):.1f} of 100."
                   if all(x is not None for x in scores) else "")
-    if max(rates.values()) <= FLOOR_SR:
-        return [f"**Success is at the floor.** No grid variant succeeds in more than {max(rates.values()):.1f} % of "
+    if bound == "floor":
+        return [f"**Success is at the floor.** No grid variant succeeds in more than {max(rates):.1f} % of "
                 f"its {trials} trials, so the success comparisons cannot separate the variants on this run; the "
                 f"verdicts *by task score* are the ones it can give.{score_text}", ""]
-    if min(rates.values()) >= CEILING_SR:
-        return [f"**Success is at the ceiling.** Every grid variant succeeds in at least {min(rates.values()):.1f} % "
-                f"of its {trials} trials, so the success comparisons cannot separate the variants on this run; "
-                f"a harder setting (`--obs pixels`, a longer task, fewer demonstrations) is needed.{score_text}", ""]
-    return []
+    return [f"**Success is at the ceiling.** Every grid variant succeeds in at least {min(rates):.1f} % "
+            f"of its {trials} trials, so the success comparisons cannot separate the variants on this run; "
+            f"a harder setting (`--obs pixels`, a longer task, fewer demonstrations) is needed.{score_text}", ""]
 
 
 def _demo_lines(demos: dict[str, Any], config: dict[str, Any]) -> list[str]:
