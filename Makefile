@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= $(MUJOCO_GL)
 
-.PHONY: setup lerobot-venv demo demo-quick test test-fast lint bench clean
+.PHONY: setup lerobot-venv lerobot-venv-033 fixtures demo demo-quick test test-fast lint bench clean
 
 setup:
 	@bash scripts/setup.sh
@@ -12,6 +12,14 @@ setup:
 # Optional LeRobot 0.4.4 side venv (.venv-lerobot): LeRobot interoperability tests and the ACT loss hook.
 lerobot-venv:
 	@bash scripts/lerobot-venv.sh
+
+# Optional LeRobot 0.3.3 side venv (.venv-lerobot033): the last LeRobot that writes dataset format v2.1.
+lerobot-venv-033:
+	@bash scripts/lerobot-venv.sh --version 0.3.3
+
+# Regenerate tests/fixtures/lerobot with the real LeRobot (both side venvs) and rewrite its MANIFEST.json.
+fixtures:
+	@bash scripts/make-fixtures.sh
 
 demo: setup
 	$(VENV)/bin/chi0 demo

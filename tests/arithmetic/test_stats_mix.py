@@ -15,7 +15,7 @@ from chi0.arithmetic import merge_checkpoints, merge_naive
 from chi0.arithmetic.stats_mix import mix_flat_stats, mix_stat_group, split_stat_key
 from chi0.data.stats import feature_stats
 
-FIXTURES = Path("/work/shared/fixtures/lerobot")
+FIXTURES = Path(__file__).resolve().parents[1] / "fixtures" / "lerobot"  # shipped with the repo
 PRE = "policy_preprocessor_step_3_normalizer_processor.safetensors"
 POST = "policy_postprocessor_step_0_unnormalizer_processor.safetensors"
 

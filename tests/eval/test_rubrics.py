@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 from pathlib import Path
 
@@ -10,7 +11,8 @@ import pytest
 
 from chi0.eval.rubrics import Rubric, RubricSet, builtin_rubrics, find_rubric, load_rubric
 
-REFERENCE = Path("/work/shared/reference/000_7c1599abf73d96d3.txt")
+# The paper's LaTeX source is not shipped (it is the authors' text); point CHI0_PAPER_SOURCE at it to check.
+REFERENCE = Path(os.environ.get("CHI0_PAPER_SOURCE", ""))  # unset: Path("") is a folder, so the test skips
 
 
 def test_shipped_rubrics_are_valid_and_cover_the_tasks() -> None:
@@ -22,7 +24,7 @@ def test_shipped_rubrics_are_valid_and_cover_the_tasks() -> None:
     assert find_rubric("insertion_mirrored") is rubrics["insertion"]
 
 
-@pytest.mark.skipif(not REFERENCE.exists(), reason="paper source not available")
+@pytest.mark.skipif(not REFERENCE.is_file(), reason="paper source not shipped: set CHI0_PAPER_SOURCE to its LaTeX")
 def test_paper_rubric_credits_match_the_score_table() -> None:
     text = REFERENCE.read_text(encoding="utf-8")
     table = text[text.index(r"\label{tab:supp_score}"):]

@@ -76,7 +76,7 @@ def test_merged_act_loads_back_in_lerobot_with_mixture_statistics(act_merge, str
     assert load_file(str(out / strategy / POST)).keys() == load_file(str(cands[0] / POST)).keys()
 
 
-FIXTURES = Path("/work/shared/fixtures/lerobot")
+FIXTURES = Path(__file__).resolve().parents[1] / "fixtures" / "lerobot"  # shipped with the repo
 
 
 @pytest.mark.skipif(not (FIXTURES / "act_tiny").is_dir(), reason="LeRobot fixtures not present")

@@ -16,7 +16,7 @@ import pytest
 from .side_venv import run_side
 
 pytestmark = pytest.mark.slow
-FIXTURES = Path("/work/shared/fixtures/lerobot")
+FIXTURES = Path(__file__).resolve().parents[1] / "fixtures" / "lerobot"  # shipped with the repo
 
 
 @pytest.fixture(scope="module")
