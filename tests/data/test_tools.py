@@ -86,7 +86,7 @@ def test_select_by_index_and_task(synthetic, tmp_path):
 
 def test_v21_converts_to_v30_exactly(lerobot_fixtures, tmp_path):
     src = open_dataset(lerobot_fixtures / "v21_aloha_video")
-    out = open_dataset(select_episodes(src, [2, 0, 1], tmp_path / "v30"))
+    out = open_dataset(select_episodes(src, [2, 0, 1], tmp_path / "v30", format="v3.0"))  # default: v2.1 stays
     assert out.version == "v3.0"
     for i, e in enumerate([2, 0, 1]):
         _assert_same_episode(src, e, out, i)

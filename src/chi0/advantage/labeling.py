@@ -169,8 +169,12 @@ def label_table(model: AdvantageEstimator, table: EpisodeTable, *, interval: int
 def label_dataset(root: str | os.PathLike[str], estimator: str | os.PathLike[str] | AdvantageEstimator,
                   out: str | os.PathLike[str] | None = None, *, interval: int = 50, top: float = 0.3,
                   per_stage: bool = False, in_place: bool = False, overwrite: bool = False,
-                  batch_size: int = 1024, device: str = "cpu") -> dict[str, Any]:
+                  batch_size: int = 1024, device: str = "cpu", format: str | None = None) -> dict[str, Any]:
     """Write `advantage` (float32) and `advantage_indicator` (bool) columns and the prompt variants.
+
+    The labelled dataset keeps the source's LeRobot version (a v2.1 dataset comes back v2.1, with the
+    prompts "<task>, Advantage: positive|negative" in meta/tasks.jsonl, where kai0/openpi training reads
+    them) unless `format` ("v3.0" or "v2.1") asks for the other.
 
     The labelled dataset is a new folder `out`, built completely before it appears (the data
     layer's `with_columns`); with `in_place` the source folder is replaced by the labelled one
@@ -198,7 +202,8 @@ def label_dataset(root: str | os.PathLike[str], estimator: str | os.PathLike[str
     def task_fn(task: str, episode_index: int, frame_index: int) -> str:
         return advantage_prompt(task, bool(flags[episode_index][frame_index]))
 
-    written = with_columns(root, out, columns, task_fn=task_fn, in_place=in_place, overwrite=overwrite)
+    written = with_columns(root, out, columns, task_fn=task_fn, in_place=in_place, overwrite=overwrite,
+                           format=format)
     result = {"dataset": str(root), "out": str(written), "estimator": str(estimator) if not isinstance(
         estimator, AdvantageEstimator) else "in-memory", "variant": cfg.variant, **figures,
         "wall_s": time.perf_counter() - t0}

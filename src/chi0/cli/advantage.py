@@ -15,6 +15,7 @@ from chi0.advantage import (
 )
 from chi0.advantage.evaluate import evaluate_many
 from chi0.advantage.metrics import DEFAULT_SFR_DELTA
+from chi0.cli.augment import add_format_arg
 from chi0.utils import summary_line
 
 
@@ -69,7 +70,7 @@ def _train(args: argparse.Namespace) -> int:
 def _label(args: argparse.Namespace) -> int:
     res = label_dataset(args.dataset, args.estimator, args.out, interval=args.interval, top=args.top,
                         per_stage=args.per_stage, in_place=args.in_place, overwrite=args.overwrite,
-                        batch_size=args.batch_size, device=args.device)
+                        batch_size=args.batch_size, device=args.device, format=args.format)
     print(summary_line("advantage.label", out=res["out"], frames=res["frames"],
                        positive=res["positive_fraction"], frames_per_s=res["frames_per_s"]))
     return 0
@@ -163,6 +164,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--batch-size", type=int, default=1024)
     p.add_argument("--device", default="cpu", help="cpu | cuda")
+    add_format_arg(p)
     _add_label_args(p, metrics=False)
     p.set_defaults(handler=_label)
 

@@ -9,6 +9,13 @@ import argparse
 import json
 
 from chi0.data.augment import MirrorConfig, TimeScaleConfig, mirror_dataset, time_scale_dataset
+from chi0.data.format import WRITABLE_VERSIONS
+
+
+def add_format_arg(p: argparse.ArgumentParser) -> None:
+    """`--format v2.1|v3.0` on every command that writes a dataset from a dataset (default: the input's)."""
+    p.add_argument("--format", choices=WRITABLE_VERSIONS, default=None,
+                   help="LeRobot version of the output (default: the input's own; v2.1 is what openpi reads)")
 
 
 def _camera_map(text: str | None) -> dict[str, str] | None:
@@ -46,13 +53,13 @@ def _mirror(args: argparse.Namespace) -> int:
     cfg = MirrorConfig(robot=args.robot, signs=signs, camera_map=_camera_map(args.camera_map), ratio=args.ratio,
                        merge=args.merge, seed=args.seed, environment_state=args.env_state,
                        swap_task_words=not args.keep_task, episode_info=_sim_info_mirror())
-    mirror_dataset(args.dataset, args.out, config=cfg, overwrite=args.overwrite)
+    mirror_dataset(args.dataset, args.out, config=cfg, overwrite=args.overwrite, format=args.format)
     return 0
 
 
 def _time_scale(args: argparse.Namespace) -> int:
     cfg = TimeScaleConfig(factor=args.factor, ratio=args.ratio, merge=args.merge, seed=args.seed)
-    time_scale_dataset(args.dataset, args.out, config=cfg, overwrite=args.overwrite)
+    time_scale_dataset(args.dataset, args.out, config=cfg, overwrite=args.overwrite, format=args.format)
     return 0
 
 
@@ -76,6 +83,7 @@ def add_commands(asub: argparse._SubParsersAction) -> None:
     m.add_argument("--merge", action="store_true", help="write the originals too (mirrored copies after them)")
     m.add_argument("--seed", type=int, default=0)
     m.add_argument("--overwrite", action="store_true")
+    add_format_arg(m)
     m.set_defaults(handler=_mirror)
     t = asub.add_parser("time-scale", help="keep every N-th frame of a fraction of episodes (speed variation)")
     t.add_argument("dataset", help="source LeRobot dataset (v3.0 or v2.1)")
@@ -85,4 +93,5 @@ def add_commands(asub: argparse._SubParsersAction) -> None:
     t.add_argument("--merge", action="store_true", help="write the originals too (sped-up copies after them)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--overwrite", action="store_true")
+    add_format_arg(t)
     t.set_defaults(handler=_time_scale)

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from chi0.cli.augment import add_commands
+from chi0.cli.augment import add_commands, add_format_arg
 from chi0.data import merge_datasets, open_dataset, select_episodes, split_dataset
 from chi0.data.view import view_episode
 from chi0.utils import summary_line, write_result
@@ -78,7 +78,7 @@ def _finish(job: str, out: Path, result: dict[str, Any], t0: float) -> int:
 def _split(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     rec = split_dataset(args.path, args.subsets, args.seed, args.out, val_episodes=args.val_episodes,
-                        overwrite=args.overwrite)
+                        overwrite=args.overwrite, format=args.format)
     sizes = [len(s) for s in rec["subsets"]]
     return _finish("data split", Path(args.out), {"out": str(args.out), "subsets": rec["subsets"], "val": rec["val"],
                                                   "n_subsets": len(sizes), "episodes_per_subset": str(sizes),
@@ -87,17 +87,18 @@ def _split(args: argparse.Namespace) -> int:
 
 def _select(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
-    out = select_episodes(args.path, args.episodes, args.out, task=args.task, overwrite=args.overwrite)
+    out = select_episodes(args.path, args.episodes, args.out, task=args.task, overwrite=args.overwrite,
+                          format=args.format)
     ds = open_dataset(out)
-    return _finish("data select", Path(out), {"out": str(out), "episodes": ds.num_episodes,
+    return _finish("data select", Path(out), {"out": str(out), "format": ds.version, "episodes": ds.num_episodes,
                                               "frames": ds.num_frames}, t0)
 
 
 def _merge(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
-    out = merge_datasets(args.paths, args.out, overwrite=args.overwrite)
+    out = merge_datasets(args.paths, args.out, overwrite=args.overwrite, format=args.format)
     ds = open_dataset(out)
-    return _finish("data merge", Path(out), {"out": str(out), "inputs": len(args.paths),
+    return _finish("data merge", Path(out), {"out": str(out), "format": ds.version, "inputs": len(args.paths),
                                              "episodes": ds.num_episodes, "frames": ds.num_frames}, t0)
 
 
@@ -150,6 +151,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--val-episodes", type=int, default=0, help="episodes held out as out/val (default 0)")
     s.add_argument("--out", required=True, help="output folder (gets subset_<i>/, val/, split.json)")
     s.add_argument("--overwrite", action="store_true")
+    add_format_arg(s)
     s.set_defaults(handler=_split)
 
     e = dsub.add_parser("select", help="copy chosen episodes (by index or task) into a new dataset")
@@ -159,12 +161,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     group.add_argument("--task", help="every episode whose tasks include this string")
     e.add_argument("--out", required=True, help="output dataset folder")
     e.add_argument("--overwrite", action="store_true")
+    add_format_arg(e)
     e.set_defaults(handler=_select)
 
     m = dsub.add_parser("merge", help="concatenate datasets with equal fps and features into one")
     m.add_argument("paths", nargs="+", help="input datasets, in order")
     m.add_argument("--out", required=True, help="output dataset folder")
     m.add_argument("--overwrite", action="store_true")
+    add_format_arg(m)
     m.set_defaults(handler=_merge)
 
     r = dsub.add_parser("replay", help="replay a dataset's actions in the simulator from its initial states")

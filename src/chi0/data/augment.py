@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from chi0.data.dataset import open_dataset
+from chi0.data.format import output_version
 from chi0.data.writer import append_dataset, create_dataset
 from chi0.keys import camera_name
 from chi0.utils import get_logger, progress, summary_line, write_result
@@ -372,19 +373,21 @@ def _copy_frames(ds: Any, writer: Any, episode: int, transform, keep: np.ndarray
 
 
 def _write_augmented(src: Any, aug_root: Path, episodes: list[int], transform, keep_fn, info_fn,
-                     desc: str, merge: bool, drop: tuple[str, ...] = ()) -> int:
-    """Write the augmented episodes to `aug_root` (after a copy of every original when `merge`)."""
-    if merge and src.version == "v3.0":
-        # Copy the original as it is (videos stay bit-identical), then append the augmented episodes.
+                     desc: str, merge: bool, drop: tuple[str, ...] = (), format: str | None = None) -> int:
+    """Write the augmented episodes to `aug_root` (after a copy of every original when `merge`), in the
+    source's version unless `format` says otherwise."""
+    version = output_version(format, src.version)
+    if merge and src.version == version:
+        # Copy the original as it is (files stay bit-identical), then append the augmented episodes.
         shutil.copytree(src.root, aug_root)
         writer = append_dataset(aug_root)
     else:
         features = {k: v for k, v in _user_features(src).items() if k not in drop}
-        writer = create_dataset(aug_root, fps=src.fps, features=features, **_writer_kwargs(src))
-        if merge:  # older format: re-write the originals through the writer first
+        writer = create_dataset(aug_root, fps=src.fps, features=features, codebase_version=version,
+                                **_writer_kwargs(src))
+        if merge:  # another version: copy the originals into the new layout first (videos not re-encoded)
             for e in progress(range(src.num_episodes), desc="copy originals", unit="episode"):
-                _copy_frames(src, writer, e, lambda f: f)
-                writer.save_episode({"augmentation": "none", "source_episode": int(e)})
+                writer.add_episode_from(src, e, info={"augmentation": "none", "source_episode": int(e)})
     frames = 0
     try:
         for e in progress(episodes, desc=desc, unit="episode"):
@@ -427,9 +430,11 @@ def _finish(aug_root: Path, out: Path, overwrite: bool) -> Path:
 
 
 def mirror_dataset(src_root: str | os.PathLike[str], out: str | os.PathLike[str], *,
-                   config: MirrorConfig | None = None, overwrite: bool = False) -> AugmentResult:
+                   config: MirrorConfig | None = None, overwrite: bool = False,
+                   format: str | None = None) -> AugmentResult:
     """Write the mirrored copy of a fraction `config.ratio` of the episodes of `src_root` to `out`
-    (with `config.merge`, after every original episode). Statistics are recomputed by the writer."""
+    (with `config.merge`, after every original episode), in the source's LeRobot version unless `format`
+    ("v3.0" or "v2.1") says otherwise. Statistics are recomputed by the writer."""
     cfg = config or MirrorConfig()
     src_root, out = Path(src_root), Path(out)
     _check_out(out, overwrite)
@@ -475,7 +480,7 @@ def mirror_dataset(src_root: str | os.PathLike[str], out: str | os.PathLike[str]
                     transform=transform, keep_fn=None,
                     info_fn=lambda e: {**(cfg.episode_info(src.episode_info(e), signs) if cfg.episode_info else {}),
                                        "augmentation": "mirror", "source_episode": int(e)}, desc="mirror",
-                    drop=drop, extra={"signs": signs.tolist(), "robot": str(cfg.robot),
+                    drop=drop, format=format, extra={"signs": signs.tolist(), "robot": str(cfg.robot),
                                       "camera_map": {camera_name(k): camera_name(v) for k, v in camera_map.items()},
                                       "environment_state": env_mode if has_env else None})
 
@@ -491,9 +496,11 @@ class TimeScaleConfig:
 
 
 def time_scale_dataset(src_root: str | os.PathLike[str], out: str | os.PathLike[str], *,
-                       config: TimeScaleConfig | None = None, overwrite: bool = False) -> AugmentResult:
+                       config: TimeScaleConfig | None = None, overwrite: bool = False,
+                       format: str | None = None) -> AugmentResult:
     """Write sped-up copies (every `factor`-th frame, timestamps at the original fps) of a fraction
-    `ratio` of the episodes of `src_root` to `out`; with `merge`, after every original episode."""
+    `ratio` of the episodes of `src_root` to `out`; with `merge`, after every original episode. The
+    source's LeRobot version is kept unless `format` ("v3.0" or "v2.1") says otherwise."""
     cfg = config or TimeScaleConfig()
     check_factor(cfg.factor)
     src_root, out = Path(src_root), Path(out)
@@ -504,12 +511,12 @@ def time_scale_dataset(src_root: str | os.PathLike[str], out: str | os.PathLike[
                     keep_fn=lambda e: time_scale_indices(int(src.episode_lengths[e]), cfg.factor),
                     info_fn=lambda e: {"augmentation": "time_scale", "source_episode": int(e),
                                        "time_scale_factor": int(cfg.factor)},
-                    desc=f"time-scale x{cfg.factor}", extra={"factor": int(cfg.factor)})
+                    desc=f"time-scale x{cfg.factor}", format=format, extra={"factor": int(cfg.factor)})
 
 
 def _augment(src: Any, src_root: Path, out: Path, overwrite: bool, ratio: float, seed: int, merge: bool,
              job: str, *, transform, keep_fn, info_fn, desc: str, extra: dict[str, Any],
-             drop: tuple[str, ...] = ()) -> AugmentResult:
+             drop: tuple[str, ...] = (), format: str | None = None) -> AugmentResult:
     """Augment a `ratio` of the episodes into a temporary sibling, move it to `out`, report."""
     episodes = choose_episodes(src.num_episodes, ratio, seed)
     _check_selection(src_root, episodes, merge)
@@ -518,12 +525,13 @@ def _augment(src: Any, src_root: Path, out: Path, overwrite: bool, ratio: float,
     aug_root = tmp / "augmented"
     try:
         frames = _write_augmented(src, aug_root, episodes, transform=transform, keep_fn=keep_fn, info_fn=info_fn,
-                                  desc=desc, merge=merge, drop=drop)
+                                  desc=desc, merge=merge, drop=drop, format=format)
         _finish(aug_root, out, overwrite)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     result = AugmentResult(out, episodes, len(episodes) + (src.num_episodes if merge else 0),
-                           frames + (src.num_frames if merge else 0), extra)
+                           frames + (src.num_frames if merge else 0),
+                           {**extra, "format": output_version(format, src.version)})
     _report(job, src_root, result, merge, ratio=ratio)
     return result
 

@@ -17,6 +17,23 @@ import pyarrow as pa
 
 CODEBASE_VERSION = "v3.0"
 READABLE_VERSIONS = ("v3.0", "v2.1", "v2.0")
+WRITABLE_VERSIONS = ("v3.0", "v2.1")
+
+
+def check_writable(version: str) -> str:
+    """`version` when chi0 can write it (v3.0, v2.1), else a one-line error naming both."""
+    if version not in WRITABLE_VERSIONS:
+        raise ValueError(f"dataset format {version!r}: chi0 writes {' or '.join(WRITABLE_VERSIONS)}")
+    return version
+
+
+def output_version(requested: str | None, source_version: str) -> str:
+    """The version a job that transforms a dataset writes: `requested` (--format) when given, else the
+    source's own, so v2.1 data (openpi's LeRobot) comes back v2.1; a v2.0 source becomes v2.1, the
+    nearest layout chi0 writes."""
+    if requested is not None:
+        return check_writable(requested)
+    return "v2.1" if source_version == "v2.0" else check_writable(source_version)
 
 DEFAULT_CHUNKS_SIZE = 1000
 DEFAULT_DATA_FILE_SIZE_MB = 100

@@ -1,6 +1,7 @@
 """Episode tools: split (Model Arithmetic's disjoint subsets), select, merge, and add columns.
 
-All of them copy episodes into new v3.0 datasets with `DatasetWriter.add_episode_from`: numeric
+All of them copy episodes into new datasets with `DatasetWriter.add_episode_from`, in the source's
+own version (v3.0 or v2.1) unless `format` asks for the other: numeric
 columns and PNG images are copied value for value and video packets are moved without re-encoding,
 so every frame is preserved exactly. Episodes are renumbered 0..N-1 in the output; the statistics are
 rebuilt from the (unchanged) per-episode statistics, so they stay consistent with the sources.
@@ -17,8 +18,8 @@ from typing import Any
 import numpy as np
 
 from chi0.data.dataset import Dataset, EpisodeIndexError, open_dataset
-from chi0.data.format import DEFAULT_FEATURES, is_video
-from chi0.data.writer import DatasetWriter
+from chi0.data.format import DEFAULT_FEATURES, is_video, output_version
+from chi0.data.writer import DatasetWriter, create_dataset
 from chi0.utils import atomic_dir, progress, write_json
 
 PathLike = str | os.PathLike[str]
@@ -39,19 +40,21 @@ def _codec(ds: Dataset) -> str:
 
 
 def _writer_for(ds: Dataset, out: PathLike, features: dict[str, dict[str, Any]] | None = None,
-                overwrite: bool = False) -> DatasetWriter:
+                overwrite: bool = False, format: str | None = None) -> DatasetWriter:
     feats = features if features is not None else _user_features(ds)
     opts = {k: ds.info[k] for k in ("chunks_size", "data_files_size_in_mb", "video_files_size_in_mb") if k in ds.info}
-    return DatasetWriter(out, ds.fps, feats, robot_type=ds.robot_type, video_codec=_codec(ds), overwrite=overwrite,
-                         **opts)
+    return create_dataset(out, ds.fps, feats, robot_type=ds.robot_type, video_codec=_codec(ds), overwrite=overwrite,
+                          codebase_version=output_version(format, ds.version), **opts)
 
 
 def copy_episodes(sources: Sequence[tuple[Dataset, Sequence[int]]], out: PathLike, *, overwrite: bool = False,
                   features: dict[str, dict[str, Any]] | None = None, columns: Any = None,
-                  task_fn: Callable[[str, int, int], str] | None = None, desc: str = "copy") -> Path:
-    """Write the given (dataset, episodes) in order into a new v3.0 dataset at `out`."""
+                  task_fn: Callable[[str, int, int], str] | None = None, desc: str = "copy",
+                  format: str | None = None) -> Path:
+    """Write the given (dataset, episodes) in order into a new dataset at `out`, in the first source's
+    version unless `format` ("v3.0" or "v2.1") says otherwise."""
     first = sources[0][0]
-    writer = _writer_for(first, out, features, overwrite)
+    writer = _writer_for(first, out, features, overwrite, format)
     try:
         total = sum(len(eps) for _, eps in sources)
         bar = progress(total=total, desc=desc, unit="ep")
@@ -79,7 +82,7 @@ def _check_episodes(ds: Dataset, episodes: Sequence[int]) -> list[int]:
 
 
 def split_dataset(root: Dataset | PathLike, n_subsets: int, seed: int, out_dir: PathLike, val_episodes: int = 0,
-                  *, overwrite: bool = False) -> dict[str, Any]:
+                  *, overwrite: bool = False, format: str | None = None) -> dict[str, Any]:
     """Randomly partition episodes into `n_subsets` disjoint datasets (plus an optional validation set).
 
     Writes `out_dir/subset_<i>/` (sizes differ by at most one episode), `out_dir/val/` when
@@ -102,15 +105,15 @@ def split_dataset(root: Dataset | PathLike, n_subsets: int, seed: int, out_dir: 
                               "val_dir": "val" if val else None}
     with atomic_dir(out_dir, overwrite=overwrite) as tmp:
         for i, eps in enumerate(subsets):
-            copy_episodes([(ds, eps)], tmp / f"subset_{i}", desc=f"subset {i}")
+            copy_episodes([(ds, eps)], tmp / f"subset_{i}", desc=f"subset {i}", format=format)
         if val:
-            copy_episodes([(ds, val)], tmp / "val", desc="val")
+            copy_episodes([(ds, val)], tmp / "val", desc="val", format=format)
         write_json(tmp / "split.json", record)
     return record
 
 
 def select_episodes(root: Dataset | PathLike, episodes: Sequence[int] | None = None, out: PathLike | None = None,
-                    *, task: str | None = None, overwrite: bool = False) -> Path:
+                    *, task: str | None = None, overwrite: bool = False, format: str | None = None) -> Path:
     """A new dataset with the given episodes (in the given order) or every episode whose tasks include `task`."""
     if out is None:
         raise ValueError("select_episodes needs an output path `out`")
@@ -124,15 +127,17 @@ def select_episodes(root: Dataset | PathLike, episodes: Sequence[int] | None = N
     eps = _check_episodes(ds, episodes or [])
     if not eps:
         raise ValueError(f"{ds.root}: selection is empty")
-    return copy_episodes([(ds, eps)], out, overwrite=overwrite, desc="select")
+    return copy_episodes([(ds, eps)], out, overwrite=overwrite, desc="select", format=format)
 
 
 def _feature_signature(spec: dict[str, Any]) -> tuple[Any, ...]:
     return spec["dtype"], tuple(spec["shape"])
 
 
-def merge_datasets(roots: Sequence[Dataset | PathLike], out: PathLike, *, overwrite: bool = False) -> Path:
-    """Concatenate datasets with equal fps and features (dtype and shape) into one new dataset."""
+def merge_datasets(roots: Sequence[Dataset | PathLike], out: PathLike, *, overwrite: bool = False,
+                   format: str | None = None) -> Path:
+    """Concatenate datasets with equal fps and features (dtype and shape) into one new dataset (in the
+    first one's version unless `format` says otherwise)."""
     datasets = [_as_dataset(r) for r in roots]
     if not datasets:
         raise ValueError("merge_datasets: no input datasets")
@@ -148,7 +153,7 @@ def merge_datasets(roots: Sequence[Dataset | PathLike], out: PathLike, *, overwr
                 raise ValueError(f"{ds.root}: feature {k!r} is {b and _feature_signature(b)}, "
                                  f"{base.root} has {a and _feature_signature(a)}; merge needs equal features")
     return copy_episodes([(ds, list(range(ds.num_episodes))) for ds in datasets], out, overwrite=overwrite,
-                         desc="merge")
+                         desc="merge", format=format)
 
 
 def check_destination(out_root: PathLike | None, in_place: bool) -> None:
@@ -160,8 +165,9 @@ def check_destination(out_root: PathLike | None, in_place: bool) -> None:
 def with_columns(src_root: Dataset | PathLike, out_root: PathLike | None,
                  columns: dict[str, tuple[dict[str, Any], Sequence[np.ndarray]]], *,
                  task_fn: Callable[[str, int, int], str] | None = None, overwrite: bool = False,
-                 in_place: bool = False) -> Path:
-    """A new v3.0 dataset equal to the source plus extra/replaced per-frame columns.
+                 in_place: bool = False, format: str | None = None) -> Path:
+    """A new dataset equal to the source plus extra/replaced per-frame columns, in the source's version
+    unless `format` ("v3.0" or "v2.1") says otherwise.
 
     `columns`: name -> (feature spec {"dtype", "shape", "names"}, one [T, ...] array per episode).
     `task_fn(task, episode_index, frame_index) -> str` rewrites each frame's task (e.g. appending
@@ -197,7 +203,7 @@ def with_columns(src_root: Dataset | PathLike, out_root: PathLike | None,
     if same and not overwrite:
         raise FileExistsError(f"{out_root}: is the source dataset (pass overwrite=True to replace it)")
     return copy_episodes([(ds, list(range(ds.num_episodes)))], out_root, overwrite=overwrite, features=feats,
-                         columns=cols, task_fn=task_fn, desc="with_columns")
+                         columns=cols, task_fn=task_fn, desc="with_columns", format=format)
 
 
 __all__ = ["check_destination", "copy_episodes", "merge_datasets", "select_episodes", "split_dataset", "with_columns"]

@@ -1,4 +1,4 @@
-"""Write LeRobot v3.0 datasets: `create_dataset` / `append_dataset` -> `DatasetWriter`.
+"""Write LeRobot v3.0 datasets: `create_dataset` / `append_dataset` -> `DatasetWriter` (v2.1: chi0.data.v21).
 
 The layout and schemas are LeRobot 0.4's (see chi0.data.format): many episodes per data parquet file
 (one row group per episode) and per mp4, rolling to a new file when a size limit is reached and to a
@@ -32,6 +32,8 @@ from chi0.data.format import (
     EPISODES_PATH,
     STAT_NAMES,
     VIDEO_PATH,
+    WRITABLE_VERSIONS,
+    check_writable,
     data_schema,
     encode_png,
     is_video,
@@ -101,7 +103,14 @@ def _stats_arrow_type(name: str, stat: str, spec: dict[str, Any]) -> pa.DataType
 
 
 class DatasetWriter:
-    """Collects frames episode by episode and writes a LeRobot v3.0 dataset at `root` on `finalize()`."""
+    """Collects frames episode by episode and writes a LeRobot v3.0 dataset at `root` on `finalize()`.
+
+    `chi0.data.v21.DatasetWriterV21` writes the v2.1 layout through the same frame/episode API; the
+    `_make_schema`, `_stat_image` and `_visual_stats` hooks are where the two layouts differ below the API.
+    """
+
+    codebase_version = CODEBASE_VERSION
+    stat_names: tuple[str, ...] = STAT_NAMES
 
     def __init__(self, root: str | os.PathLike[str], fps: int, features: dict[str, dict[str, Any]], *,
                  robot_type: str | None = None, video_codec: str = "av1", chunks_size: int = DEFAULT_CHUNKS_SIZE,
@@ -126,7 +135,7 @@ class DatasetWriter:
         self.video_keys = [k for k, v in self.features.items() if is_video(v)]
         self.image_keys = [k for k, v in self.features.items() if v["dtype"] == "image"]
         self._user_keys = list(user)
-        self._schema = data_schema(self.features)
+        self._schema = self._make_schema()
 
         self._ctx = atomic_dir(self.root, overwrite=overwrite or _append_from is not None)
         self._tmp = self._ctx.__enter__()
@@ -143,7 +152,7 @@ class DatasetWriter:
         if _append_from is not None:
             self._init_append(_append_from)
             self._user_keys = [k for k in self.features if k not in DEFAULT_FEATURES]
-            self._schema = data_schema(self.features)
+            self._schema = self._make_schema()
 
         self._data_writer: pq.ParquetWriter | None = None
         self._data_bytes = 0
@@ -152,6 +161,20 @@ class DatasetWriter:
         self._video_time: dict[str, float] = {}
         self._video_sig: dict[str, Any] = {}
         self._reset_episode()
+
+    # ------------------------------------------------------------------ hooks
+    def _make_schema(self) -> pa.Schema:
+        return data_schema(self.features)
+
+    def _stat_image(self, img: np.ndarray) -> np.ndarray:
+        """What is kept of each frame of a camera for its episode statistics (a small strided copy)."""
+        return downsample_image(img).copy()
+
+    def _visual_stats(self, images: list[np.ndarray], n: int) -> dict[str, np.ndarray]:
+        """One camera's episode statistics from the kept frames (`_stat_image`) of its `n` frames."""
+        stats = feature_stats(np.stack(images), visual=True)
+        stats["count"] = np.array([n], dtype=np.int64)
+        return stats
 
     # ------------------------------------------------------------------ append
     def _init_append(self, ds: Any) -> None:
@@ -226,7 +249,7 @@ class DatasetWriter:
                 if img.dtype != np.uint8 or list(img.shape) != list(spec["shape"]):
                     raise ValueError(f"{self.root}: frame {self._n}, {k!r}: expected uint8 HWC {spec['shape']}, "
                                      f"got {img.dtype} {list(img.shape)}")
-                self._stat_imgs[k].append(downsample_image(img).copy())
+                self._stat_imgs[k].append(self._stat_image(img))
                 if is_video(spec):
                     self._episode_video[k].add(img)
                 else:
@@ -265,8 +288,7 @@ class DatasetWriter:
         cols["frame_index"] = np.arange(n, dtype=np.int64)
         visual = {}
         for k, imgs in self._stat_imgs.items():
-            visual[k] = feature_stats(np.stack(imgs), visual=True)
-            visual[k]["count"] = np.array([n], dtype=np.int64)
+            visual[k] = self._visual_stats(imgs, n)
         for k in self.video_keys:
             enc = self._episode_video.pop(k)
             enc.close()
@@ -322,13 +344,12 @@ class DatasetWriter:
                 continue
             if is_video(spec):
                 self._copy_video(k, src, e, n)
-            if k in src_stats and all(stat in src_stats[k] for stat in STAT_NAMES):
-                visual[k] = {s: np.asarray(v) for s, v in src_stats[k].items()}
+            if k in src_stats and all(stat in src_stats[k] for stat in self.stat_names):
+                visual[k] = {s: np.asarray(src_stats[k][s]) for s in self.stat_names}
             else:
                 g0 = int(src.episode_from_index[e])
                 imgs = (src.video_frames(k, e) if is_video(spec) else np.stack([src.image(k, g0 + t) for t in range(n)]))
-                visual[k] = feature_stats(np.stack([downsample_image(x) for x in imgs]), visual=True)
-                visual[k]["count"] = np.array([n], dtype=np.int64)
+                visual[k] = self._visual_stats([self._stat_image(x) for x in imgs], n)
         extra = {k: v for k, v in src.episode_info(e).items() if k not in KNOWN_EPISODE_COLUMNS
                  and not k.startswith(("videos/", "data/", "meta/", "stats/"))}
         extra.update(info or {})
@@ -570,23 +591,36 @@ class DatasetWriter:
                 self.abort()
 
 
+def _writer_class(codebase_version: str) -> type[DatasetWriter]:
+    version = check_writable(codebase_version)
+    if version == CODEBASE_VERSION:
+        return DatasetWriter
+    from chi0.data.v21 import DatasetWriterV21  # cycle broken on purpose: the v2.1 writer subclasses this one
+
+    return DatasetWriterV21
+
+
 def create_dataset(root: str | os.PathLike[str], fps: int, features: dict[str, dict[str, Any]],
-                   robot_type: str | None = None, video_codec: str = "av1", **kwargs: Any) -> DatasetWriter:
-    """Start a new LeRobot v3.0 dataset at `root` (must not exist unless overwrite=True).
+                   robot_type: str | None = None, video_codec: str = "av1", *,
+                   codebase_version: str = CODEBASE_VERSION, **kwargs: Any) -> DatasetWriter:
+    """Start a new LeRobot dataset at `root` (must not exist unless overwrite=True), v3.0 unless
+    `codebase_version="v2.1"` (the layout LeRobot 0.3.3 writes, which openpi reads).
 
     `features`: name -> {"dtype", "shape", "names"}; dtype "video" (mp4, `video_codec` "av1" or "h264") or
     "image" (PNG in parquet) for cameras (uint8 HWC frames), numeric dtypes otherwise (scalars as shape [1]).
-    Options: chunks_size, data_files_size_in_mb, video_files_size_in_mb, overwrite.
+    Options: chunks_size, data_files_size_in_mb, video_files_size_in_mb (v3.0 only), overwrite.
     """
-    return DatasetWriter(root, fps, features, robot_type=robot_type, video_codec=video_codec, **kwargs)
+    cls = _writer_class(codebase_version)
+    return cls(root, fps, features, robot_type=robot_type, video_codec=video_codec, **kwargs)
 
 
 def append_dataset(root: str | os.PathLike[str], **kwargs: Any) -> DatasetWriter:
-    """A writer that adds episodes to the existing v3.0 dataset at `root` (swapped in atomically on finalize)."""
+    """A writer that adds episodes to the existing v3.0 or v2.1 dataset at `root`, in its own version
+    (swapped in atomically on finalize)."""
     ds = open_dataset(root)
-    if ds.version != CODEBASE_VERSION:
-        raise ValueError(f"{ds.root / 'meta' / 'info.json'}: can only append to {CODEBASE_VERSION} datasets, "
-                         f"this is {ds.version}")
+    if ds.version not in WRITABLE_VERSIONS:
+        raise ValueError(f"{ds.root / 'meta' / 'info.json'}: can only append to {' or '.join(WRITABLE_VERSIONS)} "
+                         f"datasets, this is {ds.version} (copy it into a new dataset first: chi0 data select)")
     info = ds.info
     codec = "av1"
     for k in ds.video_keys:
@@ -597,4 +631,5 @@ def append_dataset(root: str | os.PathLike[str], **kwargs: Any) -> DatasetWriter
             "video_files_size_in_mb": info.get("video_files_size_in_mb", DEFAULT_VIDEO_FILE_SIZE_MB)}
     opts.update(kwargs)
     ds.close()
-    return DatasetWriter(root, ds.fps, user, robot_type=ds.robot_type, video_codec=codec, _append_from=ds, **opts)
+    cls = _writer_class(ds.version)
+    return cls(root, ds.fps, user, robot_type=ds.robot_type, video_codec=codec, _append_from=ds, **opts)
