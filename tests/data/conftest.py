@@ -10,6 +10,8 @@ import pytest
 
 from chi0.data import create_dataset
 
+from .augment_data import image_dataset, video_dataset  # noqa: F401  (fixtures of the augmentation tests)
+
 H, W = 16, 24
 LENGTHS = [12, 9, 15, 7]
 TASKS = ["pick", "place", "pick", "wipe"]

@@ -55,7 +55,7 @@ log = get_logger(__name__)
 ALOHA_SIGN_MAP: tuple[float, ...] = (-1.0, 1.0, 1.0, -1.0, 1.0, -1.0, 1.0)
 """ALOHA / ViperX 300s (gym-aloha MJCF `vx300s_left.xml`): waist z, shoulder y, elbow y,
 forearm_roll x, wrist_angle y, wrist_rotate x, gripper. Checked against the simulator's
-derived map by `tests/augment/test_sign_maps.py`."""
+derived map by `tests/data/test_sign_maps.py`."""
 
 PIPER_SIGN_MAP: tuple[float, ...] = (-1.0, 1.0, 1.0, -1.0, 1.0, -1.0, 1.0)
 """AgileX Piper: joint1 base yaw, joint2 shoulder pitch, joint3 elbow pitch, joint4 forearm roll,

@@ -18,7 +18,7 @@ from chi0.data.augment import (
     time_scale_indices,
 )
 
-from .conftest import LENGTHS
+from .augment_data import LENGTHS
 
 CAMS = ("observation.images.top", "observation.images.left_wrist", "observation.images.right_wrist")
 
@@ -143,7 +143,7 @@ def test_time_scale_bad_factor(image_dataset, tmp_path):
 def test_mirror_environment_state_modes(tmp_path):
     from chi0.data.augment import mirror_poses
 
-    from .conftest import make_dataset
+    from .augment_data import make_dataset
 
     src_root = make_dataset(tmp_path / "env", cameras=("top",), env_dim=7, lengths=(4, 3))
     src = open_dataset(src_root)

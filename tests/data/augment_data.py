@@ -1,4 +1,6 @@
-"""Small synthetic dual-arm datasets written with chi0's own writer (fast, fully known content)."""
+"""Small synthetic dual-arm datasets for the augmentation tests (mirror, time scaling), written with chi0's own
+writer (fast, fully known content). The fixtures `image_dataset` / `video_dataset` reach the tests through
+conftest.py; the builder and its constants are imported from here (conftest's own `H`, `W`, `LENGTHS` differ)."""
 
 from __future__ import annotations
 
