@@ -50,8 +50,8 @@ def _sim_part(name: str, fallback_module: str):
         return None
 
 
-make_env = _sim_part("make_env", "chi0.sim.env")
-make_expert = _sim_part("make_expert", "chi0.sim.expert")
+make_env = _sim_part("make_env", "chi0.sim.tasks")
+make_expert = _sim_part("make_expert", "chi0.sim.tasks")
 needs_sim = pytest.mark.skipif(make_env is None or make_expert is None,
                                reason="chi0.sim make_env/make_expert or chi0.deploy runtime not available")
 

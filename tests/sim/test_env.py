@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from chi0.sim import FAILURE_STATES, MILESTONES, NUM_STAGES, TASKS, make_env
-from chi0.sim.tasks import _REGIONS, INITS, TASK_SPECS
+from chi0.sim.tasks import INITS, TASK_SPECS
 
 
 def test_task_tables_consistent() -> None:
@@ -51,7 +51,7 @@ def _inside(xy: np.ndarray, box: tuple[float, float, float, float]) -> bool:
 @pytest.mark.parametrize("task", ["transfer_cube", "insertion", "transfer_cube_mirrored"])
 def test_init_distributions(task: str) -> None:
     spec = TASK_SPECS[task]
-    regions = _REGIONS[spec.base]
+    regions = spec.regions
     envs = {init: make_env(task, init=init) for init in INITS}
     for seed in range(15):
         for init, env in envs.items():

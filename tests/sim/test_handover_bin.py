@@ -40,7 +40,7 @@ def test_expert_bins_all_cubes_in_a_long_episode_and_the_mirror_replays() -> Non
     assert [s.stage for s in segs] == list(range(NUM_STAGES["handover_bin"]))  # every stage, in order
     mirrored = mirror_episode({"action": ep["arrays"]["action"],
                                "initial_state": {k: np.asarray(info[f"sim_initial_{k}"]) for k in
-                                                 ("qpos", "qvel", "ctrl")}})
+                                                 ("qpos", "qvel", "ctrl")}}, "handover_bin")
     assert replay_actions("handover_bin_mirrored", mirrored["initial_state"], mirrored["action"])["success"]
 
 

@@ -66,10 +66,10 @@ def test_mirrored_episode_replays_in_mirrored_task(task: str) -> None:
     original = {"action": ep["arrays"]["action"], "observation.state": ep["arrays"]["observation.state"],
                 "observation.environment_state": ep["arrays"]["observation.environment_state"],
                 "initial_state": initial_state_of(ep["info"])}
-    mirrored = mirror_episode(original)
+    mirrored = mirror_episode(original, task)
     res = replay_actions(mirrored_task(task), mirrored["initial_state"], mirrored["action"])
     assert res["success"], f"signed mirror of a {task} episode failed in {mirrored_task(task)}: {res}"
-    swap_only = mirror_episode(original, signs=np.ones(14))
+    swap_only = mirror_episode(original, task, signs=np.ones(14))
     res_swap = replay_actions(mirrored_task(task), swap_only["initial_state"], swap_only["action"])
     assert not res_swap["success"], "the swap-only mirror should not replay to success"
     # the mirrored observations are what the mirrored task's env reports at its start

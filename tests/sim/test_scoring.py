@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from chi0.sim.scoring import Facts, Tracker
-from chi0.sim.tasks import get_task
+from chi0.sim.tasks import get_family, get_task
 
 
 def _facts(*, picker: str, receiver: str, lifted: bool, pt: bool, pg: bool, rt: bool, rg: bool) -> Facts:
@@ -18,7 +18,7 @@ def _facts(*, picker: str, receiver: str, lifted: bool, pt: bool, pg: bool, rt: 
 def test_receiver_grabbing_the_cube_alone_is_no_transfer(task):
     spec = get_task(task)
     p, r = spec.roles["picker"], spec.roles["receiver"]
-    t = Tracker(spec)
+    t = Tracker(spec, get_family(task).rubric)
     t.update(_facts(picker=p, receiver=r, lifted=False, pt=False, pg=False, rt=True, rg=True))
     t.update(_facts(picker=p, receiver=r, lifted=True, pt=False, pg=False, rt=True, rg=True))  # lifted by the receiver
     assert not t.succeeded and "release" not in t.reached and t.score < 100
@@ -28,7 +28,7 @@ def test_receiver_grabbing_the_cube_alone_is_no_transfer(task):
 def test_a_seen_hand_over_then_release_is_a_transfer(task):
     spec = get_task(task)
     p, r = spec.roles["picker"], spec.roles["receiver"]
-    t = Tracker(spec)
+    t = Tracker(spec, get_family(task).rubric)
     t.update(_facts(picker=p, receiver=r, lifted=True, pt=True, pg=True, rt=False, rg=False))  # picker lifts
     assert not t.succeeded
     t.update(_facts(picker=p, receiver=r, lifted=True, pt=True, pg=True, rt=True, rg=True))  # both hold

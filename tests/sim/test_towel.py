@@ -12,8 +12,8 @@ from chi0.sim.collect import CollectConfig, collect, run_episode
 from chi0.sim.mirror import mirror_episode
 from chi0.sim.replay import replay_actions, replay_dataset
 from chi0.sim.stages import StageSegment, check_segments
-from chi0.sim.towel import CORNERS, PAIR_TOL, TowelConfig, build_model, folded, mirror_descriptor
-from chi0.sim.towel_env import towel_conditions
+from chi0.sim.tasks.towel.cloth import CORNERS, PAIR_TOL, TowelConfig, build_model, folded, mirror_descriptor
+from chi0.sim.tasks.towel.env import towel_conditions
 
 TASK = "towel_fold"
 
@@ -57,7 +57,7 @@ def test_flat_towel_observation_descriptor_and_info() -> None:
 def test_mirrored_initial_state_gives_the_mirrored_descriptor() -> None:
     env = make_env(TASK, init="wide")
     obs, _ = env.reset(seed=4)
-    mirrored = mirror_episode({"initial_state": env.get_state()})["initial_state"]
+    mirrored = mirror_episode({"initial_state": env.get_state()}, TASK)["initial_state"]
     menv = make_env("towel_fold_mirrored")
     mobs, _ = menv.reset(options={"initial_state": mirrored})
     np.testing.assert_allclose(mobs["observation.environment_state"],
@@ -83,7 +83,7 @@ def test_expert_folds_in_a_long_staged_episode_and_the_mirror_replays() -> None:
     assert [s.stage for s in segs] == [0, 1, 2, 3]  # every stage, in order, never back
     mirrored = mirror_episode({"action": ep["arrays"]["action"],
                                "initial_state": {k: np.asarray(info[f"sim_initial_{k}"]) for k in
-                                                 ("qpos", "qvel", "ctrl")}})
+                                                 ("qpos", "qvel", "ctrl")}}, TASK)
     assert replay_actions("towel_fold_mirrored", mirrored["initial_state"], mirrored["action"])["success"]
 
 

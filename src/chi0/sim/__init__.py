@@ -1,7 +1,8 @@
 """Simulated dual-arm benchmark on gym-aloha (MuJoCo ALOHA); knows nothing of policies.
 
 `make_env(task, ...)` gives a gymnasium env with LeRobot observation keys; `make_expert(env)`
-a closed-loop scripted expert that acts from any state. See docs/sim.md.
+a closed-loop scripted expert that acts from any state. Both are lookups in the registry of task
+families (`chi0.sim.tasks`, `FAMILIES`). See docs/sim.md.
 """
 
 # ruff: noqa: E402  (the GL backend must be chosen before anything imports mujoco)
@@ -17,18 +18,31 @@ if "mujoco" not in _sys.modules and not _os.environ.get("MUJOCO_GL"):
 
     _ensure_gl()
 
-from chi0.sim.env import ACTION_DIM, CAMERAS, AlohaSimEnv, make_env
-from chi0.sim.expert import Expert, make_expert
-from chi0.sim.failures import FAILURE_STATES
+from chi0.sim.env import ACTION_DIM, CAMERAS, AlohaSimEnv
+from chi0.sim.expert import Expert
+from chi0.sim.family import TaskFamily
 from chi0.sim.mirror import aloha_mirror_sign_map, mirror_episode
 from chi0.sim.perturb import Perturbations
 from chi0.sim.replay import replay_dataset
-from chi0.sim.tasks import INITS, MILESTONES, NUM_STAGES, TASK_PROMPTS, TASKS
+from chi0.sim.tasks import (
+    FAILURE_STATES,
+    FAMILIES,
+    INITS,
+    MILESTONES,
+    NUM_STAGES,
+    TASK_PROMPTS,
+    TASKS,
+    apply_failure_state,
+    get_family,
+    make_env,
+    make_expert,
+)
 
 __all__ = [
     "ACTION_DIM",
     "CAMERAS",
     "FAILURE_STATES",
+    "FAMILIES",
     "INITS",
     "MILESTONES",
     "NUM_STAGES",
@@ -37,7 +51,10 @@ __all__ = [
     "AlohaSimEnv",
     "Expert",
     "Perturbations",
+    "TaskFamily",
     "aloha_mirror_sign_map",
+    "apply_failure_state",
+    "get_family",
     "make_env",
     "make_expert",
     "mirror_episode",

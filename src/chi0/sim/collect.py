@@ -21,15 +21,20 @@ import numpy as np
 from chi0.data import create_dataset
 from chi0.data.progress import progress_labels, stage_column_specs
 from chi0.keys import camera_key
-from chi0.sim.env import make_env
-from chi0.sim.expert import Expert, make_expert
-from chi0.sim.failures import FAILURE_STATES
+from chi0.sim.expert import Expert
 from chi0.sim.model import CONTROL_HZ
 from chi0.sim.operators import OPERATOR_TIME_FACTOR, OPERATORS, Operator, assign_operators, parse_mixture
 from chi0.sim.perturb import as_perturbations
 from chi0.sim.stages import ground_truth_stages
-from chi0.sim.tasks import NUM_STAGES, TASK_PROMPTS, get_task
-from chi0.sim.towel import CORNERS
+from chi0.sim.tasks import (
+    FAILURE_STATES,
+    NUM_STAGES,
+    TASK_PROMPTS,
+    get_family,
+    get_task,
+    make_env,
+    make_expert,
+)
 from chi0.utils import progress, write_result
 from chi0.utils.backend import BACKENDS, make_backend, values
 from chi0.utils.gl import ensure_headless_gl
@@ -191,10 +196,7 @@ def operator_table(results: list[dict[str, Any]]) -> dict[str, dict[str, float]]
 
 
 def features_for(config: CollectConfig) -> dict[str, dict[str, Any]]:
-    spec = get_task(config.task)
-    env_names = [f"{o}_{c}" for o in spec.objects for c in ("x", "y", "z", "qw", "qx", "qy", "qz")]
-    if spec.base == "towel_fold":  # the cloth descriptor (chi0.sim.towel): four corners and the centroid
-        env_names = [f"{p}_{c}" for p in (*CORNERS, "centroid") for c in ("x", "y", "z")]
+    env_names = list(get_family(config.task).state_names)  # object poses, or the towel's cloth descriptor
     feats: dict[str, dict[str, Any]] = {
         "observation.state": {"dtype": "float32", "shape": [14], "names": JOINT_NAMES},
         "observation.environment_state": {"dtype": "float32", "shape": [len(env_names)], "names": env_names},

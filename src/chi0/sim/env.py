@@ -1,4 +1,7 @@
-"""The gymnasium environment: gym-aloha's MuJoCo model driven directly at 50 Hz.
+"""The base gymnasium environment: gym-aloha's MuJoCo model driven directly at 50 Hz.
+
+Each task family (chi0.sim.tasks) subclasses `AlohaSimEnv` for its scene; `chi0.sim.make_env`
+looks the family up and builds its env class.
 
 Action: 14 absolute joint targets `[left 6, left gripper, right 6, right gripper]`, grippers
 normalised (0 closed, 1 open) as in gym-aloha. Observation: LeRobot keys
@@ -17,6 +20,7 @@ import numpy as np
 from gymnasium import spaces
 
 from chi0.keys import camera_key
+from chi0.sim.family import TaskFamily
 from chi0.sim.model import (
     ARM_SIDES,
     N_SUBSTEPS,
@@ -30,7 +34,7 @@ from chi0.sim.model import (
 )
 from chi0.sim.perturb import Perturbations, as_perturbations
 from chi0.sim.scoring import Facts, SceneReader, Tracker
-from chi0.sim.tasks import TaskSpec, arm_start_noise, check_init, get_task, sample_object_poses
+from chi0.sim.spec import TaskSpec, arm_start_noise, check_init, sample_object_poses
 from chi0.utils.gl import ensure_headless_gl
 
 _LIVE_ENVS: weakref.WeakSet[AlohaSimEnv] = weakref.WeakSet()
@@ -50,16 +54,23 @@ OUT_OF_RANGE = ("error", "clip")
 
 
 class AlohaSimEnv(gym.Env):
-    """One ALOHA task. See `chi0.sim.make_env` for the arguments."""
+    """One ALOHA task of rigid objects. See `chi0.sim.make_env` for the arguments; `family` is the
+    task's registry entry (chi0.sim.tasks), which make_env passes.
+
+    A family's subclass names its gym-aloha `scene` and its `reader_class` (the scene facts), and may
+    edit the scene (`_load_model`) or replace the whole of `_build_scene` (a deformable task)."""
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": 50}
+    scene: ClassVar[str] = ""  # gym-aloha's XML (chi0.sim.model.ASSET_FILES); set by each family's env
+    reader_class: ClassVar[type[SceneReader]] = SceneReader
 
-    def __init__(self, task: str, *, obs: str = "state", init: str = "default",
+    def __init__(self, task: str, *, family: TaskFamily, obs: str = "state", init: str = "default",
                  perturbations: Perturbations | dict[str, Any] | None = None, seed: int | None = None,
                  image_size: tuple[int, int] = (96, 128), cameras: tuple[str, ...] | list[str] = ("top",),
                  max_steps: int | None = None, out_of_range: str = "error", privileged: bool = False) -> None:
         super().__init__()
-        self.spec_task: TaskSpec = get_task(task)
+        self.family = family
+        self.spec_task: TaskSpec = family.spec(task)
         if obs not in ("state", "pixels"):
             raise ValueError(f"obs={obs!r}: expected 'state' or 'pixels'")
         if out_of_range not in OUT_OF_RANGE:
@@ -117,14 +128,19 @@ class AlohaSimEnv(gym.Env):
 
     def _build_scene(self) -> None:
         """Model, data, arm and object indices and the scene reader (a deformable task builds its own)."""
-        self.model = load_model(self.spec_task.base, self.spec_task.mirrored)
+        self.model = self._load_model()
         self.data = mujoco.MjData(self.model)
         self.arms = {side: arm_index(self.model, side) for side in ARM_SIDES}
         self.objects = {name: object_index(self.model, name) for name in self.spec_task.objects}
-        self.reader = SceneReader(self.model, self.spec_task, self.arms, self.objects)
+        self.reader = self.reader_class(self.model, self.spec_task, self.arms, self.objects)
+
+    def _load_model(self) -> mujoco.MjModel:
+        if not self.scene:
+            raise TypeError(f"{type(self).__name__}: a family's env class names its gym-aloha `scene`")
+        return load_model(self.scene)
 
     def _new_tracker(self) -> Tracker:
-        return Tracker(self.spec_task)
+        return Tracker(self.spec_task, self.family.rubric)
 
     def environment_state_dim(self) -> int:
         return 7 * len(self.spec_task.objects)
@@ -200,9 +216,7 @@ class AlohaSimEnv(gym.Env):
             self._default_state()
             name = options.get("failure_state")
             if name is not None:
-                from chi0.sim.failures import apply_failure_state  # cycle: failures -> expert -> env
-
-                apply_failure_state(self, name, self._rng)
+                self.family.apply_failure_state(self, name, self._rng)
         self.step_count = 0
         self.tracker = self._new_tracker()
         self.facts = self.reader.read(self.data)
@@ -347,28 +361,6 @@ class AlohaSimEnv(gym.Env):
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
-
-
-def make_env(task: str, *, obs: str = "state", init: str = "default",
-             perturbations: Perturbations | dict[str, Any] | None = None, seed: int | None = None,
-             image_size: tuple[int, int] = (96, 128), cameras: tuple[str, ...] | list[str] = ("top",),
-             max_steps: int | None = None, out_of_range: str = "error", privileged: bool = False) -> AlohaSimEnv:
-    """A gym-aloha task as a gymnasium env (see docs/sim.md).
-
-    `out_of_range`: what to do with an action outside `action_space` (joint limits, grippers
-    in [0, 1]): "error" (default; never a silent clip) or "clip" (explicit opt-in).
-    `privileged`: with obs="pixels", also give `observation.environment_state` (simulator-only
-    object poses). Off by default: a pixel policy sees cameras and joints, as on a robot. State
-    mode always gives it (the low-dimensional benchmark, like robomimic's low_dim).
-    """
-    cls = AlohaSimEnv
-    if get_task(task).base == "towel_fold":
-        # cycle broken on purpose: towel_env subclasses AlohaSimEnv
-        from chi0.sim.towel_env import TowelFoldEnv
-
-        cls = TowelFoldEnv
-    return cls(task, obs=obs, init=init, perturbations=perturbations, seed=seed, image_size=image_size,
-               cameras=cameras, max_steps=max_steps, out_of_range=out_of_range, privileged=privileged)
 
 
 PERTURBATION_STREAM = 0x5EED_9E27

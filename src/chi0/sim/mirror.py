@@ -2,7 +2,9 @@
 
 The array maths (swap the arm blocks and apply signs, reflect object poses) is the data layer's
 (`chi0.data.augment`), shared with `chi0 augment mirror`; this module adds what only the
-simulator knows: the sign map measured on the MuJoCo model and the physics-state layout.
+simulator knows: the sign map measured on the MuJoCo model and the physics-state layout. How a
+task's objects mirror (rigid poses, or the towel's descriptor and vertices) is its family's
+`TaskFamily.mirror` (chi0.sim.tasks), looked up by task name.
 
 Mirroring an episode through the plane x = 0 swaps the arms, and each swapped joint value
 must be multiplied by the sign with which that joint maps onto its mirror image (a reflection
@@ -24,10 +26,12 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from chi0.data.augment import mirror_arms, mirror_poses
+from chi0.data.augment import mirror_arms
 from chi0.keys import ACTION_KEY, ENV_KEY, STATE_KEY
 from chi0.sim.model import START_ARM_QPOS, arm_index, load_model
-from chi0.sim.towel import DESCRIPTOR_SIZE, is_towel_state, mirror_descriptor, mirror_towel_vertices
+from chi0.sim.tasks import get_family, mirrored_task
+
+__all__ = ["aloha_mirror_sign_map", "mirror_episode", "mirror_physics_state", "mirror_sim_info", "mirrored_task"]
 
 _PROBE_LOCAL = np.array([[0.0, 0.0, 0.0], [0.13, 0.0, 0.0], [0.1, 0.0, 0.05]])  # in the arm's symmetry plane
 _REFLECT = np.diag([-1.0, 1.0, 1.0])
@@ -67,44 +71,39 @@ def aloha_mirror_sign_map() -> np.ndarray:
     return np.array(_sign_map_cached(), dtype=np.float32)
 
 
-def mirror_physics_state(state: dict[str, Any], signs: np.ndarray | None = None) -> dict[str, np.ndarray]:
-    """Mirror a recorded `{qpos, qvel, ctrl}` of gym-aloha's model (layout: left 8, right 8, objects)."""
+def mirror_physics_state(state: dict[str, Any], task: str, signs: np.ndarray | None = None
+                         ) -> dict[str, np.ndarray]:
+    """Mirror a recorded `{qpos, qvel, ctrl}` of `task`'s model (layout: left 8, right 8, objects);
+    the objects' part mirrors as the task's family says (free-joint poses, towel vertex slides)."""
+    objects = get_family(task).mirror
     s = aloha_mirror_sign_map() if signs is None else np.asarray(signs, dtype=np.float64)
     arm_s = np.r_[s[:6], 1.0, 1.0]  # 6 joints, then the two finger slides (unchanged)
     qpos = np.asarray(state["qpos"], dtype=np.float64)
     qvel = np.asarray(state["qvel"], dtype=np.float64)
     ctrl = np.asarray(state["ctrl"], dtype=np.float64)
-    if is_towel_state(qpos[16:]):  # towel_fold: vertex slides, not free-joint poses
-        out_q = np.r_[qpos[8:16] * arm_s, qpos[:8] * arm_s, mirror_towel_vertices(qpos[16:])]
-        vel_obj = mirror_towel_vertices(qvel[16:])
-    else:
-        out_q = np.r_[qpos[8:16] * arm_s, qpos[:8] * arm_s, mirror_poses(qpos[16:])]
-        vel_obj = qvel[16:].copy()
-        for k in range(len(vel_obj) // 6):
-            vel_obj[6 * k] *= -1  # linear x
-            vel_obj[6 * k + 4] *= -1  # angular y (pseudo-vector)
-            vel_obj[6 * k + 5] *= -1  # angular z
-    out_v = np.r_[qvel[8:16] * arm_s, qvel[:8] * arm_s, vel_obj]
+    out_q = np.r_[qpos[8:16] * arm_s, qpos[:8] * arm_s, objects.object_qpos(qpos[16:])]
+    out_v = np.r_[qvel[8:16] * arm_s, qvel[:8] * arm_s, objects.object_qvel(qvel[16:])]
     out_c = np.r_[ctrl[8:16] * arm_s, ctrl[:8] * arm_s]
     return {"qpos": out_q, "qvel": out_v, "ctrl": out_c}
 
 
-def mirror_episode(episode: dict[str, Any], signs: np.ndarray | None = None) -> dict[str, Any]:
-    """Mirror the arrays of one episode (any of `observation.state`, `action`,
-    `observation.environment_state`, `initial_state`); other keys are copied unchanged.
+def mirror_episode(episode: dict[str, Any], task: str, signs: np.ndarray | None = None) -> dict[str, Any]:
+    """Mirror the arrays of one episode of `task` (any of `observation.state`, `action`,
+    `observation.environment_state`, `initial_state`); other keys are copied unchanged. The result
+    is an episode of `mirrored_task(task)`.
 
     `signs=np.ones(14)` gives the reference's swap-only mirror (for comparison).
     """
+    family = get_family(task)
     out = dict(episode)
     arm_signs = aloha_mirror_sign_map() if signs is None else np.asarray(signs, dtype=np.float32)
     for key in (STATE_KEY, ACTION_KEY):
         if key in episode:
             out[key] = mirror_arms(np.asarray(episode[key]), arm_signs)
     if ENV_KEY in episode:
-        env = np.asarray(episode[ENV_KEY])
-        out[ENV_KEY] = mirror_descriptor(env) if env.shape[-1] == DESCRIPTOR_SIZE else mirror_poses(env)
+        out[ENV_KEY] = family.mirror.environment_state(np.asarray(episode[ENV_KEY]))
     if "initial_state" in episode and episode["initial_state"] is not None:
-        out["initial_state"] = mirror_physics_state(episode["initial_state"], signs)
+        out["initial_state"] = mirror_physics_state(episode["initial_state"], task, signs)
     return out
 
 
@@ -119,15 +118,11 @@ def mirror_sim_info(info: dict[str, Any], signs: np.ndarray | None = None) -> di
     if not info.get("sim_task") or any(info.get(k) is None for k in SIM_STATE_INFO.values()):
         return {}
     state = {k: np.asarray(info[v], dtype=np.float64) for k, v in SIM_STATE_INFO.items()}
-    mirrored = mirror_physics_state(state, None if signs is None else np.asarray(signs, dtype=np.float64))
-    out: dict[str, Any] = {"sim_task": mirrored_task(str(info["sim_task"]))}
+    task = str(info["sim_task"])
+    mirrored = mirror_physics_state(state, task, None if signs is None else np.asarray(signs, dtype=np.float64))
+    out: dict[str, Any] = {"sim_task": mirrored_task(task)}
     out.update({SIM_STATE_INFO[k]: v.tolist() for k, v in mirrored.items()})
     for key in ("sim_init", "seed"):
         if info.get(key) is not None:
             out[key] = info[key]
     return out
-
-
-def mirrored_task(task: str) -> str:
-    """The task whose episodes are the mirror images of `task`'s."""
-    return task.removesuffix("_mirrored") if task.endswith("_mirrored") else f"{task}_mirrored"

@@ -10,12 +10,11 @@ physics step and 50 Hz control (10 physics substeps per control step), and drive
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
-
-from chi0.sim.tasks import BIN_CENTER, BIN_FLOOR_T, BIN_HALF, BIN_WALL_H, BIN_WALL_T
 
 CONTROL_HZ = 50
 PHYSICS_DT = 0.002
@@ -69,24 +68,30 @@ class ObjectIndex:
     geoms: np.ndarray
 
 
+ASSET_FILES = {"transfer_cube": "bimanual_viperx_transfer_cube.xml", "insertion": "bimanual_viperx_insertion.xml"}
+"""gym-aloha's two scenes; a family builds on one of them (chi0.sim.tasks)."""
+
+
 @functools.cache
-def _xml_path(base_task: str) -> str:
+def aloha_xml(scene: str) -> str:
+    """Path of gym-aloha's XML for `scene` ("transfer_cube" or "insertion")."""
     from gym_aloha.constants import ASSETS_DIR
 
-    files = {"transfer_cube": "bimanual_viperx_transfer_cube.xml", "insertion": "bimanual_viperx_insertion.xml",
-             "handover_bin": "bimanual_viperx_transfer_cube.xml"}
-    return str(ASSETS_DIR / files[base_task])
+    if scene not in ASSET_FILES:
+        raise KeyError(f"unknown gym-aloha scene {scene!r}; expected one of {', '.join(ASSET_FILES)}")
+    return str(ASSETS_DIR / ASSET_FILES[scene])
 
 
-def load_model(base_task: str, mirrored: bool = False) -> mujoco.MjModel:
-    """A fresh MjModel for `base_task` with render settings for speed (no shadows, no MSAA).
+def load_model(scene: str, edit: Callable[[mujoco.MjSpec], None] | None = None) -> mujoco.MjModel:
+    """A fresh MjModel of gym-aloha's `scene` with render settings for speed (no shadows, no MSAA).
 
+    `edit` changes the scene first (a family's extra bodies, e.g. handover_bin's cubes and bin).
     Each environment gets its own copy so perturbations may edit friction per env.
     gym-aloha's XML already has `left_wrist`/`right_wrist` cameras, so no camera is added.
     """
-    spec = mujoco.MjSpec.from_file(_xml_path(base_task))
-    if base_task == "handover_bin":
-        _add_bin_scene(spec, x_sign=-1.0 if mirrored else 1.0)
+    spec = mujoco.MjSpec.from_file(aloha_xml(scene))
+    if edit is not None:
+        edit(spec)
     for light in spec.lights:
         light.castshadow = False
     spec.visual.quality.shadowsize = 0
@@ -95,43 +100,8 @@ def load_model(base_task: str, mirrored: bool = False) -> mujoco.MjModel:
     if model.nmat:
         model.mat_reflectance[:] = 0.0
     if abs(model.opt.timestep - PHYSICS_DT) > 1e-9:
-        raise ValueError(f"{_xml_path(base_task)}: physics timestep {model.opt.timestep}, expected {PHYSICS_DT}")
+        raise ValueError(f"{aloha_xml(scene)}: physics timestep {model.opt.timestep}, expected {PHYSICS_DT}")
     return model
-
-
-_CUBE_COLOURS = {"box2": [0.1, 0.3, 1.0, 1.0], "box3": [0.1, 0.8, 0.2, 1.0]}
-
-
-def _add_bin_scene(spec: mujoco.MjSpec, x_sign: float) -> None:
-    """handover_bin: gym-aloha's transfer-cube scene plus two more cubes (same size, mass and contact
-    parameters as its red one) and an open bin (floor plate + four walls) on the receiver's side.
-    The bin is static, at x_sign × the original task's position (the mirrored task has it at -x)."""
-    red = spec.geom("red_box")
-    for name, rgba in _CUBE_COLOURS.items():
-        body = spec.worldbody.add_body(name=name, pos=[0.0, 0.5, 0.05])
-        body.add_freejoint(name=f"{name}_joint")
-        body.mass = 0.05
-        body.inertia = [0.002, 0.002, 0.002]
-        body.ipos = [0.0, 0.0, 0.0]  # (left unset it copies the body position: an off-centre mass)
-        body.explicitinertial = True
-        body.add_geom(name=f"{name}_geom", type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.02, 0.02, 0.02], rgba=rgba,
-                      condim=red.condim, solimp=red.solimp, solref=red.solref, friction=red.friction)
-    joint = spec.joint("red_box_joint")
-    for name in _CUBE_COLOURS:
-        spec.joint(f"{name}_joint").frictionloss = joint.frictionloss
-    hx, hy = BIN_HALF
-    t, h = BIN_WALL_T, BIN_WALL_H
-    bin_body = spec.worldbody.add_body(name="bin", pos=[x_sign * BIN_CENTER[0], BIN_CENTER[1], 0.0])
-    grey = [0.55, 0.45, 0.35, 1.0]
-    parts = {"bin_floor": ([0, 0, BIN_FLOOR_T / 2], [hx + t, hy + t, BIN_FLOOR_T / 2]),
-             "bin_wall_xn": ([-hx - t / 2, 0, h / 2], [t / 2, hy + t, h / 2]),
-             "bin_wall_xp": ([hx + t / 2, 0, h / 2], [t / 2, hy + t, h / 2]),
-             "bin_wall_yn": ([0, -hy - t / 2, h / 2], [hx, t / 2, h / 2]),
-             "bin_wall_yp": ([0, hy + t / 2, h / 2], [hx, t / 2, h / 2])}
-    for name, (pos, size) in parts.items():
-        bin_body.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_BOX, pos=pos, size=size, rgba=grey)
-    for key in list(spec.keys):  # gym-aloha's keyframe has the one-cube qpos size
-        spec.delete(key)
 
 
 def arm_index(model: mujoco.MjModel, side: str) -> ArmIndex:

@@ -173,9 +173,7 @@ class Operator:
         f = env.facts
         if f is None or env.tracker.succeeded:
             return False
-        if hasattr(f, "carrying"):  # facts that say it themselves (towel_fold: a pinned corner in the air)
-            return f.carrying(side)
-        return any(f.grasp[(side, o)] and f.lifted[o] for o in env.objects)
+        return f.carrying(side)  # each family's facts say it (towel_fold: a pinned corner in the air)
 
     def act(self) -> np.ndarray:
         p, ex = self.profile, self.expert

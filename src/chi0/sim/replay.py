@@ -16,8 +16,7 @@ from typing import Any
 import numpy as np
 
 from chi0.data import open_dataset
-from chi0.sim.env import make_env
-from chi0.sim.tasks import TASKS
+from chi0.sim.tasks import TASKS, make_env
 
 
 def initial_state_of(info: dict[str, Any], where: str = "") -> dict[str, np.ndarray]:

@@ -7,20 +7,16 @@ intended, so the same rules score an expert, a learned policy or a replayed epis
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import mujoco
 import numpy as np
 
 from chi0.sim.model import ArmIndex, ObjectIndex, tcp_pose
+from chi0.sim.spec import LIFT_MARGIN, TaskSpec
 from chi0.sim.stages import LiveStages
-from chi0.sim.tasks import BIN_FLOOR_T, BIN_HALF, BIN_WALL_T, LIFT_MARGIN, PEG_HALF, REST_Z, TaskSpec
-
-_REST = REST_Z
-ALIGN_MAX_ANGLE = np.deg2rad(10.0)
-ALIGN_MAX_LATERAL = 0.008
-ALIGN_MAX_GAP = 0.03
-SOCKET_HALF_LEN = 0.06
 
 
 @dataclass
@@ -39,9 +35,14 @@ class Facts:
     def held(self, side: str, obj: str) -> bool:
         return self.grasp[(side, obj)] and self.lifted[obj]
 
+    def carrying(self, side: str) -> bool:
+        """This arm holds an object in the air (an operator may drop it)."""
+        return any(self.grasp[(side, o)] and self.lifted[o] for o in self.lifted)
+
 
 class SceneReader:
-    """Turns MjData into `Facts` for one task."""
+    """Turns MjData into `Facts` for one task of rigid objects. A family adds its own facts by
+    overriding `finish` (and labels in `__init__`), e.g. insertion's alignment, handover_bin's bin."""
 
     def __init__(self, model: mujoco.MjModel, spec: TaskSpec, arms: dict[str, ArmIndex],
                  objects: dict[str, ObjectIndex]) -> None:
@@ -58,11 +59,7 @@ class SceneReader:
         for s, side in enumerate(self.side_names):
             for f, g in enumerate(arms[side].finger_geoms):
                 self.labels[g] = 100 + 2 * s + f
-        self.peg_label = -1
-        self.bin_body = model.body("bin").id if spec.base == "handover_bin" else -1
-        if "socket" in objects:
-            self.labels[model.geom("pin").id] = 50
-            self.peg_label = 10 + self.obj_names.index("peg")
+        self.peg_label = -1  # the object whose contact with the geom labelled 50 is `Facts.pin` (insertion)
 
     def read(self, data: mujoco.MjData) -> Facts:
         n = data.ncon
@@ -88,132 +85,41 @@ class SceneReader:
         lifted = {}
         for o in self.obj_names:
             z = data.xpos[self.objects[o].body][2]
-            lifted[o] = (not on_table[o]) and z > _REST[o] + LIFT_MARGIN
+            lifted[o] = (not on_table[o]) and z > self.spec.rest_z[o] + LIFT_MARGIN
         facts = Facts(touch=touch, grasp=grasp, on_table=on_table, lifted=lifted, pin=pin)
-        if self.spec.base == "insertion":
-            facts.aligned = self._aligned(data, facts)
-        if self.spec.base == "handover_bin":
-            centre = data.xpos[self.bin_body][:2]
-            for o in self.obj_names:
-                pos = data.xpos[self.objects[o].body]
-                inside = bool(np.all(np.abs(pos[:2] - centre) < BIN_HALF + BIN_WALL_T) and pos[2] < BIN_FLOOR_T + 0.05)  # resting, or leaning on a wall
-                facts.in_bin[o] = inside and not any(touch[(s, o)] for s in self.side_names)
+        self.finish(data, facts)
         return facts
 
-    def _aligned(self, data: mujoco.MjData, facts: Facts) -> bool:
-        if not (facts.lifted["peg"] and facts.lifted["socket"]):
-            return False
-        return peg_alignment(data, self.objects)[3]
+    def finish(self, data: mujoco.MjData, facts: Facts) -> None:
+        """A family's own facts, from the common ones (none here)."""
 
 
-def peg_alignment(data: mujoco.MjData, objects: dict[str, ObjectIndex]) -> tuple[float, float, float, bool]:
-    """(angle, lateral offset, gap of the peg tip to the socket entrance, aligned?).
+@dataclass(frozen=True)
+class Rubric:
+    """How a family scores a scene: which milestones hold in an instant, its semantic stage, the goal.
 
-    The gap is measured along the socket axis from the entrance facing the peg; negative
-    means the tip is inside the socket.
+    `prerequisites` name milestones that count only once another has actually been seen (not merely
+    implied by the cumulative rubric): the receiver holding the cube is a hand-over only if the picker
+    held it together with the receiver first. Without this, a receiver that grabs the cube by itself —
+    an un-mirrored policy's right arm reaching the cube in the mirrored task does — scored a success.
     """
-    peg, sock = objects["peg"], objects["socket"]
-    p_pos, s_pos = data.xpos[peg.body], data.xpos[sock.body]
-    p_ax = data.xmat[peg.body].reshape(3, 3)[:, 0]
-    s_ax = data.xmat[sock.body].reshape(3, 3)[:, 0]
-    toward = np.sign(np.dot(p_pos - s_pos, s_ax)) or 1.0
-    s_dir = s_ax * toward  # from the socket centre toward the peg
-    cosang = abs(float(np.dot(p_ax, s_ax)))
-    angle = float(np.arccos(min(1.0, cosang)))
-    rel = p_pos - s_pos
-    lateral = float(np.linalg.norm(rel - np.dot(rel, s_dir) * s_dir))
-    tip_axial = float(np.dot(rel, s_dir)) - PEG_HALF[0]  # tip of the peg nearest the socket
-    gap = tip_axial - SOCKET_HALF_LEN
-    aligned = angle < ALIGN_MAX_ANGLE and lateral < ALIGN_MAX_LATERAL and gap < ALIGN_MAX_GAP
-    return angle, lateral, gap, aligned
 
+    conditions: Callable[[TaskSpec, Any], dict[str, bool]]  # (spec, facts) -> milestone -> holds now
+    stage: Callable[[TaskSpec, Any], int]  # (spec, facts) -> stage index (see the family's stage names)
+    goal: str  # the milestone whose holding is success
+    prerequisites: Mapping[str, str] = field(default_factory=dict)  # milestone -> milestone seen first
 
-def milestone_conditions(spec: TaskSpec, f: Facts) -> dict[str, bool]:
-    """Which milestones hold in this instant (the tracker makes them sticky and cumulative)."""
-    if spec.base == "transfer_cube":
-        p, r = spec.roles["picker"], spec.roles["receiver"]
-        receiver_holds = f.grasp[(r, "box")] and not f.on_table["box"]
-        return {
-            "grasp": f.grasp[(p, "box")],
-            "lift": f.held(p, "box"),
-            "handover": receiver_holds and f.touch[(p, "box")],
-            "release": receiver_holds and not f.touch[(p, "box")] and f.lifted["box"],
-        }
-    if spec.base == "handover_bin":
-        return _bin_conditions(spec, f)
-    pa, sa = spec.roles["peg"], spec.roles["socket"]
-    both_off = not f.on_table["peg"] and not f.on_table["socket"]
-    return {
-        "grasp_peg": f.grasp[(pa, "peg")],
-        "grasp_socket": f.grasp[(sa, "socket")],
-        "lift": f.held(pa, "peg") and f.held(sa, "socket"),
-        "align": f.aligned,
-        "insert": f.pin and both_off,
-    }
+    def gated(self, spec: TaskSpec, f: Any, observed: frozenset[str] | set[str]) -> dict[str, bool]:
+        """`conditions` with every milestone whose prerequisite was never seen held false."""
+        cond = self.conditions(spec, f)
+        for name, needed in self.prerequisites.items():
+            if cond[name] and not (needed in observed or cond[needed]):
+                cond[name] = False
+        return cond
 
-
-def _bin_conditions(spec: TaskSpec, f: Facts) -> dict[str, bool]:
-    """Per cube k = 1..3, counted by how many cubes are already in the bin (n): grasp_k / handover_k
-    happen while n == k - 1; binned_k holds once n >= k."""
-    p, r = spec.roles["picker"], spec.roles["receiver"]
-    n = f.binned()
-    loose = [o for o in spec.objects if not f.in_bin[o]]
-    picker_grasps = any(f.grasp[(p, o)] for o in loose)
-    handing = any(f.grasp[(r, o)] and not f.on_table[o] and f.touch[(p, o)] for o in loose)
-    cond = {}
-    for k in range(1, len(spec.objects) + 1):
-        cond[f"grasp_{k}"] = n == k - 1 and picker_grasps
-        cond[f"handover_{k}"] = n == k - 1 and handing
-        cond[f"binned_{k}"] = n >= k
-    return cond
-
-
-def bin_stage(spec: TaskSpec, f: Facts) -> int:
-    """handover_bin: 2n while the next cube is picked and handed over, 2n+1 while the receiver
-    alone carries it to the bin (n cubes already binned); the last stage once all are in."""
-    p, r = spec.roles["picker"], spec.roles["receiver"]
-    n = f.binned()
-    carrying = any(f.grasp[(r, o)] and f.lifted[o] and not f.touch[(p, o)] for o in spec.objects if not f.in_bin[o])
-    return min(2 * n + int(carrying), spec.num_stages - 1)
-
-
-# Milestones that count only once another has actually been seen (not merely implied by the
-# cumulative rubric): the receiver holding the cube is a hand-over only if the picker held it
-# together with the receiver first. Without this, a receiver that grabs the cube by itself — an
-# un-mirrored policy's right arm reaching the cube in the mirrored task does — scored a success.
-PREREQUISITES: dict[str, dict[str, str]] = {"transfer_cube": {"release": "handover"},
-                                            "handover_bin": {f"binned_{k}": f"handover_{k}" for k in (1, 2, 3)}}
-GOAL = {"transfer_cube": "release", "insertion": "insert", "handover_bin": "binned_3"}
-
-
-def success(spec: TaskSpec, f: Facts, observed: frozenset[str] | set[str] = frozenset()) -> bool:
-    """The task's final milestone holds now, its prerequisites having been `observed` (or holding now)."""
-    return gated_conditions(spec, f, observed)[GOAL[spec.base]]
-
-
-def gated_conditions(spec: TaskSpec, f: Facts, observed: frozenset[str] | set[str]) -> dict[str, bool]:
-    """`milestone_conditions` with every milestone whose prerequisite was never seen held false."""
-    cond = milestone_conditions(spec, f)
-    for name, needed in PREREQUISITES.get(spec.base, {}).items():
-        if cond[name] and not (needed in observed or cond[needed]):
-            cond[name] = False
-    return cond
-
-
-def stage_of(spec: TaskSpec, f: Facts) -> int:
-    """Semantic stage from the scene (see chi0.sim.tasks for the stage list)."""
-    if spec.base == "transfer_cube":
-        p, r = spec.roles["picker"], spec.roles["receiver"]
-        in_air = f.lifted["box"]
-        return 1 if in_air and (f.grasp[(p, "box")] or f.touch[(r, "box")] or f.grasp[(r, "box")]) else 0
-    if spec.base == "handover_bin":
-        return bin_stage(spec, f)
-    pa, sa = spec.roles["peg"], spec.roles["socket"]
-    if f.pin:
-        return 2
-    if f.held(pa, "peg") and f.held(sa, "socket"):
-        return 2 if f.aligned else 1
-    return 0
+    def success(self, spec: TaskSpec, f: Any, observed: frozenset[str] | set[str] = frozenset()) -> bool:
+        """The goal holds now, its prerequisites having been `observed` (or holding now)."""
+        return self.gated(spec, f, observed)[self.goal]
 
 
 @dataclass
@@ -225,6 +131,7 @@ class Tracker:
     """
 
     spec: TaskSpec
+    rubric: Rubric
     reached: list[str] = field(default_factory=list)
     stage: int = 0
     steps_in_stage: int = 0
@@ -253,9 +160,9 @@ class Tracker:
         return self.stage / s + min(self.steps_in_stage / nominal, 0.99) / s
 
     def update(self, f: Facts) -> None:
-        cond = gated_conditions(self.spec, f, self.observed)
+        cond = self.rubric.gated(self.spec, f, self.observed)
         self.observed.update(n for n, held in cond.items() if held)
-        self.succeeded = cond[GOAL[self.spec.base]]
+        self.succeeded = cond[self.rubric.goal]
         names = list(self.spec.milestones)
         for i, name in enumerate(names):
             if cond[name] and name not in self.reached:
@@ -273,7 +180,7 @@ class Tracker:
                 # return to an earlier stage in the post-hoc labels, chi0.sim.stages).
                 self.airborne.discard(obj)
                 self.drops.append(obj)
-        self.raw_stage = stage_of(self.spec, f)
+        self.raw_stage = self.rubric.stage(self.spec, f)
         self.stage = self.live.update(self.raw_stage, self.drops)
         self.steps_in_stage = self.live.steps_in_stage
 

@@ -16,10 +16,10 @@ from typing import Any
 
 import numpy as np
 
-from chi0.sim.env import AlohaSimEnv, make_env
-from chi0.sim.expert import Expert, make_expert
+from chi0.sim.env import AlohaSimEnv
+from chi0.sim.expert import Expert
 from chi0.sim.operators import OPERATOR_TIME_FACTOR, Operator, assign_operators, parse_mixture
-from chi0.sim.tasks import TASK_PROMPTS, get_task
+from chi0.sim.tasks import TASK_PROMPTS, get_task, make_env, make_expert
 from chi0.utils.gl import ensure_headless_gl
 
 ActFn = Callable[[dict[str, np.ndarray], np.ndarray], np.ndarray]

@@ -26,7 +26,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from chi0.sim.model import ARM_SIDES, TCP_OFFSET, ArmIndex, _xml_path, normalize_gripper, tcp_pose
+from chi0.sim.model import ARM_SIDES, TCP_OFFSET, ArmIndex, aloha_xml, normalize_gripper, tcp_pose
 
 CORNERS = ("near_left", "near_right", "far_left", "far_right")  # at rest: near = low y, left = low x
 TOWEL_CONTACT_BIT = 2
@@ -78,7 +78,7 @@ def build_model(cfg: TowelConfig = TowelConfig()) -> mujoco.MjModel:
     """
     if cfg.grid < 3 or cfg.grid % 2 == 0:
         raise ValueError(f"TowelConfig.grid={cfg.grid}: expected an odd number >= 3 (a vertex row on the crease)")
-    spec = mujoco.MjSpec.from_file(_xml_path("transfer_cube"))
+    spec = mujoco.MjSpec.from_file(aloha_xml("transfer_cube"))
     spec.delete(spec.body("box"))
     for key in list(spec.keys):
         spec.delete(key)
@@ -289,11 +289,6 @@ def info_notes() -> dict[str, Any]:
 @functools.cache
 def _default_towel() -> Towel:
     return Towel(build_model(TowelConfig()), TowelConfig())
-
-
-def is_towel_state(values: np.ndarray) -> bool:
-    """Whether a physics-state tail (qpos[16:] or qvel[16:]) is the default towel's vertex slides."""
-    return np.asarray(values).shape[-1] == 3 * TowelConfig().grid ** 2
 
 
 def mirror_towel_vertices(values: np.ndarray) -> np.ndarray:

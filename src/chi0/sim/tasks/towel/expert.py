@@ -5,7 +5,7 @@ carry it in an arc over the towel, lay it on the far corners, hold it there a mo
 back off. Every call re-derives the phase from the scene (pins, corner positions), so the expert
 takes over from any state: a corner that slipped is grasped again, a lone held corner waits for
 the other arm, a fold laid off its partner corners is picked up at the misplaced corner and laid
-again (the heuristic-DAgger failure families of chi0.sim.failures).
+again (the heuristic-DAgger failure families of chi0.sim.tasks.towel.failures).
 
 It reads vertex positions (privileged, as experts may). The slow speeds are deliberate: the
 paper's garment episodes are long, and issue 18 asks for ≥ 15 s expert episodes.
@@ -17,8 +17,8 @@ import numpy as np
 
 from chi0.sim.expert import CLOSED, OPEN, ArmPlan, Expert, rot_y, rot_z
 from chi0.sim.model import ARM_SIDES
-from chi0.sim.towel import CORNERS, PAIR_TOL
-from chi0.sim.towel_env import EDGES, FOLD_EDGES, TowelFoldEnv, towel_stage
+from chi0.sim.tasks.towel.cloth import CORNERS, PAIR_TOL
+from chi0.sim.tasks.towel.env import EDGES, FOLD_EDGES, TowelFoldEnv, towel_stage
 
 GRASP_TCP_Z = 0.026  # the pitched fingertips touch the table with the TCP this high
 HOVER = 0.06
@@ -38,7 +38,7 @@ MISS_AFTER, MISS_BACKOFF = 40, 25  # steps closed without a pin before backing o
 
 
 class TowelFoldExpert(Expert):
-    """Scripted fold (see the module docstring). `stage` is the scene's stage (chi0.sim.towel_env)."""
+    """Scripted fold (see the module docstring). `stage` is the scene's stage (chi0.sim.tasks.towel.env)."""
 
     def __init__(self, env: TowelFoldEnv) -> None:
         if not isinstance(env, TowelFoldEnv):

@@ -17,10 +17,10 @@ from collections.abc import Callable
 
 import numpy as np
 
-from chi0.sim.failures import _run_expert_until as run_expert_until
+from chi0.sim.failures import run_expert_until
 from chi0.sim.model import ARM_SIDES, GRIPPER_POS_OPEN
-from chi0.sim.towel_env import TOWEL_INITS, TowelFoldEnv
-from chi0.sim.towel_expert import TowelFoldExpert
+from chi0.sim.tasks.towel.env import TOWEL_INITS, TowelFoldEnv
+from chi0.sim.tasks.towel.expert import TowelFoldExpert
 
 MAX_PREFIX = 1600
 TWIST = (np.deg2rad(25), np.deg2rad(40))
@@ -85,6 +85,6 @@ def _fold_misaligned(env: TowelFoldEnv, rng: np.random.Generator) -> None:
     env.towel.place(env.data, off, float(yaw), flap=(-np.pi / 2, float(crease)))
 
 
-TOWEL_APPLY: dict[str, Callable[[TowelFoldEnv, np.random.Generator], None]] = {
+FAILURE_STATES: dict[str, Callable[[TowelFoldEnv, np.random.Generator], None]] = {
     "corner_slipped": _corner_slipped, "one_corner_held": _one_corner_held, "towel_twisted": _towel_twisted,
     "fold_misaligned": _fold_misaligned}

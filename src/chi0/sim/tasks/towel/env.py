@@ -1,10 +1,10 @@
 """`towel_fold` / `towel_fold_mirrored` as a gymnasium env: the rigid tasks' AlohaSimEnv with the
-towel scene (chi0.sim.towel), its scene facts, milestones, stages and initial states.
+towel scene (`cloth`), its scene facts, milestones, stages and initial states.
 
 What differs from the rigid tasks, and why:
 - `observation.environment_state` is the 15-float cloth descriptor (four corners and the centroid),
   not object poses: a compact, documented summary, as issue 18 asks, not all 81 vertices.
-- The grasp is simplified (a pin, `chi0.sim.towel`); `info["grasp_pin"]` says so in every step.
+- The grasp is simplified (a pin, `cloth`); `info["grasp_pin"]` says so in every step.
 - A pinned corner that comes loose above the table is a "drop" (`info["drops"]`): the one event that
   explains a return to an earlier stage in the post-hoc stage labels (chi0.sim.stages).
 """
@@ -20,7 +20,7 @@ import numpy as np
 from chi0.sim.env import AlohaSimEnv
 from chi0.sim.model import ARM_SIDES, arm_index, tcp_pose
 from chi0.sim.scoring import Tracker
-from chi0.sim.towel import (
+from chi0.sim.tasks.towel.cloth import (
     CLEAR_HEIGHT,
     CORNERS,
     PAIR_TOL,
@@ -131,14 +131,14 @@ def towel_stage(f: TowelFacts, size: float) -> int:
 @dataclass
 class TowelTracker(Tracker):
     """The rigid tasks' Tracker (score, retries, stage progress) on towel facts: milestones from
-    `towel_conditions`, stages from `towel_stage`, drops from slipped corners, attempts per arm."""
+    the rubric (`towel_conditions`), stages from `towel_stage`, drops from slipped corners, attempts per arm."""
 
     size: float = 0.24
 
     def update(self, f: TowelFacts) -> None:  # type: ignore[override]
-        cond = towel_conditions(f)
+        cond = self.rubric.conditions(self.spec, f)
         self.observed.update(n for n, held in cond.items() if held)
-        self.succeeded = cond["release"]
+        self.succeeded = cond[self.rubric.goal]
         names = list(self.spec.milestones)
         for i, name in enumerate(names):
             if cond[name] and name not in self.reached:
@@ -175,7 +175,7 @@ class TowelFoldEnv(AlohaSimEnv):
         self.reader = TowelReader(self.towel, self.arms)
 
     def _new_tracker(self) -> TowelTracker:
-        return TowelTracker(self.spec_task, size=self.towel_config.size)
+        return TowelTracker(self.spec_task, self.family.rubric, size=self.towel_config.size)
 
     def environment_state_dim(self) -> int:
         return 15
