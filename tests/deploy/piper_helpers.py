@@ -48,3 +48,28 @@ class TowardTarget:
         state = np.asarray(observation["observation.state"], np.float32)
         w = np.linspace(1.0 / self._meta.chunk_length, 1.0, self._meta.chunk_length, dtype=np.float32)[:, None]
         return (1 - w) * state + w * self.target
+
+
+def rig_config(arms: dict[str, str], **kw):
+    """A `PiperConfig` for the fake firmware on a loaded test machine.
+
+    The fake firmware is Python threads sharing a GIL with the SDK's reader threads and the test, so
+    feedback can be late by a few hundred ms when the machine is busy: staleness, hold and bus
+    limits are wider than the real arm's 200 Hz defaults, except where a test sets its own. Parking
+    runs at full speed so each stop takes a fraction of a second.
+    """
+    from chi0.deploy.robots.piper import PiperConfig
+
+    kw.setdefault("stale_after_s", 0.3)
+    kw.setdefault("max_hold_s", 2.0)
+    kw.setdefault("bus_timeout_s", 2.0)
+    kw.setdefault("enable_timeout_s", 3.0)
+    kw.setdefault("park_speed_rad_s", 3.0)
+    kw.setdefault("park_speed_percent", 100)
+    kw.setdefault("speed_percent", 100)
+    kw.setdefault("max_joint_speed_rad_s", 3.0)
+    return PiperConfig(arms=arms, interface="virtual", **kw)
+
+
+RAISED_MDEG = [10_000, 60_000, -50_000, 5_000, 20_000, 30_000]
+"""A pose well off the table (j2 60°, j3 -50°): a disable here drops the arm."""

@@ -33,15 +33,11 @@ pytestmark = [
     pytest.mark.filterwarnings("ignore:The 'bustype' argument is deprecated:DeprecationWarning"),  # inside piper_sdk
 ]
 
-from .piper_helpers import TowardTarget, fake_rig  # noqa: E402
+from .piper_helpers import TowardTarget, fake_rig, rig_config  # noqa: E402
 
 
 def _robot(arms: dict[str, str], **kw) -> PiperRobot:
-    # stale_after_s 0.3: the fake firmware is Python threads sharing a GIL on a loaded test machine;
-    # the 0.1 s default is for the real arm's 200 Hz feedback
-    kw.setdefault("stale_after_s", 0.3)
-    return PiperRobot(PiperConfig(arms=arms, interface="virtual", enable_timeout_s=kw.pop("enable_timeout_s", 3.0),
-                                  **kw))
+    return PiperRobot(rig_config(arms, **kw))
 
 
 def test_connect_enables_and_converts_units():
@@ -51,7 +47,7 @@ def test_connect_enables_and_converts_units():
         with _robot(arms) as robot:
             assert all(fw.enabled for fw in fws)
             assert [e.kind for e in fws[0].events][:2] == ["enable", "mode"]
-            assert fws[0].ctrl_mode == 0x01  # CAN command mode
+            assert fws[0].ctrl_mode == 0x01  # CAN command mode, confirmed by the status frame
             state = robot.observe()["observation.state"]
             assert state.shape == (14,)
             np.testing.assert_allclose(state[:6], np.deg2rad(np.array(start) / 1000), atol=1e-5)
@@ -59,6 +55,7 @@ def test_connect_enables_and_converts_units():
             np.testing.assert_allclose(state[7:13], state[:6], atol=1e-5)  # same start on the right arm
         time.sleep(0.05)
         assert all(fw.events[-1].kind == "disable" and not fw.enabled for fw in fws)
+        assert all([e.kind for e in fw.events][-2:] == ["estop", "disable"] for fw in fws)  # damped, then off
 
 
 def test_runtime_50hz_for_2s_with_smoothing_tracks_through_the_lag():
@@ -88,7 +85,7 @@ def test_commands_are_clamped_to_documented_limits_and_nan_never_sent():
     with fake_rig(n_arms=1) as (fws, arms), _robot(arms) as robot:
         robot.reset()
         wild = np.array([5.0, -1.0, 1.0, 9.0, -9.0, 7.0, 3.0], np.float32)
-        for _ in range(10):
+        for _ in range(120):  # the driver's velocity limit (3 rad/s here) ramps to the limits
             robot.act(wild)
             time.sleep(0.01)
         fw = fws[0]
@@ -99,7 +96,7 @@ def test_commands_are_clamped_to_documented_limits_and_nan_never_sent():
         np.testing.assert_allclose(fw.targets, np.clip(np.rad2deg(wild[:6]) * 1000, lim_mdeg_lo, lim_mdeg_hi),
                                    atol=1)
         assert fw.gripper_target == PIPER_GRIPPER_STROKE_UM
-        assert robot.info["clamped"] >= 10
+        assert robot.info["clamped"] >= 100
         before = fw.targets.copy()
         robot.act(np.full(7, np.nan, np.float32))  # NaN: the last command is repeated instead
         time.sleep(0.03)
@@ -108,7 +105,7 @@ def test_commands_are_clamped_to_documented_limits_and_nan_never_sent():
 
 
 def test_feedback_lost_mid_run_holds_last_command_and_reports(caplog):
-    with fake_rig(n_arms=1) as (fws, arms), _robot(arms, stale_after_s=0.1) as robot:
+    with fake_rig(n_arms=1) as (fws, arms), _robot(arms, stale_after_s=0.1, max_hold_s=5.0) as robot:
         robot.reset()
         first = np.array([0.3, 0.6, -0.6, 0.0, 0.0, 0.0, 0.5], np.float32)
         for _ in range(20):
@@ -136,6 +133,12 @@ def test_feedback_lost_mid_run_holds_last_command_and_reports(caplog):
         robot.act(moved)
         time.sleep(0.03)
         assert not robot.info["feedback_stale"]
+        # recovery ramps from the last command sent: one tick moves at most max speed × 2 periods
+        step = math.degrees(0.3) * 1000 - fws[0].targets[0]
+        assert 0 < step <= math.degrees(3.0 * 2 / 50) * 1000 + 1
+        for _ in range(60):
+            robot.act(moved)
+            time.sleep(0.01)
         assert fws[0].targets[0] == pytest.approx(math.degrees(-0.5) * 1000, abs=1)
 
 
@@ -175,7 +178,7 @@ def test_cli_nonexistent_channel_and_dim_mismatch_refused_before_motion(tiny_che
         assert fws[0].events == [] and fws[0].commands == 0
 
 
-def test_sigint_mid_run_disables_cleanly(tmp_path: Path):
+def test_sigint_mid_run_parks_damps_and_disables(tmp_path: Path):
     script = tmp_path / "run.py"
     report = tmp_path / "report.json"
     script.write_text(textwrap.dedent(f"""
@@ -185,11 +188,11 @@ def test_sigint_mid_run_disables_cleanly(tmp_path: Path):
         signal.signal(signal.SIGINT, signal.default_int_handler)
         import numpy as np
         sys.path.insert(0, {str(Path(__file__).resolve().parent)!r})
-        from piper_helpers import TowardTarget, fake_rig
+        from piper_helpers import RAISED_MDEG, TowardTarget, fake_rig, rig_config
         from chi0.deploy import AsyncRuntime, make_buffer
-        from chi0.deploy.robots.piper import PiperConfig, PiperRobot
-        with fake_rig() as (fws, arms):
-            robot = PiperRobot(PiperConfig(arms=arms, interface="virtual"))
+        from chi0.deploy.robots.piper import PiperRobot
+        with fake_rig(initial_joints_mdeg=RAISED_MDEG) as (fws, arms):
+            robot = PiperRobot(rig_config(arms))
             try:
                 with robot:
                     start = robot.reset()["observation.state"]
@@ -200,7 +203,8 @@ def test_sigint_mid_run_disables_cleanly(tmp_path: Path):
             except KeyboardInterrupt:
                 time.sleep(0.1)
                 json.dump({{"events": [[e.kind for e in fw.events] for fw in fws],
-                           "enabled": [fw.enabled for fw in fws], "commands": [fw.commands for fw in fws]}},
+                           "enabled": [fw.enabled for fw in fws], "commands": [fw.commands for fw in fws],
+                           "heights": [fw.disable_heights for fw in fws], "fell": [fw.fell_rad for fw in fws]}},
                           open({str(report)!r}, "w"))
     """))
     proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True,
@@ -211,15 +215,23 @@ def test_sigint_mid_run_disables_cleanly(tmp_path: Path):
     assert proc.wait(timeout=30) == 0
     out = json.loads(report.read_text())
     assert out["enabled"] == [False, False]
-    assert all(ev[-1] == "disable" for ev in out["events"]) and min(out["commands"]) > 0
+    assert all(ev[-2:] == ["estop", "disable"] for ev in out["events"]) and min(out["commands"]) > 0
+    assert all(h[-1] < 0.05 for h in out["heights"]) and max(out["fell"]) < 0.05  # parked: nothing dropped
 
 
 def test_spec_parsing():
     cfg = parse_piper_spec("right=can1,left=can0,interface=virtual,rate=100")
     assert list(cfg.arms.items()) == [("left", "can0"), ("right", "can1")]
     assert cfg.interface == "virtual" and cfg.control_rate_hz == 100
+    assert cfg.speed_percent == 30 and PiperConfig().speed_percent == 30  # piper_ros's, not 100
+    cfg = parse_piper_spec("left=can0,speed=40,hold=0.2,rest=0:0.1:-0.1:0:0:0")
+    assert cfg.speed_percent == 40 and cfg.max_hold_s == 0.2 and cfg.rest_pose == (0, 0.1, -0.1, 0, 0, 0)
     with pytest.raises(ValueError, match="bogus"):
         parse_piper_spec("left=can0,bogus=1")
+    with pytest.raises(ValueError, match="speed"):
+        parse_piper_spec("left=can0,speed=150")
+    with pytest.raises(ValueError, match="rest"):
+        parse_piper_spec("left=can0,rest=0:0")
 
 
 def test_nan_policy_through_the_runtime_never_reaches_the_arm():
@@ -247,7 +259,7 @@ def test_chi0_deploy_on_the_rig_with_child_process_inference(tiny_checkpoint, tm
     from chi0.deploy.jobs import DeployConfig, run_deploy
 
     with fake_rig() as (fws, arms):
-        spec = f"piper:left={arms['left']},right={arms['right']},interface=virtual,stale=0.3"
+        spec = f"piper:left={arms['left']},right={arms['right']},interface=virtual,stale=0.3,hold=2,bus=2"
         result = run_deploy(DeployConfig(policy=str(tiny_checkpoint), robot=spec, steps=100, rate=50,
                                          prompt="fold the towel", max_delta=0.01, out=str(tmp_path)))
         time.sleep(0.05)
@@ -255,5 +267,7 @@ def test_chi0_deploy_on_the_rig_with_child_process_inference(tiny_checkpoint, tm
     assert result["inference"] == "child_process" and result["stopped"] is None
     assert ep["steps"] == 100 and ep["chunks_integrated"] >= 1 and "stale_ticks" in ep and "clamped" in ep
     assert all(fw.commands >= 3 * 100 for fw in fws)  # every tick reached both arms
-    assert all(fw.events[-1].kind == "disable" for fw in fws)
+    assert all([e.kind for e in fw.events][-2:] == ["estop", "disable"] for fw in fws)
     assert (tmp_path / "deploy_result.json").is_file()
+    stop = json.loads((tmp_path / "deploy_result.json").read_text())["robot_stop"]
+    assert all(stop[arm] == {"parked": True, "damped": True, "disabled": True} for arm in ("left", "right"))

@@ -24,10 +24,35 @@ def _params(items: list[str]) -> dict:
     return out
 
 
+def _sigterm(signum: int, frame: object) -> None:
+    from chi0.deploy.robots.guards import Terminated
+
+    raise Terminated("SIGTERM")
+
+
+def _dry_run(args: argparse.Namespace) -> int:
+    """Connect to the Piper arms without enabling them; print status, faults and limits as JSON."""
+    from chi0.deploy.cameras import parse_camera_spec
+    from chi0.deploy.robots.piper import parse_piper_spec, piper_dry_run
+
+    kind, _, body = args.robot.partition(":")
+    if kind != "piper":
+        raise ValueError(f"--dry-run: needs --robot piper:..., got {args.robot!r}")
+    cfg = parse_piper_spec(body, cameras=parse_camera_spec(args.camera) or None)
+    print(json.dumps(piper_dry_run(cfg), indent=2, default=str))
+    return 0
+
+
 def _run(args: argparse.Namespace) -> int:
-    # SIGINT always means "hold, disable the arms, exit": a deploy started in the background by a
-    # script inherits SIGINT ignored, and `kill -INT` would then leave the robot running
+    # SIGINT and SIGTERM always mean "stop the arms (park, damp, disable), exit": a deploy started in
+    # the background by a script inherits SIGINT ignored, and `kill -INT` would then leave the robot
+    # running; SIGTERM (systemd, `kill`) would end the process with the arms enabled
     signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, _sigterm)
+    if args.dry_run:
+        return _dry_run(args)
+    if not args.policy:
+        raise ValueError("--policy: required (a chi0 checkpoint folder or ws://HOST:PORT)")
     if args.compare:
         kind, _, task = args.robot.partition(":")
         if kind != "sim" or not task:
@@ -54,9 +79,9 @@ def _run(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("deploy", help="run a policy on a robot through an action buffer (sim or wall clock)")
-    p.add_argument("--policy", required=True, help="chi0 checkpoint folder or ws://HOST:PORT")
+    p.add_argument("--policy", default=None, help="chi0 checkpoint folder or ws://HOST:PORT (required but for --dry-run)")
     p.add_argument("--robot", default="sim:transfer_cube",
-                   help="sim:<task> | kinematic:<dim> | piper:left=CAN_L,right=CAN_R[,interface=socketcan]")
+                   help="sim:<task> | kinematic:<dim> | piper:left=CAN_L,right=CAN_R[,speed=30][,interface=socketcan]")
     p.add_argument("--camera", default=None, metavar="NAME=DEVICE,...",
                    help="real robots: cameras, e.g. top=/dev/video0,wrist=/dev/video2 (fake = synthetic frames)")
     p.add_argument("--prompt", default=None, help="real robots: the task string the policy was trained with")
@@ -90,6 +115,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--cfg-scale", type=float, default=None, metavar="W",
                    help="classifier-free guidance weight for an advantage-conditioned checkpoint (default: none)")
     p.add_argument("--out", default=None, help="folder for deploy_result.json (default: runs/deploy/<time>)")
+    p.add_argument("--dry-run", action="store_true",
+                   help="piper: connect, print each arm's status, faults and limits, enable nothing")
     p.add_argument("--compare", action="store_true",
                    help="run every --buffers × --delays in simulated time instead (evidence table)")
     p.add_argument("--buffers", default="sync,naive_async,temporal_ensembling,aggregate,smoothing,rtc,smoothing+rtc")

@@ -2,20 +2,26 @@
 
 A camera is read on its own thread and `read()` returns the newest frame (uint8 HWC RGB) without
 waiting, so a slow or stalled camera never stretches a control tick. Devices are opened with PyAV
-(`v4l2` on Linux; any FFmpeg input URL works too). `fake` is a synthetic moving pattern for tests
-and dry runs: real frames, no device.
+(`v4l2` on Linux; any FFmpeg input URL works too). A device may carry its capture size and rate:
+`/dev/v4l/by-id/usb-…-video-index0@640x480@30` (width x height, then fps). `fake` is a synthetic
+moving pattern for tests and dry runs: real frames, no device.
+
+`frame_age()` is how long ago the frame last changed: a camera unplugged mid-run keeps returning
+its last frame from `read()`, and a robot driver stops the run when that age passes its limit.
 """
 
 from __future__ import annotations
 
 import threading
+import time
 from typing import Any
 
 import numpy as np
 
 from chi0.utils import get_logger
 
-__all__ = ["FakeCamera", "PyAVCamera", "open_cameras", "parse_camera_spec"]
+__all__ = ["FakeCamera", "PyAVCamera", "check_camera_frames", "open_cameras", "parse_camera_spec",
+           "parse_device"]
 
 log = get_logger(__name__)
 
@@ -31,20 +37,50 @@ def parse_camera_spec(spec: str | None) -> dict[str, str]:
     return out
 
 
+def parse_device(device: str) -> tuple[str, tuple[int, int] | None, int | None]:
+    """`/dev/video0@640x480@30` → ("/dev/video0", (480, 640), 30); the suffixes are optional."""
+    path, *opts = device.split("@")
+    size: tuple[int, int] | None = None
+    fps: int | None = None
+    for opt in opts:
+        w, x, h = opt.partition("x")
+        if x and w.isdigit() and h.isdigit():
+            size = (int(h), int(w))
+        elif opt.isdigit():
+            fps = int(opt)
+        else:
+            raise ValueError(f"--camera: {device!r}: expected DEVICE[@WIDTHxHEIGHT][@FPS], got {opt!r}")
+    return path, size, fps
+
+
 class FakeCamera:
-    """A synthetic `[H, W, 3]` uint8 frame that changes every read (a moving gradient)."""
+    """A synthetic `[H, W, 3]` uint8 frame that changes every read (a moving gradient).
+
+    `freeze()` makes it behave like an unplugged USB camera: `read()` keeps returning the last frame.
+    """
 
     def __init__(self, size: tuple[int, int] = (96, 128)) -> None:
         self.size = size
         self._n = 0
+        self._frozen_at: float | None = None
+        self._last: np.ndarray | None = None
+
+    def freeze(self) -> None:
+        self._frozen_at = time.monotonic()
+
+    def frame_age(self) -> float:
+        return 0.0 if self._frozen_at is None else time.monotonic() - self._frozen_at
 
     def read(self) -> np.ndarray:
+        if self._frozen_at is not None and self._last is not None:
+            return self._last
         h, w = self.size
         self._n += 1
         x = (np.arange(w)[None, :] + self._n) % 256
         y = np.arange(h)[:, None] % 256
-        return np.stack([np.broadcast_to(x, (h, w)), np.broadcast_to(y, (h, w)),
-                         np.full((h, w), self._n % 256)], axis=-1).astype(np.uint8)
+        self._last = np.stack([np.broadcast_to(x, (h, w)), np.broadcast_to(y, (h, w)),
+                               np.full((h, w), self._n % 256)], axis=-1).astype(np.uint8)
+        return self._last
 
     def close(self) -> None:
         pass
@@ -66,6 +102,7 @@ class PyAVCamera:
             raise ValueError(f"--camera: cannot open {device!r}: {exc}") from exc
         self.device = device
         self._frame: np.ndarray | None = None
+        self._frame_t = time.monotonic()
         self._stop = threading.Event()
         self._ready = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"camera-{device}", daemon=True)
@@ -78,6 +115,7 @@ class PyAVCamera:
         try:
             for frame in self._container.decode(video=0):
                 self._frame = frame.to_ndarray(format="rgb24")
+                self._frame_t = time.monotonic()
                 self._ready.set()
                 if self._stop.is_set():
                     break
@@ -88,6 +126,10 @@ class PyAVCamera:
         assert self._frame is not None
         return self._frame
 
+    def frame_age(self) -> float:
+        """Seconds since the decoder last produced a frame (grows once the device is unplugged)."""
+        return time.monotonic() - self._frame_t
+
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=1)
@@ -95,13 +137,27 @@ class PyAVCamera:
 
 
 def open_cameras(spec: dict[str, str]) -> dict[str, Any]:
+    """Open every camera of `{name: device}` (all or none: a failure closes those already open)."""
     cams: dict[str, Any] = {}
     try:
         for name, device in spec.items():
-            cams[name] = FakeCamera() if device == "fake" else PyAVCamera(device)
+            if device == "fake":
+                cams[name] = FakeCamera()
+                continue
+            path, size, fps = parse_device(device)
+            cams[name] = PyAVCamera(path, size=size, fps=fps or 30)
     except BaseException:
         for cam in cams.values():
             cam.close()
         raise
     return cams
 
+
+
+def check_camera_frames(cams: dict[str, Any]) -> None:
+    """Every camera gives a uint8 HxWx3 frame now: checked before a robot enables its motors."""
+    for name, cam in cams.items():
+        frame = cam.read()
+        if frame is None or frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
+            shape = None if frame is None else (frame.shape, frame.dtype)
+            raise ValueError(f"--camera {name}: expected an HxWx3 uint8 frame, got {shape}")

@@ -29,7 +29,7 @@ from chi0.deploy.ticks import TickProgress, default_out, env_step_limit
 from chi0.policy import load_policy
 from chi0.utils import get_logger, progress, summary_line, write_result
 
-__all__ = ["DeployConfig", "check_action_dim", "load_any_policy", "load_wallclock_policy", "run_deploy"]
+__all__ = ["DeployConfig", "check_action_dim", "check_cameras", "load_any_policy", "load_wallclock_policy", "run_deploy"]
 
 log = get_logger(__name__)
 
@@ -125,6 +125,18 @@ def check_action_dim(robot: Any, policy: Any) -> None:
                          f"({type(robot).__name__}); refusing to move")
 
 
+def check_cameras(robot: Any, policy: Any) -> None:
+    """Refuse, before any motion, a robot whose cameras do not carry the names the policy was trained on."""
+    have = getattr(robot, "camera_names", None)
+    want = tuple(getattr(getattr(policy, "metadata", None), "cameras", ()) or ())
+    if have is None or not want:
+        return
+    missing = [c for c in want if c not in have]
+    if missing:
+        raise ValueError(f"--camera: the policy was trained with cameras {list(want)}; missing "
+                         f"{', '.join(f'observation.images.{c}' for c in missing)} (given: {list(have) or 'none'})")
+
+
 OUTAGE_KEYS = ("held_ticks", "failures", "outages", "reconnects", "dropped_chunks")
 """Per-episode counters summed into the job's `outage` totals (summary line and JSON)."""
 
@@ -145,6 +157,10 @@ def run_deploy(cfg: DeployConfig) -> dict[str, Any]:
     print(f"deploy: {note}", flush=True)
     episodes: list[dict[str, Any]] = []
     stopped: str | None = None
+    # a simulated robot is rebuilt per episode (its seed); a real one is one connection for the whole
+    # run: between episodes its arms hold their pose instead of being stopped and re-enabled
+    persistent = not cfg.robot.startswith(("sim:", "kinematic:"))
+    robot: Any = None
     try:
         for e in range(cfg.episodes):
             kw = env_kwargs_for(policy) if cfg.robot.startswith("sim:") else {}
@@ -154,11 +170,13 @@ def run_deploy(cfg: DeployConfig) -> dict[str, Any]:
                 kw["cameras"] = cameras
             if cfg.prompt:
                 kw["prompt"] = cfg.prompt
-            robot = make_robot(cfg.robot, seed=cfg.seed + e, **kw)
+            if robot is None:
+                robot = make_robot(cfg.robot, seed=cfg.seed + e, **kw)
             steps = cfg.steps if cfg.steps is not None else (env_step_limit(robot) or 400)
             bar = progress(total=steps, desc=f"deploy {cfg.robot} episode {e + 1}/{cfg.episodes}", unit="tick")
             try:
                 check_action_dim(robot, policy)
+                check_cameras(robot, policy)
                 robot.reset(seed=cfg.seed + e)
                 res: RunResult
                 ticking = TickProgress(robot, bar)
@@ -180,17 +198,31 @@ def run_deploy(cfg: DeployConfig) -> dict[str, Any]:
                         stopped = str(exc.__cause__)
                         print(f"deploy: {stopped}", file=sys.stderr)
                         break
-                driver = {k: res.info[k] for k in ("stale_ticks", "clamped") if k in res.info}  # real-robot drivers
+                driver = {k: res.info[k] for k in ("stale_ticks", "clamped", "rate_limited", "send_errors", "stopped")
+                          if k in res.info}  # real-robot drivers
                 episodes.append({"episode": e, "seed": cfg.seed + e, **res.summary(), **driver})
+                if res.info.get("stopped"):  # the driver ended the episode: a fault, a lost bus or camera
+                    stopped = str(res.info["stopped"])
+                    print(f"deploy: episode {e + 1} stopped by the robot: {stopped}", file=sys.stderr)
+                    break
             finally:
                 bar.close()
-                if hasattr(robot, "close"):
+                if not persistent and hasattr(robot, "close"):
                     robot.close()
+                if not persistent:
+                    robot = None
+            if persistent and hasattr(robot, "end_episode") and e + 1 < cfg.episodes:
+                robot.end_episode()
     finally:
-        if hasattr(policy, "close"):
-            policy.close()
+        try:
+            if persistent and robot is not None and hasattr(robot, "close"):
+                robot.close()  # a real robot's stop sequence: park, damp, disable
+        finally:
+            if hasattr(policy, "close"):
+                policy.close()
     result: dict[str, Any] = {
         "config": {k: v for k, v in asdict(cfg).items() if k != "api_key"},
+        **({"robot_stop": robot.stop_report} if getattr(robot, "stop_report", None) else {}),
         "clock": "simulated" if cfg.latency is not None else "wall",
         "indicator": indicator or "none",
         "inference": ("child_process" if hasattr(policy, "lost") else

@@ -33,6 +33,10 @@ class Robot(Protocol):
         """Command one float32 `[A]` action (absolute joint targets)."""
         ...
 
+    # Optional, read with getattr by the jobs: `done` (True ends the episode: a driver sets it on a
+    # fault, with the reason in `info["stopped"]`), `end_episode()` (between episodes of one run: a
+    # real robot stays connected and holds its pose) and `close()` (a real robot's stop sequence).
+
 
 def _default_prompt(task: str) -> str:
     """The prompt the benchmark's datasets are recorded with (policies are conditioned on it)."""
