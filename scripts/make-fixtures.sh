@@ -9,8 +9,10 @@
 #     (default)  regenerate in place, list the files whose bytes changed, rewrite MANIFEST.json
 #     --out DIR  write a fresh tree into DIR (the shipped one untouched) and list how it differs
 # The side venvs come from scripts/lerobot-venv.sh (built when missing) unless $CHI0_LEROBOT_PYTHON /
-# $CHI0_LEROBOT033_PYTHON name them. Parquet, JSON and safetensors bytes reproduce with the same package
-# versions; mp4 bytes only with the same AV1 encoder build.
+# $CHI0_LEROBOT033_PYTHON name them. With the same package versions the datasets reproduce byte for byte
+# (mp4 with the same AV1 encoder build) and the ACT weights too; the ACT outputs LeRobot recorded
+# (expected_output.safetensors) only to float32 rounding, as CPU kernels sum in a thread-dependent order,
+# which `compare` reports as the largest difference.
 set -eu
 cd "$(dirname "$0")/.."
 SHIPPED=tests/fixtures/lerobot
@@ -36,7 +38,7 @@ OUT=$(cd "$OUT" && pwd)
   mkdir -p "$OUT/$folder"
   [ "$OUT" = "$PWD/$SHIPPED" ] || cp "$SHIPPED/$folder/gen.py" "$OUT/$folder/gen.py"
   echo "== $folder (lerobot $version: $py)"
-  (cd "$OUT/$folder" && OMP_NUM_THREADS=1 nice -n 5 "$py" gen.py)
+  (cd "$OUT/$folder" && nice -n 5 "$py" gen.py)
 done
 if [ "$OUT" = "$PWD/$SHIPPED" ]; then
   echo "== files whose bytes changed against the previous MANIFEST.json (none listed: none)"
