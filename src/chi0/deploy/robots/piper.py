@@ -745,7 +745,8 @@ _SPEC_KEYS = {
     "interface": ("interface", str), "rate": ("control_rate_hz", float), "stale": ("stale_after_s", float),
     "timeout": ("enable_timeout_s", float), "speed": ("speed_percent", int),
     "max_speed": ("max_joint_speed_rad_s", float), "hold": ("max_hold_s", float), "bus": ("bus_timeout_s", float),
-    "park_speed": ("park_speed_rad_s", float), "camera_timeout": ("camera_timeout_s", float),
+    "park_speed": ("park_speed_rad_s", float), "park_percent": ("park_speed_percent", int),
+    "camera_timeout": ("camera_timeout_s", float),
 }
 
 
