@@ -5,16 +5,17 @@ merges chosen on the OOD heuristic-DAgger validation set, the full-data model), 
 candidate, merge and baseline on the same paired trials, and reports the Spearman rank correlation
 between OOD validation loss and success rate (and score), with a bootstrap interval over trials.
 
-    .venv/bin/python scripts/ma_loss_vs_success.py --work runs/ma_rank --data runs/tda_ablation [--trials 40]
+    .venv/bin/python scripts/investigations/ma_loss_vs_success.py --work runs/ma_rank --data runs/tda_ablation [--trials 40]
 
-`--data` is a folder holding `demos/`, `heuristic/` and `base/` (e.g. scripts/tda_data_ablation.py's).
-Resumable; writes `<work>/ma_rank.json` and `<work>/ma_rank.md`.
+`--data` is a folder holding `demos/`, `heuristic/` and `base/` (e.g. tda_data_ablation.py's, whose
+`fine_tune_overrides` gives the candidates the recipe's training settings here too). Resumable; writes
+`<work>/ma_rank.json` and `<work>/ma_rank.md`. Public chi0 APIs only (docs/eval.md "Findings").
 """
 
 from __future__ import annotations
 
 import argparse
-import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +28,10 @@ from chi0.eval.records import read_records
 from chi0.eval.sim import SimTrialConfig, run_sim_trials
 from chi0.recipe.config import RecipeConfig
 from chi0.recipe.parts import train_checkpoint
-from chi0.recipe.pipeline import _train_overrides
+from chi0.utils import atomic_write_text, write_json
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling investigation's training settings
+from tda_data_ablation import fine_tune_overrides
 
 
 def main() -> None:
@@ -50,7 +54,7 @@ def main() -> None:
         select_episodes(heur, list(range(n // 2)), ood, overwrite=True)
     wcfg = WorkflowConfig(n_subsets=cfg.n_subsets, seed=42, val_episodes=max(2, cfg.demo_episodes // 10),
                           strategies=["average", "inverse_loss", "gradient_descent", "greedy", "greedy_soup"],
-                          train_overrides=_train_overrides(cfg, str(data / "base")), full_baseline=True,
+                          train_overrides=fine_tune_overrides(cfg, str(data / "base")), full_baseline=True,
                           batch_size=cfg.batch_size, num_batches=cfg.merge_val_batches, gd_iterations=cfg.gd_iterations)
     report = run_model_arithmetic(data / "demos", work / "ma", wcfg, ood_val=ood,
                                   train_many=lambda jobs: [train_checkpoint(*j) for j in jobs])
@@ -79,19 +83,17 @@ def main() -> None:
         per = np.stack([entries[k][metric] for k in names])  # [models, trials], paired columns
         mean = per.mean(axis=1)
         rho = float(stats.spearmanr(-loss, mean).statistic)  # + : lower loss, higher success
-        rng = np.random.default_rng(0)
-        boots = []
-        for _ in range(2000):
-            idx = rng.integers(0, per.shape[1], per.shape[1])
-            m = per[:, idx].mean(axis=1)
-            if np.ptp(m) > 0:
-                boots.append(stats.spearmanr(-loss, m).statistic)
-        lo, hi = np.nanquantile(boots, [0.025, 0.975])
+        # Trials are paired across models (same seeds): resample trial indices, all models at once.
+        boot = stats.bootstrap((np.arange(per.shape[1]),),
+                               lambda idx, per=per: stats.spearmanr(-loss, per[:, idx].mean(axis=1)).statistic,
+                               vectorized=False, n_resamples=2000, method="percentile", confidence_level=0.95,
+                               random_state=np.random.default_rng(0))
+        lo, hi = boot.confidence_interval
         out[f"spearman_{metric}"] = {"rho": rho, "low": float(lo), "high": float(hi)}
     for k in names:
         out["models"][k] = {"ood_loss": float(entries[k]["loss"]), "success_rate": 100 * float(entries[k]["success"].mean()),
                             "score": float(entries[k]["score"].mean())}
-    (work / "ma_rank.json").write_text(json.dumps(out, indent=2))
+    write_json(work / "ma_rank.json", out)
     lines = ["| model | OOD val loss | SR % | score |", "|---|---|---|---|"]
     for k in sorted(names, key=lambda k: entries[k]["loss"]):
         m = out["models"][k]
@@ -100,7 +102,7 @@ def main() -> None:
         s = out[f"spearman_{metric}"]
         lines.append(f"\nSpearman ρ(−OOD loss, {metric}) = {s['rho']:+.2f} [{s['low']:+.2f}, {s['high']:+.2f}] "
                      f"(95 % bootstrap over trials, {len(names)} models × {args.trials} paired trials)")
-    (work / "ma_rank.md").write_text("\n".join(lines) + "\n")
+    atomic_write_text(work / "ma_rank.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

@@ -2,15 +2,14 @@
 
 Runs the buffer comparison (`chi0.deploy.evidence.compare_buffers`, paired episodes: the same
 seeds, the policy re-seeded per episode) at one delay for a few buffers, and the same policy with
-RTC guidance at lower strength, then reports paired success differences against `smoothing`.
+RTC guidance at lower strength, then reports paired success differences against `smoothing`. Public chi0 APIs only (docs/eval.md "Findings").
 
-    .venv/bin/python scripts/buffer_delay8_check.py --policy runs/tda_ablation/policy_X --episodes 40
+    .venv/bin/python scripts/investigations/buffer_delay8_check.py --policy runs/tda_ablation/policy_X --episodes 40
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import torch
@@ -19,6 +18,7 @@ from chi0.deploy.evidence import compare_buffers
 from chi0.deploy.jobs import load_any_policy
 from chi0.eval.compare import compare_records
 from chi0.eval.records import TrialRecord
+from chi0.utils import atomic_write_text, write_json
 
 
 def main() -> None:
@@ -62,9 +62,9 @@ def main() -> None:
             ci = f"{comp.diff:+.1f} [{comp.low:+.1f}, {comp.high:+.1f}] ({comp.status}; detectable ≥ {comp.mdd:.0f})"
         result[name] = row
         lines.append(f"| {name} | {100 * c['success_rate']:.1f} | {c['mean_abs_jerk']:.4g} | {c['boundary_jump']:.4g} | {ci} |")
-    (out / "buffer_check.json").write_text(json.dumps({"policy": args.policy, "delay": args.delay,
-                                                       "episodes": args.episodes, "cells": result}, indent=2))
-    (out / "buffer_check.md").write_text("\n".join(lines) + "\n")
+    write_json(out / "buffer_check.json", {"policy": args.policy, "delay": args.delay, "episodes": args.episodes,
+                                           "cells": result})
+    atomic_write_text(out / "buffer_check.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

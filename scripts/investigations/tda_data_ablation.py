@@ -4,33 +4,36 @@ A controlled ablation on the recipe's own data: every arm fine-tunes the same pr
 with the same seed and steps, on one more ingredient of the TDA data than the arm before it,
 and is evaluated on the same paired trials (sync buffer, delay 0, the recipe's slips).
 
-    .venv/bin/python scripts/tda_data_ablation.py --work runs/tda_ablation [--trials 40]
+    .venv/bin/python scripts/investigations/tda_data_ablation.py --work runs/tda_ablation [--trials 40]
+    .venv/bin/python scripts/investigations/tda_data_ablation.py --work /tmp/abl --profile quick --trials 2  # wiring
 
 Resumable: every dataset and checkpoint is reused when present. Writes `<work>/ablation.json`
 and `<work>/ablation.md` (paired differences against the demos-only arm, chi0.eval.compare).
+Public chi0 APIs only (docs/eval.md "Findings" has the results).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import torch
 
 from chi0.dagger import CollectConfig as DaggerCollect
 from chi0.dagger import collect as dagger_collect
-from chi0.data import merge_datasets, open_dataset, select_episodes
+from chi0.data import merge_datasets, open_dataset, select_episodes, with_columns
 from chi0.data.augment import MirrorConfig, TimeScaleConfig, mirror_dataset, time_scale_dataset
 from chi0.deploy.jobs import load_any_policy
 from chi0.eval.compare import compare_records
 from chi0.eval.records import read_records
 from chi0.eval.sim import SimTrialConfig, run_sim_trials
-from chi0.recipe.config import RecipeConfig
+from chi0.recipe.config import RecipeConfig, profile_config
 from chi0.recipe.parts import make_deploy_runner, train_checkpoint
-from chi0.recipe.pipeline import _train_overrides, _with_intervention
 from chi0.sim.collect import CollectConfig, collect
 from chi0.train import TrainConfig
+from chi0.utils import atomic_write_text, write_json
 
 ARMS = {
     "demos": ("demos",),
@@ -42,19 +45,48 @@ ARMS = {
 }
 
 
+def fine_tune_overrides(cfg: RecipeConfig, base: str | None, steps: int | None = None) -> dict[str, Any]:
+    """The `TrainConfig` fields the recipe sets for every policy it fine-tunes from `base`
+    (chi0.recipe.pipeline sets the same), so each arm trains as the recipe's TDA policy does; the rest
+    keeps the trainer's defaults. Keep in step with the recipe when it changes them."""
+    steps = steps or cfg.train_steps
+    return {"steps": steps, "batch_size": cfg.batch_size, "seed": cfg.seed,
+            "warmup_steps": min(100, max(1, steps // 10)), "val_every": max(steps, 1), "val_batches": 2,
+            "init_checkpoint": base}
+
+
+def fine_tune_config(cfg: RecipeConfig, base: str | None, steps: int | None = None) -> TrainConfig:
+    return TrainConfig(**fine_tune_overrides(cfg, base, steps))
+
+
+def with_intervention(root: Path, out: Path, value: int) -> Path:
+    """`root` plus a constant per-frame `intervention` column (1: a human acted), so expert demos merge
+    with DAgger data, which carry one."""
+    if (out / "meta" / "info.json").is_file():
+        return out
+    ds = open_dataset(root)
+    if "intervention" in ds.features:
+        return root
+    column = ({"dtype": "int64", "shape": [1], "names": None},
+              [np.full(n, value, dtype=np.int64) for n in ds.episode_lengths])
+    return Path(with_columns(root, out, {"intervention": column}, overwrite=True))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", default="runs/tda_ablation")
     ap.add_argument("--trials", type=int, default=40)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--train-steps", type=int, default=600)
+    ap.add_argument("--train-steps", type=int, default=None, help="default: the profile's (600)")
+    ap.add_argument("--profile", default=None, help="a recipe profile's sizes (e.g. quick); default: the recipe's")
     ap.add_argument("--arms", default=",".join(ARMS))
     args = ap.parse_args()
 
     torch.set_num_threads(1)  # small models: one thread, like the recipe's workers
 
-    cfg = RecipeConfig(seed=args.seed, train_steps=args.train_steps, workers=1)
-    tag = "" if args.train_steps == 600 else f"_steps{args.train_steps}"  # policies/trials of other budgets
+    sizes = {"seed": args.seed, "workers": 1} | ({} if args.train_steps is None else {"train_steps": args.train_steps})
+    cfg = profile_config(args.profile, **sizes) if args.profile else RecipeConfig(**sizes)
+    tag = "" if cfg.train_steps == 600 else f"_steps{cfg.train_steps}"  # policies/trials of other budgets
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
 
@@ -65,13 +97,12 @@ def main() -> None:
     if not have(pre):
         collect(pre, CollectConfig(task="transfer_cube_mirrored", episodes=cfg.pretrain_episodes, obs="state",
                                    seed=cfg.seed + 50_000, workers=1, overwrite=True))
-    base = str(train_checkpoint(pre, work / "base", TrainConfig(**_train_overrides(cfg, None,
-                                                                                  steps=cfg.pretrain_steps))))
+    base = str(train_checkpoint(pre, work / "base", fine_tune_config(cfg, None, steps=cfg.pretrain_steps)))
     demos = work / "demos"
     if not have(demos):
         collect(demos, CollectConfig(task=cfg.task, episodes=cfg.demo_episodes, obs="state", seed=cfg.seed,
                                      workers=1, overwrite=True))
-    demos_i = _with_intervention(demos, work / "demos_intervention", 1)
+    demos_i = with_intervention(demos, work / "demos_intervention", 1)
     heur = work / "heuristic"
     if not have(heur):
         dagger_collect(heur, DaggerCollect(task=cfg.task, mode="heuristic", episodes=cfg.heuristic_episodes,
@@ -80,8 +111,9 @@ def main() -> None:
     heur_train = work / "heuristic_train"
     if not have(heur_train):
         select_episodes(heur, list(range(n_heur // 2, n_heur)), heur_train, overwrite=True)
+
     def demos_policy() -> Path:
-        return train_checkpoint(demos_i, work / f"policy_demos{tag}", TrainConfig(**_train_overrides(cfg, base)))
+        return train_checkpoint(demos_i, work / f"policy_demos{tag}", fine_tune_config(cfg, base))
 
     standard = work / "standard"
     if not have(standard):
@@ -124,7 +156,7 @@ def main() -> None:
         data = dataset(parts)
         frames[arm] = open_dataset(data).num_frames
         ckpt = demos_policy() if parts == ("demos",) else train_checkpoint(
-            data, work / ("policy_" + "_".join(parts) + tag), TrainConfig(**_train_overrides(cfg, base)))
+            data, work / ("policy_" + "_".join(parts) + tag), fine_tune_config(cfg, base))
         path = work / f"trials_{'_'.join(parts)}{tag}.jsonl"
         done = read_records(path) if path.is_file() else []
         if len(done) != args.trials:
@@ -146,15 +178,15 @@ def main() -> None:
                 c = compare_records(f"{arm} vs {ref_arm}", metric, [recs], [ref])
                 row[f"{metric}_vs_ref"] = c.to_dict()
         rows.append(row)
-    (work / f"ablation{tag}.json").write_text(json.dumps({"reference": ref_arm, "rows": rows, "seed": cfg.seed, "trials": args.trials,
-                                                    "train_steps": cfg.train_steps}, indent=2))
+    write_json(work / f"ablation{tag}.json", {"reference": ref_arm, "rows": rows, "seed": cfg.seed,
+                                              "trials": args.trials, "train_steps": cfg.train_steps})
     lines = [f"| arm | frames | SR % | score | ΔSR vs {ref_arm} [95 % CI] | detectable ΔSR |", "|---|---|---|---|---|---|"]
     for r in rows:
         c = r.get("success_rate_vs_ref")
         ci = "—" if c is None else f"{c['diff']:+.1f} [{c['low']:+.1f}, {c['high']:+.1f}] ({c['status']})"
         mdd = "—" if c is None else f"{c['mdd']:.1f}"
         lines.append(f"| {r['arm']} | {r['frames']} | {r['success_rate']:.1f} | {r['score']:.1f} | {ci} | {mdd} |")
-    (work / f"ablation{tag}.md").write_text("\n".join(lines) + "\n")
+    atomic_write_text(work / f"ablation{tag}.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
 
 
