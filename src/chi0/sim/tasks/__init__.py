@@ -29,14 +29,15 @@ from chi0.sim.tasks.transfer_cube import FAMILY as TRANSFER_CUBE
 
 __all__ = ["FAILURE_STATES", "FAMILIES", "INITS", "MILESTONES", "NUM_STAGES", "TASKS", "TASK_PROMPTS", "TASK_SPECS",
            "TaskFamily", "TaskSpec", "apply_failure_state", "check_init", "get_family", "get_task", "make_env",
-           "make_expert", "mirrored_task", "register"]
+           "make_expert", "mirrored_task"]
 
 FAMILIES: dict[str, TaskFamily] = {}
 _FAMILY_OF_TASK: dict[str, TaskFamily] = {}
 
 
-def register(family: TaskFamily) -> TaskFamily:
-    """Add a family to the registry (its name and task names must be new)."""
+def _register(family: TaskFamily) -> None:
+    """Add a family to the registry (its name and task names must be new). Only at import, from
+    `_REGISTERED`: the tables below are built once from it."""
     if family.name in FAMILIES:
         raise ValueError(f"task family {family.name!r} is registered already")
     taken = sorted(t for t in family.tasks if t in _FAMILY_OF_TASK)
@@ -44,12 +45,11 @@ def register(family: TaskFamily) -> TaskFamily:
         raise ValueError(f"task family {family.name!r}: task(s) {taken} belong to another family already")
     FAMILIES[family.name] = family
     _FAMILY_OF_TASK.update(dict.fromkeys(family.tasks, family))
-    return family
 
 
-_REGISTERED = (TRANSFER_CUBE, INSERTION, HANDOVER_BIN, TOWEL_FOLD)
+_REGISTERED = (TRANSFER_CUBE, INSERTION, HANDOVER_BIN, TOWEL_FOLD)  # the registry: one entry per family
 for _family in _REGISTERED:
-    register(_family)
+    _register(_family)
 
 TASKS: tuple[str, ...] = tuple(_FAMILY_OF_TASK)
 TASK_SPECS: dict[str, TaskSpec] = {t: f.spec(t) for t, f in _FAMILY_OF_TASK.items()}
