@@ -205,3 +205,41 @@ def test_bad_versions_are_one_line_errors(v21, tmp_path):
     (bad / "meta" / "episodes.jsonl").unlink()
     with pytest.raises(FileNotFoundError, match=r"bad/meta/episodes.jsonl: file not found"):
         open_dataset(bad)
+
+
+def test_cli_keeps_the_version_and_format_overrides_it(v21, tmp_path, capsys):
+    from chi0.cli.main import main
+
+    assert main(["data", "merge", str(v21), str(v21), "--out", str(tmp_path / "m21")]) == 0  # DAgger-style merge
+    assert main(["data", "select", str(v21), "--episodes", "1", "--format", "v3.0", "--out", str(tmp_path / "s30")]) == 0
+    assert main(["data", "time-scale", str(tmp_path / "s30"), "--ratio", "1", "--format", "v2.1",
+                 "--out", str(tmp_path / "t21")]) == 0
+    assert main(["data", "mirror", str(v21), "--camera-map", "top=left_wrist", "--out", str(tmp_path / "mir")]) == 0
+    got = {name: open_dataset(tmp_path / name) for name in ("m21", "s30", "t21", "mir")}
+    assert {k: d.version for k, d in got.items()} == {"m21": "v2.1", "s30": "v3.0", "t21": "v2.1", "mir": "v2.1"}
+    assert got["m21"].num_episodes == 6 and got["t21"].episode_lengths == [28]
+    np.testing.assert_array_equal(got["t21"].episode(0)["action"], open_dataset(v21).episode(1)["action"][::2])
+    assert json.loads((tmp_path / "m21.result.json").read_text())["format"] == "v2.1"
+    assert json.loads((tmp_path / "t21.time_scale.json").read_text())["format"] == "v2.1"
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:
+        main(["data", "select", str(v21), "--episodes", "0", "--format", "v4.0", "--out", str(tmp_path / "x")])
+    assert exc.value.code == 2 and "invalid choice: 'v4.0'" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+def test_dagger_recording_resumed_into_a_v21_dataset_stays_v21(v21, tmp_path):
+    from chi0.dagger.recorder import EpisodeRecorder
+
+    root = tmp_path / "demos"
+    select_episodes(v21, [0, 2], root)
+    src = open_dataset(v21)
+    feats = {k: v for k, v in src.features.items() if k not in DEFAULT_FEATURES}
+    rec = EpisodeRecorder(root, fps=50, features=feats)
+    for t in range(12):
+        rec.add_frame({**_frame(5, t), "task": "recover the cube"})
+    assert rec.save({"intervention_frames": 12}) == 12
+    ds = open_dataset(root)
+    assert ds.version == "v2.1" and ds.episode_lengths == [40, 31, 12] and ds.tasks[-1] == "recover the cube"
+    assert (root / "videos" / "chunk-000" / "observation.images.top" / "episode_000002.mp4").is_file()
+    assert json.loads((root / "meta" / "episodes.jsonl").read_text().splitlines()[2])["intervention_frames"] == 12

@@ -53,7 +53,28 @@ def written(tmp_path_factory, lerobot_fixtures) -> dict[str, Path]:
     mirror_dataset(out["label"], out["mirror"], config=MirrorConfig(ratio=1.0, merge=True,
                                                                     camera_map={"top": "left_wrist"}))
     time_scale_dataset(out["label"], out["time_scale"], config=TimeScaleConfig(factor=2, ratio=0.5, merge=True))
+    out["fresh"] = _fresh_v21(root / "fresh")
     return {"source": src, **out}
+
+
+def _fresh_v21(root: Path) -> Path:
+    """Written frame by frame: PNG images in parquet, several dtypes, an episode longer than LeRobot's
+    100-frame image-stat sample."""
+    from chi0.data import create_dataset
+
+    rng = np.random.default_rng(0)
+    w = create_dataset(root, 30, {"observation.state": {"dtype": "float32", "shape": [6], "names": None},
+                                  "observation.effort": {"dtype": "float64", "shape": [2], "names": None},
+                                  "flag": {"dtype": "int16", "shape": [1], "names": None},
+                                  "observation.images.cam": {"dtype": "image", "shape": [32, 48, 3], "names": None}},
+                       robot_type="piper", codebase_version="v2.1")
+    for n, task in ((130, "fold the towel"), (20, "fold the towel, Advantage: positive")):
+        for _ in range(n):
+            w.add_frame({"observation.state": rng.normal(size=6).astype(np.float32),
+                         "observation.effort": rng.normal(size=2), "flag": np.int16(rng.integers(-5, 5)),
+                         "observation.images.cam": rng.integers(0, 256, (32, 48, 3), dtype=np.uint8), "task": task})
+        w.save_episode({"success": n > 100})
+    return w.finalize()
 
 
 def test_lerobot_033_reads_what_chi0_writes_as_chi0_does(written, lerobot033_python):
