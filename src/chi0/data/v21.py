@@ -34,6 +34,9 @@ from chi0.data.format import DEFAULT_FEATURES, arrow_type, is_video, is_visual, 
 from chi0.data.stats import Stats
 from chi0.data.video import PacketCopier, count_frames
 from chi0.data.writer import RESERVED_EPISODE_COLUMNS, DatasetWriter
+from chi0.utils import get_logger
+
+log = get_logger(__name__)
 
 V21 = "v2.1"
 V21_DATA_PATH = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
@@ -289,6 +292,7 @@ class DatasetWriterV21(DatasetWriter):
             raise
         self._closed = True
         self._ctx.__exit__(None, None, None)
+        log.info("wrote %s (v2.1): %d episodes, %d frames", self.root, self.num_episodes, self._num_frames)
         return self.root
 
 
