@@ -41,7 +41,7 @@ OUT=$(cd "$OUT" && pwd)
   (cd "$OUT/$folder" && nice -n 5 "$py" gen.py)
 done
 if [ "$OUT" = "$PWD/$SHIPPED" ]; then
-  echo "== files whose bytes changed against the previous MANIFEST.json (none listed: none)"
+  echo "== against the previous MANIFEST.json (\"ok\": no file changed)"
   "$PY044" "$MANIFEST" check "$OUT" || true
   "$PY044" "$MANIFEST" write "$OUT"
 else
