@@ -26,6 +26,7 @@ __all__ = [
     "port",
     "positive_float",
     "positive_int",
+    "seconds",
 ]
 
 
@@ -127,3 +128,12 @@ def add_backend_args(p: argparse.ArgumentParser, what: str) -> None:
 def backend_args(args: argparse.Namespace) -> dict[str, Any]:
     """`backend=` and `address=` from the flags `add_backend_args` added."""
     return {"backend": args.backend, "address": args.address}
+
+
+def seconds(text: str) -> float:
+    """A duration > 0: plain seconds (`90`) or with a unit (`90s`, `20m`, `1.5h`)."""
+    units = {"s": 1.0, "m": 60.0, "h": 3600.0}
+    t = text.strip().lower()
+    scale = units.get(t[-1:])
+    value = positive_float(t[:-1] if scale is not None else t) if t else positive_float(text)
+    return value * (scale or 1.0)

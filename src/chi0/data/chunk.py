@@ -205,6 +205,40 @@ class ChunkDataset(torch.utils.data.Dataset):
             self.cache.put((key, e), frames)
         return frames[t]
 
+    def get_batch(self, ks: Sequence[int]) -> dict[str, Any] | list[dict[str, Any]]:
+        """A whole batch of items at once (see `BatchedChunks`).
+
+        Without cameras the batch is gathered with a few vectorised numpy indexing ops (one per column)
+        instead of building and collating a dict of ~12 tensors per item: at batch 64 that was ~800 small
+        tensor copies a step, a fifth of a CPU training step. The result equals `collate_batch` of the
+        items. With cameras it returns the items (decoding dominates there).
+        """
+        if self.camera_keys or self.task_fn is not None:
+            return [self[int(k)] for k in ks]
+        n = len(self)
+        ks_arr = np.asarray(ks, dtype=np.int64)
+        if ks_arr.size and (ks_arr.min() < -n or ks_arr.max() >= n):
+            raise EpisodeIndexError(f"items {ks_arr.min()}..{ks_arr.max()} out of range (ChunkDataset has {n} items)")
+        g = self._indices[ks_arr]
+        start, end = self._ep_start[g], self._ep_end[g]
+        batch: dict[str, Any] = {}
+        for key in self.state_keys:
+            arr = self._cols[key]
+            if self.n_obs_steps == 1:
+                batch[key] = torch.from_numpy(np.asarray(arr[g]))
+            else:
+                q = g[:, None] + np.arange(-self.n_obs_steps + 1, 1)[None]
+                batch[key] = torch.from_numpy(arr[np.clip(q, start[:, None], end[:, None])])
+                batch[f"{key}_is_pad"] = torch.from_numpy(q < start[:, None])
+        q = g[:, None] + np.arange(self.chunk_length)[None]
+        batch[self.action_key] = torch.from_numpy(self._cols[self.action_key][np.clip(q, start[:, None], end[:, None])])
+        batch[f"{self.action_key}_is_pad"] = torch.from_numpy(q > end[:, None])
+        for key in ("timestamp", "frame_index", "episode_index", "index", "task_index", *self.extra_keys):
+            batch[key] = torch.from_numpy(np.asarray(self._cols[key])[g])
+        tasks = self.dataset.tasks
+        batch["task"] = [tasks[int(t)] for t in np.asarray(self._cols["task_index"])[g]]
+        return batch
+
     def __getitem__(self, k: int) -> dict[str, Any]:
         if not -len(self) <= k < len(self):
             raise EpisodeIndexError(f"item {k} out of range (ChunkDataset has {len(self)} items)")
@@ -232,3 +266,30 @@ class ChunkDataset(torch.utils.data.Dataset):
             task = self.task_fn(task, int(self._cols["episode_index"][g]), int(self._cols["frame_index"][g]))
         item["task"] = task
         return item
+
+
+class BatchedChunks(torch.utils.data.Dataset):
+    """A `ChunkDataset` that torch's DataLoader reads a batch at a time (`__getitems__`, which the loader
+    calls with a batch's indices), gathered by `ChunkDataset.get_batch`; pair it with `collate_batch`.
+    A wrapper rather than a method of `ChunkDataset`, so a plain DataLoader over a ChunkDataset keeps
+    torch's per-item semantics."""
+
+    def __init__(self, chunks: ChunkDataset) -> None:
+        self.chunks = chunks
+
+    def __len__(self) -> int:
+        return len(self.chunks)
+
+    def __getitem__(self, k: int) -> dict[str, Any]:
+        return self.chunks[k]
+
+    def __getitems__(self, ks: Sequence[int]) -> dict[str, Any] | list[dict[str, Any]]:
+        return self.chunks.get_batch(ks)
+
+
+def collate_batch(items: dict[str, Any] | list[dict[str, Any]]) -> dict[str, Any]:
+    """DataLoader collate for `ChunkDataset`: a batch `__getitems__` already built passes through;
+    a list of items is collated as torch's default collate does."""
+    if isinstance(items, dict):
+        return items
+    return torch.utils.data.default_collate(items)

@@ -14,6 +14,11 @@ POLICY_TYPE = "flow_matching"
 
 NORM_MODES = ("mean_std", "quantile", "min_max", "identity")
 MASK_SCHEDULES = ("exp", "linear", "ones", "zeros")
+EXPERTS = ("transformer", "mlp")
+
+# Architecture fields a checkpoint written before they existed lacks: it was built with these values, whatever
+# today's defaults are, so old checkpoints keep loading as the model they were.
+LEGACY_ARCHITECTURE: dict[str, Any] = {"expert": "transformer", "action_patch": 1}
 
 
 @dataclass
@@ -67,6 +72,12 @@ class PolicyConfig:
     backbone_config: dict[str, Any] | None = None  # architecture recorded in the checkpoint
     freeze_backbone: bool = True
     context_to_actions: bool = False  # also add a projection of all observation tokens to every action token
+    # action expert: "transformer" (attention over action tokens) | "mlp" (one MLP over the whole flattened chunk,
+    # the cheap head that matches transformers on state-based tasks; see docs/policy.md)
+    expert: str = "transformer"
+    action_patch: int = 1  # transformer: consecutive actions per token (50 actions / 5 = 10 tokens, ~5x cheaper)
+    mlp_width: int = 512  # mlp expert: hidden width
+    mlp_depth: int = 3  # mlp expert: residual blocks
     task_buckets: int = 32  # task strings hash into this many embeddings (stable across datasets/subsets)
     tasks: list[str] = field(default_factory=list)  # tasks seen in training (informational)
 
@@ -95,6 +106,13 @@ class PolicyConfig:
             raise ValueError(f"policy.rtc_schedule: expected one of {MASK_SCHEDULES}, got {self.rtc_schedule!r}")
         if self.image_encoder not in ("cnn", "backbone"):
             raise ValueError(f"policy.image_encoder: expected 'cnn' or 'backbone', got {self.image_encoder!r}")
+        if self.expert not in EXPERTS:
+            raise ValueError(f"policy.expert: expected one of {EXPERTS}, got {self.expert!r}")
+        if self.action_patch < 1 or self.chunk_length % self.action_patch:
+            raise ValueError(f"policy.action_patch ({self.action_patch}) must be >= 1 and divide chunk_length "
+                             f"({self.chunk_length})")
+        if self.mlp_width < 1 or self.mlp_depth < 1:
+            raise ValueError(f"policy.mlp_width and mlp_depth must be >= 1, got {self.mlp_width}, {self.mlp_depth}")
         if self.dim % self.heads:
             raise ValueError(f"policy.dim ({self.dim}) must be divisible by policy.heads ({self.heads})")
         if self.delta_mask is not None and len(self.delta_mask) != self.action_dim:
@@ -123,4 +141,4 @@ class PolicyConfig:
         unknown = sorted(set(d) - known)
         if unknown:
             raise ValueError(f"policy config: unknown field(s) {unknown}")
-        return cls(**d).validate()
+        return cls(**{**LEGACY_ARCHITECTURE, **d}).validate()

@@ -76,6 +76,34 @@ def time_embedding(t: torch.Tensor, dim: int, min_period: float = 4e-3, max_peri
     return torch.cat([torch.sin(ang), torch.cos(ang)], dim=-1)
 
 
+class FlowMLP(nn.Module):
+    """The cheap action expert: one residual MLP over the whole flattened chunk, conditioned on the flattened
+    observation tokens and the flow time (DP-MLP style). On low-dimensional tasks it learns as well as
+    attention over action tokens at a fraction of the cost: a training step is a handful of large GEMMs
+    instead of attention over 50 tokens per sample, which is what a CPU does fastest."""
+
+    def __init__(self, ctx_dim: int, horizon: int, action_dim: int, width: int, depth: int, time_dim: int) -> None:
+        super().__init__()
+        self.horizon, self.action_dim, self.time_dim = horizon, action_dim, time_dim
+        self.inp = nn.Linear(ctx_dim + horizon * action_dim + time_dim + horizon, width)
+        self.blocks = nn.ModuleList(
+            nn.Sequential(nn.LayerNorm(width), nn.Linear(width, 2 * width), nn.SiLU(), nn.Linear(2 * width, width))
+            for _ in range(depth))
+        self.out_norm = nn.LayerNorm(width)
+        self.out = nn.Linear(width, horizon * action_dim)
+
+    def forward(self, x_t: torch.Tensor, t_tok: torch.Tensor, ctx: torch.Tensor, *, per_row: bool = False
+                ) -> torch.Tensor:
+        b = x_t.shape[0]
+        lin = rowwise if per_row else (lambda m, x: m(x))
+        # per-action times ride along raw: training-time RTC holds a prefix clean (t = 0) inside one chunk
+        te = time_embedding(t_tok.mean(-1), self.time_dim).to(x_t.dtype)
+        h = lin(self.inp, torch.cat([ctx.to(x_t.dtype), x_t.reshape(b, -1), te, t_tok.to(x_t.dtype)], dim=-1))
+        for block in self.blocks:
+            h = h + lin(block, h)
+        return lin(self.out, self.out_norm(h)).reshape(b, self.horizon, self.action_dim)
+
+
 class FlowMatchingPolicy(nn.Module):
     """The built-in chunk policy; `compute_loss` for training, `sample` for inference."""
 
@@ -115,14 +143,20 @@ class FlowMatchingPolicy(nn.Module):
 
         # a direct path from the observation to every action token speeds up learning a lot on small data
         self.ctx_to_actions = nn.Linear(n_ctx * d, d) if cfg.context_to_actions else None
-        self.action_in = nn.Linear(cfg.action_dim, d)
-        self.action_time_mlp = _mlp(2 * d, d, d)
-        self.action_pos = nn.Parameter(torch.randn(cfg.chunk_length, d) * 0.02)
-        layer = nn.TransformerEncoderLayer(d, cfg.heads, int(d * cfg.mlp_ratio), cfg.dropout,
-                                           activation="gelu", batch_first=True, norm_first=True)
-        self.expert = nn.TransformerEncoder(layer, cfg.depth, enable_nested_tensor=False)
-        self.out_norm = nn.LayerNorm(d)
-        self.action_out = nn.Linear(d, cfg.action_dim)
+        if cfg.expert == "mlp":
+            self.mlp_expert = FlowMLP(n_ctx * d, cfg.chunk_length, cfg.action_dim, cfg.mlp_width, cfg.mlp_depth, d)
+        else:
+            p = cfg.action_patch
+            self.action_in = nn.Linear(p * cfg.action_dim, d)
+            # a token of p actions also sees each action's own flow time (training-time RTC holds some clean)
+            self.patch_time_in = nn.Linear(p, d) if p > 1 else None
+            self.action_time_mlp = _mlp(2 * d, d, d)
+            self.action_pos = nn.Parameter(torch.randn(cfg.chunk_length // p, d) * 0.02)
+            layer = nn.TransformerEncoderLayer(d, cfg.heads, int(d * cfg.mlp_ratio), cfg.dropout,
+                                               activation="gelu", batch_first=True, norm_first=True)
+            self.expert = nn.TransformerEncoder(layer, cfg.depth, enable_nested_tensor=False)
+            self.out_norm = nn.LayerNorm(d)
+            self.action_out = nn.Linear(d, p * cfg.action_dim)
         if cfg.action_mode == "delta":
             mask = torch.ones(cfg.action_dim) if cfg.delta_mask is None else torch.tensor(cfg.delta_mask).float()
         else:
@@ -151,7 +185,7 @@ class FlowMatchingPolicy(nn.Module):
     # ------------------------------------------------------------------ inputs
     @property
     def device(self) -> torch.device:
-        return self.action_pos.device
+        return self.ctx_pos.device
 
     def _state(self, batch: Mapping[str, Any]) -> torch.Tensor:
         if STATE_KEY not in batch:
@@ -219,15 +253,22 @@ class FlowMatchingPolicy(nn.Module):
         return torch.stack(tokens, dim=1) + self.ctx_pos
 
     def velocity(self, x_t: torch.Tensor, t_tok: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
-        """Predicted velocity `[B, H, A]` for noisy actions `x_t` at per-token times `t_tok [B, H]`."""
-        a = self.action_in(x_t)
-        te = time_embedding(t_tok, a.shape[-1]).to(a.dtype)
-        tok = self.action_time_mlp(torch.cat([a, te], dim=-1)) + self.action_pos[: x_t.shape[1]]
+        """Predicted velocity `[B, H, A]` for noisy actions `x_t` at per-action times `t_tok [B, H]`."""
+        if self.config.expert == "mlp":
+            return self.mlp_expert(x_t, t_tok, context.flatten(1), per_row=self._rowwise)
+        b, h, a_dim = x_t.shape
+        p = self.config.action_patch
+        t_patch = t_tok.reshape(b, h // p, p)
+        a = self.action_in(x_t.reshape(b, h // p, p * a_dim))
+        te = time_embedding(t_patch.mean(-1), a.shape[-1]).to(a.dtype)
+        tok = self.action_time_mlp(torch.cat([a, te], dim=-1)) + self.action_pos[: h // p]
+        if self.patch_time_in is not None:
+            tok = tok + self.patch_time_in(t_patch.to(tok.dtype))
         if self.ctx_to_actions is not None:
             flat = context.flatten(1).to(tok.dtype)
             tok = tok + (rowwise(self.ctx_to_actions, flat) if self._rowwise else self.ctx_to_actions(flat))[:, None]
-        h = self.expert(torch.cat([context.to(tok.dtype), tok], dim=1))
-        return self.action_out(self.out_norm(h[:, context.shape[1]:]))
+        out = self.expert(torch.cat([context.to(tok.dtype), tok], dim=1))
+        return self.action_out(self.out_norm(out[:, context.shape[1]:])).reshape(b, h, a_dim)
 
     # ------------------------------------------------------------------ action space
     def actions_to_model(self, actions: torch.Tensor, state: torch.Tensor) -> torch.Tensor:

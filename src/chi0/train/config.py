@@ -13,13 +13,18 @@ from typing import Any
 
 from chi0.policy.config import PolicyConfig
 
+# Passes over the data `chi0 train` makes when no step count is given: where the learning curves of the
+# simulated tasks flatten (docs/train.md); a fixed step count starves a large dataset and overtrains a small one.
+DEFAULT_EPOCHS = 20.0
+
 
 @dataclass
 class TrainConfig:
     """Options for `chi0.train.fit` (optimisation) and `chi0.train.train_policy` (data, policy)."""
 
     # optimisation
-    steps: int = 3000
+    steps: int | None = None  # None: sized from `epochs` over the training items (printed when training starts)
+    epochs: float = DEFAULT_EPOCHS  # passes over the training items when `steps` is None
     batch_size: int = 64
     lr: float = 1e-3
     weight_decay: float = 1e-4
@@ -31,7 +36,7 @@ class TrainConfig:
     mixed_precision: str = "no"  # "no" | "bf16" (autocast)
     device: str = "auto"  # "auto" | "cpu" (force CPU even with a GPU)
     seed: int = 0
-    max_time_s: float | None = None  # stop early (and save) after this much training time
+    max_time_s: float | None = None  # time budget: the schedule ends and the run stops (and saves) by then
 
     # bookkeeping
     log_every: int = 25
@@ -54,8 +59,12 @@ class TrainConfig:
     policy: PolicyConfig = field(default_factory=PolicyConfig)
 
     def validate(self) -> TrainConfig:
-        if self.steps < 1 or self.batch_size < 1:
+        if (self.steps is not None and self.steps < 1) or self.batch_size < 1:
             raise ValueError(f"train: steps and batch_size must be >= 1, got {self.steps}, {self.batch_size}")
+        if not self.epochs > 0:
+            raise ValueError(f"train.epochs: expected > 0, got {self.epochs}")
+        if self.max_time_s is not None and not self.max_time_s > 0:
+            raise ValueError(f"train.max_time_s: expected > 0 seconds, got {self.max_time_s}")
         if self.mixed_precision not in ("no", "bf16"):
             raise ValueError(f"train.mixed_precision: expected 'no' or 'bf16', got {self.mixed_precision!r}")
         if self.device not in ("auto", "cpu"):

@@ -30,6 +30,7 @@ import torch
 from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
+from chi0.data import collate_batch
 from chi0.policy.folder import (
     CONFIG_FILE,
     LOSS_CURVE_FILE,
@@ -110,13 +111,30 @@ def effective_warmup(warmup: int, steps: int) -> int:
     return warmup
 
 
-def lr_lambda(step: int, *, warmup: int, total: int, min_ratio: float) -> float:
-    """Linear warm-up to 1, then cosine decay to `min_ratio` at `total`."""
+def lr_lambda(step: int, *, warmup: int, total: int, min_ratio: float, time_frac: float = 0.0) -> float:
+    """Linear warm-up to 1, then cosine decay to `min_ratio` at `total` steps — or earlier, when a time
+    budget is `time_frac` spent further than the steps are (the schedule follows whichever ends first)."""
     if warmup > 0 and step < warmup:
         return (step + 1) / warmup
     span = max(1, total - warmup)
-    progress_frac = min(1.0, (step - warmup) / span)
+    progress_frac = min(1.0, max((step - warmup) / span, time_frac))
     return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress_frac))
+
+
+def planned_steps(cfg: TrainConfig, n_items: int, batch_size: int, world: int = 1) -> int:
+    """`cfg.steps`, or the steps that make `cfg.epochs` passes over `n_items` at this batch size."""
+    if cfg.steps is not None:
+        return int(cfg.steps)
+    return max(1, math.ceil(cfg.epochs * n_items / max(1, batch_size * world)))
+
+
+def describe_budget(cfg: TrainConfig, steps: int, n_items: int, batch_size: int, world: int = 1) -> str:
+    """One line saying what the run will do and why, and a warning when it is under one pass of the data."""
+    epochs = steps * batch_size * world / max(1, n_items)
+    how = f"steps={cfg.steps}" if cfg.steps is not None else f"epochs={cfg.epochs:g}"
+    line = (f"{steps} steps at batch {batch_size * world} = {epochs:.2f} epochs of {n_items} items ({how}"
+            + (f", stopping by max_time_s={cfg.max_time_s:g}" if cfg.max_time_s is not None else "") + ")")
+    return line
 
 
 def _to_device(batch: Any, device: torch.device) -> Any:
@@ -248,6 +266,7 @@ def fit(model: nn.Module, train_data: Dataset, *, config: TrainConfig | None = N
         raise ValueError("fit: train_data is empty")
     world = accelerator.num_processes
     bs = min(cfg.batch_size, max(1, n_train // world))
+    collate_fn = collate_fn or collate_batch  # torch's default collate, passing through batches built whole
     loader = DataLoader(train_data, batch_size=bs, shuffle=True, drop_last=n_train >= bs * world,
                         num_workers=cfg.num_workers, collate_fn=collate_fn,
                         persistent_workers=cfg.num_workers > 0)
@@ -262,9 +281,19 @@ def fit(model: nn.Module, train_data: Dataset, *, config: TrainConfig | None = N
     optimizer = torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
                                    {"params": no_decay, "weight_decay": 0.0}],
                                   lr=cfg.lr, betas=tuple(cfg.betas))
-    warmup = effective_warmup(cfg.warmup_steps, cfg.steps)
+    total = planned_steps(cfg, n_train, bs, world)
+    budget = describe_budget(cfg, total, n_train, bs, world)
+    epochs_planned = total * bs * world / n_train
+    if epochs_planned < 1.0:
+        log.warning("training budget is less than one pass over the data: %s; most items are never seen "
+                    "(raise steps or epochs)", budget)
+    elif main:
+        log.info("train: %s", budget)
+    warmup = effective_warmup(cfg.warmup_steps, total)
+    clock = {"frac": 0.0}  # share of max_time_s spent, read by the schedule
     scheduler = torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda s: lr_lambda(s, warmup=warmup, total=cfg.steps, min_ratio=cfg.min_lr_ratio))
+        optimizer, lambda s: lr_lambda(s, warmup=warmup, total=total, min_ratio=cfg.min_lr_ratio,
+                                       time_frac=clock["frac"]))
 
     wrapper = _LossModule(model)
     wrapper, optimizer, loader = accelerator.prepare(wrapper, optimizer, loader)
@@ -308,9 +337,11 @@ def fit(model: nn.Module, train_data: Dataset, *, config: TrainConfig | None = N
                     shutil.rmtree(old, ignore_errors=True)
         accelerator.wait_for_everyone()
 
-    bar = progress(total=cfg.steps, desc="train", unit="step", initial=step) if main else None
+    bar = progress(total=total, desc="train", unit="step", initial=step) if main else None
     wrapper.train()
-    t_start = time.perf_counter()
+    t_run = time.perf_counter()
+    # a resumed run has already spent the time of its last record (what a time budget counts)
+    t_start = t_run - float(records[-1].get("time_s", 0.0) if records else 0.0)
     start_step, samples, last_loss = step, 0, float("nan")
     best_val: float | None = min((r["val_loss"] for r in records if r.get("val_loss") is not None),
                                  default=None)
@@ -318,7 +349,9 @@ def fit(model: nn.Module, train_data: Dataset, *, config: TrainConfig | None = N
     stopped_early = False
     window: list[float] = []
     data = _infinite(loader, epoch)
-    while step < cfg.steps:
+    while step < total:
+        if cfg.max_time_s is not None:
+            clock["frac"] = (time.perf_counter() - t_start) / cfg.max_time_s
         epoch, batch = next(data)
         loss = wrapper(batch)
         accelerator.backward(loss)
@@ -333,8 +366,10 @@ def fit(model: nn.Module, train_data: Dataset, *, config: TrainConfig | None = N
         window.append(float(loss.detach().float()))
         if bar is not None:
             bar.update(1)
-        is_log = step % max(1, cfg.log_every) == 0 or step == cfg.steps
-        is_val = val_loader is not None and (step % max(1, cfg.val_every) == 0 or step == cfg.steps)
+        out_of_time = cfg.max_time_s is not None and step < total and \
+            time.perf_counter() - t_start > cfg.max_time_s
+        is_log = step % max(1, cfg.log_every) == 0 or step == total or out_of_time
+        is_val = val_loader is not None and (step % max(1, cfg.val_every) == 0 or step == total)
         if is_log or is_val:
             mean_loss = torch.tensor(sum(window) / len(window), device=accelerator.device)
             last_loss = float(accelerator.reduce(mean_loss, reduction="mean"))
@@ -343,7 +378,8 @@ def fit(model: nn.Module, train_data: Dataset, *, config: TrainConfig | None = N
             rec: dict[str, Any] = {"step": step, "epoch": epoch, "loss": last_loss,
                                    "lr": float(scheduler.get_last_lr()[0]),
                                    "grad_norm": None if grad_norm is None else float(grad_norm),
-                                   "samples_per_s": samples / max(elapsed, 1e-9), "time_s": elapsed}
+                                   "samples_per_s": samples / max(time.perf_counter() - t_run, 1e-9),
+                                   "time_s": elapsed}
             if is_val:
                 last_val = validate()
                 rec["val_loss"] = last_val
@@ -354,33 +390,36 @@ def fit(model: nn.Module, train_data: Dataset, *, config: TrainConfig | None = N
                 _write_log(log_path, records)
                 if bar is not None:
                     bar.set_postfix(loss=f"{last_loss:.4f}", **({"val": f"{last_val:.4f}"} if is_val else {}))
-            if cfg.max_time_s is not None and step < cfg.steps:
+            if cfg.max_time_s is not None and step < total:
                 over = torch.tensor(float(elapsed > cfg.max_time_s), device=accelerator.device)
                 if float(accelerator.reduce(over, reduction="sum")) > 0:
                     stopped_early = True
-        if cfg.checkpoint_every > 0 and step % cfg.checkpoint_every == 0 and step < cfg.steps:
+        if cfg.checkpoint_every > 0 and step % cfg.checkpoint_every == 0 and step < total:
             checkpoint(final=False)
         if stopped_early:
             log.info("max_time_s=%.0f reached at step %d; stopping", cfg.max_time_s, step)
             break
     if bar is not None:
         bar.close()
-    train_time = time.perf_counter() - t_start
+    train_time = time.perf_counter() - t_start  # a resumed run's time includes what it had spent before
     if val_loader is not None and (not records or records[-1].get("step") != step or "val_loss" not in records[-1]):
         last_val = validate()
         if last_val is not None and (best_val is None or last_val < best_val):
             best_val = last_val
         records.append({"step": step, "epoch": epoch, "loss": last_loss, "val_loss": last_val})
     checkpoint(final=True)
-    sps = (step - start_step) * bs * world / max(train_time, 1e-9)
+    sps = (step - start_step) * bs * world / max(time.perf_counter() - t_run, 1e-9)
     plot = None
     if main:
         _write_log(log_path, records)
         if cfg.plot:
             plot = plot_losses(records, plot_path)
-        figures = {"steps": step, "final_loss": last_loss, "val_loss": last_val, "best_val_loss": best_val,
+        figures = {"steps": step, "planned_steps": total, "epochs": step * bs * world / n_train,
+                   "final_loss": last_loss, "val_loss": last_val, "best_val_loss": best_val,
                    "train_time_s": train_time, "samples_per_s": sps, "processes": world,
-                   "device": str(accelerator.device), "stopped_early": stopped_early}
+                   "threads": torch.get_num_threads(), "device": str(accelerator.device),
+                   "stopped_early": stopped_early,
+                   "stop_reason": "max_time_s" if stopped_early else "steps"}
         write_result(result_path, "train", {**figures, "out_dir": out, "config": _jsonable_config(cfg),
                                             **(extra_result or {})})
         log.info(summary_line("train", **{k: v for k, v in figures.items() if v is not None}))

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from chi0.data import ChunkDataset, compute_stats, open_dataset
+from chi0.data import BatchedChunks, ChunkDataset, compute_stats, open_dataset
 from chi0.keys import ACTION_KEY, ENV_KEY, INDICATOR_KEY, STATE_KEY, camera_key, split_task
 from chi0.policy import load_state_dict
 from chi0.policy.model import FlowMatchingPolicy
@@ -171,7 +171,9 @@ def train_policy(dataset_root: str | os.PathLike[str], out_dir: str | os.PathLik
     def save(m: Any, folder: Path) -> Any:
         return m.save_checkpoint(folder, extra=extra)
 
-    return fit(model, train, config=cfg, out_dir=out_dir, val_data=val, save_fn=save,
+    # batches gathered whole (one numpy gather per column) rather than item by item and collated
+    return fit(model, BatchedChunks(train), config=cfg, out_dir=out_dir,
+               val_data=None if val is None else BatchedChunks(val), save_fn=save,
                extra_result={"dataset": info["dataset"], "num_train_items": info["num_train_items"],
                              "num_val_items": info["num_val_items"],
                              "advantage_conditioned": model.config.advantage_conditioned})
