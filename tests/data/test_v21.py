@@ -243,3 +243,15 @@ def test_dagger_recording_resumed_into_a_v21_dataset_stays_v21(v21, tmp_path):
     assert ds.version == "v2.1" and ds.episode_lengths == [40, 31, 12] and ds.tasks[-1] == "recover the cube"
     assert (root / "videos" / "chunk-000" / "observation.images.top" / "episode_000002.mp4").is_file()
     assert json.loads((root / "meta" / "episodes.jsonl").read_text().splitlines()[2])["intervention_frames"] == 12
+
+
+def test_a_stale_stats_json_beside_v21_is_ignored_as_lerobot_does(v21, tmp_path):
+    root = tmp_path / "with_stats"
+    select_episodes(v21, [0, 1, 2], root)
+    truth = open_dataset(root).stats["observation.state"]["mean"]
+    (root / "meta" / "stats.json").write_text(json.dumps({"observation.state": {"mean": [0.0] * 14}}))
+    np.testing.assert_array_equal(open_dataset(root).stats["observation.state"]["mean"], truth)
+    w = append_dataset(root)
+    w.add_episode_from(open_dataset(v21), 0)
+    w.finalize()
+    assert not (root / "meta" / "stats.json").exists()

@@ -163,7 +163,11 @@ class Dataset:
         if stats_path.is_file():
             for r in _read_jsonl(stats_path):
                 self._episode_stats_v2[int(r["episode_index"])] = stats_from_json(r["stats"])
-        self._stats_json = _read_json(meta / "stats.json") if (meta / "stats.json").is_file() else None
+        # LeRobot 0.3.3 reads a v2.1 dataset's stats from episodes_stats.jsonl and ignores a meta/stats.json
+        # left beside it (v2.0 has only stats.json); so does chi0, so both see the same numbers
+        has_episode_stats = self.version != "v2.0" and stats_path.is_file()
+        self._stats_json = None if has_episode_stats or not (meta / "stats.json").is_file() \
+            else _read_json(meta / "stats.json")
 
     def _load_columns(self, files: list[Path]) -> None:
         """Read every non-image column of the data files into memory, ordered by (episode, frame)."""
@@ -262,7 +266,7 @@ class Dataset:
 
     @cached_property
     def stats(self) -> Stats:
-        """meta/stats.json, or (v2.1, which has none) the aggregate of meta/episodes_stats.jsonl."""
+        """meta/stats.json, or (v2.1) the aggregate of meta/episodes_stats.jsonl, as LeRobot 0.3.3 reads it."""
         if self._stats_json is not None:
             return stats_from_json(self._stats_json)
         return aggregate_stats(self.episode_stats(e) for e in range(self.num_episodes))

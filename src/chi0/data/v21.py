@@ -166,7 +166,8 @@ class DatasetWriterV21(DatasetWriter):
             if a is None or b is None or a["dtype"] != b["dtype"] or list(a["shape"]) != list(b["shape"]):
                 raise ValueError(f"{ds.root}: cannot append, feature {k!r} differs ({a} vs {b})")
         self.features = {k: dict(v) for k, v in ds.features.items()}
-        rewritten = {Path(p) for p in V21_META_FILES}
+        # rewritten here; a meta/stats.json of another writer would be stale (LeRobot 0.3.3 ignores it in v2.1)
+        rewritten = {Path(p) for p in (*V21_META_FILES, "meta/stats.json")}
         for src in ds.root.rglob("*"):
             rel = src.relative_to(ds.root)
             if src.is_dir() or rel in rewritten:
