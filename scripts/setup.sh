@@ -41,10 +41,10 @@ if ! $VENV/bin/python -c "import torch, sys; sys.exit(torch.__version__.split('+
   echo "setup: installing torch==$TORCH_VERSION"
   $VENV/bin/pip install -q "torch==$TORCH_VERSION"
 fi
-echo "setup: installing chi0[sim,view,dev,ray,piper]"
+echo "setup: installing chi0[sim,view,dev,ray,piper,jax]"
 # ray and piper are optional for users (`pip install 'chi0[ray]'` for --backend ray, 'chi0[piper]' for Piper arms);
 # the dev setup has them so their tests run (Ray on a local instance, Piper against the fake firmware).
-$VENV/bin/pip install -q -e '.[sim,view,dev,ray,piper]' "torch==$TORCH_VERSION"
+$VENV/bin/pip install -q -e '.[sim,view,dev,ray,piper,jax]' "torch==$TORCH_VERSION"
 # openpi-client pins numpy<2 but works with numpy 2; install it beside its other requirements.
 $VENV/bin/pip install -q --no-deps "openpi-client==0.1.2"
 echo "$want" > "$STAMP"

@@ -19,6 +19,7 @@ import numpy as np
 
 from chi0.arithmetic.checkpoint import open_checkpoint
 from chi0.arithmetic.evaluator import LossEvaluator
+from chi0.arithmetic.jax_loss import build_orbax_problem
 from chi0.arithmetic.merge import (
     DEFAULT_ACCUMULATE,
     DEFAULT_CHUNK_ELEMENTS,
@@ -26,6 +27,12 @@ from chi0.arithmetic.merge import (
     normalize_weights,
     open_candidates,
     write_merged,
+)
+from chi0.arithmetic.orbax_io import (
+    DEFAULT_CHUNK_BYTES,
+    looks_like_openpi_step,
+    open_orbax_candidates,
+    write_orbax_merged,
 )
 from chi0.arithmetic.report import plot_report
 from chi0.arithmetic.strategies import NEEDS_LOSS, STRATEGIES, MergeProblem, StrategyResult, choose_alpha
@@ -64,6 +71,7 @@ class MergeConfig:
     overwrite: bool = False
     loss: Any = None  # "module:function" (or a callable) scoring any format on the fixed batches (loss_hook)
     chunk_length: int | None = None  # action chunk of the validation batches (default: the checkpoint's config)
+    orbax_chunk_bytes: int = DEFAULT_CHUNK_BYTES  # openpi JAX checkpoints: bytes of one output chunk
 
     def check(self) -> MergeConfig:
         if not self.strategies:
@@ -125,14 +133,22 @@ def run_merge(candidates: Sequence[str | os.PathLike[str]], out: str | os.PathLi
     if out.exists() and not cfg.overwrite:
         raise FileExistsError(f"{out} already exists (use overwrite to replace it)")
     refuse_output_over_inputs(out, [*candidates, *([cfg.base] if cfg.base else []), *([val] if val else [])])
-    ckpts = open_candidates(candidates)
+    openpi = any(looks_like_openpi_step(c) for c in candidates)  # openpi JAX step folders (orbax params/)
+    if openpi:
+        relative = [s for s in cfg.strategies if s in RELATIVE_METHODS]
+        if relative:
+            raise ValueError(f"strategies {relative}: not available for openpi JAX checkpoints (linear merges only)")
+    ckpts = open_orbax_candidates(candidates) if openpi else open_candidates(candidates)
     n = len(ckpts)
     needs_loss = any(s in NEEDS_LOSS for s in cfg.strategies)
     if needs_loss and val is None and evaluator is None:
         need = [s for s in cfg.strategies if s in NEEDS_LOSS]
         raise ValueError(f"strategies {need} need validation data (--val DATASET)")
     problem: MergeProblem | None = None
-    if val is not None or evaluator is not None:
+    if openpi and (val is not None or evaluator is not None):
+        problem = build_orbax_problem(ckpts, val=val, evaluator=evaluator, loss=cfg.loss, batch_size=cfg.batch_size,
+                                      num_batches=cfg.num_batches, seed=cfg.seed, chunk_length=cfg.chunk_length)
+    elif val is not None or evaluator is not None:
         problem = build_problem(ckpts, val=val, evaluator=evaluator, batch_size=cfg.batch_size,
                                 num_batches=cfg.num_batches, seed=cfg.seed,
                                 accumulate=accumulate_dtype(cfg.accumulate), loss=cfg.loss,
@@ -151,10 +167,14 @@ def run_merge(candidates: Sequence[str | os.PathLike[str]], out: str | os.PathLi
         for res, method in results:
             target = tmp if single else tmp / res.strategy
             target.mkdir(parents=True, exist_ok=True)
-            merged = write_merged(ckpts, res.alpha, target, method=method, base=cfg.base, scale=cfg.scale,
-                                  density=cfg.density, max_shard_bytes=cfg.max_shard_bytes,
-                                  chunk_elements=cfg.chunk_elements, accumulate=cfg.accumulate,
-                                  workers=cfg.workers)
+            if openpi:
+                merged = write_orbax_merged(ckpts, res.alpha, target, workers=cfg.workers,
+                                            chunk_bytes=cfg.orbax_chunk_bytes, accumulate=cfg.accumulate)
+            else:
+                merged = write_merged(ckpts, res.alpha, target, method=method, base=cfg.base, scale=cfg.scale,
+                                      density=cfg.density, max_shard_bytes=cfg.max_shard_bytes,
+                                      chunk_elements=cfg.chunk_elements, accumulate=cfg.accumulate,
+                                      workers=cfg.workers)
             if method != "linear" and problem is not None and problem.evaluator is not None:
                 # Non-linear merges are scored from the written files.
                 res.merged_loss = problem.evaluator.loss(load_candidate_state(open_checkpoint(target)))

@@ -618,9 +618,17 @@ def merge_checkpoints(candidates: Sequence[str | os.PathLike[str] | Checkpoint],
 
     `out` is a folder; when every candidate is a bare `.safetensors` file and `out` ends in
     `.safetensors`, `out` is written as a single file instead. A failed merge leaves nothing
-    at `out` (and an existing `out` untouched).
+    at `out` (and an existing `out` untouched). openpi JAX step folders (orbax `params/` + `assets/`) go to
+    `chi0.arithmetic.orbax_io.merge_orbax_checkpoints` (linear merges only).
     """
     out = Path(out)
+    # imported here: orbax_io imports this module (a cycle broken on purpose)
+    from chi0.arithmetic.orbax_io import looks_like_openpi_step, merge_orbax_checkpoints
+
+    if any(not isinstance(c, Checkpoint) and looks_like_openpi_step(c) for c in candidates):  # openpi JAX steps
+        if method != "linear":
+            raise ValueError(f"method {method!r}: not available for openpi JAX checkpoints (linear merges only)")
+        return merge_orbax_checkpoints(candidates, weights, out, workers=workers, overwrite=overwrite)  # type: ignore[return-value]
     ckpts = open_candidates(candidates)
     if ckpts[0].single_file and out.suffix == ".safetensors":
         if out.exists() and not overwrite:

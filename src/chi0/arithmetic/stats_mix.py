@@ -27,6 +27,7 @@ import json
 import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -205,33 +206,47 @@ def mix_stats_file(paths: Sequence[Path], alpha: Sequence[float], out: Path) -> 
     return len(mixed)
 
 
-def mix_norm_stats_json(paths: Sequence[Path], alpha: Sequence[float]) -> dict:
-    """openpi `norm_stats.json` of the mixture: `{"norm_stats": {feature: {stat: list}}}`."""
-    docs = []
-    for p in paths:
-        try:
-            doc = json.loads(Path(p).read_text(encoding="utf-8"))
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{p}: not valid JSON ({exc})") from None
-        if not isinstance(doc.get("norm_stats"), dict):
-            raise ValueError(f"{p}: expected an object with a 'norm_stats' field")
-        docs.append(doc["norm_stats"])
+def read_norm_stats(path: Path) -> dict:
+    """The `norm_stats` object of an openpi `norm_stats.json` (`{feature: {stat: list}}`), checked."""
+    try:
+        doc = json.loads(Path(path).read_text(encoding="utf-8"))
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("norm_stats"), dict):
+        raise ValueError(f"{path}: expected an object with a 'norm_stats' field")
+    return doc["norm_stats"]
+
+
+def mix_norm_stats(docs: Sequence[Mapping[str, Mapping[str, Any]]], alpha: Sequence[float],
+                   names: Sequence[str | Path] | None = None) -> dict[str, dict[str, np.ndarray | None]]:
+    """The α-mixture of openpi `norm_stats` objects already read (`names` label them in errors); float64
+    arrays out (None where a stat is null)."""
+    names = [str(n) for n in names] if names is not None else [f"candidate {i}" for i in range(len(docs))]
     ref = docs[0]
-    mixed: dict[str, dict[str, list]] = {}
+    mixed: dict[str, dict[str, np.ndarray | None]] = {}
     for feature, stats in ref.items():
         groups = []
-        for p, d in zip(paths, docs):
+        for p, d in zip(names, docs):
             if feature not in d:
-                raise ValueError(f"{p}: norm_stats has no feature {feature!r} (in {paths[0]})")
+                raise ValueError(f"{p}: norm_stats has no feature {feature!r} (in {names[0]})")
             g = {s: np.asarray(v, dtype=np.float64) for s, v in d[feature].items() if v is not None}
             for s, v in g.items():
+                if s not in stats or stats[s] is None:
+                    raise ValueError(f"{p}: norm_stats[{feature!r}] has stat {s!r} that {names[0]} lacks")
                 if v.shape != np.asarray(stats[s]).shape:
                     raise ValueError(f"{p}: norm_stats[{feature!r}][{s!r}] has shape {list(v.shape)}, "
-                                     f"{paths[0]} has {list(np.asarray(stats[s]).shape)}")
+                                     f"{names[0]} has {list(np.asarray(stats[s]).shape)}")
             groups.append(g)
         out = mix_stat_group(groups, alpha)
-        mixed[feature] = {s: (out[s].tolist() if s in out else None) for s in stats}
-    return {"norm_stats": mixed}
+        mixed[feature] = {s: out.get(s) for s in stats}
+    return mixed
+
+
+def mix_norm_stats_json(paths: Sequence[Path], alpha: Sequence[float]) -> dict:
+    """openpi `norm_stats.json` of the mixture: `{"norm_stats": {feature: {stat: list}}}`."""
+    mixed = mix_norm_stats([read_norm_stats(p) for p in paths], alpha, paths)
+    return {"norm_stats": {f: {s: (None if v is None else v.tolist()) for s, v in st.items()}
+                           for f, st in mixed.items()}}
 
 
 def mix_assets(roots: Sequence[Path], alpha: Sequence[float], target: Path) -> list[str]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 
 from chi0.arithmetic.api import ALL_STRATEGIES, MergeConfig, run_merge
 from chi0.arithmetic.workflow import WorkflowConfig, run_model_arithmetic
@@ -13,9 +14,11 @@ from chi0.cli.args import byte_size, positive_int
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "merge", help="merge candidate checkpoints: θ = Σ αᵢθᵢ with α chosen by a strategy",
-        description="Merge checkpoints (chi0, LeRobot policy folders, plain safetensors) streaming tensor by "
+        description="Merge checkpoints (chi0, LeRobot policy folders, plain safetensors, openpi JAX step folders "
+                    "with an orbax params/) streaming tensor by "
                     "tensor. Strategies that need losses use --val, scored by chi0's own loss (chi0 checkpoints) or, "
-                    "for any format, by --loss MODULE:FUNCTION (LeRobot ACT: chi0.arithmetic.lerobot_act:act_loss). "
+                    "for any format, by --loss MODULE:FUNCTION (LeRobot ACT: chi0.arithmetic.lerobot_act:act_loss; "
+                    "openpi JAX: fn(params, batches, context) -> jax scalar). "
                     "Writes the merged "
                     "checkpoint, merge_report.json and merge_report.png to --out.")
     p.add_argument("--candidates", nargs="+", required=True, metavar="CKPT", help="candidate checkpoints")
@@ -25,9 +28,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--val", default=None, metavar="DATASET", help="validation dataset (LeRobot format)")
     p.add_argument("--loss", default=None, metavar="MODULE:FUNCTION",
                    help="validation loss of any format: fn(state, batches, context) -> float "
-                        "(e.g. chi0.arithmetic.lerobot_act:act_loss; docs/arithmetic.md)")
+                        "(e.g. chi0.arithmetic.lerobot_act:act_loss; openpi JAX checkpoints: "
+                        "fn(params, batches, context) -> jax scalar; docs/arithmetic.md)")
     p.add_argument("--chunk-length", type=int, default=None,
-                   help="action chunk of the validation batches (default: the checkpoint's config)")
+                   help="action chunk of the validation batches (default: the checkpoint's config; "
+                        "openpi JAX checkpoints: your config's action_horizon, required)")
     p.add_argument("--weights", nargs="+", type=float, default=None, help="weights for manual/task_arithmetic/ties")
     p.add_argument("--base", default=None, help="base checkpoint for task_arithmetic / ties")
     p.add_argument("--scale", type=float, default=1.0, help="λ for task_arithmetic / ties (default 1)")
@@ -41,6 +46,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="re-shard the output (e.g. 2GB); default keeps the first candidate's sharding")
     p.add_argument("--accumulate", choices=("float64", "float32"), default=None,
                    help="accumulation dtype of the weighted sum (default float64, as the reference)")
+    p.add_argument("--orbax-chunk-size", type=byte_size, default=None, metavar="SIZE",
+                   help="openpi JAX checkpoints: bytes of one output chunk, the unit of streaming (default 16MB)")
     p.add_argument("--workers", type=positive_int, default=None, help="merge threads (default: one per CPU core)")
     p.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     p.set_defaults(handler=_merge)
@@ -74,12 +81,21 @@ def _strategies(names: list[str]) -> list[str]:
     return names
 
 
+def _exit_on_sigterm(signum: int, _frame: object) -> None:
+    # A `kill` (SIGTERM) ends the merge like Ctrl-C: the exception unwinds through the atomic output folder,
+    # which deletes its temporary sibling, so nothing partial (and nothing of model size) is left behind.
+    raise SystemExit(128 + signum)
+
+
 def _merge(args: argparse.Namespace) -> int:
+    signal.signal(signal.SIGTERM, _exit_on_sigterm)
     cfg = MergeConfig(strategies=_strategies(args.strategy), weights=args.weights, base=args.base,
                       scale=args.scale, density=args.density, batch_size=args.batch_size,
                       num_batches=args.num_batches, seed=args.seed, gd_iterations=args.iterations,
                       gd_lr=args.lr, max_shard_bytes=args.max_shard_size, workers=args.workers,
-                      overwrite=args.overwrite, loss=args.loss, chunk_length=args.chunk_length, **({"accumulate": args.accumulate} if args.accumulate else {}))
+                      overwrite=args.overwrite, loss=args.loss, chunk_length=args.chunk_length,
+                      **({"accumulate": args.accumulate} if args.accumulate else {}),
+                      **({"orbax_chunk_bytes": args.orbax_chunk_size} if args.orbax_chunk_size else {}))
     run_merge(args.candidates, args.out, cfg, val=args.val)
     return 0
 
