@@ -73,3 +73,11 @@ def rig_config(arms: dict[str, str], **kw):
 
 RAISED_MDEG = [10_000, 60_000, -50_000, 5_000, 20_000, 30_000]
 """A pose well off the table (j2 60°, j3 -50°): a disable here drops the arm."""
+
+
+def unplug_adapter(arm) -> None:
+    """The driver's USB-CAN adapter goes away: its python-can send bus is shut down, so every send
+    the SDK makes fails (`SendCanMessage` returns SEND_MESSAGE_FAILED) — what an adapter unplugged
+    or in bus-off gives. (piper_sdk 0.6.0/0.6.1 share one bus for both directions: feedback stops too.)"""
+    bus = arm.sdk.GetCanBus()
+    (getattr(bus, "send_bus", None) or bus.bus).shutdown()

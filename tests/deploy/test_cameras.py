@@ -7,7 +7,7 @@ import time
 import numpy as np
 import pytest
 
-from chi0.deploy.cameras import FakeCamera, PyAVCamera, open_cameras, parse_camera_spec
+from chi0.deploy.cameras import FakeCamera, PyAVCamera, open_cameras, parse_camera_spec, parse_device
 
 
 def test_spec_parsing_and_bad_items():
@@ -42,6 +42,11 @@ def test_pyav_camera_reads_the_newest_frame_of_a_stream(tmp_path):
         time.sleep(0.3)  # the decoding thread runs ahead; read() never waits
         frame = cam.read()
         assert frame.shape == (48, 64, 3) and frame.dtype == np.uint8
+        # the file is decoded to its end by now: no new frame comes, as from an unplugged camera
+        age = cam.frame_age()
+        time.sleep(0.2)
+        assert cam.frame_age() >= age + 0.19
+        np.testing.assert_array_equal(cam.read(), frame)
     finally:
         cam.close()
 
@@ -50,3 +55,22 @@ def test_missing_device_is_one_line_naming_it():
     with pytest.raises(ValueError, match="/dev/video_nope") as err:
         PyAVCamera("/dev/video_nope")
     assert "\n" not in str(err.value)
+
+
+def test_device_with_size_and_rate():
+    by_id = "/dev/v4l/by-id/usb-046d_HD_Pro_Webcam_C920_8B2F-video-index0"
+    assert parse_device(f"{by_id}@640x480@30") == (by_id, (480, 640), 30)
+    assert parse_device(by_id) == (by_id, None, None)
+    assert parse_device("/dev/video0@15") == ("/dev/video0", None, 15)
+    with pytest.raises(ValueError, match="640by480"):
+        parse_device("/dev/video0@640by480")
+
+
+def test_frozen_fake_camera_repeats_its_frame_and_ages():
+    cam = FakeCamera()
+    cam.read()
+    assert cam.frame_age() == 0.0
+    last = cam.read()
+    cam.freeze()
+    time.sleep(0.05)
+    assert np.array_equal(cam.read(), last) and cam.frame_age() >= 0.05

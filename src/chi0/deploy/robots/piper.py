@@ -471,9 +471,10 @@ def stop_arms(arms: list[PiperArm], cfg: PiperConfig) -> dict[str, Any]:
         for arm in live:
             arm.sdk.MotionCtrl_1(0x01, 0x00, 0x00)
             report.setdefault(arm.name, {})["damped"] = True
+        sinking = [a for a in live if a.sends is None or a.sends.in_a_row < cfg.max_send_errors]
         deadline = time.monotonic() + cfg.damped_settle_s
         while time.monotonic() < deadline and any(
-                a.feedback_age() < cfg.bus_timeout_s and a.height() > cfg.park_tolerance_rad for a in live):
+                a.feedback_age() < cfg.bus_timeout_s and a.height() > cfg.park_tolerance_rad for a in sinking):
             time.sleep(period)
         # 3. disable, confirmed
         deadline = time.monotonic() + cfg.disable_timeout_s

@@ -22,8 +22,7 @@ where a real arm punishes a driver:
   err_code), joints `0x2A5-0x2A7` (0.001°), gripper `0x2A8` (µm), drivers `0x261-0x266`
   (enable, collision, driver error … bits).
 
-Faults for tests: `mute()` stops all feedback (a cable pulled), `jam()` makes every send on the bus
-fail (a bus-off adapter: the driver's sends raise, no feedback arrives), `press_teach()` /
+Faults for tests: `mute()` stops all feedback (a cable pulled), `press_teach()` /
 `press_estop()` are the buttons on the arm, `inject(arm_status=, err_code=, foc_bits=)` sets
 status bits, `answer_enable=False` never enables.
 """
@@ -108,7 +107,6 @@ class FakePiperFirmware:
         self._muted = threading.Event()
         self._stop = threading.Event()
         self._lock = threading.Lock()
-        self._jammer: Any = None
         self._pending_limits: list[int] = []
         self._pending_firmware = False
         self.bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
@@ -121,22 +119,12 @@ class FakePiperFirmware:
     def stop(self) -> None:
         self._stop.set()
         self._thread.join(timeout=2)
-        self.jam(False)
         self.bus.shutdown()
 
     # -- faults a test injects -----------------------------------------------------------------------
     def mute(self, muted: bool = True) -> None:
         """Stop (or resume) sending feedback: what the driver sees when the cable is pulled."""
         (self._muted.set if muted else self._muted.clear)()
-
-    def jam(self, jammed: bool = True) -> None:
-        """Every send on the channel fails (a listener whose queue is full: python-can's virtual bus
-        raises `CanOperationError` on send), like an adapter in bus-off; feedback stops too."""
-        if jammed and self._jammer is None:
-            self._jammer = self._can.Bus(interface="virtual", channel=self.channel, rx_queue_size=1)
-        elif not jammed and self._jammer is not None:
-            self._jammer.shutdown()
-            self._jammer = None
 
     def press_teach(self, on: bool = True) -> None:
         """The teach button: the arm leaves CAN control and is moved by hand (joint targets ignored)."""
