@@ -230,6 +230,8 @@ def test_bad_inputs_are_one_line_errors_naming_the_file_and_expectation(tmp_path
     (no_params / "assets" / "aloha" / "norm_stats.json").write_text(json.dumps(norm_stats(0)))
     err = _one_line_error(capsys, [*base, str(steps[0]), str(no_params)])
     assert str(no_params) in err and "params/" in err
+    err = _one_line_error(capsys, [*base, str(steps[0] / "params"), str(steps[1] / "params")])
+    assert str(steps[0] / "params") in err and "step folder" in err
 
     other = openpi_tree(5, 0.1)
     other["params"]["action_in_proj"]["scale"] = np.ones(A, np.float32)
@@ -299,3 +301,18 @@ def test_a_killed_merge_leaves_no_partial_params_and_no_temp_folder(tmp_path):
     assert not list(tmp_path.glob(".tmp-*")), list(tmp_path.glob(".tmp-*"))
     merge_orbax_checkpoints(steps, [1, 1], out)  # and a merge that is left alone completes
     assert (out / "params" / "_METADATA").is_file() and not list(tmp_path.glob(".tmp-*"))
+
+
+def test_alpha_gradient_is_the_reference_inner_product_and_equals_autodiff():
+    from chi0.arithmetic.jax_loss import mixed_leaf
+
+    rng = np.random.default_rng(3)
+    parts = [jnp.asarray(rng.standard_normal((5, 7)).astype(dt)) for dt in (np.float32,) * 3]
+    target = jnp.asarray(rng.standard_normal((5, 7)), jnp.float32)
+    loss = lambda theta: jnp.sum((theta - target) ** 2)  # noqa: E731
+    a = jnp.asarray([0.2, 0.5, 0.3])
+    ours = jax.grad(lambda x: loss(mixed_leaf(parts)(x)))(a)
+    plain = jax.grad(lambda x: loss(sum(x[i] * p for i, p in enumerate(parts))))(a)
+    np.testing.assert_allclose(ours, plain, rtol=1e-5)
+    g = jax.grad(loss)(sum(a[i] * p for i, p in enumerate(parts)))  # ∂L/∂θ of the merged model
+    np.testing.assert_allclose(ours, [float(jnp.vdot(g, p)) for p in parts], rtol=1e-5)  # gₖ = ⟨∂L/∂θ, θₖ⟩

@@ -154,11 +154,7 @@ class JaxHookEvaluator:
             mixed = {}
             for leaf in leaves:
                 parts = [c[leaf.key] for c in candidates]
-                if is_mixed(leaf.dtype):
-                    acc = sum(a[i] * parts[i].astype(jnp.float32) for i in range(len(parts)))
-                    mixed[leaf.key] = acc.astype(parts[0].dtype)
-                else:
-                    mixed[leaf.key] = parts[0]
+                mixed[leaf.key] = mixed_leaf(parts)(a) if is_mixed(leaf.dtype) else parts[0]
             return self.fn(self.tree(mixed), data, ctx)
 
         try:
@@ -168,6 +164,30 @@ class JaxHookEvaluator:
                              "scalar computed with jax.numpy from the params (no float()/np.asarray on them): "
                              f"{type(exc).__name__}: {str(exc).splitlines()[0]}") from None
         return self._value(value), np.asarray(grad, dtype=np.float64)
+
+
+def mixed_leaf(parts: Sequence[Any]) -> Callable[[Any], Any]:
+    """a ↦ Σ aᵢ partsᵢ (float32, cast to the leaf's dtype), differentiable in a with the reference's gradient
+    ∂L/∂aₖ = ⟨∂L/∂θ, θₖ⟩ — a custom VJP, so that the backward pass keeps the candidates themselves as its
+    residuals instead of a float32 copy of each (n × 2 model sizes for bf16 leaves)."""
+    import jax  # optional extra chi0[jax]
+    import jax.numpy as jnp
+
+    dtype = parts[0].dtype
+
+    @jax.custom_vjp
+    def mix(a: Any) -> Any:
+        return sum(a[i] * p.astype(jnp.float32) for i, p in enumerate(parts)).astype(dtype)
+
+    def fwd(a: Any) -> tuple[Any, None]:
+        return mix(a), None
+
+    def bwd(_res: None, g: Any) -> tuple[Any]:
+        g32 = g.astype(jnp.float32)
+        return (jnp.stack([jnp.vdot(g32, p.astype(jnp.float32)) for p in parts]),)
+
+    mix.defvjp(fwd, bwd)
+    return mix
 
 
 class JaxMergeProblem(MergeProblem):

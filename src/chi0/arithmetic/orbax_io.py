@@ -172,6 +172,9 @@ def open_orbax(path: str | os.PathLike[str]) -> OrbaxCheckpoint:
     """Open an openpi step folder: `params/` must be an orbax PyTree checkpoint of arrays."""
     step = Path(path)
     params = step / PARAMS_DIR
+    if not params.is_dir() and any((step / m).exists() for m in ORBAX_MARKERS) and not (step / ASSETS_DIR).is_dir():
+        raise ValueError(f"{step}: is an orbax checkpoint itself; pass its step folder (the parent, holding "
+                         f"{PARAMS_DIR}/ and assets/)")
     if not params.is_dir():
         raise FileNotFoundError(f"{step}: openpi step folder without {PARAMS_DIR}/ (expected {PARAMS_DIR}/, an orbax "
                                 "checkpoint, beside assets/)")
