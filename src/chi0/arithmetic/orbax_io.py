@@ -245,14 +245,39 @@ def is_mixed(dtype: np.dtype) -> bool:
     return np.issubdtype(dtype, np.floating) or dtype.kind == "V" or "float" in dtype.name
 
 
+BLOCK_ELEMENTS = 1 << 20  # float64 work buffers per thread: 8 MB each, reused (fresh big arrays cost page faults)
+_LOCAL = threading.local()
+
+
+def _work_buffers() -> tuple[np.ndarray, np.ndarray]:
+    bufs = getattr(_LOCAL, "bufs", None)
+    if bufs is None:
+        bufs = _LOCAL.bufs = (np.empty(BLOCK_ELEMENTS, np.float64), np.empty(BLOCK_ELEMENTS, np.float64))
+    return bufs
+
+
 def mix_arrays(parts: Sequence[np.ndarray], alpha: Sequence[float], dtype: np.dtype) -> np.ndarray:
-    """Σ αᵢ partsᵢ in float64, cast back to `dtype` (round to nearest even; bf16 stays bf16). Only non-zero
-    weights take part, so a one-hot α reproduces that candidate exactly."""
-    used = [(p, float(a)) for p, a in zip(parts, alpha) if a != 0.0]
-    acc = np.multiply(np.asarray(used[0][0], dtype=np.float64), used[0][1])
-    for p, a in used[1:]:
-        acc += np.multiply(np.asarray(p, dtype=np.float64), a)
-    return acc.astype(dtype)
+    """Σ αᵢ partsᵢ in float64, cast back to `dtype` (round to nearest even; bf16 stays bf16).
+
+    Terms are added in order, each converted, scaled and added as separate IEEE operations, block by block in
+    reused buffers — the same value as `sum(a * p.astype(float64) for ...).astype(dtype)`, without a float64
+    copy of the whole array. Only non-zero weights take part, so a one-hot α reproduces that candidate exactly."""
+    used = [(np.asarray(p).reshape(-1), float(a)) for p, a in zip(parts, alpha) if a != 0.0]
+    shape = np.shape(parts[0])
+    size = used[0][0].size
+    out = np.empty(size, dtype=dtype)
+    acc_buf, tmp_buf = _work_buffers()
+    for start in range(0, size, BLOCK_ELEMENTS):
+        stop = min(size, start + BLOCK_ELEMENTS)
+        acc, tmp = acc_buf[: stop - start], tmp_buf[: stop - start]
+        np.copyto(acc, used[0][0][start:stop], casting="unsafe")
+        acc *= used[0][1]
+        for flat, a in used[1:]:
+            np.copyto(tmp, flat[start:stop], casting="unsafe")
+            tmp *= a
+            acc += tmp
+        np.copyto(out[start:stop], acc, casting="unsafe")
+    return out.reshape(shape)
 
 
 def mix_or_copy(parts: Sequence[np.ndarray], alpha: Sequence[float], dtype: np.dtype, where: Callable[[], str]
@@ -337,7 +362,7 @@ def _streaming_handler(workers: int, abort: _Abort, on_bytes: Callable[[int], No
         def _semaphore(self) -> asyncio.Semaphore:
             loop = id(asyncio.get_running_loop())
             if loop not in self._sem:  # bounds the chunks in flight, hence the memory
-                self._sem[loop] = asyncio.Semaphore(2 * workers)
+                self._sem[loop] = asyncio.Semaphore(workers)
             return self._sem[loop]
 
         async def _open_and_write(self, value: Any, tspec: dict[str, Any], ts_context: Any) -> None:
@@ -369,8 +394,8 @@ def _read_context(ckpts: Sequence[OrbaxCheckpoint]) -> Any:
     inside it are computed (an input chunk larger than an output chunk is then decoded once, not per box)."""
     import tensorstore as ts  # optional extra chi0[jax]
 
-    largest = max(leaf.nbytes for leaf in ckpts[0].leaves)
-    limit = max(256 << 20, min(largest, 2 << 30) * len(ckpts) * 2)
+    largest = max(leaf.nbytes for leaf in ckpts[0].leaves)  # an upper bound of the largest input chunk
+    limit = max(64 << 20, int(largest * len(ckpts) * 1.25))
     return ts.Context({"cache_pool": {"total_bytes_limit": int(limit)}, "data_copy_concurrency": {"limit": 4}})
 
 
