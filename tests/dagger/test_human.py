@@ -26,12 +26,17 @@ def _rig(n_leader_arms: int = 2):
 
     follow = fresh_channels(2)
     lead = fresh_channels(n_leader_arms)
-    fws = [FakePiperFirmware(ch).start() for ch in follow]
-    leaders = [FakePiperFirmware(ch, leader=True, initial_joints_mdeg=LEADER_POSE_MDEG).start() for ch in lead]
+    fws = [FakePiperFirmware(ch, rate_hz=100.0).start() for ch in follow]  # 100 Hz: SDK parsing stays fed
+    leaders = [FakePiperFirmware(ch, rate_hz=100.0, leader=True, initial_joints_mdeg=LEADER_POSE_MDEG).start()
+               for ch in lead]
     for fw in leaders:
         fw.gripper = 50_000.0
-    robot = PiperRobot(PiperConfig(arms=dict(zip(("left", "right"), follow)), interface="virtual"))
-    teleop = PiperRobot(PiperConfig(arms=dict(zip(("left", "right"), lead)), interface="virtual", leader=True))
+    # stale/hold/bus limits for Python-thread fake firmware on a loaded machine (the driver stops a
+    # run whose feedback stays stale past max_hold_s; the real arm's defaults are 0.1/0.5/0.5 s)
+    loose = {"stale_after_s": 0.3, "max_hold_s": 2.0, "bus_timeout_s": 2.0}
+    robot = PiperRobot(PiperConfig(arms=dict(zip(("left", "right"), follow)), interface="virtual", **loose))
+    teleop = PiperRobot(PiperConfig(arms=dict(zip(("left", "right"), lead)), interface="virtual", leader=True,
+                                    **loose))
     return fws, leaders, robot, teleop
 
 
@@ -139,8 +144,8 @@ def test_cli_human_dagger_with_keys_on_stdin(tmp_path, monkeypatch):
     save_checkpoint(FlowMatchingPolicy(PolicyConfig(state_dim=14, action_dim=14, chunk_length=10, dim=32, depth=1,
                                                     heads=2, num_steps=2), stats=stats), ckpt)
     fws, leaders, robot, teleop = _rig()
-    spec = "piper:" + ",".join(f"{k}={v}" for k, v in robot.config.arms.items()) + ",interface=virtual"
-    lead = "piper:" + ",".join(f"{k}={v}" for k, v in teleop.config.arms.items()) + ",interface=virtual,leader=1"
+    spec = "piper:" + ",".join(f"{k}={v}" for k, v in robot.config.arms.items()) + ",interface=virtual,stale=0.3,hold=2,bus=2"
+    lead = "piper:" + ",".join(f"{k}={v}" for k, v in teleop.config.arms.items()) + ",interface=virtual,leader=1,stale=0.3"
     r, w = os.pipe()
     monkeypatch.setattr(sys, "stdin", os.fdopen(r, "r"))
 

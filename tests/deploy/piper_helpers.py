@@ -22,6 +22,9 @@ def fresh_channels(n: int = 2) -> list[str]:
 def fake_rig(n_arms: int = 2, **firmware_kw) -> Iterator[tuple[list, dict[str, str]]]:
     from chi0.deploy.robots.piper_fake import FakePiperFirmware
 
+    # 100 Hz feedback (the arm sends 200): the SDK parses every frame in Python, and on a loaded
+    # 2-core test machine 200 Hz × 2 arms starved the reader threads into stale feedback
+    firmware_kw.setdefault("rate_hz", 100.0)
     channels = fresh_channels(n_arms)
     firmwares = [FakePiperFirmware(ch, **firmware_kw).start() for ch in channels]
     try:

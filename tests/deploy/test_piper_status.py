@@ -277,3 +277,23 @@ def test_sdk_version_is_one_the_pin_allows_and_the_tests_ran_against():
     from chi0.deploy.robots.piper_status import SDK_VERSIONS_TESTED, sdk_version
 
     assert sdk_version() in SDK_VERSIONS_TESTED
+
+
+def test_cli_dry_run_prints_status_as_json(capsys):
+    import json
+    import signal
+
+    from chi0.cli.main import main
+
+    old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with fake_rig(n_arms=1) as (fws, arms):
+            code = main(["deploy", "--dry-run", "--robot", f"piper:left={arms['left']},interface=virtual,stale=0.3"])
+            time.sleep(0.05)
+            assert fws[0].events == []
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    assert code == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["left"]["channel"] == arms["left"] and out["left"]["status"]["arm_status"].startswith("NORMAL")

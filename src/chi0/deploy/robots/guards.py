@@ -66,7 +66,8 @@ class StopGuard:
     def _hook(self, args: Any) -> None:
         name = getattr(args.thread, "name", "?")
         try:
-            self.on_thread_error(f"uncaught {args.exc_type.__name__} in thread {name!r}: {args.exc_value}")
+            if self.installed:  # a guard removed while a later one still chains to it only passes on
+                self.on_thread_error(f"uncaught {args.exc_type.__name__} in thread {name!r}: {args.exc_value}")
         finally:
             (self._old_hook or threading.__excepthook__)(args)
 

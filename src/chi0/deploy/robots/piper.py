@@ -49,6 +49,7 @@ from chi0.deploy.robots.piper_status import (
     sdk_version,
     status_summary,
 )
+from chi0.keys import STATE_KEY
 from chi0.utils import get_logger
 
 __all__ = [
@@ -118,7 +119,7 @@ class PiperFault(RuntimeError):
     """The arm cannot be (or stay) commanded: the message says why, in one line."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class PiperConfig:
     """One Piper arm (or a pair). Defaults suit a 1 Mbit/s SocketCAN adapter per arm at 50 Hz."""
 
@@ -163,6 +164,14 @@ class PiperConfig:
     leader: bool = False
     """Leader (master) arms for teleoperation: never enabled or commanded; their state is the joint and
     gripper commands they broadcast (0x155-0x159), which is what a leader arm puts on its CAN bus."""
+
+    def __post_init__(self) -> None:  # a PiperConfig that exists is a valid one (chi0.utils.config)
+        if not self.arms:
+            raise ValueError("piper: no arms given (expected e.g. piper:left=can_left,right=can_right)")
+        if not 1 <= self.speed_percent <= 100:
+            raise ValueError(f"piper: speed must be a percentage in 1..100, got {self.speed_percent}")
+        if len(self.rest_pose) != 6:
+            raise ValueError(f"piper: rest_pose needs 6 joint angles in rad, got {len(self.rest_pose)}")
 
 
 def _sdk_limits() -> tuple[np.ndarray, np.ndarray]:
@@ -519,9 +528,7 @@ class PiperRobot:
     """One or two Piper arms (plus cameras) as a chi0 `Robot`; use it as a context manager."""
 
     def __init__(self, config: PiperConfig | None = None) -> None:
-        self.config = config or PiperConfig()
-        if not self.config.arms:
-            raise ValueError("piper: no arms given (expected e.g. piper:left=can_left,right=can_right)")
+        self.config = config or PiperConfig()  # validated when built
         self.arms = [PiperArm(name, ch, self.config) for name, ch in self.config.arms.items()]
         self.cameras: dict[str, Any] = {}
         self.task = self.config.task
@@ -628,7 +635,7 @@ class PiperRobot:
         fresh = self._feedback_fresh()
         if fresh or self._last_state is None:
             self._last_state = np.concatenate([arm.state() for arm in self.arms])
-        obs: dict[str, Any] = {"observation.state": self._last_state.copy(), "task": self.task,
+        obs: dict[str, Any] = {STATE_KEY: self._last_state.copy(), "task": self.task,
                                "feedback_stale": not fresh}
         for name, cam in self.cameras.items():
             obs[f"observation.images.{name}"] = cam.read()
@@ -778,9 +785,9 @@ def parse_piper_spec(body: str, **overrides: Any) -> PiperConfig:
             raise ValueError(f"--robot piper: {item!r}: {exc}") from None
     if not arms:
         raise ValueError("--robot piper: name at least one arm, e.g. piper:left=can_left,right=can_right")
-    speed = opts.get("speed_percent", 30)
-    if not 1 <= speed <= 100:
-        raise ValueError(f"--robot piper: speed must be a percentage in 1..100, got {speed}")
     ordered = {k: arms[k] for k in ("left", "right") if k in arms}
     opts.update({k: v for k, v in overrides.items() if v is not None})
-    return PiperConfig(arms=ordered, **opts)
+    try:
+        return PiperConfig(arms=ordered, **opts)
+    except ValueError as exc:  # the config's own check, named as the flag the value came from
+        raise ValueError(f"--robot {exc}") from None

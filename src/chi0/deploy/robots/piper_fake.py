@@ -19,8 +19,8 @@ where a real arm punishes a driver:
 * `0x472` limit queries → `0x473` answers from `limits_ddeg` (0.1°) and `max_speed_rad_s`;
   `0x4AF` firmware query → the `firmware` string.
 * feedback at `rate_hz`: status `0x2A1` (ctrl_mode, arm_status, teach_status, motion_status,
-  err_code), joints `0x2A5-0x2A7` (0.001°), gripper `0x2A8` (µm), drivers `0x261-0x266`
-  (enable, collision, driver error … bits).
+  err_code), joints `0x2A5-0x2A7` (0.001°), gripper `0x2A8` (µm); drivers `0x261-0x266`
+  (enable, collision, driver error … bits) every `low_speed_every`-th cycle.
 
 Faults for tests: `mute()` stops all feedback (a cable pulled), `press_teach()` /
 `press_estop()` are the buttons on the arm, `inject(arm_status=, err_code=, foc_bits=)` sets
@@ -63,7 +63,7 @@ class FakePiperFirmware:
                  initial_joints_mdeg: list[int] | None = None, answer_enable: bool = True,
                  leader: bool = False, max_speed_rad_s: float = 3.0, fall_rad_s: float = 4.0,
                  damped_rad_s: float = 0.6, limits_ddeg: list[tuple[int, int]] | None = None,
-                 firmware: str = "S-V1.7-3") -> None:
+                 firmware: str = "S-V1.7-3", low_speed_every: int = 4) -> None:
         import can
         from piper_sdk import C_PiperParserV2, CanIDPiper, PiperMessage
 
@@ -80,6 +80,9 @@ class FakePiperFirmware:
         self.damped_rad_s = damped_rad_s
         self.limits_ddeg = list(limits_ddeg or _SDK_LIMITS_DDEG)
         self.firmware = firmware
+        self.low_speed_every = max(1, int(low_speed_every))
+        """Driver (0x261-0x266) frames go out every this many feedback cycles: they are the slow ones."""
+        self._cycle = 0
         self.joints = np.asarray(initial_joints_mdeg or [0, 30_000, -30_000, 0, 0, 0], dtype=np.float64)
         self.targets = self.joints.copy()
         self.gripper = 0.0  # µm
@@ -324,7 +327,8 @@ class FakePiperFirmware:
             (ids.ARM_GRIPPER_FEEDBACK.value, p.ConvertToList_32bit(round(self.gripper))
              + p.ConvertToList_16bit(0) + p.ConvertToList_8bit(0x40 if self.enabled else 0, False) + [0]),
         ]
-        for m in range(6):
+        self._cycle += 1
+        for m in range(6 if self._cycle % self.low_speed_every == 1 or self.low_speed_every == 1 else 0):
             cid = getattr(ids, f"ARM_INFO_LOW_SPD_FEEDBACK_{m + 1}").value
             frames.append((cid, p.ConvertToList_16bit(240, False) + p.ConvertToList_16bit(30)
                            + p.ConvertToList_8bit(30) + p.ConvertToList_8bit(foc[m], False) + [0, 0]))
