@@ -54,6 +54,24 @@ def axis_angle_mat(v: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(th) * kx + (1 - np.cos(th)) * kx @ kx
 
 
+MIRROR_X = np.diag([-1.0, 1.0, 1.0])
+"""The reflection through the plane x = 0 between the two arms (world frame): chi0's mirror."""
+GRIPPER_LATERAL_FLIP = np.diag([1.0, -1.0, 1.0])
+"""Reverses the gripper frame's local y, the axis normal to the arm's plane of symmetry (the plane of
+chi0.sim.mirror's probe points): a reflected gripper frame has it reversed, so it stays right-handed."""
+
+
+def mirror_rot(rot: np.ndarray) -> np.ndarray:
+    """The mirror image through x = 0 of a gripper orientation (3×3): `MIRROR_X · rot · GRIPPER_LATERAL_FLIP`.
+
+    It is the rotation-space form of the joint sign map of chi0.sim.mirror: if one arm's joints `q` put
+    its gripper at `rot`, the other arm's joints `signs · q` put its gripper at `mirror_rot(rot)`
+    (tests/sim/test_mirrored_expert.py checks this on the MuJoCo model). Because damped-least-squares IK,
+    the reference stepping and the integral sag terms all commute with the reflection, an expert whose
+    orientation targets are the mirror images of the original's moves the joints the mirror way."""
+    return MIRROR_X @ rot @ GRIPPER_LATERAL_FLIP
+
+
 def yaw_of(mat: np.ndarray) -> float:
     return float(np.arctan2(mat[1, 0], mat[0, 0]))
 
@@ -170,6 +188,15 @@ class Expert(abc.ABC):
             self._stage_steps += 1
         else:
             self.stage, self._stage_steps = st, 0
+
+    def task_rot(self, rot: np.ndarray) -> np.ndarray:
+        """A fixed orientation target written for the ORIGINAL task, as this task needs it: `rot` itself in
+        the original, its mirror image (`mirror_rot`) in the mirrored task. Every target a family fixes
+        (rather than derives from the scene, which mirrors by itself) goes through here, so the mirrored
+        task's expert is the geometric mirror of the original's (what mirror augmentation of the original
+        demonstrations shows), not merely another solution: a policy pretrained on the mirrored task and
+        trained on mirrored demonstrations then learns one hand pose per prompt (issue 25 §5)."""
+        return mirror_rot(rot) if self.spec.mirrored else rot
 
     def facts(self) -> Facts:
         f = self.env.facts

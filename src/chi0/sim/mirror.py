@@ -16,6 +16,10 @@ that reproduces it.
 
 The reference release mirrors by swapping the arm blocks only (no signs); chi0 applies the
 signs, and the test suite checks that only the signed mirror replays to success.
+
+The same reflection in rotation space, `mirror_rot` (chi0.sim.expert, re-exported here), turns the
+scripted experts' fixed orientation targets into the mirrored task's, so a `_mirrored` task's expert
+does what the mirror of the original's demonstration shows (tests/sim/test_mirrored_expert.py).
 """
 
 from __future__ import annotations
@@ -28,13 +32,17 @@ import numpy as np
 
 from chi0.data.augment import mirror_arms
 from chi0.keys import ACTION_KEY, ENV_KEY, STATE_KEY
+from chi0.sim.expert import MIRROR_X, mirror_rot
 from chi0.sim.model import START_ARM_QPOS, arm_index, load_model
 from chi0.sim.tasks import get_family, mirrored_task
 
-__all__ = ["aloha_mirror_sign_map", "mirror_episode", "mirror_physics_state", "mirror_sim_info", "mirrored_task"]
+__all__ = ["aloha_mirror_sign_map", "mirror_episode", "mirror_physics_state", "mirror_rot", "mirror_sim_info",
+           "mirrored_task"]
 
-_PROBE_LOCAL = np.array([[0.0, 0.0, 0.0], [0.13, 0.0, 0.0], [0.1, 0.0, 0.05]])  # in the arm's symmetry plane
-_REFLECT = np.diag([-1.0, 1.0, 1.0])
+# Points of the gripper frame in the arm's plane of symmetry (local x-z; chi0.sim.expert.GRIPPER_LATERAL_FLIP
+# reverses the normal to it), and the reflection through x = 0 that the expert's `mirror_rot` shares.
+_PROBE_LOCAL = np.array([[0.0, 0.0, 0.0], [0.13, 0.0, 0.0], [0.1, 0.0, 0.05]])
+_REFLECT = MIRROR_X
 
 
 def _probe_points(model: mujoco.MjModel, data: mujoco.MjData, side: str, q: np.ndarray) -> np.ndarray:
@@ -77,14 +85,23 @@ def mirror_physics_state(state: dict[str, Any], task: str, signs: np.ndarray | N
     the objects' part mirrors as the task's family says (free-joint poses, towel vertex slides)."""
     objects = get_family(task).mirror
     s = aloha_mirror_sign_map() if signs is None else np.asarray(signs, dtype=np.float64)
-    arm_s = np.r_[s[:6], 1.0, 1.0]  # 6 joints, then the two finger slides (unchanged)
     qpos = np.asarray(state["qpos"], dtype=np.float64)
     qvel = np.asarray(state["qvel"], dtype=np.float64)
     ctrl = np.asarray(state["ctrl"], dtype=np.float64)
-    out_q = np.r_[qpos[8:16] * arm_s, qpos[:8] * arm_s, objects.object_qpos(qpos[16:])]
-    out_v = np.r_[qvel[8:16] * arm_s, qvel[:8] * arm_s, objects.object_qvel(qvel[16:])]
-    out_c = np.r_[ctrl[8:16] * arm_s, ctrl[:8] * arm_s]
+    out_q = np.r_[_mirror_arm(qpos[8:16], s), _mirror_arm(qpos[:8], s), objects.object_qpos(qpos[16:])]
+    out_v = np.r_[_mirror_arm(qvel[8:16], s), _mirror_arm(qvel[:8], s), objects.object_qvel(qvel[16:])]
+    out_c = np.r_[_mirror_arm(ctrl[8:16], s), _mirror_arm(ctrl[:8], s)]
     return {"qpos": out_q, "qvel": out_v, "ctrl": out_c}
+
+
+def _mirror_arm(block: np.ndarray, signs: np.ndarray) -> np.ndarray:
+    """One arm's 8 physics values (6 joints, then the left and right finger slides) as the other arm's.
+
+    The fingers slide along the gripper's local y, which the reflection reverses: the left finger's
+    image is the other arm's right finger, at the negated slide, so (f_left, f_right) -> (-f_right,
+    -f_left). A symmetric opening (f_right = -f_left) is unchanged; a grip around an off-centre object
+    would otherwise come out mirrored by up to the finger travel."""
+    return np.r_[block[:6] * signs[:6], -block[7], -block[6]]
 
 
 def mirror_episode(episode: dict[str, Any], task: str, signs: np.ndarray | None = None) -> dict[str, Any]:

@@ -221,7 +221,7 @@ class HandoverBinExpert(TransferCubeExpert):
         low = self._bin_centre() + np.array([s * dx, dy, BIN_DROP_Z])
         # Roll the hand so the fingers close horizontally: opened, they let the cube fall straight
         # down instead of leaving it lying on the lower finger.
-        level = rot_z(0.0 if s > 0 else np.pi)
+        level = self.task_rot(rot_z(0.0))
         rolled = float(np.linalg.norm(rot_error(level, tcp_rot))) < 0.15
         over = rolled and float(np.linalg.norm((cube - above)[:2])) < 0.015
         if self.phase == "release_in_bin" or (self.phase == "lower" and abs(cube[2] - low[2]) < 0.008):

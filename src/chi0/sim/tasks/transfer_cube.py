@@ -90,12 +90,16 @@ class TransferCubeExpert(Expert):
                 r: ArmPlan(self.ctl[r].ref_pos.copy(), self.receiver_rot(), CLOSED)}
 
     def picker_rot(self) -> np.ndarray:
-        """The picker's hand-over pose: heading toward the receiver, pitched down."""
-        return rot_z(np.pi if self.spec.x_sign > 0 else 0.0) @ rot_y(PICK_PITCH)
+        """The picker's hand-over pose: heading toward the receiver, pitched down (the original task's;
+        the mirrored task's is its mirror image)."""
+        return self.task_rot(rot_z(np.pi) @ rot_y(PICK_PITCH))
 
     def receiver_rot(self) -> np.ndarray:
-        """The receiver's: heading toward the picker, fingers closing vertically."""
-        return rot_z(0.0 if self.spec.x_sign > 0 else np.pi) @ rot_x(np.pi / 2)
+        """The receiver's: heading toward the picker, fingers closing vertically (the mirrored task's is its
+        mirror image; until issue 25 §5 it was this pose turned half a turn about the vertical, which
+        reaches the same grasp with the wrist rotated the other way: +1.6 rad where the mirror of the
+        original demonstrations turns it to −1.6)."""
+        return self.task_rot(rot_z(0.0) @ rot_x(np.pi / 2))
 
     def _set_stage(self, st: int) -> None:
         super()._set_stage(self.stage_offset() + st)
