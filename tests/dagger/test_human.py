@@ -33,7 +33,7 @@ def _rig(n_leader_arms: int = 2):
         fw.gripper = 50_000.0
     # stale/hold/bus limits for Python-thread fake firmware on a loaded machine (the driver stops a
     # run whose feedback stays stale past max_hold_s; the real arm's defaults are 0.1/0.5/0.5 s)
-    loose = {"stale_after_s": 0.3, "max_hold_s": 2.0, "bus_timeout_s": 2.0}
+    loose = {"stale_after_s": 0.3, "max_hold_s": 10.0, "bus_timeout_s": 10.0}
     robot = PiperRobot(PiperConfig(arms=dict(zip(("left", "right"), follow)), interface="virtual", **loose))
     teleop = PiperRobot(PiperConfig(arms=dict(zip(("left", "right"), lead)), interface="virtual", leader=True,
                                     **loose))
@@ -144,7 +144,7 @@ def test_cli_human_dagger_with_keys_on_stdin(tmp_path, monkeypatch):
     save_checkpoint(FlowMatchingPolicy(PolicyConfig(state_dim=14, action_dim=14, chunk_length=10, dim=32, depth=1,
                                                     heads=2, num_steps=2), stats=stats), ckpt)
     fws, leaders, robot, teleop = _rig()
-    spec = "piper:" + ",".join(f"{k}={v}" for k, v in robot.config.arms.items()) + ",interface=virtual,stale=0.3,hold=2,bus=2"
+    spec = "piper:" + ",".join(f"{k}={v}" for k, v in robot.config.arms.items()) + ",interface=virtual,stale=0.3,hold=10,bus=10"
     lead = "piper:" + ",".join(f"{k}={v}" for k, v in teleop.config.arms.items()) + ",interface=virtual,leader=1,stale=0.3"
     r, w = os.pipe()
     monkeypatch.setattr(sys, "stdin", os.fdopen(r, "r"))

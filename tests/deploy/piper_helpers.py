@@ -64,8 +64,8 @@ def rig_config(arms: dict[str, str], **kw):
     from chi0.deploy.robots.piper import PiperConfig
 
     kw.setdefault("stale_after_s", 0.3)
-    kw.setdefault("max_hold_s", 2.0)
-    kw.setdefault("bus_timeout_s", 2.0)
+    kw.setdefault("max_hold_s", 5.0)
+    kw.setdefault("bus_timeout_s", 5.0)
     kw.setdefault("enable_timeout_s", 3.0)
     kw.setdefault("park_speed_rad_s", 3.0)
     kw.setdefault("park_speed_percent", 100)

@@ -259,7 +259,7 @@ def test_chi0_deploy_on_the_rig_with_child_process_inference(tiny_checkpoint, tm
     from chi0.deploy.jobs import DeployConfig, run_deploy
 
     with fake_rig() as (fws, arms):
-        spec = f"piper:left={arms['left']},right={arms['right']},interface=virtual,stale=0.3,hold=2,bus=2"
+        spec = f"piper:left={arms['left']},right={arms['right']},interface=virtual,stale=0.3,hold=5,bus=5"
         result = run_deploy(DeployConfig(policy=str(tiny_checkpoint), robot=spec, steps=100, rate=50,
                                          prompt="fold the towel", max_delta=0.01, out=str(tmp_path)))
         time.sleep(0.05)

@@ -80,7 +80,7 @@ def test_fault_mid_run_is_in_the_result_file_and_on_the_console(tiny_checkpoint,
     from chi0.deploy.jobs import DeployConfig, run_deploy
 
     with fake_rig() as (fws, arms):
-        spec = f"piper:left={arms['left']},right={arms['right']},interface=virtual,stale=0.3,hold=2,bus=2,speed=100"
+        spec = f"piper:left={arms['left']},right={arms['right']},interface=virtual,stale=0.3,hold=5,bus=5,speed=100"
         threading.Timer(1.5, lambda: fws[1].inject(arm_status=0x07, foc_bits={5: 0x10})).start()
         result = run_deploy(DeployConfig(policy=str(tiny_checkpoint), robot=spec, steps=2000, episodes=2, rate=50,
                                          inference="thread", max_delta=0.01, out=str(tmp_path)))

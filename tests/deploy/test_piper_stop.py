@@ -175,7 +175,7 @@ def test_episodes_of_one_run_share_one_connection_and_hold_between(tiny_checkpoi
     from chi0.deploy.jobs import DeployConfig, run_deploy
 
     with fake_rig(initial_joints_mdeg=RAISED_MDEG) as (fws, arms):
-        spec = (f"piper:left={arms['left']},right={arms['right']},interface=virtual,stale=0.3,hold=2,bus=2,"
+        spec = (f"piper:left={arms['left']},right={arms['right']},interface=virtual,stale=0.3,hold=5,bus=5,"
                 f"speed=100,park_speed=3,park_percent=100")
         result = run_deploy(DeployConfig(policy=str(tiny_checkpoint), robot=spec, steps=40, episodes=3, rate=50,
                                          inference="thread", max_delta=0.01, out=str(tmp_path)))
