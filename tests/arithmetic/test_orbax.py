@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -18,7 +19,7 @@ ocp = pytest.importorskip("orbax.checkpoint", reason="the optional extra chi0[ja
 import jax.numpy as jnp  # noqa: E402
 import ml_dtypes  # noqa: E402
 
-from chi0.arithmetic import MergeConfig, run_merge  # noqa: E402
+from chi0.arithmetic import MergeConfig, merge_checkpoints, run_merge  # noqa: E402
 from chi0.arithmetic.jax_loss import build_orbax_problem, hook_keypath  # noqa: E402
 from chi0.arithmetic.orbax_io import (  # noqa: E402
     merge_orbax_checkpoints,
@@ -65,11 +66,15 @@ def norm_stats(seed: int) -> dict:
                     "q99": [2.0 + seed] * A}}}
 
 
-def write_step(root: Path, tree: dict, stats: dict | None, *, train_state: bool = True) -> Path:
-    """An openpi step folder as openpi's save_state writes it: params/ and train_state/ by orbax, assets/ JSON."""
+def write_step(root: Path, tree: dict, stats: dict | None, *, train_state: bool = True,
+               chunk_bytes: int | None = None) -> Path:
+    """An openpi step folder as openpi's save_state writes it: params/ and train_state/ by orbax, assets/ JSON.
+    `chunk_bytes`: store arrays in chunks of about that size (as a sharded training run's shards are)."""
     root.mkdir(parents=True)
+    params = jax.tree.map(jnp.asarray, tree)
+    save_args = jax.tree.map(lambda _: ocp.SaveArgs(chunk_byte_size=chunk_bytes), params)
     with ocp.PyTreeCheckpointer() as ckptr:
-        ckptr.save(root / "params", jax.tree.map(jnp.asarray, tree))
+        ckptr.save(root / "params", args=ocp.args.PyTreeSave(params, save_args=save_args))
         if train_state:
             ckptr.save(root / "train_state", {"step": jnp.asarray(7), "opt_state": {"mu": jnp.ones((S, A))}})
     if stats is not None:
@@ -162,13 +167,21 @@ def test_merge_restores_in_orbax_with_float64_values_dtypes_and_mixed_stats(step
 
 def test_streaming_equals_naive_and_one_hot_reproduces_a_candidate(steps, trees, tmp_path):
     weights = [1.0, 2.0, 4.0]
-    merge_orbax_checkpoints(steps, weights, tmp_path / "stream", chunk_bytes=256, workers=2)  # many small chunks
-    merge_orbax_naive(steps, weights, tmp_path / "naive")
-    a, b = restore(tmp_path / "stream" / "params"), restore(tmp_path / "naive" / "params")
-    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
-        assert x.dtype == y.dtype
-        np.testing.assert_array_equal(x, y)
-    merge_orbax_checkpoints(steps, [0.0, 1.0, 0.0], tmp_path / "one_hot")
+    chunked = [write_step(tmp_path / f"chunked_{i}", t, norm_stats(i), chunk_bytes=128) for i, t in enumerate(trees)]
+    from chi0.arithmetic.orbax_io import _input_chunks
+
+    ck = open_orbax(chunked[0])
+    assert all(_input_chunks(ck)[leaf.key] != leaf.shape for leaf in ck.leaves if leaf.nbytes > 128)
+    for cands, name in ((steps, "whole"), (chunked, "chunked")):  # one chunk per array, and many per array
+        merge_orbax_checkpoints(cands, weights, tmp_path / f"stream_{name}", chunk_bytes=256, workers=2)
+        merge_orbax_naive(cands, weights, tmp_path / f"naive_{name}")
+        a, b = restore(tmp_path / f"stream_{name}" / "params"), restore(tmp_path / f"naive_{name}" / "params")
+        for x, y, z in zip(jax.tree.leaves(a), jax.tree.leaves(b), jax.tree.leaves(reference(trees, weights))):
+            assert x.dtype == y.dtype == z.dtype
+            np.testing.assert_array_equal(x, y)
+            np.testing.assert_array_equal(x, z)
+    result = merge_checkpoints(steps, [0.0, 1.0, 0.0], tmp_path / "one_hot")  # the generic API recognises them
+    assert result.format == "openpi" and result.out == tmp_path / "one_hot"
     for x, y in zip(jax.tree.leaves(restore(tmp_path / "one_hot" / "params")), jax.tree.leaves(trees[1])):
         np.testing.assert_array_equal(x, y)
     assert json.loads((tmp_path / "one_hot/assets/aloha/norm_stats.json").read_text()) == norm_stats(1)
@@ -204,7 +217,7 @@ def test_gradient_descent_with_a_float_hook_is_a_clear_error(steps, val, tmp_pat
                       num_batches=1, gd_iterations=2)
     with pytest.raises(ValueError, match="JAX scalar"):
         run_merge(steps, tmp_path / "m", cfg, val=val)
-    cfg.strategies = ["greedy"]
+    cfg = dataclasses.replace(cfg, strategies=["greedy"])
     run_merge(steps, tmp_path / "m", cfg, val=val)  # a float is enough where no gradient is needed
 
 
@@ -259,7 +272,7 @@ def _big_steps(tmp_path: Path, n: int = 2) -> list[Path]:
         tree = {"params": {"PaliGemma": {"llm": {"layers": {"mlp": {"linear": rng.standard_normal(
             (2, 1024, 1024)).astype(BF16)}}}}, "action_in_proj": {"kernel": rng.standard_normal((1024, 1024)).astype(
                 np.float32)}}}
-        steps.append(write_step(tmp_path / f"big_{i}", tree, norm_stats(i), train_state=False))
+        steps.append(write_step(tmp_path / f"big_{i}", tree, norm_stats(i), train_state=False, chunk_bytes=64 << 10))
     return steps
 
 

@@ -54,6 +54,8 @@ MERGE_RESULT_FILE = "merge_result.json"
 # Target bytes of one output chunk: the unit of work (read n boxes, mix, write one chunk). Large enough that
 # tensorstore's per-chunk cost is small next to the copying, small enough that a few per worker stay cheap.
 DEFAULT_CHUNK_BYTES = 16 << 20
+WHOLE_ARRAY_BYTES = 64 << 20  # an array stored as one chunk up to this size is merged (and written) in one piece
+MAX_CACHE_BYTES = 4 << 30  # decoded input chunks kept for the output chunks inside them
 INSTALL_HINT = "pip install 'chi0[jax]' (jax[cpu] and orbax-checkpoint)"
 
 
@@ -389,14 +391,46 @@ def _streaming_handler(workers: int, abort: _Abort, on_bytes: Callable[[int], No
     return StreamingHandler()
 
 
-def _read_context(ckpts: Sequence[OrbaxCheckpoint]) -> Any:
-    """A tensorstore context whose cache holds each candidate's decoded input chunk while the output chunks
-    inside it are computed (an input chunk larger than an output chunk is then decoded once, not per box)."""
+def _input_chunks(ck: OrbaxCheckpoint) -> dict[str, tuple[int, ...]]:
+    """Each array's stored chunk shape (zarr metadata only: nothing is decoded)."""
     import tensorstore as ts  # optional extra chi0[jax]
 
-    largest = max(leaf.nbytes for leaf in ckpts[0].leaves)  # an upper bound of the largest input chunk
-    limit = max(64 << 20, int(largest * len(ckpts) * 1.25))
-    return ts.Context({"cache_pool": {"total_bytes_limit": int(limit)}, "data_copy_concurrency": {"limit": 4}})
+    out = {}
+    for leaf in ck.leaves:
+        try:
+            t = ts.open(ck.spec(leaf), open=True, read=True).result()
+        except Exception as exc:
+            raise ValueError(f"{ck.params_dir}: array {leaf.key!r} cannot be read ({exc})") from None
+        out[leaf.key] = tuple(t.chunk_layout.read_chunk.shape or leaf.shape)
+    return out
+
+
+def _plan_chunks(ck: OrbaxCheckpoint, n: int, chunk_bytes: int, workers: int) -> tuple[dict[str, int], int]:
+    """(output chunk bytes per array, read cache bytes).
+
+    An array stored as one chunk of at most `WHOLE_ARRAY_BYTES` (what orbax writes from one device) is
+    written as one chunk too: each candidate's chunk is decoded once and the output keeps the input's layout.
+    Larger or sharded arrays get output chunks of `chunk_bytes`, read through a cache that holds the decoded
+    input chunks of every candidate for each worker (capped at `MAX_CACHE_BYTES`: beyond it an input chunk
+    is decoded again per output chunk, slower but within memory)."""
+    chunks = _input_chunks(ck)
+    out, cached = {}, 0
+    for leaf in ck.leaves:
+        whole = chunks[leaf.key] == leaf.shape
+        if whole and leaf.nbytes <= max(chunk_bytes, WHOLE_ARRAY_BYTES):
+            out[leaf.key] = max(leaf.nbytes, 1)
+        else:
+            out[leaf.key] = int(chunk_bytes)
+            chunk = int(np.prod(chunks[leaf.key], dtype=np.int64)) * leaf.dtype.itemsize
+            cached = max(cached, chunk)
+    cache = min(MAX_CACHE_BYTES, max(16 << 20, cached * n * (workers + 1)))
+    return out, cache
+
+
+def _read_context(cache_bytes: int) -> Any:
+    import tensorstore as ts  # optional extra chi0[jax]
+
+    return ts.Context({"cache_pool": {"total_bytes_limit": int(cache_bytes)}, "data_copy_concurrency": {"limit": 4}})
 
 
 @dataclass
@@ -441,8 +475,9 @@ def write_orbax_merged(candidates: Sequence[str | os.PathLike[str] | OrbaxCheckp
     import jax  # optional extra chi0[jax]: tree utilities for orbax's save arguments
 
     workers = max(1, workers if workers is not None else (os.cpu_count() or 1))
-    context = _read_context(ckpts)
     ref = ckpts[0]
+    out_chunk_bytes, cache_bytes = _plan_chunks(ref, len(ckpts), chunk_bytes, workers)
+    context = _read_context(cache_bytes)
     counts = {"mixed": 0, "copied": 0}
 
     def lazy(leaf: LeafInfo) -> LazyMix:
@@ -477,7 +512,7 @@ def write_orbax_merged(candidates: Sequence[str | os.PathLike[str] | OrbaxCheckp
 
         handler = _streaming_handler(workers, abort, on_bytes)
         registry = ocp.type_handlers.create_type_handler_registry((LazyMix, handler))  # every leaf is a LazyMix
-        save_args = jax.tree.map(lambda _: ocp.SaveArgs(chunk_byte_size=int(chunk_bytes)), item,
+        save_args = jax.tree.map(lambda x: ocp.SaveArgs(chunk_byte_size=out_chunk_bytes[x.leaf.key]), item,
                                  is_leaf=lambda x: isinstance(x, LazyMix))
         checkpointer = ocp.Checkpointer(ocp.PyTreeCheckpointHandler(type_handler_registry=registry))
         try:
