@@ -3,13 +3,17 @@
 1. `integrate` µs per 50×14 chunk for every buffer (steady state: 8 actions popped between chunks),
    against Algorithm 1 written with plain Python lists (`smoothing_reference`) — target ≥ 10×.
 2. Control-loop period jitter p50/p99/max at 100 Hz while a flow-matching policy infers
-   concurrently — in process (a thread), in a child process (`chi0 deploy`'s default) and through a
-   `chi0 serve` subprocess — against the same loop with no inference, without and with another
-   process keeping one core busy (`--load`) — target p99 ≤ 1 ms without real-time priority.
+   concurrently in a child process (`chi0 deploy`'s default) against the bare loop (the same loop
+   with no inference), rounds interleaved and pooled (`--rounds`, default 5), without and with
+   another process keeping one core busy (`--load`). The figure is what inference *adds*:
+   `added_p99_ms` = p99(child process) − p99(bare loop) with the busy core — target ≤ 0.5 ms. (An
+   absolute p99 ≤ 1 ms cannot be shown on a shared VM: there the bare loop alone misses it.)
+   `--modes all` adds in process (a thread) and a `chi0 serve` subprocess, as before.
 3. Server round trip for the reference observation (14-d state + three 224×224 images) against a
    bare websocket echo server replying with bytes of the same size, rounds interleaved — target ≤ 1.2×.
 
-Usage: .venv/bin/python benchmarks/bench_deploy.py [--quick] [--load both|on|off] [--realtime] [--only-jitter]
+Usage: .venv/bin/python benchmarks/bench_deploy.py [--quick] [--load both|on|off] [--rounds 5] [--modes all]
+                                                   [--realtime] [--only-jitter]
        .venv/bin/python benchmarks/bench_deploy.py --only-roundtrip [--rounds-roundtrip 7]
 """
 
@@ -125,7 +129,12 @@ class _BusyCore:
         self.proc.wait()
 
 
-def bench_jitter(policy, ckpt: Path, ticks: int, load: str, realtime: bool, rounds: int = 1) -> dict:
+ADDED_P99_TARGET_MS = 0.5
+RATIO_MODES = ("no_inference", "child_process")
+
+
+def bench_jitter(policy, ckpt: Path, ticks: int, load: str, realtime: bool, rounds: int = 1,
+                 modes_wanted: tuple[str, ...] | None = RATIO_MODES) -> dict:
     """p50/p99/max period jitter at 100 Hz: no inference (baseline), in-process thread, child process
     (`chi0 deploy`'s default) and a `chi0 serve` subprocess, without and/or with a busy core.
 
@@ -150,14 +159,16 @@ def bench_jitter(policy, ckpt: Path, ticks: int, load: str, realtime: bool, roun
         def predict_chunk(self, *a, **k):
             raise ConnectionError("idle")
 
+    every = modes_wanted is None
     child = ProcessPolicy(ProcessPolicyConfig(checkpoint=str(ckpt)))  # the default: SCHED_IDLE child
-    child_batch = ProcessPolicy(ProcessPolicyConfig(checkpoint=str(ckpt), sched="batch"))
-    proc, port = _serve_subprocess(ckpt)
-    client = WebsocketPolicy(f"ws://127.0.0.1:{port}")
-    modes = [("no_inference", Idle(), None), ("inprocess", policy, None), ("child_process", child, None),
-             ("child_process_batch", child_batch, None), ("serve", client, None)]
+    child_batch = ProcessPolicy(ProcessPolicyConfig(checkpoint=str(ckpt), sched="batch")) if every else None
+    proc, port = _serve_subprocess(ckpt) if every else (None, None)
+    client = WebsocketPolicy(f"ws://127.0.0.1:{port}") if every else None
+    modes = [("no_inference", Idle(), None), ("child_process", child, None)]
+    if every:
+        modes += [("inprocess", policy, None), ("child_process_batch", child_batch, None), ("serve", client, None)]
     if realtime:
-        modes += [("inprocess_realtime", policy, 10), ("serve_realtime", client, 10)]
+        modes += [("inprocess_realtime", policy, 10)] + ([("serve_realtime", client, 10)] if every else [])
     out: dict = {"jitter_rounds": rounds, "jitter_ticks_per_round": ticks}
     try:
         for loaded in {"both": (False, True), "on": (True,), "off": (False,)}[load]:
@@ -178,12 +189,21 @@ def bench_jitter(policy, ckpt: Path, ticks: int, load: str, realtime: bool, roun
                     "jitter_p50_ms": float(np.percentile(jit, 50)), "jitter_p99_ms": float(np.percentile(jit, 99)),
                     "jitter_max_ms": float(jit.max()), "rate_hz": float(1.0 / dt.mean()),
                     "jitter_p99_ms_per_round": per_round, **extra[name]}
+            bare, inferring = out[f"jitter_no_inference{suffix}"], out[f"jitter_child_process{suffix}"]
+            key = "added_p99_ms" if loaded else "added_p99_ms_no_load"
+            out[key] = inferring["jitter_p99_ms"] - bare["jitter_p99_ms"]
+            out[f"{key}_per_round"] = [round(c - b, 4) for c, b in zip(inferring["jitter_p99_ms_per_round"],
+                                                                       bare["jitter_p99_ms_per_round"])]
+        if "added_p99_ms" in out:
+            out["added_p99_target_ms"] = ADDED_P99_TARGET_MS
+            out["added_p99_met"] = out["added_p99_ms"] <= ADDED_P99_TARGET_MS
     finally:
-        client.close()
-        child.close()
-        child_batch.close()
-        proc.terminate()
-        proc.wait(10)
+        for c in (client, child, child_batch):
+            if c is not None:
+                c.close()
+        if proc is not None:
+            proc.terminate()
+            proc.wait(10)
     return out
 
 
@@ -280,7 +300,10 @@ def main() -> None:
     ap.add_argument("--realtime", action="store_true", help="also run in-process and serve at SCHED_FIFO 10")
     ap.add_argument("--only-jitter", action="store_true", help="skip the integrate and round-trip figures")
     ap.add_argument("--only-roundtrip", action="store_true", help="only the server round-trip figures")
-    ap.add_argument("--rounds", type=int, default=1, help="jitter: interleaved rounds per mode, periods pooled")
+    ap.add_argument("--rounds", type=int, default=5, help="jitter: interleaved rounds per mode, periods pooled (≥ 5)")
+    ap.add_argument("--modes", choices=("ratio", "all"), default="ratio",
+                    help="jitter: ratio = bare loop and child process (added_p99_ms); all = also in process, "
+                         "SCHED_BATCH child and chi0 serve")
     ap.add_argument("--rounds-roundtrip", type=int, default=7,
                     help="round trip: interleaved rounds of server and echo; the ratio is the median of theirs")
     args = ap.parse_args()
@@ -294,7 +317,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         policy = tiny_policy(Path(tmp) / "ckpt")
         figures.update(bench_jitter(policy, Path(tmp) / "ckpt", 200 if args.quick else 1000, args.load,
-                                    args.realtime, args.rounds))
+                                    args.realtime, args.rounds, RATIO_MODES if args.modes == "ratio" else None))
     if not args.only_jitter:
         figures.update(bench_roundtrip(20 if args.quick else 200, 3 if args.quick else args.rounds_roundtrip))
     print(json.dumps(figures))
