@@ -337,7 +337,9 @@ class AlohaSimEnv(gym.Env):
         # reading, which post-hoc labelling cleans with hindsight (no lag)
         return {"is_success": bool(self._done_success), "score": t.score, "stage": t.stage,
                 "stage_raw": t.raw_stage, "stage_progress": float(t.stage_progress), "milestones": list(t.reached),
-                "retries": t.retries, "step": self.step_count, "drops": list(t.drops)}
+                "retries": t.retries, "step": self.step_count, "drops": list(t.drops),
+                # why the episode can no longer succeed (the family's hook), or None: early ends read it
+                "hopeless": self.family.hopeless_reason(self)}
 
     def render_camera(self, camera: str, size: tuple[int, int] | None = None) -> np.ndarray:
         h, w = size or self.image_size

@@ -18,10 +18,29 @@ import numpy as np
 
 from chi0.data.augment import mirror_poses
 from chi0.sim.scoring import Rubric
-from chi0.sim.spec import TaskSpec
+from chi0.sim.spec import TABLE_Z, TaskSpec
 
 FailureState = Callable[[Any, np.random.Generator], None]
 """(env freshly reset to a sampled initial state, its seeded generator) -> None: put it in the failure."""
+
+Hopeless = Callable[[Any], str | None]
+"""env after a step (or reset) -> why its trial can no longer succeed ("object_off_table", ...), or None.
+
+Read by the env into every step's `info["hopeless"]`; the deploy episode loop ends a trial on it when
+early ends are on (chi0.deploy.episode, docs/eval.md "Early ends"). It must only name states no policy
+can recover from: a trial it ends is scored as the failure it already was."""
+
+OFF_TABLE_DEPTH = 0.1
+"""m: an object whose centre is this far below the table top has fallen past the table's edge. The
+scenes have no floor (gym-aloha's table is the only surface), so such an object falls for good."""
+
+
+def objects_off_table(env: Any) -> str | None:
+    """Rigid families: every object is needed for success, so one that fell off the table ends it."""
+    for ob in env.objects.values():
+        if env.data.xpos[ob.body][2] < TABLE_Z - OFF_TABLE_DEPTH:
+            return "object_off_table"
+    return None
 
 
 @dataclass(frozen=True)
@@ -69,6 +88,7 @@ class TaskFamily:
     mirror: MirrorMap
     stages: tuple[str, ...]  # the stage names, stage index order (ground truth for Stage Advantage)
     rubric: Rubric  # milestone conditions, stage detector, goal and prerequisites
+    hopeless: Hopeless | None = None  # why a trial can no longer succeed (None: never says so)
 
     def __post_init__(self) -> None:
         for spec in self.specs:
@@ -96,6 +116,10 @@ class TaskFamily:
         """The task whose episodes are the mirror images of `task`'s."""
         spec = self.spec(task)
         return next(s.name for s in self.specs if s.mirrored != spec.mirrored)
+
+    def hopeless_reason(self, env: Any) -> str | None:
+        """Why `env`'s episode can no longer succeed, or None (always None without a `hopeless` hook)."""
+        return None if self.hopeless is None else self.hopeless(env)
 
     def apply_failure_state(self, env: Any, name: str, rng: np.random.Generator) -> None:
         """Put `env` (freshly reset to a sampled initial state) into failure state `name`."""

@@ -14,7 +14,7 @@ import numpy as np
 
 from chi0.sim.expert import CLOSED, OPEN, ArmPlan, rot_z
 from chi0.sim.failures import open_gripper, place, ring, run_expert_until
-from chi0.sim.family import RIGID_MIRROR, TaskFamily, rigid_state_names
+from chi0.sim.family import RIGID_MIRROR, TaskFamily, objects_off_table, rigid_state_names
 from chi0.sim.ik import rot_error
 from chi0.sim.model import ArmIndex, ObjectIndex, load_model, normalize_gripper
 from chi0.sim.scoring import Facts, Rubric, SceneReader
@@ -285,4 +285,5 @@ FAILURE_STATES = {"cube_dropped": _bin_cube_dropped, "missed_grasp": missed_gras
 FAMILY = TaskFamily(
     name="handover_bin", specs=SPECS, env_class=HandoverBinEnv, expert=HandoverBinExpert,
     failure_states=FAILURE_STATES, state_names=rigid_state_names(BIN_CUBES), mirror=RIGID_MIRROR,
-    stages=tuple(f"{what} cube {k}" for k in (1, 2, 3) for what in ("pick and hand over", "bin")), rubric=RUBRIC)
+    stages=tuple(f"{what} cube {k}" for k in (1, 2, 3) for what in ("pick and hand over", "bin")), rubric=RUBRIC,
+    hopeless=objects_off_table)

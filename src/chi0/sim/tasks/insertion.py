@@ -14,7 +14,7 @@ import numpy as np
 from chi0.sim.env import AlohaSimEnv
 from chi0.sim.expert import CLOSED, LOW_PITCH, ArmPlan, Expert, nearest_angle, rot_z, yaw_of
 from chi0.sim.failures import open_gripper, place, ring, run_expert_until
-from chi0.sim.family import RIGID_MIRROR, TaskFamily, rigid_state_names
+from chi0.sim.family import RIGID_MIRROR, TaskFamily, objects_off_table, rigid_state_names
 from chi0.sim.model import ArmIndex, ObjectIndex
 from chi0.sim.scoring import Facts, Rubric, SceneReader
 from chi0.sim.spec import TaskSpec, task_pair
@@ -255,4 +255,5 @@ FAILURE_STATES = {"peg_dropped": _obj_dropped("peg"), "socket_dropped": _obj_dro
 FAMILY = TaskFamily(
     name="insertion", specs=SPECS, env_class=InsertionEnv, expert=InsertionExpert,
     failure_states=FAILURE_STATES, state_names=rigid_state_names(SPECS[0].objects), mirror=RIGID_MIRROR,
-    stages=("grasp", "lift and align", "insert"), rubric=RUBRIC)
+    stages=("grasp", "lift and align", "insert"), rubric=RUBRIC,
+    hopeless=objects_off_table)

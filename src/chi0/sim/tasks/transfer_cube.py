@@ -11,7 +11,7 @@ import numpy as np
 from chi0.sim.env import AlohaSimEnv
 from chi0.sim.expert import CLOSED, OPEN, PICK_PITCH, ArmPlan, Expert, rot_x, rot_y, rot_z
 from chi0.sim.failures import far_xy, open_gripper, place, ring, run_expert_until
-from chi0.sim.family import RIGID_MIRROR, TaskFamily, rigid_state_names
+from chi0.sim.family import RIGID_MIRROR, TaskFamily, objects_off_table, rigid_state_names
 from chi0.sim.scoring import Facts, Rubric
 from chi0.sim.spec import TaskSpec, task_pair
 
@@ -208,4 +208,5 @@ FAILURE_STATES = {"cube_dropped": _cube_dropped, "missed_grasp": missed_grasp, "
 FAMILY = TaskFamily(
     name="transfer_cube", specs=SPECS, env_class=TransferCubeEnv, expert=TransferCubeExpert,
     failure_states=FAILURE_STATES, state_names=rigid_state_names(SPECS[0].objects), mirror=RIGID_MIRROR,
-    stages=("pick", "hand over"), rubric=RUBRIC)
+    stages=("pick", "hand over"), rubric=RUBRIC,
+    hopeless=objects_off_table)

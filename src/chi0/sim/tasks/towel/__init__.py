@@ -13,7 +13,7 @@ from chi0.sim.family import MirrorMap, TaskFamily
 from chi0.sim.scoring import Rubric
 from chi0.sim.spec import TaskSpec, task_pair
 from chi0.sim.tasks.towel.cloth import CORNERS, TowelConfig, mirror_descriptor, mirror_towel_vertices
-from chi0.sim.tasks.towel.env import TowelFacts, TowelFoldEnv, towel_conditions, towel_stage
+from chi0.sim.tasks.towel.env import TowelFacts, TowelFoldEnv, towel_conditions, towel_on_floor, towel_stage
 from chi0.sim.tasks.towel.expert import TowelFoldExpert
 from chi0.sim.tasks.towel.failures import FAILURE_STATES
 
@@ -42,4 +42,5 @@ FAMILY = TaskFamily(
     state_names=tuple(f"{p}_{c}" for p in (*CORNERS, "centroid") for c in ("x", "y", "z")),
     mirror=MirrorMap(environment_state=mirror_descriptor, object_qpos=mirror_towel_vertices,
                      object_qvel=mirror_towel_vertices),
-    stages=("grasp", "lift and spread", "fold", "release and smooth"), rubric=Rubric(_conditions, _stage, goal="release"))
+    stages=("grasp", "lift and spread", "fold", "release and smooth"), rubric=Rubric(_conditions, _stage, goal="release"),
+    hopeless=towel_on_floor)

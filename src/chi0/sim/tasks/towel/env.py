@@ -18,8 +18,10 @@ import mujoco
 import numpy as np
 
 from chi0.sim.env import AlohaSimEnv
+from chi0.sim.family import OFF_TABLE_DEPTH
 from chi0.sim.model import ARM_SIDES, arm_index, tcp_pose
 from chi0.sim.scoring import Tracker
+from chi0.sim.spec import TABLE_Z
 from chi0.sim.tasks.towel.cloth import (
     CLEAR_HEIGHT,
     CORNERS,
@@ -117,6 +119,14 @@ def towel_success(f: TowelFacts) -> bool:
     """Folded in half, lying flat, nothing pinned, both grippers backed off above the towel."""
     return folded(f.geometry) and all(p is None for p in f.pins.values()) \
         and min(f.tcp_z.values()) > CLEAR_HEIGHT
+
+
+def towel_on_floor(env: Any) -> str | None:
+    """The towel family's `hopeless` hook: every vertex of the towel is below the table top, so it slid
+    off the table (the scene has no floor, chi0.sim.family.OFF_TABLE_DEPTH) and cannot be folded."""
+    if float(env.data.flexvert_xpos[:, 2].max()) < TABLE_Z - OFF_TABLE_DEPTH:
+        return "towel_on_floor"
+    return None
 
 
 def towel_stage(f: TowelFacts, size: float) -> int:
