@@ -13,7 +13,7 @@ from chi0.eval.records import log_trial, read_records
 from chi0.eval.report import report_from_files
 from chi0.eval.rubrics import RubricSet, builtin_rubrics, load_rubric
 from chi0.eval.shards import run_sim_trials_on
-from chi0.eval.sim import SimTrialConfig
+from chi0.eval.sim import NO_PROGRESS_S, SimTrialConfig
 
 
 def _bool(text: str) -> bool:
@@ -84,7 +84,8 @@ def _run_sim(args: argparse.Namespace) -> int:
                             max_delta=args.max_delta, perturbations=parse_perturb(args.perturb),
                             max_steps=args.max_steps, failure_state=args.failure_state, video=args.video,
                             indicator=args.indicator, cfg_scale=args.cfg_scale,
-                            batch=1 if args.one_at_a_time else args.batch, env_workers=args.env_workers)
+                            batch=1 if args.one_at_a_time else args.batch, env_workers=args.env_workers,
+                            early_end=not args.no_early_end, no_progress_s=args.no_progress_s)
     result = run_sim_trials_on(args.policy, args.out, config, workers=args.workers, **backend_args(args))
     print(result["summary"])
     return 0
@@ -166,4 +167,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="classifier-free guidance weight for an advantage-conditioned checkpoint (default: none)")
     sm.add_argument("--video", type=int, default=0, metavar="K",
                     help="render the first K trials to MP4 files beside --out (default 0: none)")
+    sm.add_argument("--no-early-end", action="store_true",
+                    help="run every trial to success or its limit, even one that can no longer succeed (an object "
+                         "off the table, no progress); the records still say where it would have ended")
+    sm.add_argument("--no-progress-s", type=float, default=None, metavar="S",
+                    help=f"end a trial after S simulated seconds without progress (default {NO_PROGRESS_S:g}; "
+                         "0: never for that reason)")
     sm.set_defaults(handler=_run_sim)

@@ -17,6 +17,13 @@ Two clocks drive the same `TickStep`:
 Both apply the safety layer to every chunk and action, and on loss of the policy (any request
 that raises a connection error) run out the buffer, then hold the last safe action, then resume
 when requests succeed.
+
+Early ends (simulated time, `EpisodeConfig.early_end`): a trial that can no longer succeed stops
+with a recorded reason instead of running to its limit — the robot says so (`info["hopeless"]`,
+a sim task family's check: an object off the table, the towel on the floor), or its progress
+(`info` score, milestones, live stage) has not risen for `no_progress_steps` ticks.
+`ProgressWatch` applies both rules to every simulated episode, early ends on or off, so a run
+with them off still records when they would have fired (`RunResult.would_end`, the longest stall).
 """
 
 from __future__ import annotations
@@ -36,12 +43,14 @@ from chi0.keys import STATE_KEY
 from chi0.utils import get_logger
 
 __all__ = [
+    "END_REASONS",
     "LOSS_ERRORS",
     "ChunkRequest",
     "EpisodeConfig",
     "LatencyEstimator",
     "OutageTracker",
     "PolicyUnavailable",
+    "ProgressWatch",
     "RunResult",
     "SimulatedEpisode",
     "TickStep",
@@ -65,7 +74,7 @@ LOSS_ERRORS: tuple[type[BaseException], ...] = (ConnectionError, OSError, Timeou
 """Exceptions of `predict_chunk` that mean "the policy is unreachable": hold and retry, don't crash."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class EpisodeConfig:
     """How one episode runs: the buffer strategy, the safety limit, the clock's settings.
 
@@ -88,6 +97,20 @@ class EpisodeConfig:
     stop_on_done: bool = True
     max_delta: float | None = 0.2
     """Safety layer: largest joint change per control tick; None disables the limit."""
+    early_end: bool = False
+    """End the episode (simulated time) once it can no longer succeed: the robot's `info["hopeless"]`
+    names why, or no progress for `no_progress_steps` ticks (`ProgressWatch`). Off: the rules are
+    still watched and what they would have done recorded (`RunResult.would_end`)."""
+    no_progress_steps: int | None = None
+    """Ticks without progress (score, milestones or live stage rising in the robot's `info`) that end
+    an episode with early ends on; None: no such rule (only `hopeless` ends early)."""
+
+    def __post_init__(self) -> None:  # an EpisodeConfig that exists is a valid one (chi0.utils.config)
+        if self.delay < 0:
+            raise ValueError(f"delay: must be >= 0 ticks, got {self.delay}")
+        if self.no_progress_steps is not None and self.no_progress_steps < 1:
+            raise ValueError(f"no_progress_steps: must be >= 1 tick (or None: no such rule), got "
+                             f"{self.no_progress_steps}")
 
 
 class LatencyEstimator:
@@ -127,6 +150,10 @@ class RunResult:
     latencies_s: list[float] = field(default_factory=list)
     outages: int = 0  # streaks of failed requests (policy unavailable)
     reconnects: int = 0  # outages that ended with a successful request
+    end_reason: str | None = None  # why it ended (END_REASONS); None: a loop that does not say (wall clock)
+    would_end: tuple[str, int] | None = None  # the first early end the rules called for, (reason, tick)
+    longest_stall: int | None = None  # most ticks in a row without progress; None: the robot reports none
+    progress_steps: list[int] = field(default_factory=list)  # ticks after which progress rose
 
     @property
     def steps(self) -> int:
@@ -153,7 +180,64 @@ class RunResult:
             out.update(jitter_stats(self.tick_times, self.control_period))
         if self.latencies_s:
             out["latency_median_ms"] = 1000 * statistics.median(self.latencies_s)
+        if self.end_reason is not None:
+            out["end_reason"] = self.end_reason
+        if self.longest_stall is not None:
+            out["longest_stall_ticks"] = self.longest_stall
         return out
+
+
+END_REASONS = ("success", "time_limit", "stopped", "no_progress")
+"""How a simulated episode ends: the robot reports success; the step limit (the episode's or the
+env's own); the robot stopped by itself (`done` without success or limit: a driver fault); no
+progress for `no_progress_steps` ticks; or, beyond these, the reason the robot's `info["hopeless"]`
+gives (a sim task family's: "object_off_table", "towel_on_floor")."""
+
+
+class ProgressWatch:
+    """The early-end rules of one episode, fed the robot's `info` after every tick.
+
+    Progress is any rise of the task score, of the number of milestones reached, or of the live
+    (debounced) stage — the facts every simulated trial records; a stage regained after a drop
+    counts too, so a policy that retries is never called stalled. The stall is the number of
+    ticks since the last progress (or the start). A robot whose `info` carries none of these keys
+    (a real arm) has no stall; `info["hopeless"]` (a reason string) is read either way.
+    """
+
+    KEYS = ("score", "milestones", "stage")
+
+    def __init__(self, info: Any, no_progress_steps: int | None) -> None:
+        info = info or {}
+        self.no_progress_steps = no_progress_steps
+        self.tracks = any(k in info for k in self.KEYS)
+        self._level = self._read(info)
+        self.last_progress = 0
+        self.longest_stall = 0
+        self.progress_steps: list[int] = []
+        self.would_end: tuple[str, int] | None = None
+
+    @staticmethod
+    def _read(info: Any) -> tuple[float, int, int]:
+        return (float(info.get("score") or 0), len(info.get("milestones") or ()), int(info.get("stage") or 0))
+
+    def update(self, info: Any, t: int) -> str | None:
+        """Read `info` after tick `t` (ticks executed so far); the reason to end now, or None. The
+        first reason is kept in `would_end`."""
+        info = info or {}
+        reason = info.get("hopeless") or None
+        if self.tracks:
+            level = self._read(info)
+            if any(now > before for now, before in zip(level, self._level)):
+                self.last_progress = t
+                self.progress_steps.append(t)
+            self._level = level
+            stall = t - self.last_progress
+            self.longest_stall = max(self.longest_stall, stall)
+            if reason is None and self.no_progress_steps is not None and stall >= self.no_progress_steps:
+                reason = "no_progress"
+        if reason is not None and self.would_end is None:
+            self.would_end = (str(reason), t)
+        return reason
 
 
 def smoothness(actions: np.ndarray, boundaries: list[int], period: float) -> dict[str, float]:
@@ -355,9 +439,7 @@ class SimulatedEpisode:
 
     def __init__(self, robot: Any, buffer: ActionBuffer, *, config: EpisodeConfig | None = None,
                  safety: SafetyLayer | None = None, action_dim: int | None = None) -> None:
-        self.config = cfg = config or EpisodeConfig()
-        if cfg.delay < 0:
-            raise ValueError(f"delay: must be >= 0 ticks, got {cfg.delay}")
+        self.config = cfg = config or EpisodeConfig()  # validated when built
         self.robot = robot
         self.buffer = buffer
         self.step = TickStep(robot, buffer, safety or SafetyLayer(), action_dim)
@@ -371,6 +453,8 @@ class SimulatedEpisode:
         self._fresh = False
         self._asking = False
         self._asked_at = 0
+        self.end_reason: str | None = "time_limit" if self.finished else None
+        self.watch = ProgressWatch(getattr(robot, "info", None), cfg.no_progress_steps)
 
     def begin_tick(self) -> ChunkRequest | None:
         """Land the chunk due at this tick; the request to make now, if any."""
@@ -431,14 +515,30 @@ class SimulatedEpisode:
         if self._asking:
             raise RuntimeError(f"tick {self.t}: the request of this tick was neither answered nor failed")
         self.t += 1
-        if (self.config.stop_on_done and getattr(self.robot, "done", False)) or self.t >= self.config.max_steps:
+        cfg, robot = self.config, self.robot
+        done = getattr(robot, "done", False)  # a worker-hosted env's step is waited for here
+        info = getattr(robot, "info", None) or {}
+        early = self.watch.update(info, self.t)
+        stopped = cfg.stop_on_done and done
+        if stopped or self.t >= cfg.max_steps:
             self.finished = True
+            if info.get("is_success"):
+                self.end_reason = "success"
+            elif stopped and not getattr(robot, "truncated", False) and self.t < cfg.max_steps:
+                self.end_reason = "stopped"
+            else:
+                self.end_reason = "time_limit"
+        elif cfg.early_end and early is not None:
+            self.finished, self.end_reason = True, early
         return self.finished
 
     def result(self) -> RunResult:
         return self.step.result(requests=self.requests, failures=self.failures,
                                 control_period=float(getattr(self.robot, "control_period", 0.02)),
-                                outages=self._outage.outages, reconnects=self._outage.reconnects)
+                                outages=self._outage.outages, reconnects=self._outage.reconnects,
+                                end_reason=self.end_reason, would_end=self.watch.would_end,
+                                longest_stall=self.watch.longest_stall if self.watch.tracks else None,
+                                progress_steps=list(self.watch.progress_steps))
 
 
 def run_simulated(

@@ -28,7 +28,7 @@ from chi0.utils import get_logger
 log = get_logger(__name__)
 
 REQUIRED_FIELDS = ("task", "variant", "success", "duration_s", "retries", "milestones")
-OPTIONAL_FIELDS = ("notes", "seed", "score", "extra")
+OPTIONAL_FIELDS = ("notes", "seed", "score", "end_reason", "extra")
 ALL_FIELDS = REQUIRED_FIELDS + OPTIONAL_FIELDS
 
 
@@ -39,8 +39,11 @@ class TrialRecord:
     `duration_s` is the operating time the trial took in seconds (start to success, failure
     or time-out), the denominator of throughput. `retries` counts action retries (a grasp
     attempted again after a drop or a miss). `milestones` are the rubric milestones reached.
-    `score` (0–100) is optional: it is used only for tasks that have no rubric. `extra` holds
-    any further JSON-able facts (buffer, latency, checkpoint, ...).
+    `score` (0–100) is optional: it is used only for tasks that have no rubric. `end_reason`
+    (optional) says how the trial ended: "success", "time_limit", or why it was ended early because
+    it could no longer succeed ("object_off_table", "towel_on_floor", "no_progress", ...; simulated
+    trials always record it, docs/eval.md "Early ends"). `extra` holds any further JSON-able facts
+    (buffer, latency, checkpoint, ...).
     """
 
     task: str
@@ -52,6 +55,7 @@ class TrialRecord:
     notes: str = ""
     seed: int | None = None
     score: float | None = None
+    end_reason: str | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -67,7 +71,7 @@ class TrialRecord:
     def to_json(self) -> str:
         """The record as one JSON line (no newline); optional fields left out when unset."""
         data = asdict(self)
-        for key in ("seed", "score"):
+        for key in ("seed", "score", "end_reason"):
             if data[key] is None:
                 del data[key]
         if not data["extra"]:
@@ -130,13 +134,15 @@ def _problems(d: dict[str, Any]) -> list[str]:
         out.append(f"field 'seed' must be an integer or null, got {d['seed']!r}")
     if d["score"] is not None and (not _is_number(d["score"]) or not 0 <= d["score"] <= 100):
         out.append(f"field 'score' must be a number in [0, 100] or null, got {d['score']!r}")
+    if d["end_reason"] is not None and (not isinstance(d["end_reason"], str) or not d["end_reason"].strip()):
+        out.append(f"field 'end_reason' must be a non-empty string or null, got {d['end_reason']!r}")
     if not isinstance(d["extra"], dict):
         out.append(f"field 'extra' must be a JSON object, got {d['extra']!r}")
     return out
 
 
 # Values of the optional fields when a JSON line leaves them out.
-_OPTIONAL_DEFAULTS: dict[str, Any] = {"notes": "", "seed": None, "score": None, "extra": {}}
+_OPTIONAL_DEFAULTS: dict[str, Any] = {"notes": "", "seed": None, "score": None, "end_reason": None, "extra": {}}
 
 
 def _repair_tail(fd: int) -> None:

@@ -7,6 +7,11 @@ its finished trials. By default `batch` envs run in lockstep with one batched po
 (`chi0.eval.batched`); the records are the same as one trial at a time.
 `duration_s` is simulated time: executed control steps / control rate.
 
+Early ends (`early_end`, on by default; docs/eval.md "Early ends"): a trial that can no longer succeed
+stops with its `end_reason` — the task family's check (`object_off_table`, `towel_on_floor`) or no
+progress for `no_progress_s` — and every record says how its trial ended and its longest stall, so
+any run's records show offline whether the rule would have cut a success (`would_cut_successes`).
+
 Evaluation sits above deploy and sim in the layers (docs/DESIGN.md): it composes the simulator
 (`chi0.sim.make_env`), the policy loader and the deploy episode. A pillar that needs evaluation
 (Model Arithmetic's simulated check, DAgger evidence) is handed an `eval_fn` built from this by
@@ -16,6 +21,8 @@ the recipe or the CLI, so it never imports evaluation itself.
 from __future__ import annotations
 
 import os
+from collections import Counter
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -32,12 +39,17 @@ from chi0.eval.records import TrialRecord, append_record
 from chi0.eval.rubrics import find_rubric
 from chi0.eval.video import VIDEO_FORMATS, VIDEO_SIZE, RecordingRobot, video_path
 from chi0.sim import MILESTONES, make_env
+from chi0.sim.model import CONTROL_HZ
 from chi0.utils import get_logger, progress, summary_line, write_result
 
 log = get_logger(__name__)
 
+NO_PROGRESS_S = 20.0
+"""Default seconds without progress (score, milestones or live stage rising) that end a trial early.
+Measured (docs/eval.md "Early ends"): the longest stall of a successful operator episode."""
 
-@dataclass
+
+@dataclass(frozen=True)
 class SimTrialConfig:
     """What to run. `variant` defaults to `<buffer>-d<latency>`; trial i uses seed `seed + i`."""
 
@@ -73,15 +85,50 @@ class SimTrialConfig:
     env_workers: int | None = None
     """Processes the lockstep environments step in (`chi0.eval.env_workers`); 0 = in this process;
     None = `auto_env_workers` (in-process wherever workers measured slower). The same records."""
+    early_end: bool = True
+    """End a trial that can no longer succeed (the task's check, or no progress for `no_progress_s`)
+    with its `end_reason`; off: every trial runs to success or its limit, and the records say where
+    the rules would have ended it (`extra.would_end`). Trials that could still succeed are the same."""
+    no_progress_s: float | None = None
+    """Simulated seconds without progress that end a trial (with `early_end`); None: `NO_PROGRESS_S`;
+    0: no such rule (only the task's check ends a trial early)."""
+
+    def __post_init__(self) -> None:  # a SimTrialConfig that exists is a valid one (chi0.utils.config)
+        if self.trials < 1:
+            raise ValueError(f"trials: must be >= 1, got {self.trials}")
+        if self.latency < 0:
+            raise ValueError(f"latency: must be >= 0 control steps, got {self.latency}")
+        if self.video < 0:
+            raise ValueError(f"video: must be >= 0 trials, got {self.video}")
+        if self.video and self.video_format not in VIDEO_FORMATS:
+            raise ValueError(f"video format {self.video_format!r}: expected one of {', '.join(VIDEO_FORMATS)}")
+        if self.env_workers is not None and self.env_workers < 0:
+            raise ValueError(f"env_workers: must be >= 0 processes (0 = in this process), got {self.env_workers}")
+        if self.env_workers and self.video:
+            raise ValueError("video: filmed trials step in this process; use env_workers=0 (or None) with video")
+        if self.batch < 1:
+            raise ValueError(f"batch: must be >= 1 environment (1 = one trial at a time), got {self.batch}")
+        if self.no_progress_s is not None and not self.no_progress_s >= 0:
+            raise ValueError(f"no_progress_s: must be >= 0 seconds (0 = no such rule; None = "
+                             f"{NO_PROGRESS_S:g}), got {self.no_progress_s}")
+        make_buffer(self.buffer)  # unknown buffer names fail before any env is built
 
     @property
     def label(self) -> str:
         return self.variant or f"{self.buffer}-d{self.latency}"
 
-    def episode(self, max_steps: int) -> EpisodeConfig:
+    @property
+    def no_progress_limit_s(self) -> float | None:
+        """The no-progress rule's seconds in force (None: no such rule)."""
+        s = NO_PROGRESS_S if self.no_progress_s is None else float(self.no_progress_s)
+        return s if s > 0 else None
+
+    def episode(self, max_steps: int, control_hz: float = CONTROL_HZ) -> EpisodeConfig:
         """How each trial runs in the deploy episode loop."""
+        limit = self.no_progress_limit_s
         return EpisodeConfig(buffer=self.buffer, delay=self.latency, max_steps=max_steps, indicator=self.indicator,
-                             request_every=self.request_every, max_delta=self.max_delta)
+                             request_every=self.request_every, max_delta=self.max_delta, early_end=self.early_end,
+                             no_progress_steps=None if limit is None else max(1, round(limit * control_hz)))
 
 
 def open_policy(spec: str | os.PathLike[str] | Any, *, seed: int | None = None, cfg_scale: float | None = None
@@ -94,7 +141,8 @@ def open_policy(spec: str | os.PathLike[str] | Any, *, seed: int | None = None, 
 
 
 def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[str],
-                   config: SimTrialConfig | None = None, *, env: Any | None = None) -> dict[str, Any]:
+                   config: SimTrialConfig | None = None, *, env: Any | None = None,
+                   on_trial: Callable[[int, RunResult], None] | None = None) -> dict[str, Any]:
     """Run `config.trials` simulated trials and append their records to `out` (JSONL).
 
     `env`: an env already made with `chi0.sim.make_env` for `config.task` (the caller keeps
@@ -102,23 +150,10 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
     default envs are made from `config`: `config.batch` of them in lockstep (`chi0.eval.batched`)
     when the policy batches (`predict_chunks` with per-trial `noise_stream`s), else one. Records are written in trial order either way and are the
     same for the same seeds. Returns the job result (also written to `<out stem>.result.json`).
+    `on_trial(index, result)`: called with each finished trial's `RunResult` (its executed actions,
+    progress ticks), in the order trials finish — benchmarks replay them, tests read the progress.
     """
-    cfg = config or SimTrialConfig()
-    if cfg.trials < 1:
-        raise ValueError(f"trials: must be >= 1, got {cfg.trials}")
-    if cfg.latency < 0:
-        raise ValueError(f"latency: must be >= 0 control steps, got {cfg.latency}")
-    if cfg.video < 0:
-        raise ValueError(f"video: must be >= 0 trials, got {cfg.video}")
-    if cfg.video and cfg.video_format not in VIDEO_FORMATS:
-        raise ValueError(f"video format {cfg.video_format!r}: expected one of {', '.join(VIDEO_FORMATS)}")
-    if cfg.env_workers is not None and cfg.env_workers < 0:
-        raise ValueError(f"env_workers: must be >= 0 processes (0 = in this process), got {cfg.env_workers}")
-    if cfg.env_workers and cfg.video:
-        raise ValueError("video: filmed trials step in this process; use env_workers=0 (or None) with video")
-    if cfg.batch < 1:
-        raise ValueError(f"batch: must be >= 1 environment (1 = one trial at a time), got {cfg.batch}")
-    make_buffer(cfg.buffer)  # unknown buffer names fail before any env is built
+    cfg = config or SimTrialConfig()  # validated when built
     pol = open_policy(policy, seed=cfg.seed, cfg_scale=cfg.cfg_scale)
     indicator, note = resolve_indicator(pol, cfg.indicator)
     print(f"eval sim: {note}", flush=True)
@@ -152,7 +187,8 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
     out = Path(out)
     policy_name = type(policy).__name__ if hasattr(policy, "predict_chunk") else str(policy)
     records: list[TrialRecord] = []
-    episode = replace(cfg.episode(step_bound), indicator=indicator)
+    period = float(getattr(robots[0], "control_period", 1.0 / CONTROL_HZ))
+    episode = replace(cfg.episode(step_bound, control_hz=1.0 / period), indicator=indicator)
     options = {"failure_state": cfg.failure_state} if cfg.failure_state else None
     seeds = [cfg.seed + i for i in range(cfg.trials)]
     filming: dict[int, RecordingRobot] = {}
@@ -173,6 +209,8 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
     bar = progress(total=cfg.trials, desc=f"eval sim {cfg.task} {cfg.label}", unit="trial")
 
     def finished(index: int, result: RunResult) -> None:
+        if on_trial is not None:
+            on_trial(index, result)
         video = filming.pop(index).finish() if index in filming else None
         done[index] = _record(cfg, seeds[index], result, obs=env_kwargs.get("obs"), policy_name=policy_name,
                               indicator=indicator, video=video)
@@ -201,6 +239,28 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
     return trials_result(out, cfg, records)
 
 
+def end_reason_counts(records: list[TrialRecord]) -> dict[str, int]:
+    """How many trials ended each way (records without an `end_reason` are left out)."""
+    return dict(Counter(r.end_reason for r in records if r.end_reason is not None))
+
+
+def would_cut_successes(records: list[TrialRecord], no_progress_s: float | None = None) -> list[int | None]:
+    """Seeds of the successful trials that an early end would have cut: a task check that fired before
+    the success (`extra.would_end`), or — given `no_progress_s` — a stall of that length or longer
+    (`extra.longest_stall_s`). Checks the rule offline on any run's records; empty is the claim."""
+    cut = []
+    for r in records:
+        if not r.success:
+            continue
+        would = (r.extra or {}).get("would_end") or {}
+        stall = (r.extra or {}).get("longest_stall_s")
+        hopeless = would.get("reason") not in (None, "no_progress")
+        stalled = no_progress_s is not None and stall is not None and stall >= no_progress_s - 1e-9
+        if hopeless or stalled:
+            cut.append(r.seed)
+    return cut
+
+
 def trials_result(out: Path, cfg: SimTrialConfig, records: list[TrialRecord], **facts: Any) -> dict[str, Any]:
     """The job result of a run's `records` (also written to `<out stem>.result.json`), with its summary line."""
     successes = sum(r.success for r in records)
@@ -208,10 +268,13 @@ def trials_result(out: Path, cfg: SimTrialConfig, records: list[TrialRecord], **
                "mean_retries": sum(r.retries for r in records) / len(records),
                "sim_seconds": sum(r.duration_s for r in records)}
     line = summary_line("eval sim", task=cfg.task, variant=cfg.label, **figures)
+    early = {"early_end": cfg.early_end, "no_progress_s": cfg.no_progress_limit_s,
+             "end_reasons": end_reason_counts(records),
+             "would_cut_successes": would_cut_successes(records, cfg.no_progress_limit_s)}
     result_path = out.with_name(out.stem + ".result.json")
-    write_result(result_path, "eval.sim", {"records": str(out), "config": asdict(cfg), **figures, **facts,
+    write_result(result_path, "eval.sim", {"records": str(out), "config": asdict(cfg), **figures, **early, **facts,
                                            "summary": line})
-    return {"records": str(out), "result": str(result_path), **figures, "summary": line}
+    return {"records": str(out), "result": str(result_path), **figures, **early, "summary": line}
 
 
 def _record(cfg: SimTrialConfig, seed: int, result: RunResult, *, obs: str | None, policy_name: str,
@@ -224,6 +287,11 @@ def _record(cfg: SimTrialConfig, seed: int, result: RunResult, *, obs: str | Non
     for key in ("mean_abs_jerk", "boundary_jump", "held_ticks", "requests"):
         if key in summary and summary[key] == summary[key]:  # drop NaN
             extra[key] = summary[key]
+    if result.longest_stall is not None:  # ticks in a row without progress: the no-progress rule, offline
+        extra["longest_stall_s"] = round(result.longest_stall * result.control_period, 6)
+    if result.would_end is not None and result.would_end[0] != result.end_reason:  # early ends were off
+        extra["would_end"] = {"reason": result.would_end[0],
+                              "at_s": round(result.would_end[1] * result.control_period, 6)}
     if cfg.failure_state:
         extra["failure_state"] = cfg.failure_state
     if video is not None:
@@ -233,7 +301,8 @@ def _record(cfg: SimTrialConfig, seed: int, result: RunResult, *, obs: str | Non
         task=cfg.task, variant=cfg.label, success=bool(info.get("is_success", False)),
         duration_s=float(result.steps * result.control_period), retries=int(info.get("retries", 0)),
         milestones=list(dict.fromkeys(info.get("milestones", []))), seed=seed,
-        score=None if score is None else float(min(max(score, 0.0), 100.0)), extra=extra)
+        score=None if score is None else float(min(max(score, 0.0), 100.0)), end_reason=result.end_reason,
+        extra=extra)
 
 
 def _check_rubric(task: str) -> None:

@@ -1,0 +1,183 @@
+"""Early ends: a trial that can no longer succeed stops with its reason, and never one that would succeed.
+
+Each reason is made to fire on a constructed scene (a cube pushed off the table, the towel slid off it,
+a policy that holds still); the no-progress rule is checked offline on trials run with early ends off
+(their per-step progress), and the same trials with early ends on are the same records wherever the
+trial succeeded.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+from chi0.deploy.episode import EpisodeConfig, ProgressWatch, run_episode
+from chi0.deploy.robot import SimRobot
+from chi0.eval.records import TrialRecord, read_records
+from chi0.eval.sim import NO_PROGRESS_S, SimTrialConfig, run_sim_trials, would_cut_successes
+from chi0.policy.protocol import PolicyMetadata
+from chi0.sim import make_env, make_expert
+from chi0.sim.operators import Operator
+
+pytestmark = pytest.mark.sim
+
+
+class HoldPolicy:
+    """Every chunk repeats the current joint state: the arms hold still, nothing ever progresses."""
+
+    metadata = PolicyMetadata(action_dim=14, chunk_length=10, control_rate_hz=50.0, state_dim=14)
+
+    def predict_chunk(self, observation, *, prefix=None, delay=0, indicator=None) -> np.ndarray:
+        state = np.asarray(observation["observation.state"], dtype=np.float32)
+        return np.repeat(state[None], 10, axis=0)
+
+
+class OperatorPolicy:
+    """The scripted expert degraded by an operator profile (pauses, tremor, missed grasps, drops),
+    closed loop with one-action chunks: slow, and it succeeds some trials and fails others."""
+
+    metadata = PolicyMetadata(action_dim=14, chunk_length=1, control_rate_hz=50.0, state_dim=14)
+
+    def __init__(self, env, profile: str) -> None:
+        self.env, self.profile, self.actor = env, profile, None
+
+    def predict_chunk(self, observation, *, prefix=None, delay=0, indicator=None) -> np.ndarray:
+        if self.env.step_count == 0 or self.actor is None:  # a new trial: its own operator draws
+            self.actor = Operator(make_expert(self.env), self.profile, seed=self.env.episode_seed)
+        return np.asarray(self.actor.act(), dtype=np.float32)[None]
+
+
+def _robot(task: str, **env_kwargs) -> SimRobot:
+    robot = SimRobot(task, env=make_env(task, **env_kwargs), seed=0)
+    robot.reset(seed=0)
+    return robot
+
+
+def _push_off_table(robot: SimRobot) -> None:
+    """The cube lifted and put beside the table (x = 0.8 m, the table ends at 0.61): it falls."""
+    env = robot.env
+    ob = env.objects["box"]
+    env.data.qpos[ob.qpos:ob.qpos + 3] = [0.8, 0.5, 0.03]
+    mujoco.mj_forward(env.model, env.data)
+
+
+def _slide_towel_off(robot: SimRobot) -> None:
+    """The whole towel put beside its contact box (x 0.63..0.87 m, the box ends at 0.45): it falls."""
+    env = robot.env
+    env.towel.place(env.data, np.array([0.75, 0.0]), 0.0)
+    mujoco.mj_forward(env.model, env.data)
+
+
+@pytest.mark.parametrize(("task", "scene", "reason"), [("transfer_cube", _push_off_table, "object_off_table"),
+                                                       ("handover_bin", _push_off_table, "object_off_table"),
+                                                       ("towel_fold", _slide_towel_off, "towel_on_floor")])
+def test_a_lost_object_ends_the_trial_with_its_reason(task: str, scene, reason: str) -> None:
+    robot = _robot(task, max_steps=200)
+    assert robot.info["hopeless"] is None  # a fresh scene can still succeed
+    scene(robot)
+    result = run_episode(HoldPolicy(), robot, EpisodeConfig(buffer="sync", max_steps=200, early_end=True))
+    assert result.end_reason == reason and result.would_end == (reason, result.steps)
+    assert result.steps < 20  # 10 cm of free fall: a few ticks, not the 200-tick limit
+    assert result.summary()["end_reason"] == reason
+
+    # early ends off: the trial runs to its limit, and says where the rule would have ended it
+    robot = _robot(task, max_steps=200)
+    scene(robot)
+    off = run_episode(HoldPolicy(), robot, EpisodeConfig(buffer="sync", max_steps=200))
+    assert off.end_reason == "time_limit" and off.steps == 200
+    assert off.would_end == (reason, result.steps)
+    np.testing.assert_array_equal(off.actions[:result.steps], result.actions)  # the same trial until then
+
+
+def test_a_policy_that_holds_still_ends_for_no_progress(tmp_path: Path) -> None:
+    out = tmp_path / "hold.jsonl"
+    cfg = SimTrialConfig(task="transfer_cube", buffer="sync", trials=2, max_steps=300, no_progress_s=1.0, batch=1)
+    result = run_sim_trials(HoldPolicy(), out, cfg)
+    records = read_records(out)
+    assert [r.end_reason for r in records] == ["no_progress", "no_progress"]
+    assert all(r.duration_s == pytest.approx(1.0) and r.extra["longest_stall_s"] == pytest.approx(1.0)
+               for r in records)
+    saved = json.loads(Path(result["result"]).read_text())
+    assert saved["early_end"] is True and saved["config"]["early_end"] is True and saved["no_progress_s"] == 1.0
+    assert saved["end_reasons"] == {"no_progress": 2} and saved["would_cut_successes"] == []
+
+    # --no-early-end (the CLI's flag is this field): the same trials run to the limit, the rule is noted
+    off = run_sim_trials(HoldPolicy(), tmp_path / "off.jsonl", replace(cfg, early_end=False))
+    late = read_records(tmp_path / "off.jsonl")
+    assert [r.end_reason for r in late] == ["time_limit", "time_limit"]
+    assert all(r.duration_s == pytest.approx(6.0) and r.extra["would_end"] == {"reason": "no_progress", "at_s": 1.0}
+               for r in late)
+    assert off["early_end"] is False and off["end_reasons"] == {"time_limit": 2}
+
+
+def test_progress_is_any_rise_of_score_milestones_or_stage() -> None:
+    watch = ProgressWatch({"score": 0, "milestones": [], "stage": 0}, no_progress_steps=3)
+    seen = [watch.update(info, t) for t, info in enumerate([
+        {"score": 0, "milestones": [], "stage": 0},  # 1: stall 1
+        {"score": 0, "milestones": [], "stage": 1},  # 2: stage up
+        {"score": 0, "milestones": [], "stage": 0},  # 3: a drop (stage down) is no progress
+        {"score": 0, "milestones": [], "stage": 1},  # 4: regained: progress (a retry is not a stall)
+        {"score": 20, "milestones": ["grasp"], "stage": 1},  # 5
+        {"score": 20, "milestones": ["grasp"], "stage": 1},  # 6
+        {"score": 20, "milestones": ["grasp"], "stage": 1},  # 7
+        {"score": 20, "milestones": ["grasp"], "stage": 1},  # 8: stall 3 -> no_progress
+    ], start=1)]
+    assert watch.progress_steps == [2, 4, 5]
+    assert seen == [None] * 7 + ["no_progress"] and watch.would_end == ("no_progress", 8)
+    assert watch.longest_stall == 3
+    # a robot that reports no progress (a real arm) is never stalled; its own hopeless reason still counts
+    arm = ProgressWatch({}, no_progress_steps=1)
+    assert [arm.update({}, 1), arm.update({"hopeless": "e_stop"}, 2)] == [None, "e_stop"]
+    assert not arm.tracks
+
+
+def test_end_reason_is_a_record_field() -> None:
+    rec = TrialRecord(task="t", variant="v", success=False, duration_s=1.0, end_reason="object_off_table")
+    assert json.loads(rec.to_json())["end_reason"] == "object_off_table"
+    assert TrialRecord.from_dict(json.loads(rec.to_json())) == rec
+    assert "end_reason" not in json.loads(replace(rec, end_reason=None).to_json())  # old records stay as they were
+    with pytest.raises(ValueError, match="end_reason"):
+        TrialRecord(task="t", variant="v", success=False, duration_s=1.0, end_reason="")
+    with pytest.raises(ValueError, match="no_progress_s"):
+        SimTrialConfig(no_progress_s=-1.0)
+    with pytest.raises(ValueError, match="no_progress_steps"):
+        EpisodeConfig(no_progress_steps=0)
+
+
+@pytest.mark.slow
+def test_the_early_end_cuts_no_trial_that_would_have_succeeded(tmp_path: Path) -> None:
+    """'worse' operators (slow, pausing, missing grasps, dropping) on transfer_cube with a 25 s limit,
+    longer than the no-progress rule: some succeed, some fail. With early ends off every trial's
+    per-step progress is recorded; offline, the default rule would cut none of the successes; with
+    early ends on the successes are the same records and actions, and the failures end no later."""
+    env = make_env("transfer_cube", max_steps=1250)
+    base = SimTrialConfig(task="transfer_cube", buffer="sync", trials=6, seed=0, max_steps=1250, early_end=False)
+    runs: dict[bool, dict[int, object]] = {False: {}, True: {}}
+    for early in (False, True):
+        run_sim_trials(OperatorPolicy(env, "worse"), tmp_path / f"{early}.jsonl", replace(base, early_end=early),
+                       env=env, on_trial=lambda i, res, early=early: runs[early].__setitem__(i, res))
+    off, on = read_records(tmp_path / "False.jsonl"), read_records(tmp_path / "True.jsonl")
+    successes = [r for r in off if r.success]
+    assert 0 < len(successes) < len(off)  # the set decides something: successes and failures
+    for i, rec in enumerate(off):  # the record's stall is the longest gap of the per-step progress
+        progress, last, longest = set(runs[False][i].progress_steps), 0, 0
+        for t in range(1, int(rec.extra["steps"]) + 1):
+            last = t if t in progress else last
+            longest = max(longest, t - last)
+        assert rec.extra["longest_stall_s"] == pytest.approx(longest / 50)
+    assert would_cut_successes(off, NO_PROGRESS_S) == []
+    assert max(r.extra["longest_stall_s"] for r in successes) < NO_PROGRESS_S
+    assert any(r.extra["longest_stall_s"] >= NO_PROGRESS_S for r in off if not r.success)  # the rule has work
+    for i, (a, b) in enumerate(zip(off, on)):
+        if a.success:  # same actions, same outcome, same record
+            assert asdict(a) == asdict(b) and b.end_reason == "success"
+            np.testing.assert_array_equal(runs[False][i].actions, runs[True][i].actions)
+        else:
+            assert not b.success and b.duration_s <= a.duration_s
+            if b.end_reason != "time_limit":  # ended early: where the rule said it would, with early ends off
+                assert a.extra["would_end"] == {"reason": b.end_reason, "at_s": pytest.approx(b.duration_s)}
