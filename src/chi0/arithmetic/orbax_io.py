@@ -356,15 +356,17 @@ def _streaming_handler(workers: int, abort: _Abort, on_bytes: Callable[[int], No
             except TypeError:  # orbax < 0.12 has no such option (and copies nothing)
                 super().__init__()
             self.pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="merge")
-            self._sem: dict[int, asyncio.Semaphore] = {}
+            self._sem: dict[int, tuple[asyncio.Semaphore, asyncio.Semaphore]] = {}
 
         def typestr(self) -> str:
             return "np.ndarray"  # what orbax records, so the standard handlers restore the leaf
 
-        def _semaphore(self) -> asyncio.Semaphore:
+        def _semaphores(self) -> tuple[asyncio.Semaphore, asyncio.Semaphore]:
+            """(chunks in flight, chunks being read and mixed): bound the memory, and let the writing of one
+            chunk overlap the reading of the next (a chunk being written holds only its output)."""
             loop = id(asyncio.get_running_loop())
-            if loop not in self._sem:  # bounds the chunks in flight, hence the memory
-                self._sem[loop] = asyncio.Semaphore(workers)
+            if loop not in self._sem:
+                self._sem[loop] = (asyncio.Semaphore(2 * workers), asyncio.Semaphore(workers))
             return self._sem[loop]
 
         async def _open_and_write(self, value: Any, tspec: dict[str, Any], ts_context: Any) -> None:
@@ -373,13 +375,14 @@ def _streaming_handler(workers: int, abort: _Abort, on_bytes: Callable[[int], No
             t = await ts.open(ts.Spec(tspec), create=True, open=True, context=ts_context)
             chunk = tuple(t.chunk_layout.write_chunk.shape or value.shape)
             loop = asyncio.get_running_loop()
-            sem = self._semaphore()
+            inflight, computing = self._semaphores()
 
             async def one(box: tuple[slice, ...]) -> None:
-                async with sem:
+                async with inflight:
                     abort.enter()
                     try:
-                        piece = await loop.run_in_executor(self.pool, value.compute, box)
+                        async with computing:
+                            piece = await loop.run_in_executor(self.pool, value.compute, box)
                         await t[box].write(piece)
                         on_bytes(piece.nbytes)
                     finally:
@@ -485,7 +488,8 @@ def write_orbax_merged(candidates: Sequence[str | os.PathLike[str] | OrbaxCheckp
         counts["mixed" if is_mixed(leaf.dtype) else "copied"] += 1
 
         def compute(box: tuple[slice, ...]) -> np.ndarray:
-            parts = [s[box].read().result() if box else s.read().result() for s in stores]
+            reads = [s[box].read() if box else s.read() for s in stores]  # decoded in parallel by tensorstore
+            parts = [r.result() for r in reads]
             return np.ascontiguousarray(mix_or_copy(parts, a, leaf.dtype, lambda: f"params {leaf.key!r} in "
                                                     f"{ref.params_dir} and the other candidates"))
 
