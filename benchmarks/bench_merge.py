@@ -22,8 +22,16 @@ stream / cold read; target ≥ 0.8) and `throughput_vs_read_warm`, `rss_ratio` (
 naive peak RSS; target ≤ 0.3), and whether the streaming and naive outputs are identical.
 The folder is deleted after.
 
+`--format orbax` measures the same for openpi JAX step folders (`params/` written by orbax: stacked
+bf16 layers and fp32 projections, `assets/<id>/norm_stats.json`): `read` restores every candidate
+once with orbax, one at a time (decoding included: what reading a compressed checkpoint costs;
+`read_raw`, the bytes on disk, is reported too), `stream` is `chi0.arithmetic.orbax_io.
+merge_orbax_checkpoints`, `naive` restores every candidate fully, mixes and saves with orbax.
+`--format both` prints both sections in one line.
+
     .venv/bin/python benchmarks/bench_merge.py              # 4 × 1 GB
     .venv/bin/python benchmarks/bench_merge.py --size-gb 0.2
+    .venv/bin/python benchmarks/bench_merge.py --format orbax --size-gb 0.5
 """
 
 from __future__ import annotations
@@ -102,6 +110,8 @@ def peak_rss_mb() -> float:
 
 def child(mode: str, root: Path, n: int) -> dict:
     """Run one method in this (child) process; report seconds and peak RSS."""
+    if mode.startswith("orbax"):
+        return child_orbax(mode, root, n)
     import torch
 
     torch.set_num_threads(max(1, os.cpu_count() or 1))
@@ -143,6 +153,158 @@ def child(mode: str, root: Path, n: int) -> dict:
     return {"seconds": seconds, "peak_rss_mb": peak_rss_mb()}
 
 
+# ---------------------------------------------------------------------------------------------------
+# openpi JAX checkpoints (orbax): `--format orbax`
+
+
+def generate_orbax(root: Path, n: int, size_gb: float, seed: int = 0) -> int:
+    """Write n openpi step folders (params/ by orbax, assets/<id>/norm_stats.json); return params/ bytes of one.
+
+    The tree is shaped like π0's: stacked bf16 PaliGemma layers (~88 %), a bf16 embedder (~8 %) and fp32
+    projections (~4 %), leaves of at most ~64 MB."""
+    import jax
+    import jax.numpy as jnp
+    import ml_dtypes
+    import numpy as np
+
+    from chi0.arithmetic.orbax_io import save_params
+
+    total = int(size_gb * (1 << 30))
+    cols = 2048
+    size = 0
+    for c in range(n):
+        rng = np.random.default_rng(seed + c)
+
+        def block(nbytes: float, dtype, itemsize: int, rng=rng) -> list:
+            rows_total = max(1, int(nbytes // (itemsize * cols)))
+            per = max(1, (64 << 20) // (itemsize * cols))
+            out = []
+            while rows_total > 0:
+                rows = min(per, rows_total)
+                out.append(jnp.asarray(rng.standard_normal((rows, cols), dtype=np.float32).astype(dtype)))
+                rows_total -= rows
+            return out
+
+        layers = block(0.88 * total, ml_dtypes.bfloat16, 2)
+        tree = {"params": {
+            "PaliGemma": {"llm": {
+                "layers": {f"mlp_{i}": {"linear": w} for i, w in enumerate(layers)},
+                "embedder": {f"input_embedding_{i}": w for i, w in enumerate(block(0.08 * total, ml_dtypes.bfloat16, 2))}}},
+            "action_in_proj": {f"kernel_{i}": w for i, w in enumerate(block(0.04 * total, np.float32, 4))},
+        }}
+        folder = root / f"ocand{c}"
+        save_params(folder / "params", tree)
+        del tree, layers
+        jax.clear_caches()
+        (folder / "assets" / "bench").mkdir(parents=True)
+        stats = {"state": {"mean": [0.1 * c] * 14, "std": [1.0 + c] * 14, "q01": [-2.0] * 14, "q99": [2.0] * 14}}
+        (folder / "assets" / "bench" / "norm_stats.json").write_text(json.dumps({"norm_stats": stats}))
+        size = sum(p.stat().st_size for p in (folder / "params").rglob("*") if p.is_file())
+    return size
+
+
+def child_orbax(mode: str, root: Path, n: int) -> dict:
+    cands = [root / f"ocand{c}" for c in range(n)]
+    import jax  # noqa: F401  (imports are not merge time)
+    import orbax.checkpoint  # noqa: F401
+    import tensorstore  # noqa: F401
+
+    from chi0.arithmetic.orbax_io import (  # imports are not merge time
+        merge_orbax_checkpoints,
+        merge_orbax_naive,
+        open_orbax,
+        restore_params,
+    )
+
+    t0 = time.perf_counter()
+    if mode == "orbax_read":  # restore every candidate once with orbax (decoding included), one at a time
+        for c in cands:
+            arrays = restore_params(open_orbax(c))
+            del arrays
+    elif mode == "orbax_read_raw":  # the bytes on disk, read once
+        buf = bytearray(16 << 20)
+        view = memoryview(buf)
+        for c in cands:
+            for p in sorted(q for q in (c / "params").rglob("*") if q.is_file()):
+                with open(p, "rb", buffering=0) as fh:
+                    while fh.readinto(view):
+                        pass
+    elif mode.startswith("orbax_stream"):
+        out = root / f"out_{mode}"
+        shutil.rmtree(out, ignore_errors=True)
+        t0 = time.perf_counter()
+        merge_orbax_checkpoints(cands, [1.0] * n, out)
+    elif mode == "orbax_naive":
+        merge_orbax_naive(cands, [1.0] * n, root / "out_orbax_naive")
+    elif mode == "orbax_compare":
+        import numpy as np
+
+        a = restore_params(open_orbax(root / "out_orbax_stream"))
+        b = restore_params(open_orbax(root / "out_orbax_naive"))
+        equal = a.keys() == b.keys() and all(a[k].dtype == b[k].dtype and np.array_equal(a[k], b[k]) for k in a)
+        return {"equal": bool(equal)}
+    return {"seconds": time.perf_counter() - t0, "peak_rss_mb": peak_rss_mb()}
+
+
+def evict_paths(paths: list[Path]) -> None:
+    os.sync()
+    for p in paths:
+        fd = os.open(p, os.O_RDONLY)
+        try:
+            os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+        finally:
+            os.close(fd)
+
+
+def bench_orbax(root: Path, n: int, size_gb: float, repeats: int) -> dict:
+    """The orbax figures: streaming merge vs restoring each input once, peak RSS vs a naive merge."""
+    t0 = time.perf_counter()
+    root.mkdir(parents=True, exist_ok=True)
+    size = generate_orbax(root, n, size_gb)
+    gen_s = time.perf_counter() - t0
+    inputs = [q for c in range(n) for q in (root / f"ocand{c}").rglob("*") if q.is_file()]
+    run_child("orbax_read_raw", root, n)  # warm the page cache
+    read = run_child("orbax_read", root, n)
+    raw = run_child("orbax_read_raw", root, n)
+    stream = run_child("orbax_stream", root, n)
+    naive = run_child("orbax_naive", root, n)
+    same = run_child("orbax_compare", root, n)["equal"]
+    shutil.rmtree(root / "out_orbax_naive", ignore_errors=True)
+    cold_read, cold_stream = [], []
+    for _ in range(repeats):
+        evict_paths(inputs)
+        cold_read.append(run_child("orbax_read", root, n)["seconds"])
+        evict_paths(inputs)
+        cold_stream.append(run_child("orbax_stream_cold", root, n)["seconds"])
+    bytes_in = size * n
+    gbps = lambda s: bytes_in / s / 1e9  # noqa: E731
+    result = {
+        "bench": "merge_orbax",
+        "candidates": n,
+        "params_gb_per_candidate": round(size / (1 << 30), 3),
+        "generate_s": round(gen_s, 2),
+        "warm_read_restore_s": round(read["seconds"], 3),
+        "warm_read_raw_s": round(raw["seconds"], 3),
+        "warm_stream_s": round(stream["seconds"], 3),
+        "warm_naive_s": round(naive["seconds"], 3),
+        "throughput_vs_read_warm": round(read["seconds"] / stream["seconds"], 3),
+        "throughput_vs_read_raw_warm": round(raw["seconds"] / stream["seconds"], 3),
+        "cold_read_restore_s": [round(x, 3) for x in cold_read],
+        "cold_stream_s": [round(x, 3) for x in cold_stream],
+        "throughput_vs_read": round(min(cold_read) / min(cold_stream), 3) if repeats else None,
+        "warm_stream_gb_per_s": round(gbps(stream["seconds"]), 3),
+        "read_peak_rss_mb": round(read["peak_rss_mb"], 1),
+        "stream_peak_rss_mb": round(stream["peak_rss_mb"], 1),
+        "naive_peak_rss_mb": round(naive["peak_rss_mb"], 1),
+        "rss_ratio": round(stream["peak_rss_mb"] / naive["peak_rss_mb"], 3),
+        "outputs_equal": same,
+    }
+    ratio = result["throughput_vs_read"] if result["throughput_vs_read"] is not None else result["throughput_vs_read_warm"]
+    result["targets_met"] = {"throughput_vs_read>=0.8": ratio >= 0.8, "rss_ratio<=0.3": result["rss_ratio"] <= 0.3}
+    return result
+
+
+
 def evict_inputs(root: Path, n: int) -> None:
     """Drop the inputs from the page cache (clean pages only: `run_child` syncs first)."""
     os.sync()
@@ -177,9 +339,18 @@ def main() -> None:
     ap.add_argument("--shards", type=int, default=4)
     ap.add_argument("--repeats", type=int, default=2, help="cold runs of read and stream (best counts)")
     ap.add_argument("--dir", default=None, help="parent folder for the temporary files (default: system temp)")
+    ap.add_argument("--format", choices=("safetensors", "orbax", "both"), default="safetensors",
+                    help="candidates as safetensors (default), openpi JAX orbax step folders, or both")
     args = ap.parse_args()
     root = Path(tempfile.mkdtemp(prefix="chi0-bench-merge-", dir=args.dir))
     try:
+        orbax = None
+        if args.format in ("orbax", "both"):
+            orbax = bench_orbax(root / "orbax", args.candidates, args.size_gb, args.repeats)
+            shutil.rmtree(root / "orbax", ignore_errors=True)
+            if args.format == "orbax":
+                print(json.dumps(orbax))
+                return
         t0 = time.perf_counter()
         size = generate(root, args.candidates, args.size_gb, args.shards)
         gen_s = time.perf_counter() - t0
@@ -231,6 +402,8 @@ def main() -> None:
         }
         result["targets_met"] = {"throughput_vs_read>=0.8": result["throughput_vs_read"] >= 0.8,
                                  "rss_ratio<=0.3": result["rss_ratio"] <= 0.3}
+        if orbax is not None:
+            result = {"safetensors": result, "orbax": orbax}
         print(json.dumps(result))
     finally:
         shutil.rmtree(root, ignore_errors=True)
