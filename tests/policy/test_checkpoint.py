@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -106,9 +107,10 @@ def test_checkpoint_folder_errors_name_the_file(tmp_path, trained_adv):
         load_checkpoint(good)
     good = save_checkpoint(trained_adv, tmp_path / "good2")
     state = load_file(good / "model.safetensors")
-    state.pop("action_out.weight")
+    missing = sorted(state)[-1]  # any tensor of the architecture
+    state.pop(missing)
     save_file(state, str(good / "model.safetensors"))
-    with pytest.raises(KeyError, match="action_out.weight"):
+    with pytest.raises(KeyError, match=re.escape(missing)):
         load_checkpoint(good)
     good = save_checkpoint(trained_adv, tmp_path / "good3")
     stats = load_file(good / "stats.safetensors")

@@ -10,7 +10,7 @@ from pathlib import Path
 from chi0.cli.args import add_backend_args, backend_args, image_size, positive_int
 from chi0.recipe.config import PROFILES, RecipeConfig, profile_config
 from chi0.recipe.demo import run_demo
-from chi0.recipe.media import EXAMPLE_KINDS, render_examples
+from chi0.recipe.media import CLIP_SIZE, EXAMPLE_KINDS, render_examples
 from chi0.recipe.publish import publish_results
 from chi0.utils import read_json, summary_line
 
@@ -87,7 +87,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--out", dest="media_out", metavar="DIR", required=True, help="folder for the clips and media.json")
     m.add_argument("--kinds", default=",".join(EXAMPLE_KINDS), help="examples per variant (default %(default)s)")
     m.add_argument("--format", default="gif", choices=("gif", "mp4"))
-    m.add_argument("--size", type=image_size, default=(96, 128), help="HxW frames (default 96x128)")
+    m.add_argument("--size", type=image_size, default=CLIP_SIZE, help=f"HxW frames (default {CLIP_SIZE[0]}x{CLIP_SIZE[1]})")
     m.add_argument("--every", type=positive_int, default=4, help="film every N-th control tick (default 4)")
     m.set_defaults(handler=_media)
     pub = sub_demo.add_parser("publish", help="a committable results page from a finished run (figures beside it)")

@@ -7,21 +7,24 @@ dataset at load time.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from typing import Any
+
+from chi0.utils.config import from_dict
 
 POLICY_TYPE = "flow_matching"
 
 NORM_MODES = ("mean_std", "quantile", "min_max", "identity")
 MASK_SCHEDULES = ("exp", "linear", "ones", "zeros")
 EXPERTS = ("transformer", "mlp")
+AUTO_PATCH = 5  # the most actions per token `action_patch=0` picks
 
 # Architecture fields a checkpoint written before they existed lacks: it was built with these values, whatever
 # today's defaults are, so old checkpoints keep loading as the model they were.
-LEGACY_ARCHITECTURE: dict[str, Any] = {"expert": "transformer", "action_patch": 1}
+LEGACY_ARCHITECTURE: dict[str, Any] = {"expert": "transformer", "action_patch": 1, "input_skip": False}
 
 
-@dataclass
+@dataclass(frozen=True)
 class FeatureSpec:
     """Shape of one input or output feature the model was built for."""
 
@@ -33,10 +36,10 @@ class FeatureSpec:
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> FeatureSpec:
-        return cls(name=str(d["name"]), shape=tuple(int(s) for s in d["shape"]))
+        return from_dict(cls, d)
 
 
-@dataclass
+@dataclass(frozen=True)
 class PolicyConfig:
     """Sizes and switches of `FlowMatchingPolicy`; the defaults train on a laptop CPU in minutes.
 
@@ -75,9 +78,14 @@ class PolicyConfig:
     # action expert: "transformer" (attention over action tokens) | "mlp" (one MLP over the whole flattened chunk,
     # the cheap head that matches transformers on state-based tasks; see docs/policy.md)
     expert: str = "transformer"
-    action_patch: int = 1  # transformer: consecutive actions per token (50 actions / 5 = 10 tokens, ~5x cheaper)
-    mlp_width: int = 512  # mlp expert: hidden width
-    mlp_depth: int = 3  # mlp expert: residual blocks
+    # transformer: consecutive actions per token; 0 = auto, the largest divisor of chunk_length up to 5
+    # (50 actions -> 10 tokens of 5, a step ~4x cheaper than one token per action)
+    action_patch: int = 0
+    # the expert outputs a gate g and a term o, velocity = o + g * x_t: at high flow time the velocity is mostly
+    # the input noise, which a token narrower than its actions (action_patch * action_dim > dim) cannot pass on
+    input_skip: bool = True
+    mlp_width: int = 256  # mlp expert: hidden width
+    mlp_depth: int = 2  # mlp expert: residual blocks
     task_buckets: int = 32  # task strings hash into this many embeddings (stable across datasets/subsets)
     tasks: list[str] = field(default_factory=list)  # tasks seen in training (informational)
 
@@ -97,7 +105,7 @@ class PolicyConfig:
     rtc_schedule: str = "exp"
     rtc_max_guidance: float = 5.0
 
-    def validate(self) -> PolicyConfig:
+    def __post_init__(self) -> None:  # a PolicyConfig that exists is a valid one (chi0.utils.config)
         if self.action_mode not in ("absolute", "delta"):
             raise ValueError(f"policy.action_mode: expected 'absolute' or 'delta', got {self.action_mode!r}")
         if self.norm_mode not in NORM_MODES:
@@ -108,8 +116,8 @@ class PolicyConfig:
             raise ValueError(f"policy.image_encoder: expected 'cnn' or 'backbone', got {self.image_encoder!r}")
         if self.expert not in EXPERTS:
             raise ValueError(f"policy.expert: expected one of {EXPERTS}, got {self.expert!r}")
-        if self.action_patch < 1 or self.chunk_length % self.action_patch:
-            raise ValueError(f"policy.action_patch ({self.action_patch}) must be >= 1 and divide chunk_length "
+        if self.action_patch < 0 or (self.action_patch and self.chunk_length % self.action_patch):
+            raise ValueError(f"policy.action_patch ({self.action_patch}) must be 0 (auto) or divide chunk_length "
                              f"({self.chunk_length})")
         if self.mlp_width < 1 or self.mlp_depth < 1:
             raise ValueError(f"policy.mlp_width and mlp_depth must be >= 1, got {self.mlp_width}, {self.mlp_depth}")
@@ -130,15 +138,17 @@ class PolicyConfig:
         if self.train_rtc_max_delay >= self.chunk_length:
             raise ValueError(f"policy.train_rtc_max_delay ({self.train_rtc_max_delay}) must be < chunk_length "
                              f"({self.chunk_length})")
-        return self
+
+    @property
+    def patch(self) -> int:
+        """Actions per transformer token: `action_patch`, or for 0 the largest divisor of chunk_length <= 5."""
+        if self.action_patch:
+            return self.action_patch
+        return max(d for d in range(1, AUTO_PATCH + 1) if self.chunk_length % d == 0)
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> PolicyConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"policy config: unknown field(s) {unknown}")
-        return cls(**{**LEGACY_ARCHITECTURE, **d}).validate()
+        return from_dict(cls, d, defaults=LEGACY_ARCHITECTURE)

@@ -13,6 +13,7 @@ statistics held as non-persistent buffers and stored in `stats.safetensors`.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import zlib
 from collections.abc import Mapping, Sequence
@@ -21,8 +22,9 @@ from typing import Any
 import numpy as np
 import torch
 from torch import nn
+from torch.nn import functional as F
 
-from chi0.keys import ACTION_KEY, ENV_KEY, INDICATOR_KEY, STATE_KEY, split_task
+from chi0.keys import ACTION_KEY, ACTION_PAD_KEY, ENV_KEY, INDICATOR_KEY, STATE_KEY, split_task
 from chi0.policy.backbone import SmallCNN, build_backbone, load_backbone
 from chi0.policy.config import PolicyConfig
 from chi0.policy.normalize import Normalizer
@@ -58,6 +60,9 @@ def rowwise(module: nn.Module, x: torch.Tensor) -> torch.Tensor:
         w = module.weight.t()
         out = torch.bmm(x[:, None, :], w.expand(x.shape[0], *w.shape))[:, 0]
         return out if module.bias is None else out + module.bias
+    if isinstance(module, nn.Linear) and x.dim() == 3:  # [B, T, D]: every (item, token) row alone too; a bmm of
+        # B products of T rows still picks its kernel by B
+        return rowwise(module, x.reshape(-1, x.shape[-1])).reshape(*x.shape[:-1], module.out_features)
     return module(x)
 
 
@@ -76,21 +81,53 @@ def time_embedding(t: torch.Tensor, dim: int, min_period: float = 4e-3, max_peri
     return torch.cat([torch.sin(ang), torch.cos(ang)], dim=-1)
 
 
+class ExpertBlock(nn.Module):
+    """A pre-norm transformer block (the math of `nn.TransformerEncoderLayer(norm_first=True, gelu)`), written
+    out so that every product can run row by row while sampling (`rowwise`): the stock layer's GEMMs over
+    B × T rows pick their kernels by B, and with 10-token chunks that showed up as batch-dependent rounding."""
+
+    def __init__(self, dim: int, heads: int, hidden: int, dropout: float) -> None:
+        super().__init__()
+        self.heads = heads
+        self.norm1, self.norm2 = nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.qkv, self.proj = nn.Linear(dim, 3 * dim), nn.Linear(dim, dim)
+        self.fc1, self.fc2 = nn.Linear(dim, hidden), nn.Linear(hidden, dim)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor, *, per_row: bool = False) -> torch.Tensor:
+        lin = rowwise if per_row else (lambda m, v: m(v))
+        b, t, d = x.shape
+        # contiguous heads: a batched product over strided views also picked its kernel by batch size
+        q, k, v = lin(self.qkv, self.norm1(x)).reshape(b, t, 3, self.heads, d // self.heads).permute(
+            2, 0, 3, 1, 4).contiguous()
+        att = torch.softmax(q @ k.transpose(-1, -2).contiguous() / math.sqrt(d // self.heads), dim=-1)
+        x = x + self.drop(lin(self.proj, (att @ v).transpose(1, 2).reshape(b, t, d)))
+        return x + self.drop(lin(self.fc2, F.gelu(lin(self.fc1, self.norm2(x)))))
+
+
+def gated_velocity(y: torch.Tensor, x_t: torch.Tensor) -> torch.Tensor:
+    """Velocity `o + g * x_t` from an expert output `y = [o | g]` `[B, H, 2A]`: the noisy input reaches the
+    output past the expert's width (at t = 1 the target velocity is mostly the input noise itself)."""
+    o, g = y.chunk(2, dim=-1)
+    return o + g * x_t.to(y.dtype)
+
+
 class FlowMLP(nn.Module):
     """The cheap action expert: one residual MLP over the whole flattened chunk, conditioned on the flattened
     observation tokens and the flow time (DP-MLP style). On low-dimensional tasks it learns as well as
     attention over action tokens at a fraction of the cost: a training step is a handful of large GEMMs
     instead of attention over 50 tokens per sample, which is what a CPU does fastest."""
 
-    def __init__(self, ctx_dim: int, horizon: int, action_dim: int, width: int, depth: int, time_dim: int) -> None:
+    def __init__(self, ctx_dim: int, horizon: int, action_dim: int, width: int, depth: int, time_dim: int, *,
+                 input_skip: bool = True) -> None:
         super().__init__()
-        self.horizon, self.action_dim, self.time_dim = horizon, action_dim, time_dim
+        self.horizon, self.action_dim, self.time_dim, self.input_skip = horizon, action_dim, time_dim, input_skip
         self.inp = nn.Linear(ctx_dim + horizon * action_dim + time_dim + horizon, width)
         self.blocks = nn.ModuleList(
             nn.Sequential(nn.LayerNorm(width), nn.Linear(width, 2 * width), nn.SiLU(), nn.Linear(2 * width, width))
             for _ in range(depth))
         self.out_norm = nn.LayerNorm(width)
-        self.out = nn.Linear(width, horizon * action_dim)
+        self.out = nn.Linear(width, (2 if input_skip else 1) * horizon * action_dim)
 
     def forward(self, x_t: torch.Tensor, t_tok: torch.Tensor, ctx: torch.Tensor, *, per_row: bool = False
                 ) -> torch.Tensor:
@@ -101,7 +138,8 @@ class FlowMLP(nn.Module):
         h = lin(self.inp, torch.cat([ctx.to(x_t.dtype), x_t.reshape(b, -1), te, t_tok.to(x_t.dtype)], dim=-1))
         for block in self.blocks:
             h = h + lin(block, h)
-        return lin(self.out, self.out_norm(h)).reshape(b, self.horizon, self.action_dim)
+        y = lin(self.out, self.out_norm(h)).reshape(b, self.horizon, -1)
+        return gated_velocity(y, x_t) if self.input_skip else y
 
 
 class FlowMatchingPolicy(nn.Module):
@@ -109,7 +147,7 @@ class FlowMatchingPolicy(nn.Module):
 
     def __init__(self, config: PolicyConfig, stats: Mapping[str, Mapping[str, Any]] | None = None) -> None:
         super().__init__()
-        self.config = cfg = config.validate()
+        self.config = cfg = config
         self._rowwise = False  # True while sampling: per-row 2-D linears (see `rowwise`)
         d = cfg.dim
         self.state_norm = Normalizer(cfg.state_dim, cfg.norm_mode, cfg.norm_min_scale)
@@ -128,7 +166,9 @@ class FlowMatchingPolicy(nn.Module):
             if cfg.backbone_config is None:
                 if not cfg.backbone_path:
                     raise ValueError("policy.image_encoder='backbone' needs policy.backbone_path")
-                self.backbone, cfg.backbone_config = load_backbone(cfg.backbone_path)
+                self.backbone, arch = load_backbone(cfg.backbone_path)
+                # recorded so the saved config.json rebuilds this architecture
+                self.config = cfg = dataclasses.replace(cfg, backbone_config=arch)
             else:  # rebuilding from a checkpoint: weights come from model.safetensors
                 self.backbone = build_backbone(cfg.backbone_config)
             if cfg.freeze_backbone:
@@ -144,19 +184,24 @@ class FlowMatchingPolicy(nn.Module):
         # a direct path from the observation to every action token speeds up learning a lot on small data
         self.ctx_to_actions = nn.Linear(n_ctx * d, d) if cfg.context_to_actions else None
         if cfg.expert == "mlp":
-            self.mlp_expert = FlowMLP(n_ctx * d, cfg.chunk_length, cfg.action_dim, cfg.mlp_width, cfg.mlp_depth, d)
+            self.mlp_expert = FlowMLP(n_ctx * d, cfg.chunk_length, cfg.action_dim, cfg.mlp_width, cfg.mlp_depth, d,
+                                      input_skip=cfg.input_skip)
         else:
-            p = cfg.action_patch
+            p = cfg.patch
             self.action_in = nn.Linear(p * cfg.action_dim, d)
             # a token of p actions also sees each action's own flow time (training-time RTC holds some clean)
             self.patch_time_in = nn.Linear(p, d) if p > 1 else None
             self.action_time_mlp = _mlp(2 * d, d, d)
             self.action_pos = nn.Parameter(torch.randn(cfg.chunk_length // p, d) * 0.02)
-            layer = nn.TransformerEncoderLayer(d, cfg.heads, int(d * cfg.mlp_ratio), cfg.dropout,
-                                               activation="gelu", batch_first=True, norm_first=True)
-            self.expert = nn.TransformerEncoder(layer, cfg.depth, enable_nested_tensor=False)
+            if p == 1 and not cfg.input_skip:  # transformer50, as every checkpoint before 2026-12-22 has it
+                layer = nn.TransformerEncoderLayer(d, cfg.heads, int(d * cfg.mlp_ratio), cfg.dropout,
+                                                   activation="gelu", batch_first=True, norm_first=True)
+                self.expert = nn.TransformerEncoder(layer, cfg.depth, enable_nested_tensor=False)
+            else:
+                self.blocks = nn.ModuleList(ExpertBlock(d, cfg.heads, int(d * cfg.mlp_ratio), cfg.dropout)
+                                            for _ in range(cfg.depth))
             self.out_norm = nn.LayerNorm(d)
-            self.action_out = nn.Linear(d, p * cfg.action_dim)
+            self.action_out = nn.Linear(d, (2 if cfg.input_skip else 1) * p * cfg.action_dim)
         if cfg.action_mode == "delta":
             mask = torch.ones(cfg.action_dim) if cfg.delta_mask is None else torch.tensor(cfg.delta_mask).float()
         else:
@@ -257,18 +302,25 @@ class FlowMatchingPolicy(nn.Module):
         if self.config.expert == "mlp":
             return self.mlp_expert(x_t, t_tok, context.flatten(1), per_row=self._rowwise)
         b, h, a_dim = x_t.shape
-        p = self.config.action_patch
+        p = self.config.patch
+        lin = rowwise if self._rowwise and not hasattr(self, "expert") else (lambda m, x: m(x))
         t_patch = t_tok.reshape(b, h // p, p)
-        a = self.action_in(x_t.reshape(b, h // p, p * a_dim))
+        a = lin(self.action_in, x_t.reshape(b, h // p, p * a_dim))
         te = time_embedding(t_patch.mean(-1), a.shape[-1]).to(a.dtype)
-        tok = self.action_time_mlp(torch.cat([a, te], dim=-1)) + self.action_pos[: h // p]
+        tok = lin(self.action_time_mlp, torch.cat([a, te], dim=-1)) + self.action_pos[: h // p]
         if self.patch_time_in is not None:
-            tok = tok + self.patch_time_in(t_patch.to(tok.dtype))
+            tok = tok + lin(self.patch_time_in, t_patch.to(tok.dtype))
         if self.ctx_to_actions is not None:
             flat = context.flatten(1).to(tok.dtype)
             tok = tok + (rowwise(self.ctx_to_actions, flat) if self._rowwise else self.ctx_to_actions(flat))[:, None]
-        out = self.expert(torch.cat([context.to(tok.dtype), tok], dim=1))
-        return self.action_out(self.out_norm(out[:, context.shape[1]:])).reshape(b, h, a_dim)
+        out = torch.cat([context.to(tok.dtype), tok], dim=1)
+        if hasattr(self, "expert"):
+            out = self.expert(out)
+        else:
+            for block in self.blocks:
+                out = block(out, per_row=self._rowwise)
+        y = lin(self.action_out, self.out_norm(out[:, context.shape[1]:])).reshape(b, h, -1)
+        return gated_velocity(y, x_t) if self.config.input_skip else y
 
     # ------------------------------------------------------------------ action space
     def actions_to_model(self, actions: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
@@ -321,8 +373,8 @@ class FlowMatchingPolicy(nn.Module):
             time = self.sample_time(b)
         t_tok = time.to(target).reshape(b, 1).expand(b, h)
         valid = torch.ones(b, h, dtype=torch.bool, device=self.device)
-        if "action_is_pad" in batch:
-            valid = ~batch["action_is_pad"].to(self.device).bool().reshape(b, h)
+        if ACTION_PAD_KEY in batch:
+            valid = ~batch[ACTION_PAD_KEY].to(self.device).bool().reshape(b, h)
         if self.training and cfg.train_rtc_max_delay > 0:
             delay = torch.randint(0, cfg.train_rtc_max_delay + 1, (b,), device=self.device)
             prefix = torch.arange(h, device=self.device)[None] < delay[:, None]

@@ -7,6 +7,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from chi0.sim.operators import parse_mixture
+from chi0.utils.config import coerce
 
 # The ablation grid: which pillars each variant uses.
 VARIANTS: dict[str, tuple[str, ...]] = {
@@ -25,7 +26,7 @@ BACKENDS = ("local", "ray")
 BUFFERS = ("sync", "naive_async", "temporal_ensembling", "aggregate", "rtc", "smoothing", "smoothing+rtc")
 
 
-@dataclass
+@dataclass(frozen=True)
 class RecipeConfig:
     """Scale settings; the defaults finish within about 20 minutes on a 2-core CPU."""
 
@@ -88,7 +89,7 @@ class RecipeConfig:
                     buffer_delays=(8,), buffer_trials=1, max_steps=150, workers=2,
                     merge_strategies=("average", "inverse_loss", "gradient_descent", "greedy", "greedy_soup"))
         base.update(overrides)
-        return cls(**base).validate()
+        return cls(**base)
 
     @classmethod
     def paper(cls, **overrides: Any) -> RecipeConfig:
@@ -97,9 +98,9 @@ class RecipeConfig:
         handover_bin (three cubes, six stages, ≥ 20 s expert episodes) demonstrated by a mix of
         better / okay / worse operators; three training seeds; 70 paired trials per model per seed
         (210 paired trials per cell over the seeds, which the hierarchical bootstrap resamples as
-        seeds, then trials) under slips and the 8-step inference delay, each trial capped at 25 s
-        (the expert takes 20 s; a pilot policy that failed at 30 s failed identically at 60 s: stuck,
-        not slow). Measured on 2 CPU cores (2026-12-21, docs/results.md): seed 0 alone about 70 min
+        seeds, then trials) under slips and the 8-step inference delay, each trial under the task's own
+        limit (1.5x the mean kept mixed-operator demonstration, docs/sim.md "Trial limits"; the 25 s
+        cap it had until 2026-12-22 was shorter than the average demonstration it imitated). Measured on 2 CPU cores (2026-12-21, docs/results.md): seed 0 alone about 70 min
         beside a low-priority test suite; the three seeds in 2 h 23 min with seed 2 in a second
         process beside seeds 0-1 (`--seeds 2`, then copied into `seed_2/`); `chi0.recipe.eta` gives
         2 h 39 min for one process. `--trials 50 --buffer-trials 50` (150 paired trials per
@@ -108,12 +109,12 @@ class RecipeConfig:
         base = dict(task="handover_bin", seeds=(0, 1, 2), demo_episodes=80, pretrain_episodes=40,
                     pretrain_steps=1500, train_steps=1000, heuristic_episodes=16, standard_episodes=8,
                     estimator_steps=600, trials=70, buffer_trials=70, buffer_delays=(8,), latency=8,
-                    slip_prob=0.01, trial_shard=35, max_steps=1250,
+                    slip_prob=0.01, trial_shard=35,
                     merge_strategies=("average", "gradient_descent", "greedy"))
         base.update(overrides)
-        return cls(**base).validate()
+        return cls(**base)
 
-    def validate(self) -> RecipeConfig:
+    def __post_init__(self) -> None:  # a RecipeConfig that exists is a valid one (chi0.utils.config)
         if self.demo_episodes < self.n_subsets + 1:
             raise ValueError(f"demo_episodes={self.demo_episodes}: need at least n_subsets+1={self.n_subsets + 1}")
         if self.heuristic_episodes < 2:
@@ -127,7 +128,7 @@ class RecipeConfig:
         if self.train_steps < 1:
             raise ValueError(f"train_steps={self.train_steps}: need >= 1")
         if self.seeds is not None:
-            self.seeds = tuple(int(s) for s in self.seeds)
+            coerce(self, "seeds", tuple(int(s) for s in self.seeds))
             if not self.seeds:
                 raise ValueError("seeds: need at least one training seed")
             dup = sorted({s for s in self.seeds if self.seeds.count(s) > 1})
@@ -147,7 +148,6 @@ class RecipeConfig:
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise ValueError(f"{name}={value}: expected in [0, 1]")
-        return self
 
     @property
     def training_seeds(self) -> tuple[int, ...]:
@@ -157,11 +157,11 @@ class RecipeConfig:
         return asdict(self)
 
     def replace(self, **changes: Any) -> RecipeConfig:
-        return dataclasses.replace(self, **changes).validate()
+        return dataclasses.replace(self, **changes)
 
 
 PROFILES = {
-    "default": lambda **overrides: RecipeConfig(**overrides).validate(),
+    "default": lambda **overrides: RecipeConfig(**overrides),
     "quick": RecipeConfig.quick,
     "paper": RecipeConfig.paper,
 }

@@ -16,7 +16,8 @@ from chi0.recipe.config import BUFFERS, VARIANTS, RecipeConfig
 from chi0.sim.tasks import get_task
 
 # CPU-seconds per unit, measured on the development machine (one core, 1 torch thread)
-TRAIN_STEP_S = 0.1  # one optimiser step at batch 64 of the default PolicyConfig (data loading included; 0.08-0.13 measured)
+TRAIN_STEP_S = 0.025  # one optimiser step at batch 64 of the default PolicyConfig, the MLP expert (data included;
+# ~4x cheaper than the transformer50 step's 0.08-0.13 s, benchmarks/bench_train.py)
 EPISODE_STEP_S = 0.0025  # one control step of an expert collection episode (expert + writer)
 ESTIMATOR_STEP_S = 0.02  # one optimiser step of an advantage estimator (a small MLP: 10-12 s per 600 steps measured)
 TRIAL_STEP_S = 0.00115  # one control step of a batched simulated trial (sim + its share of the policy; handover_bin, bench_eval in-process)

@@ -28,6 +28,7 @@ from chi0.eval.records import TrialRecord, read_records
 from chi0.eval.sim import SimTrialConfig, run_sim_trials
 from chi0.eval.video import VIDEO_FORMATS
 from chi0.utils import get_logger, progress, read_json, summary_line, write_result
+from chi0.utils.config import from_dict
 from chi0.utils.gl import ensure_headless_gl
 
 __all__ = ["EXAMPLE_KINDS", "grid_examples", "render_examples"]
@@ -35,6 +36,7 @@ __all__ = ["EXAMPLE_KINDS", "grid_examples", "render_examples"]
 log = get_logger(__name__)
 
 EXAMPLE_KINDS = ("success", "failure")
+CLIP_SIZE = (240, 320)  # H×W: large enough to see which cube slipped where (128×96 was not)
 _IGNORED_EXTRA = ("video",)  # where the re-run's record may differ from the original: its film
 
 
@@ -60,10 +62,8 @@ def _grid_models(folder: Path) -> dict[str, dict[str, Any]]:
 def _trial_config(records: Path, run_folder: Path, first: TrialRecord) -> SimTrialConfig:
     """How the records' trials ran: the config their job result saved, else the recipe's settings."""
     result = records.with_name(records.stem + ".result.json")
-    fields = {f.name for f in dataclasses.fields(SimTrialConfig)}
-    if result.is_file():
-        saved = read_json(result).get("config") or {}
-        return SimTrialConfig(**{k: v for k, v in saved.items() if k in fields})
+    if result.is_file():  # every field a trial config was ever saved with is still one: unknown keys are refused
+        return from_dict(SimTrialConfig, read_json(result).get("config") or {}, where=f"{result}: config")
     # a run whose sharded evaluation predates merged results: the evaluate step's own settings
     recipe = read_json(run_folder / "recipe_config.json")
     extra = first.extra or {}
@@ -122,7 +122,7 @@ def grid_examples(run_dir: str | os.PathLike[str], per_variant: tuple[str, ...] 
 
 def render_examples(run_dir: str | os.PathLike[str], out_dir: str | os.PathLike[str], *,
                     per_variant: tuple[str, ...] = EXAMPLE_KINDS, fmt: str = "gif",
-                    size: tuple[int, int] = (96, 128), every: int = 4, threads: int = 1) -> dict[str, Any]:
+                    size: tuple[int, int] = CLIP_SIZE, every: int = 4, threads: int = 1) -> dict[str, Any]:
     """Re-run one success and one failure per grid variant of the finished run `run_dir` with a camera on.
 
     Writes `<out_dir>/<variant>.<kind>.seed<seed>.<fmt>` per example (`size` = H×W frames, every

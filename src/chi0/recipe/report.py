@@ -15,6 +15,7 @@ from chi0.recipe.claims import evaluate_claims
 from chi0.recipe.config import VARIANTS
 from chi0.utils import atomic_write_text, write_result
 from chi0.utils.figures import metric_bars, pyplot, save_png
+from chi0.utils.markdown import markdown_table
 from chi0.utils.stats import mean_and_se, trial_table
 
 
@@ -51,12 +52,14 @@ def plot_buffers(cells: list[dict[str, Any]], path: Path) -> Path:
         row = {c["buffer"]: c for c in cells if c["delay"] == d}
         xs = [i + (j - (len(delays) - 1) / 2) * width for i in range(len(buffers))]
         for ax, key in zip(axes, ("success_rate", "boundary_jump")):
-            vals = [row[b][key] if b in row and row[b][key] == row[b][key] else 0.0 for b in buffers]
-            errs = [row[b].get(f"{key}_se") or 0.0 if b in row else 0.0 for b in buffers]
+            scale = 100.0 if key == "success_rate" else 1.0
+            vals = [scale * row[b][key] if b in row and row[b][key] == row[b][key] else 0.0 for b in buffers]
+            errs = [scale * (row[b].get(f"{key}_se") or 0.0) if b in row else 0.0 for b in buffers]
             ax.bar(xs, vals, width=width, yerr=errs, capsize=2, label=f"d={d}")
-    for ax, title in zip(axes, ("success rate", "jump at chunk boundaries (rad)")):
+    for ax, title in zip(axes, ("success rate (%)", "jump at chunk boundaries (rad)")):
         ax.set_xticks(range(len(buffers)), buffers, rotation=30, ha="right", fontsize=8)
         ax.set_title(title, fontsize=10)
+    axes[0].set_ylim(0, 100)
     axes[0].legend(fontsize=8)
     fig.tight_layout()
     return save_png(fig, path)
@@ -105,8 +108,7 @@ def _fmt_ci(c: dict[str, Any]) -> str:
 
 
 def _claim_lines(claims: list[dict[str, Any]]) -> list[str]:
-    lines = ["## Claims", "", "| # | claim | verdict (success) | by task score | comparisons: A vs B, Δ = A − B "
-             "[95 % CI], detectable Δ |", "|---|---|---|---|---|"]
+    rows = []
     for c in claims:
         ev = "; ".join(f"{x['label']}: {_fmt(x['a'], 3)} vs "
                        f"{_fmt(x['b'], 3)}, {_fmt_ci(x)}, ≥ {_fmt(x['mdd'], 3)} (**{x['status']}**)"
@@ -118,7 +120,9 @@ def _claim_lines(claims: list[dict[str, Any]]) -> list[str]:
         score = c.get("score_verdict")
         score_ev = ", ".join(f"{_fmt_ci(x)} ({x['status']})" for x in c.get("score_comparisons", []))
         score_cell = f"**{score}**: {score_ev}" if score else "—"
-        lines.append(f"| {c['claim']} | {c['text']} | **{c['verdict']}** | {score_cell} | {ev} |")
+        rows.append([c["claim"], c["text"], f"**{c['verdict']}**", score_cell, ev])
+    lines = ["## Claims", "", *markdown_table(["#", "claim", "verdict (success)", "by task score",
+                                              "comparisons: A vs B, Δ = A − B [95 % CI], detectable Δ"], rows)]
     lines += ["", "Paired comparisons (trial i of every variant has the same seed: same start, same perturbation "
               "draws). Success: exact McNemar interval on one training seed; score, throughput, retries and "
               "pooled groups: paired bootstrap; several training seeds: hierarchical bootstrap (seeds, then "
@@ -131,24 +135,17 @@ def _claim_lines(claims: list[dict[str, Any]]) -> list[str]:
 
 
 def _per_seed_lines(claims: list[dict[str, Any]], seeds: list[int]) -> list[str]:
-    lines = ["## Per training seed", "", "| # | comparison | " + " | ".join(f"seed {s}" for s in seeds) + " |",
-             "|---|---|" + "---|" * len(seeds)]
-    for c in claims:
-        for x in c["comparisons"]:
-            if len(x.get("per_seed") or []) != len(seeds):
-                continue
-            cells = [f"{_fmt(p['a'], 3)} vs {_fmt(p['b'], 3)}, {_fmt_ci(p)}" for p in x["per_seed"]]
-            lines.append(f"| {c['claim']} | {x['label']} | " + " | ".join(cells) + " |")
-    return [*lines, ""]
+    rows = [[c["claim"], x["label"], *(f"{_fmt(p['a'], 3)} vs {_fmt(p['b'], 3)}, {_fmt_ci(p)}" for p in x["per_seed"])]
+            for c in claims for x in c["comparisons"] if len(x.get("per_seed") or []) == len(seeds)]
+    return ["## Per training seed", "", *markdown_table(["#", "comparison", *(f"seed {s}" for s in seeds)], rows), ""]
 
 
 def _grid_by_seed(outputs_by_seed: list[dict[str, Any]], seeds: list[int]) -> list[str]:
-    lines = ["| variant | " + " | ".join(f"seed {s}: SR / score" for s in seeds) + " |", "|---|" + "---|" * len(seeds)]
-    for v in VARIANTS:
-        rows = [run["evaluate"]["models"][f"grid/{v}"] for run in outputs_by_seed]
-        lines.append(f"| {v} | " + " | ".join(
-            f"{_fmt(r['success_rate']['mean'], 3)} / {_fmt((r.get('average_score') or {}).get('mean'), 3)}" for r in rows) + " |")
-    return [*lines, ""]
+    def cell(r: dict[str, Any]) -> str:
+        return f"{_fmt(r['success_rate']['mean'], 3)} / {_fmt((r.get('average_score') or {}).get('mean'), 3)}"
+
+    rows = [[v, *(cell(run["evaluate"]["models"][f"grid/{v}"]) for run in outputs_by_seed)] for v in VARIANTS]
+    return [*markdown_table(["variant", *(f"seed {s}: SR / score" for s in seeds)], rows), ""]
 
 
 FLOOR_SR = 5.0  # percent: at or below this for every grid variant, success cannot rank them
@@ -234,27 +231,27 @@ def write_recipe_report(outputs: dict[str, Any] | list[dict[str, Any]], out_dir:
     lines += _model_table(models, [f"grid/{v}" for v in VARIANTS], {f"grid/{v}": v for v in VARIANTS})
     if many:
         lines += ["", *_grid_by_seed(runs, seeds)]
-    seeds_col = " | OOD val loss, mean ± SE over seeds" if many else ""
     lines += ["", "## Model Arithmetic", "", f"Validation losses and α of seed {seeds[0]}"
-              + (", and the OOD loss over every training seed" if many else "") + ".", "",
-              f"| strategy | OOD val loss | in-domain val loss | α (OOD){seeds_col} |", "|---|---|---|---|" + "---|" * many]
+              + (", and the OOD loss over every training seed" if many else "") + ".", ""]
+    ma_rows = []
     for name, row in ma["validation"]["ood"].items():
         idr = ma["validation"].get("in_domain", {}).get(name, {})
         alpha = row.get("alpha")
         alpha_s = "—" if alpha is None else "[" + ", ".join(f"{a:.2f}" for a in alpha) + "]"
-        cell = ""
+        cells = [name, _fmt(row["loss"]), _fmt(idr.get("loss")), alpha_s]
         if many:
             m, se = mean_and_se([r["model_arithmetic"]["validation"]["ood"].get(name, {}).get("loss") for r in runs])
-            cell = f" | {_fmt(m)} ± {_fmt(se, 2)}"
-        lines.append(f"| {name} | {_fmt(row['loss'])} | {_fmt(idr.get('loss'))} | {alpha_s}{cell} |")
+            cells.append(f"{_fmt(m)} ± {_fmt(se, 2)}")
+        ma_rows.append(cells)
+    lines += markdown_table(["strategy", "OOD val loss", "in-domain val loss", "α (OOD)",
+                             *(["OOD val loss, mean ± SE over seeds"] if many else [])], ma_rows)
     ma_models = [k for k in models if k.startswith("ma/")]
     lines += ["", *_model_table(models, ma_models)]
-    lines += ["", "## Stage Advantage", "", "| estimator | MSTD ↓ | SFR ↑ | progress ρ ↑ | indicator agreement ↑ |",
-              "|---|---|---|---|---|"]
-    for name, row in sa["rows"].items():
-        lines.append(f"| {name} | " + " | ".join(
-            f"{_fmt(row[k]['mean'])} ± {_fmt(row[k].get('sem'), 2)}"
-            for k in ("mstd", "sfr", "progress_spearman", "indicator_agreement")) + " |")
+    lines += ["", "## Stage Advantage", "", *markdown_table(
+        ["estimator", "MSTD ↓", "SFR ↑", "progress ρ ↑", "indicator agreement ↑"],
+        ([name, *(f"{_fmt(row[k]['mean'])} ± {_fmt(row[k].get('se'), 2)}"
+                  for k in ("mstd", "sfr", "progress_spearman", "indicator_agreement"))]
+         for name, row in sa["rows"].items()))]
     lines += ["", f"Plots of the per-episode cumulative value: `{Path(sa['comparison']).parent / 'plots'}`.", ""]
     lines += _model_table(models, ["grid/baseline", "grid/SA", "sa/direct", "sa/value"],
                           {"grid/baseline": "plain BC", "grid/SA": "stage-conditioned",
@@ -266,19 +263,17 @@ def write_recipe_report(outputs: dict[str, Any] | list[dict[str, Any]], out_dir:
                            "grid/TDA": "+ DAgger + mirror + time-scale"})
     pooled_text = " (each training seed's TDA policy; episodes pooled over the seeds)" if many else ""
     lines += ["", f"Buffers with the TDA policy (`{outputs['buffers']['policy']}`){pooled_text}:", "",
-              f"![buffers]({buffers_png.name})", "",
-              "| buffer | delay | episodes | SR | score | retries | mean abs jerk | boundary jump |",
-              "|---|---|---|---|---|---|---|---|"]
+              f"![buffers]({buffers_png.name})", ""]
 
     def pm(c: dict[str, Any], key: str) -> str:
         se = c.get(key + "_se")
         return _fmt(c[key], 3) + ("" if se is None or se != se else f" ± {_fmt(se, 2)}")
 
-    for c in buffer_cells:
-        lines.append(f"| {c['buffer']} | {c['delay']} | {c.get('episodes', '—')} | {pm(c, 'success_rate')} | "
-                     f"{pm(c, 'score')} | {pm(c, 'retries')} | {pm(c, 'mean_abs_jerk')} | {pm(c, 'boundary_jump')} |")
-    lines += ["", "## Time per step", "", "| step | seconds |", "|---|---|"]
-    lines += [f"| {k} | {v:.1f} |" for k, v in seconds.items()]
+    lines += markdown_table(["buffer", "delay", "episodes", "SR", "score", "retries", "mean abs jerk", "boundary jump"],
+                            ([c["buffer"], c["delay"], c.get("episodes", "—"),
+                              *(pm(c, k) for k in ("success_rate", "score", "retries", "mean_abs_jerk", "boundary_jump"))]
+                             for c in buffer_cells))
+    lines += ["", "## Time per step", "", *markdown_table(["step", "seconds"], ([k, f"{v:.1f}"] for k, v in seconds.items()))]
     atomic_write_text(out_dir / "report.md", "\n".join(lines) + "\n")
     payload = {"config": config, "seeds": seeds, "claims": claims, "models": models, "buffers": buffer_cells,
                "model_arithmetic": ma["validation"], "stage_advantage": sa["rows"],

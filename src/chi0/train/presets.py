@@ -10,13 +10,13 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from chi0.policy.config import PolicyConfig
+from chi0.policy.config import LEGACY_ARCHITECTURE, PolicyConfig
 
 PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
-    "transformer50": {"expert": "transformer", "action_patch": 1},
-    "transformer10": {"expert": "transformer", "action_patch": 5},
-    "mlp": {"expert": "mlp"},
+    "transformer50": dict(LEGACY_ARCHITECTURE),
+    "transformer10": {"expert": "transformer", "action_patch": 5, "input_skip": True},
+    "mlp": {"expert": "mlp", "input_skip": True},
 }
 
 # learning rate each preset was tuned with on this CPU (batch 64)
@@ -27,7 +27,7 @@ def policy_preset(name: str, base: PolicyConfig | None = None) -> PolicyConfig:
     """`base` (default: `PolicyConfig()`) with the named preset's architecture fields."""
     if name not in PRESETS:
         raise KeyError(f"policy preset {name!r}: expected one of {sorted(PRESETS)}")
-    return dataclasses.replace(base or PolicyConfig(), **PRESETS[name]).validate()
+    return dataclasses.replace(base or PolicyConfig(), **PRESETS[name])
 
 
 def preset_lr(name: str) -> float:

@@ -32,6 +32,8 @@ def save_png(fig: Any, path: str | os.PathLike[str], *, dpi: int = 110) -> Path:
 TRIAL_METRICS = (("success_rate", "success rate (%)"), ("throughput", "throughput (tasks/h)"),
                  ("retry_cost", "retries / episode"), ("average_score", "score (/100)"))
 """The four trial figures every simulated comparison reports, with their axis titles."""
+PERCENT_SCALE = {"success_rate": 100.0}
+FULL_SCALE_AXES = ("success_rate", "average_score")
 
 
 def metric_bars(rows: dict[str, dict[str, Any]], path: str | os.PathLike[str], *, title: str,
@@ -43,11 +45,14 @@ def metric_bars(rows: dict[str, dict[str, Any]], path: str | os.PathLike[str], *
     names = list(rows)
     fig, axes = plt.subplots(1, len(TRIAL_METRICS), figsize=(4 * len(TRIAL_METRICS), 3.6))
     for ax, (key, label) in zip(axes, TRIAL_METRICS):
-        means = [(rows[n].get(key) or {}).get("mean") or 0.0 for n in names]
-        errs = [(rows[n].get(key) or {}).get("se") or 0.0 for n in names]
+        scale = PERCENT_SCALE.get(key, 1.0)  # success rates are fractions, drawn as %
+        means = [scale * ((rows[n].get(key) or {}).get("mean") or 0.0) for n in names]
+        errs = [scale * ((rows[n].get(key) or {}).get("se") or 0.0) for n in names]
         ax.bar(range(len(names)), means, yerr=errs, color=colours, capsize=3)
         ax.set_xticks(range(len(names)), names, rotation=45, ha="right", fontsize=8)
         ax.set_title(label, fontsize=10)
+        if key in FULL_SCALE_AXES:  # 0-100 whatever the bars: all-zero bars must look like zero, not noise
+            ax.set_ylim(0, 100)
     fig.suptitle(title)
     fig.tight_layout()
     return save_png(fig, path)
