@@ -20,7 +20,7 @@ import numpy as np
 
 from chi0.data import create_dataset
 from chi0.data.progress import progress_labels, stage_column_specs
-from chi0.keys import camera_key
+from chi0.keys import ACTION_KEY, ENV_KEY, STATE_KEY, camera_key
 from chi0.sim.expert import Expert
 from chi0.sim.model import CONTROL_HZ
 from chi0.sim.operators import OPERATOR_TIME_FACTOR, OPERATORS, Operator, assign_operators, parse_mixture
@@ -44,7 +44,7 @@ JOINT_NAMES = [f"{side}_{j}" for side in ("left", "right") for j in
 
 
 
-@dataclass
+@dataclass(frozen=True)
 class CollectConfig:
     """What to collect. `failure_state` names one of FAILURE_STATES[task] or "all" (cycled).
 
@@ -79,7 +79,7 @@ class CollectConfig:
     """Write failed episodes too. None: yes for the flawless expert (unless `only_success`), no with operators."""
     env_kwargs: dict[str, Any] = field(default_factory=dict)
 
-    def validate(self) -> None:
+    def __post_init__(self) -> None:  # a CollectConfig that exists is a valid one (chi0.utils.config)
         spec = get_task(self.task)
         parse_mixture(self.operators)
         if self.episodes < 1:
@@ -111,7 +111,7 @@ def episode_max_steps(config: CollectConfig) -> int | None:
     """Operators are slower than the expert: without an explicit limit they get twice the task's."""
     if config.max_steps is not None or not parse_mixture(config.operators):
         return config.max_steps
-    return OPERATOR_TIME_FACTOR * get_task(config.task).max_steps
+    return get_task(config.task).operator_limit(OPERATOR_TIME_FACTOR)
 
 
 def episode_failure(config: CollectConfig, i: int) -> str | None:
@@ -135,7 +135,7 @@ def run_episode(config: CollectConfig, i: int) -> dict[str, Any]:
     if operator_name is not None:
         expert = Operator(expert, operator_name, seed=seed)
     frames: dict[str, list[np.ndarray]] = {k: [] for k in obs}
-    frames["action"] = []
+    frames[ACTION_KEY] = []
     stages: list[int] = []
     drops: list[tuple[int, str]] = []
     extra = 0
@@ -143,7 +143,7 @@ def run_episode(config: CollectConfig, i: int) -> dict[str, Any]:
         action = expert.act()
         for k, v in obs.items():
             frames[k].append(v)
-        frames["action"].append(action)
+        frames[ACTION_KEY].append(action)
         stages.append(expert.stage)
         obs, _, terminated, truncated, info = env.step(action)
         drops.extend((len(stages) - 1, obj) for obj in info["drops"])
@@ -198,13 +198,13 @@ def operator_table(results: list[dict[str, Any]]) -> dict[str, dict[str, float]]
 def features_for(config: CollectConfig) -> dict[str, dict[str, Any]]:
     env_names = list(get_family(config.task).state_names)  # object poses, or the towel's cloth descriptor
     feats: dict[str, dict[str, Any]] = {
-        "observation.state": {"dtype": "float32", "shape": [14], "names": JOINT_NAMES},
-        "observation.environment_state": {"dtype": "float32", "shape": [len(env_names)], "names": env_names},
-        "action": {"dtype": "float32", "shape": [14], "names": JOINT_NAMES},
+        STATE_KEY: {"dtype": "float32", "shape": [14], "names": JOINT_NAMES},
+        ENV_KEY: {"dtype": "float32", "shape": [len(env_names)], "names": env_names},
+        ACTION_KEY: {"dtype": "float32", "shape": [14], "names": JOINT_NAMES},
         **stage_column_specs(),
     }
     if config.obs == "pixels" and not config.privileged:
-        del feats["observation.environment_state"]  # honest pixels: cameras, joints, prompt
+        del feats[ENV_KEY]  # honest pixels: cameras, joints, prompt
     if parse_mixture(config.operators):
         # robomimic-style mask: which operator profile made the frame (index into OPERATORS)
         feats["operator_index"] = {"dtype": "int64", "shape": [1], "names": None}
@@ -248,7 +248,6 @@ def collect(out: str | os.PathLike[str], config: CollectConfig) -> dict[str, Any
     Returns (and writes to `<out>/meta/chi0_collect.json`) the job result: success rate, mean
     score, retries, frames, and the config.
     """
-    config.validate()
     if config.backend == "ray":  # Ray missing or its address silent: fail before the dataset exists
         make_backend("ray", address=config.address, workers=config.workers)
     out = Path(out)
@@ -266,7 +265,7 @@ def collect(out: str | os.PathLike[str], config: CollectConfig) -> dict[str, Any
             if not ep["info"]["success"] and not write_failures:
                 continue
             arrays = ep["arrays"]
-            for t in range(len(arrays["action"])):
+            for t in range(len(arrays[ACTION_KEY])):
                 frame = {k: v[t] for k, v in arrays.items()}
                 frame["stage_index"] = ep["stage_index"][t]
                 frame["stage_progress_gt"] = ep["stage_progress_gt"][t]

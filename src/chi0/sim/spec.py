@@ -31,12 +31,18 @@ class TaskSpec:
     roles: dict[str, str]  # role -> arm side
     milestones: dict[str, int]  # ordered name -> credit, sums to 100
     num_stages: int
-    max_steps: int
+    max_steps: int  # a trial's limit: >= 1.5x the mean kept mixed-operator demonstration (docs/sim.md "Trial limits")
     nominal_stage_steps: tuple[int, ...]  # typical expert steps per stage, for online progress
     prompt: str = ""  # the language instruction recorded as each frame's `task` and given to policies
     regions: Mapping[str, Mapping[str, Region]] = field(default_factory=dict)  # object -> init -> region
     rest_z: Mapping[str, float] = field(default_factory=dict)  # object -> resting height of its centre
     min_object_gap: float = 0.0  # sampled object centres at least this far apart (resampled otherwise)
+    operator_max_steps: int | None = None
+    """An operator's demonstration limit (None: OPERATOR_TIME_FACTOR x max_steps). Fixed on its own, so the
+    demonstrations a trial limit is sized from do not change when the trial limit does."""
+
+    def operator_limit(self, factor: int) -> int:
+        return self.operator_max_steps if self.operator_max_steps is not None else factor * self.max_steps
 
     @property
     def x_sign(self) -> float:

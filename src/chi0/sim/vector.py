@@ -353,14 +353,14 @@ def expert_rollouts(task: str, seeds: Sequence[int], *, num_workers: int = 2,
     `operators` ("better:0.3,okay:0.4,worse:0.3", as `chi0 sim collect --operators`): each episode is
     driven by an operator profile, assigned over the seeds in the mixture's proportions and seeded
     by the episode seed, exactly as collection assigns them; without an explicit `max_steps` the
-    episodes get `OPERATOR_TIME_FACTOR` times the task's limit (operators are slower).
+    episodes get the task's operator limit (`TaskSpec.operator_limit`: operators are slower).
     """
     seeds = [int(s) for s in seeds]
     failures = _failures(failure_state, len(seeds))
     mixture = parse_mixture(operators)
     profiles: list[str | None] = list(assign_operators(mixture, len(seeds))) if mixture else [None] * len(seeds)
     if mixture and env_kwargs.get("max_steps") is None:
-        env_kwargs["max_steps"] = OPERATOR_TIME_FACTOR * get_task(task).max_steps
+        env_kwargs["max_steps"] = get_task(task).operator_limit(OPERATOR_TIME_FACTOR)
     results: list[EpisodeResult | None] = [None] * len(seeds)
     with SimPool(task, num_workers, **env_kwargs) as pool:
         queue = list(range(len(seeds)))

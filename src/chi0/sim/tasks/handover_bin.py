@@ -59,7 +59,7 @@ SPECS = task_pair(
     "handover_bin", roles={"picker": "right", "receiver": "left"}, milestones=MILESTONES,
     prompts=("Pick up each cube with the right arm, hand it over to the left arm, and drop it in the bin.",
              "Pick up each cube with the left arm, hand it over to the right arm, and drop it in the bin."),
-    objects=BIN_CUBES, num_stages=6, max_steps=2250, nominal_stage_steps=(150, 160, 250, 160, 250, 160),
+    objects=BIN_CUBES, num_stages=6, max_steps=2250, operator_max_steps=3000, nominal_stage_steps=(150, 160, 250, 160, 250, 160),
     regions=REGIONS, rest_z=dict.fromkeys(BIN_CUBES, CUBE_REST_Z), min_object_gap=MIN_OBJECT_GAP)
 
 

@@ -24,7 +24,7 @@ _PROMPT = "Grasp the two near corners of the towel, lift and spread it, fold it 
 
 # no rigid objects: the towel's descriptor is the environment state
 SPECS = task_pair("towel_fold", roles={"left_corner": "left", "right_corner": "right"}, swap_roles=False,
-                  milestones=MILESTONES, prompts=(_PROMPT, _PROMPT), objects=(), num_stages=4, max_steps=2750,
+                  milestones=MILESTONES, prompts=(_PROMPT, _PROMPT), objects=(), num_stages=4, max_steps=2750, operator_max_steps=3500,
                   nominal_stage_steps=(330, 235, 355, 50))
 
 
