@@ -362,11 +362,12 @@ def _streaming_handler(workers: int, abort: _Abort, on_bytes: Callable[[int], No
             return "np.ndarray"  # what orbax records, so the standard handlers restore the leaf
 
         def _semaphores(self) -> tuple[asyncio.Semaphore, asyncio.Semaphore]:
-            """(chunks in flight, chunks being read and mixed): bound the memory, and let the writing of one
-            chunk overlap the reading of the next (a chunk being written holds only its output)."""
+            """(chunks in flight, chunks being read and mixed), both `workers`: they bound the memory. (Letting a
+            chunk's write overlap the next read, 2×workers in flight, measured no faster on 2 busy cores and
+            raised the benchmark's peak RSS from 0.28 to 0.34 of the naive merge's.)"""
             loop = id(asyncio.get_running_loop())
             if loop not in self._sem:
-                self._sem[loop] = (asyncio.Semaphore(2 * workers), asyncio.Semaphore(workers))
+                self._sem[loop] = (asyncio.Semaphore(workers), asyncio.Semaphore(workers))
             return self._sem[loop]
 
         async def _open_and_write(self, value: Any, tspec: dict[str, Any], ts_context: Any) -> None:
