@@ -7,7 +7,7 @@ import dataclasses
 import sys
 from pathlib import Path
 
-from chi0.cli.args import add_backend_args, backend_args, image_size, positive_int
+from chi0.cli.args import add_backend_args, backend_args, image_size, positive_int, seconds
 from chi0.recipe.config import PROFILES, RecipeConfig, profile_config
 from chi0.recipe.demo import run_demo
 from chi0.recipe.media import CLIP_SIZE, EXAMPLE_KINDS, render_examples
@@ -24,6 +24,8 @@ def _run(args: argparse.Namespace) -> int:
         overrides["operators"] = None  # the flawless scripted expert demonstrates
     if args.seeds is not None:
         overrides["seeds"] = parse_seeds(args.seeds)
+    if args.max_train_time is not None:
+        overrides["max_train_time_s"] = args.max_train_time
     overrides.update(backend_args(args))
     profile = "quick" if args.quick else args.profile
     cfg = profile_config(profile, **overrides)
@@ -73,6 +75,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seeds", default=None, metavar="S,S,...",
                    help="training seeds: the recipe runs once per seed and the claims pool them (e.g. 0,1,2)")
     add_backend_args(p, "trainings and trial shards")
+    p.add_argument("--max-train-time", type=seconds, default=None, metavar="DURATION",
+                   help="a time budget for every training (90s, 5m): its schedule ends and it stops by then")
     defaults = RecipeConfig()
     for name in _SCALE_FLAGS:
         field = next(f for f in dataclasses.fields(RecipeConfig) if f.name == name)

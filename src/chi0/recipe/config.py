@@ -79,12 +79,17 @@ class RecipeConfig:
     """Where trainings and trial shards run: "local" (process pool) or "ray"."""
     address: str | None = None
     """Ray cluster address HOST:PORT (backend "ray"); None starts a local Ray instance."""
+    budget_s: float | None = 1200.0
+    """Wall time the profile is sized for on 2 cores; the run says before its first step when its ETA is over."""
+    max_train_time_s: float | None = None
+    """A time budget for every training (`TrainConfig.max_time_s`): its schedule ends and it stops by then,
+    and its train_result.json records the step it stopped at. None: trainings run their steps."""
     extra: dict[str, Any] = field(default_factory=dict)
 
     @classmethod
     def quick(cls, **overrides: Any) -> RecipeConfig:
         """Every step of the recipe at toy counts (about 3 minutes on 2 cores): checks the wiring."""
-        base = dict(demo_episodes=8, pretrain_episodes=4, pretrain_steps=40, heuristic_episodes=4, standard_episodes=2, train_steps=40, batch_size=32,
+        base = dict(budget_s=180.0, demo_episodes=8, pretrain_episodes=4, pretrain_steps=40, heuristic_episodes=4, standard_episodes=2, train_steps=40, batch_size=32,
                     merge_val_batches=2, gd_iterations=3, estimator_steps=40, estimator_seeds=(0,), trials=2,
                     buffer_delays=(8,), buffer_trials=1, max_steps=150, workers=2,
                     merge_strategies=("average", "inverse_loss", "gradient_descent", "greedy", "greedy_soup"))
@@ -106,7 +111,7 @@ class RecipeConfig:
         2 h 39 min for one process. `--trials 50 --buffer-trials 50` (150 paired trials per
         cell) saves about 20 minutes.
         """
-        base = dict(task="handover_bin", seeds=(0, 1, 2), demo_episodes=80, pretrain_episodes=40,
+        base = dict(budget_s=4 * 3600.0, task="handover_bin", seeds=(0, 1, 2), demo_episodes=80, pretrain_episodes=40,
                     pretrain_steps=1500, train_steps=1000, heuristic_episodes=16, standard_episodes=8,
                     estimator_steps=600, trials=70, buffer_trials=70, buffer_delays=(8,), latency=8,
                     slip_prob=0.01, trial_shard=35,

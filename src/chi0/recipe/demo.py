@@ -8,19 +8,20 @@ from pathlib import Path
 from typing import Any
 
 from chi0.recipe.config import RecipeConfig
-from chi0.recipe.eta import RecipeClock
+from chi0.recipe.eta import RecipeClock, format_duration
 from chi0.recipe.pipeline import build_steps
 from chi0.recipe.report import write_recipe_report
 from chi0.recipe.runner import StepRunner
 from chi0.utils import get_logger, read_json, summary_line, write_json
 from chi0.utils.backend import make_backend
+from chi0.utils.cores import free_cores, usable_cores
 
 log = get_logger(__name__)
 
 
 def run_demo(out: str | os.PathLike[str], config: RecipeConfig | None = None) -> dict[str, Any]:
     """Run (or resume) every step in `out`; write `out/report.md` and `out/report.json`."""
-    cfg = (config or RecipeConfig()).validate()
+    cfg = config or RecipeConfig()
     # fail before any work when Ray is missing or its address does not answer
     make_backend(cfg.backend, address=cfg.address, workers=cfg.workers, threads=cfg.threads)
     import torch
@@ -35,6 +36,16 @@ def run_demo(out: str | os.PathLike[str], config: RecipeConfig | None = None) ->
     t0 = time.perf_counter()
 
     clock = RecipeClock(cfg)
+    if cfg.budget_s is not None and clock.total_wall > cfg.budget_s:
+        log.warning("this run is estimated at %s, over the %s it is sized for (chi0.recipe.eta's cost model for "
+                    "%d worker(s)); it will still run — lower --trials / --train-steps, or raise --workers on a "
+                    "bigger machine", format_duration(clock.total_wall), format_duration(cfg.budget_s), cfg.workers)
+    elif cfg.budget_s is not None:
+        log.info("estimated %s of the %s budget", format_duration(clock.total_wall), format_duration(cfg.budget_s))
+    busy = usable_cores() - free_cores()
+    if busy > 0 and cfg.workers > free_cores():
+        log.warning("%d of %d core(s) are busy with other work: %d worker(s) will share the rest and run slower "
+                    "than the ETA says", busy, usable_cores(), cfg.workers)
 
     def announce(i: int, n: int, name: str, skipped: bool) -> None:
         state = "already done, reusing" if skipped else f"running ({clock.line()})"

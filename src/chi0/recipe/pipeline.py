@@ -50,9 +50,12 @@ def _train_overrides(cfg: RecipeConfig, base: str | None, steps: int | None = No
     candidates in one basin so that their weights can be merged.
     """
     steps = steps or cfg.train_steps
-    return {"steps": steps, "batch_size": cfg.batch_size, "seed": cfg.seed,
-            "warmup_steps": min(100, max(1, steps // 10)), "val_every": max(steps, 1), "val_batches": 2,
-            "init_checkpoint": base}
+    out = {"steps": steps, "batch_size": cfg.batch_size, "seed": cfg.seed,
+           "warmup_steps": min(100, max(1, steps // 10)), "val_every": max(steps, 1), "val_batches": 2,
+           "init_checkpoint": base}
+    if cfg.max_train_time_s is not None:  # only when set: a run without it keeps its steps' fingerprints
+        out["max_time_s"] = cfg.max_train_time_s
+    return out
 
 
 def _collect_backend(cfg: RecipeConfig) -> dict[str, Any]:
@@ -160,7 +163,7 @@ def step_heuristic_dagger(cfg: RecipeConfig):
     def run(folder: Path, prev: dict[str, Any]) -> dict[str, Any]:
         raw = folder / "heuristic"
         if not (raw / "meta" / "info.json").is_file():
-            dagger.collect(raw, dagger.CollectConfig(task=cfg.task, mode="heuristic", episodes=cfg.heuristic_episodes,
+            dagger.collect(raw, dagger.DaggerCollectConfig(task=cfg.task, mode="heuristic", episodes=cfg.heuristic_episodes,
                                        seed=cfg.seed + 10_000, obs=cfg.obs))
         ds = open_dataset(raw)
         if ds.num_episodes < 2:
@@ -224,7 +227,7 @@ def step_tda_data(cfg: RecipeConfig):
         baseline = ma["baseline"]
         standard = folder / "standard"
         if not (standard / "meta" / "info.json").is_file():
-            dagger.collect(standard, dagger.CollectConfig(task=cfg.task, mode="standard", episodes=cfg.standard_episodes,
+            dagger.collect(standard, dagger.DaggerCollectConfig(task=cfg.task, mode="standard", episodes=cfg.standard_episodes,
                                             seed=cfg.seed + 20_000, obs=cfg.obs, keep_failed=True),
                     policy=load_any_policy(baseline, seed=cfg.seed),
                     runner=make_deploy_runner(TDA_BUFFER, cfg.latency, request_every=cfg.request_every))
