@@ -151,12 +151,12 @@ def test_end_reason_is_a_record_field() -> None:
 
 @pytest.mark.slow
 def test_the_early_end_cuts_no_trial_that_would_have_succeeded(tmp_path: Path) -> None:
-    """'worse' operators (slow, pausing, missing grasps, dropping) on transfer_cube with a 25 s limit,
+    """'worse' operators (slow, pausing, missing grasps, dropping) on transfer_cube with a 30 s limit,
     longer than the no-progress rule: some succeed, some fail. With early ends off every trial's
     per-step progress is recorded; offline, the default rule would cut none of the successes; with
     early ends on the successes are the same records and actions, and the failures end no later."""
-    env = make_env("transfer_cube", max_steps=1250)
-    base = SimTrialConfig(task="transfer_cube", buffer="sync", trials=6, seed=0, max_steps=1250, early_end=False)
+    env = make_env("transfer_cube", max_steps=1500)
+    base = SimTrialConfig(task="transfer_cube", buffer="sync", trials=6, seed=0, max_steps=1500, early_end=False)
     runs: dict[bool, dict[int, object]] = {False: {}, True: {}}
     for early in (False, True):
         run_sim_trials(OperatorPolicy(env, "worse"), tmp_path / f"{early}.jsonl", replace(base, early_end=early),

@@ -44,9 +44,10 @@ from chi0.utils import get_logger, progress, summary_line, write_result
 
 log = get_logger(__name__)
 
-NO_PROGRESS_S = 20.0
-"""Default seconds without progress (score, milestones or live stage rising) that end a trial early.
-Measured (docs/eval.md "Early ends"): the longest stall of a successful operator episode."""
+NO_PROGRESS_S = 25.0
+"""Default seconds without progress (score, milestones or live stage rising) that end a trial early:
+1.6x the longest stall measured in a successful operator episode (15.3 s, a 'worse' towel_fold fold;
+11.0 s on handover_bin, 9.2 s on transfer_cube; docs/eval.md "Early ends")."""
 
 
 @dataclass(frozen=True)
