@@ -297,3 +297,17 @@ def test_cli_dry_run_prints_status_as_json(capsys):
     assert code == 0
     out = json.loads(capsys.readouterr().out)
     assert out["left"]["channel"] == arms["left"] and out["left"]["status"]["arm_status"].startswith("NORMAL")
+
+
+def test_a_fault_between_episodes_refuses_the_next_one():
+    with fake_rig(n_arms=1) as (fws, arms):
+        robot = PiperRobot(rig_config(arms))
+        try:
+            robot.reset()
+            robot.end_episode()
+            fws[0].press_teach()  # between episodes: no tick reads the status
+            time.sleep(0.1)
+            with pytest.raises(PiperFault, match="not starting an episode.*teach mode"):
+                robot.reset()
+        finally:
+            robot.close()

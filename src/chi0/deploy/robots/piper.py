@@ -437,6 +437,14 @@ class PiperArm:
         stop_arms([self], self.config)
 
 
+def _park_blocker(arm: PiperArm, cfg: PiperConfig) -> str | None:
+    """Why `arm` cannot be parked; stale feedback younger than `bus_timeout_s` is a blip, not a reason."""
+    why = arm.can_park()
+    if why is not None and why.startswith("no fresh feedback") and arm.feedback_age() < cfg.bus_timeout_s:
+        return None
+    return why
+
+
 def stop_arms(arms: list[PiperArm], cfg: PiperConfig) -> dict[str, Any]:
     """The stop sequence for `arms` together: park at the rest pose (limited speed), quick stop
     (damped), then disable until confirmed. Returns what happened per arm (for the result file)."""
@@ -449,7 +457,7 @@ def stop_arms(arms: list[PiperArm], cfg: PiperConfig) -> dict[str, Any]:
         # 1. park: to the rest pose at the park speed (arms that cannot be driven are left to step 2)
         parking = {}
         for arm in arms:
-            why = arm.can_park()
+            why = _park_blocker(arm, cfg)
             if why is None:
                 parking[arm.name] = arm
             else:
@@ -459,13 +467,16 @@ def stop_arms(arms: list[PiperArm], cfg: PiperConfig) -> dict[str, Any]:
         deadline = time.monotonic() + cfg.park_timeout_s
         while parking and time.monotonic() < deadline:
             for name, arm in list(parking.items()):
+                if arm.feedback_age() >= cfg.stale_after_s and _park_blocker(arm, cfg) is None:
+                    arm.hold()  # a feedback blip: hold, and go on once it is back
+                    continue
                 goal = arm.rest_goal()
                 arm.send(goal, speed_rad_s=cfg.park_speed_rad_s, speed_percent=cfg.park_speed_percent)
                 settled = arm.last_command is not None and np.allclose(arm.last_command[:6], goal[:6], atol=1e-4)
                 if settled and arm.at(goal):
                     report[name] = {"parked": True}
                     del parking[name]
-                elif (why := arm.can_park()) is not None:
+                elif (why := _park_blocker(arm, cfg)) is not None:
                     report[name] = {"parked": False, "why": why}
                     log.error("piper: arm %s: parking interrupted: %s", name, why)
                     del parking[name]
@@ -586,6 +597,7 @@ class PiperRobot:
     def reset(self, seed: int | None = None, options: dict[str, Any] | None = None) -> dict[str, Any]:
         """Connect (first call), start a new episode: counters cleared, the arm stays where it is."""
         self.connect()
+        self._check(time.monotonic())  # between episodes nobody ticks: read the status now
         if self.fault is not None:
             raise PiperFault(f"piper: not starting an episode: {self.fault}")
         self.steps = self.stale_ticks = 0
