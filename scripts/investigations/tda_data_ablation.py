@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from chi0.dagger import CollectConfig as DaggerCollect
+from chi0.dagger import DaggerCollectConfig
 from chi0.dagger import collect as dagger_collect
 from chi0.data import merge_datasets, open_dataset, select_episodes, with_columns
 from chi0.data.augment import MirrorConfig, TimeScaleConfig, mirror_dataset, time_scale_dataset
@@ -105,7 +105,7 @@ def main() -> None:
     demos_i = with_intervention(demos, work / "demos_intervention", 1)
     heur = work / "heuristic"
     if not have(heur):
-        dagger_collect(heur, DaggerCollect(task=cfg.task, mode="heuristic", episodes=cfg.heuristic_episodes,
+        dagger_collect(heur, DaggerCollectConfig(task=cfg.task, mode="heuristic", episodes=cfg.heuristic_episodes,
                                            seed=cfg.seed + 10_000, obs="state"))
     n_heur = open_dataset(heur).num_episodes
     heur_train = work / "heuristic_train"
@@ -117,7 +117,7 @@ def main() -> None:
 
     standard = work / "standard"
     if not have(standard):
-        dagger_collect(standard, DaggerCollect(task=cfg.task, mode="standard", episodes=cfg.standard_episodes,
+        dagger_collect(standard, DaggerCollectConfig(task=cfg.task, mode="standard", episodes=cfg.standard_episodes,
                                                seed=cfg.seed + 20_000, obs="state", keep_failed=True),
                        policy=load_any_policy(str(demos_policy()), seed=cfg.seed),
                        runner=make_deploy_runner("smoothing+rtc", cfg.latency, request_every=cfg.request_every))

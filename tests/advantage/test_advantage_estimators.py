@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -112,6 +113,23 @@ def test_bad_config_and_missing_checkpoint(tmp_path: Path) -> None:
     (tmp_path / "config.json").write_text('{"chi0_checkpoint": 1}')
     with pytest.raises(ValueError, match="not a chi0 advantage estimator"):
         load_estimator(tmp_path)
+
+
+def test_unknown_config_keys_are_refused_by_name(trained, tmp_path: Path) -> None:
+    """An estimator's config.json with a key no EstimatorConfig field has (a newer chi0's, a typo) is an error
+    naming the key, not silently dropped; every key an estimator was ever saved with is still a field."""
+    model, folder, _ = trained["stage"]
+    meta = json.loads((Path(folder) / "config.json").read_text())
+    copy = tmp_path / "est"
+    shutil.copytree(folder, copy)
+    meta["config"]["hidden_width"] = 64
+    (copy / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=r"config\.json: config: EstimatorConfig: unknown field\(s\) \['hidden_width'\]"):
+        load_estimator(copy)
+    del meta["config"]["hidden_width"]
+    (copy / "config.json").write_text(json.dumps(meta))
+    loaded = load_estimator(copy)
+    assert loaded.config == model.config and isinstance(loaded.config.image_size, tuple)  # JSON lists -> tuples
 
 
 def test_image_encoder_path_trains_and_labels() -> None:

@@ -9,7 +9,7 @@ import pytest
 
 pytest.importorskip("gym_aloha")
 
-from chi0.dagger import CollectConfig, DetectorConfig, collect
+from chi0.dagger import DaggerCollectConfig, DetectorConfig, collect
 from chi0.data import open_dataset
 from chi0.policy import PolicyMetadata
 from chi0.recipe.parts import make_deploy_runner
@@ -27,7 +27,7 @@ class HoldPolicy:
 
 
 def test_heuristic_dagger_records_expert_recoveries_from_failure_states(tmp_path):
-    cfg = CollectConfig(task="transfer_cube", mode="heuristic", episodes=2, obs="state", seed=3,
+    cfg = DaggerCollectConfig(task="transfer_cube", mode="heuristic", episodes=2, obs="state", seed=3,
                         failure_states=("cube_dropped", "missed_grasp"))
     res = collect(tmp_path / "h", cfg)
     ds = open_dataset(tmp_path / "h")
@@ -45,7 +45,7 @@ def test_heuristic_dagger_records_expert_recoveries_from_failure_states(tmp_path
 def test_standard_dagger_interrupts_and_expert_takes_over_from_that_state(tmp_path):
     from chi0.sim import make_env
 
-    cfg = CollectConfig(task="transfer_cube", mode="standard", episodes=1, obs="state", seed=5,
+    cfg = DaggerCollectConfig(task="transfer_cube", mode="standard", episodes=1, obs="state", seed=5,
                         detector=DetectorConfig(patience=30))
     res = collect(tmp_path / "s", cfg, policy=HoldPolicy(), runner=make_deploy_runner("sync"))
     assert res.reasons == {"no_progress": 1} and res.interventions == 1
@@ -66,7 +66,7 @@ def test_standard_dagger_interrupts_and_expert_takes_over_from_that_state(tmp_pa
 
 
 def test_policy_with_wrong_action_dim_is_refused(tmp_path):
-    cfg = CollectConfig(task="transfer_cube", mode="standard", episodes=1, obs="state")
+    cfg = DaggerCollectConfig(task="transfer_cube", mode="standard", episodes=1, obs="state")
     with pytest.raises(ValueError, match=r"action_dim is 7, task 'transfer_cube' needs 14"):
         collect(tmp_path / "bad", cfg, policy=HoldPolicy(action_dim=7), runner=make_deploy_runner("sync"))
     assert not (tmp_path / "bad").exists()
@@ -74,7 +74,7 @@ def test_policy_with_wrong_action_dim_is_refused(tmp_path):
 
 def test_unknown_failure_state(tmp_path):
     with pytest.raises(KeyError, match="not in the 'transfer_cube' library"):
-        collect(tmp_path / "x", CollectConfig(failure_states=("nope",), obs="state"))
+        collect(tmp_path / "x", DaggerCollectConfig(failure_states=("nope",), obs="state"))
 
 
 def test_cli_collect_heuristic(tmp_path, capsys):
@@ -102,7 +102,7 @@ def test_stage_advantage_estimator_drives_the_interruption(tmp_path):
         seen.append(1)
         return float(np.abs(now["observation.state"] - then["observation.state"]).max())
 
-    cfg = CollectConfig(task="transfer_cube", mode="standard", episodes=1, obs="state", seed=2,
+    cfg = DaggerCollectConfig(task="transfer_cube", mode="standard", episodes=1, obs="state", seed=2,
                         detector=DetectorConfig(patience=20, advantage_every=5, min_advance=0.05))
     res = collect(tmp_path / "adv", cfg, policy=HoldPolicy(), runner=make_deploy_runner("sync"),
                   advantage_fn=advantage)
@@ -119,7 +119,7 @@ def test_dagger_data_merges_with_sim_demonstrations(tmp_path):
 
     demos = tmp_path / "demos"
     collect_demos(demos, DemoConfig(task="transfer_cube", episodes=1, obs="state"))
-    collect(tmp_path / "h", CollectConfig(episodes=1, obs="state", failure_states=("handover_dropped",),
+    collect(tmp_path / "h", DaggerCollectConfig(episodes=1, obs="state", failure_states=("handover_dropped",),
                                           keep_failed=True))
     merged = merge_datasets([_with_intervention(demos, tmp_path / "demos_i"), tmp_path / "h"], tmp_path / "m")
     ds = open_dataset(merged)

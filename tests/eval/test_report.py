@@ -110,9 +110,11 @@ def test_tasks_without_rubric_use_recorded_scores_or_none(tmp_path: Path) -> Non
     append_records(q, [TrialRecord("lab_task", "v", True, 5.0, 0, [])])
     g = summarise(read_many([q])).group("lab_task", "v")
     assert g.average_score is None and g.score_source == "none"
+    # the one score rule (chi0.eval.summary): a trial without a score is left out of the score, not counted as 0
     append_records(q, [TrialRecord("lab_task", "v", True, 5.0, 0, [], score=10.0)])
-    with pytest.raises(ValueError, match=r"q\.jsonl:1: task 'lab_task' has no rubric"):
-        summarise(read_many([q]))
+    g = summarise(read_many([q])).group("lab_task", "v")
+    assert g.n == 2 and g.average_score.n == 1 and g.average_score.mean == pytest.approx(10.0)
+    assert g.score_source == "recorded"
 
 
 def test_custom_rubric_file_scores_a_custom_task(tmp_path: Path) -> None:
@@ -134,3 +136,18 @@ def test_empty_record_files_and_no_files_are_errors(tmp_path: Path) -> None:
         report_from_files([empty], tmp_path / "out")
     with pytest.raises(ValueError, match="no record files"):
         report_from_files([], tmp_path / "out")
+
+
+def test_report_and_recipe_summaries_are_one_summariser(tmp_path: Path) -> None:
+    """`chi0 eval report`'s group and the recipe's `summarise_records` give the same figures for the same
+    trials (no rubric: recorded scores, the unscored trial left out of the score)."""
+    from chi0.eval.summary import summarise_records
+
+    p = tmp_path / "r.jsonl"
+    append_records(p, [TrialRecord("lab_task", "v", i % 2 == 0, 4.0 + i, i % 3, [], score=None if i == 2 else 10.0 * i)
+                       for i in range(5)])
+    g = summarise(read_many([p])).group("lab_task", "v").to_dict()
+    s = summarise_records(p)
+    for name in ("success_rate", "throughput", "retry_cost", "average_score"):
+        assert g[name] == s[name], name
+    assert s["average_score"]["n"] == 4 and s["trials"] == g["n"] == 5

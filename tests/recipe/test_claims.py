@@ -38,8 +38,8 @@ def _outputs(folder: Path, seed: int, rates: dict[str, float]) -> dict:
             for i in range(N)]})
     return {"evaluate": {"models": models},
             "model_arithmetic": {"validation": {"ood": val, "in_domain": val}},
-            "stage_advantage": {"rows": {"stage": {"mstd": {"mean": 0.01, "sem": 0.001}, "sfr": {"mean": 0.9, "sem": 0.01}},
-                                         "value": {"mstd": {"mean": 0.05, "sem": 0.002}, "sfr": {"mean": 0.5, "sem": 0.02}}}},
+            "stage_advantage": {"rows": {"stage": {"mstd": {"mean": 0.01, "se": 0.001}, "sfr": {"mean": 0.9, "se": 0.01}},
+                                         "value": {"mstd": {"mean": 0.05, "se": 0.002}, "sfr": {"mean": 0.5, "se": 0.02}}}},
             "buffers": {"cells": cells}, "_config": {"latency": 8}}
 
 
@@ -60,8 +60,10 @@ def test_each_verdict_on_known_cases(tmp_path: Path) -> None:
     assert claims[3]["comparisons"][0]["diff"] == 0 and claims[3]["comparisons"][0]["mdd"] > 0
     # buffers: smoothing ties TE and RTC -> inconclusive
     assert claims[6]["verdict"] == "inconclusive"
-    # loss: greedy < single_best and < full_data, average not < single_best
-    assert claims[1]["loss_verdict"] == "contradicted"
+    # loss over training seeds: one seed has no SE (utils.stats.mean_and_se, the one rule), so no verdict is
+    # drawn from a point estimate
+    assert claims[1]["loss_verdict"] == "inconclusive"
+    assert all(c["low"] is None for c in claims[1]["loss_comparisons"])
     for c in claims.values():
         for comp in c["comparisons"]:
             assert comp["low"] <= comp["diff"] <= comp["high"] or comp["low"] is None
@@ -75,6 +77,8 @@ def test_several_seeds_pool_with_per_seed_figures(tmp_path: Path) -> None:
     assert chi0["method"].startswith("hierarchical")
     assert len(chi0["per_seed"]) == 3 and all(p["diff"] > 50 for p in chi0["per_seed"])
     assert claims[7]["verdict"] == "supported"
+    # loss: greedy < single_best and < full_data, average not < single_best; the same losses on every seed
+    assert claims[1]["loss_verdict"] == "contradicted"
 
 
 def test_a_seed_that_reverses_the_effect_makes_the_claim_inconclusive(tmp_path: Path) -> None:
@@ -96,7 +100,7 @@ def _full(outputs: dict) -> dict:
         for row in rows.values():
             row["alpha"] = None
     for row in outputs["stage_advantage"]["rows"].values():
-        row.update(progress_spearman={"mean": 0.9, "sem": 0.01}, indicator_agreement={"mean": 0.8, "sem": 0.01})
+        row.update(progress_spearman={"mean": 0.9, "se": 0.01}, indicator_agreement={"mean": 0.8, "se": 0.01})
     outputs["stage_advantage"]["comparison"] = "est/comparison.json"
     outputs["tda_data"] = {"frames": {"demos": 100}}
     outputs["buffers"]["policy"] = "ckpt"

@@ -33,7 +33,7 @@ def test_profile_overrides_apply_and_are_validated() -> None:
     with pytest.raises(ValueError, match="trials=0"):
         profile_config("paper", trials=0)
     with pytest.raises(ValueError, match="sloppy"):
-        RecipeConfig(operators="better:0.5,sloppy:0.5").validate()
+        RecipeConfig(operators="better:0.5,sloppy:0.5")
 
 
 def test_every_step_has_a_cost_and_bigger_profiles_cost_more() -> None:
@@ -61,11 +61,9 @@ def test_eta_rescales_by_the_measured_speed_and_ignores_reused_steps() -> None:
 
 
 def test_wall_estimates_count_rounds_of_jobs_not_a_flat_share_of_the_workers() -> None:
-    one = RecipeConfig.quick()
-    one.workers = 1
+    one = RecipeConfig.quick(workers=1)
     assert step_walls(one) == pytest.approx(step_costs(one))  # one process: wall = CPU
-    two = RecipeConfig.quick()
-    two.workers, two.n_subsets = 2, 4
+    two = RecipeConfig.quick(workers=2, n_subsets=4)
     train = two.train_steps * TRAIN_STEP_S * two.batch_size / 64  # one fine-tuning
     merges = step_costs(two)["model_arithmetic"] - 5 * train
     # 5 trainings on 2 processes: 3 rounds, not 2.5; the pretrain's one training gets no second process

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -9,7 +10,7 @@ import pytest
 
 from chi0.cli.main import main as cli_main
 from chi0.data import create_dataset, open_dataset
-from chi0.policy import load_checkpoint, load_policy, read_checkpoint_config
+from chi0.policy import PolicyConfig, load_checkpoint, load_policy, read_checkpoint_config
 from chi0.train import TrainConfig, apply_overrides, train_policy
 from chi0.train.policy import split_episodes
 
@@ -44,13 +45,8 @@ def _write(root, *, episodes=4, length=24, advantage=False, camera=False, suffix
 
 
 def _cfg(**kw) -> TrainConfig:
-    cfg = TrainConfig(steps=30, batch_size=16, lr=1e-3, warmup_steps=3, log_every=10, val_every=15, plot=False)
-    cfg.policy.chunk_length = 8
-    cfg.policy.dim = 32
-    cfg.policy.depth = 1
-    for k, v in kw.items():
-        setattr(cfg, k, v)
-    return cfg
+    return TrainConfig(**{"steps": 30, "batch_size": 16, "lr": 1e-3, "warmup_steps": 3, "log_every": 10,
+                          "val_every": 15, "plot": False, "policy": PolicyConfig(chunk_length=8, dim=32, depth=1), **kw})
 
 
 def test_train_policy_sizes_the_model_from_the_dataset_and_holds_out_episodes(tmp_path):
@@ -89,7 +85,7 @@ def test_advantage_column_switches_on_conditioning_and_state_only_training(tmp_p
 def test_advantage_prompts_switch_on_conditioning_and_delta_actions_get_chunk_stats(tmp_path):
     root = _write(tmp_path / "ds", suffix_tasks=True)
     cfg = _cfg()
-    cfg.policy.action_mode = "delta"
+    cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, action_mode="delta"))
     train_policy(root, tmp_path / "run", cfg)
     model = load_checkpoint(tmp_path / "run")
     assert model.config.advantage_conditioned and model.config.tasks == ["reach"]

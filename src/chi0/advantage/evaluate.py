@@ -26,6 +26,7 @@ from chi0.advantage.table import EpisodeTable, load_table
 from chi0.advantage.training import AdvantageTrainConfig, train_estimator
 from chi0.data import open_dataset
 from chi0.utils import atomic_write_text, get_logger, summary_line, write_result
+from chi0.utils.markdown import markdown_table
 from chi0.utils.stats import mean_and_se
 
 log = get_logger(__name__)
@@ -112,16 +113,17 @@ def ground_truth_metrics(table: EpisodeTable, *, interval: int, top: float, per_
 
 def comparison_markdown(rows: dict[str, dict[str, Any]], *, title: str = "") -> str:
     """A markdown table: one row per variant, mean ± standard error over seeds per metric."""
-    head = "| variant | seeds | " + " | ".join(label for _, label in TABLE_METRICS) + " |"
-    sep = "|---|---|" + "---|" * len(TABLE_METRICS)
+    def cell(m: float, s: float | None) -> str:  # the ground truth (SE 0) has no ±; one seed's SE is n/a
+        if not np.isfinite(m):
+            return "n/a"
+        if s == 0.0:
+            return f"{m:.4g}"
+        return f"{m:.4g} ± {s:.2g}" if s is not None and np.isfinite(s) else f"{m:.4g} ± n/a"
+
     lines = [f"### {title}", ""] if title else []
-    lines += [head, sep]
-    for name, row in rows.items():
-        cells = []
-        for key, _ in TABLE_METRICS:
-            m, s = row[key]["mean"], row[key]["sem"]
-            cells.append("n/a" if not np.isfinite(m) else (f"{m:.4g} ± {s:.2g}" if s else f"{m:.4g}"))
-        lines.append(f"| {name} | {row['seeds']} | " + " | ".join(cells) + " |")
+    lines += markdown_table(["variant", "seeds", *(label for _, label in TABLE_METRICS)],
+                            ([name, row["seeds"], *(cell(row[k]["mean"], row[k]["se"]) for k, _ in TABLE_METRICS)]
+                             for name, row in rows.items()))
     return "\n".join(lines) + "\n"
 
 
@@ -135,7 +137,7 @@ def evaluate_many(data: str | os.PathLike[str] | EpisodeTable, estimators: Seque
                   max_plots: int = 3, group: bool = False) -> dict[str, Any]:
     """Evaluate several estimator folders on the same held-out episodes; write evaluation.json/.md and plots.
 
-    With `group`, estimators of the same variant (e.g. one per seed) share one row: mean ± sem.
+    With `group`, estimators of the same variant (e.g. one per seed) share one row: mean ± se.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -162,10 +164,10 @@ def evaluate_many(data: str | os.PathLike[str] | EpisodeTable, estimators: Seque
     for name, rs in groups.items():
         rows[name] = {"seeds": len(rs)}
         for k, _ in TABLE_METRICS:
-            m, sem = mean_and_se([r[k] for r in rs])
-            rows[name][k] = {"mean": m, "sem": sem, "values": [r[k] for r in rs]}
+            m, se = mean_and_se([r[k] for r in rs])
+            rows[name][k] = {"mean": m, "se": se, "values": [r[k] for r in rs]}
     gt = ground_truth_metrics(table, interval=interval, top=top, per_stage=per_stage, delta=delta)
-    rows["ground_truth"] = {"seeds": 0, **{k: {"mean": gt[k], "sem": 0.0} for k, _ in TABLE_METRICS}}
+    rows["ground_truth"] = {"seeds": 0, **{k: {"mean": gt[k], "se": 0.0} for k, _ in TABLE_METRICS}}
     title = (f"{table.num_episodes} held-out episodes, interval {interval}, top {top}"
              f"{' per stage' if per_stage else ''}, SFR δ={delta}")
     result = {"rows": rows, "runs": runs, "episodes": table.episode_index, "interval": interval, "top": top,
@@ -186,7 +188,7 @@ def compare_estimators(train_data: EpisodeTable | str | os.PathLike[str],
 
     `heldout` defaults to `train_data` with `heldout_episodes` (which must then be given).
     Writes `out_dir/<variant>/seed<k>/` (estimators), `comparison.json`, `comparison.md`
-    and `plots/`. Returns the comparison dict (per-variant mean ± sem and every run).
+    and `plots/`. Returns the comparison dict (per-variant mean ± se and every run).
     """
     base = config or AdvantageTrainConfig()
     for v in variants:
@@ -229,10 +231,10 @@ def compare_estimators(train_data: EpisodeTable | str | os.PathLike[str],
         row: dict[str, Any] = {"seeds": len(rs)}
         for key, _ in TABLE_METRICS:
             m, s = mean_and_se([r[key] for r in rs])
-            row[key] = {"mean": m, "sem": s, "values": [r[key] for r in rs]}
+            row[key] = {"mean": m, "se": s, "values": [r[key] for r in rs]}
         rows[variant] = row
     gt = ground_truth_metrics(heldout_table, interval=interval, top=top, per_stage=per_stage, delta=delta)
-    rows["ground_truth"] = {"seeds": 0, **{k: {"mean": gt[k], "sem": 0.0, "values": [gt[k]]}
+    rows["ground_truth"] = {"seeds": 0, **{k: {"mean": gt[k], "se": 0.0, "values": [gt[k]]}
                                            for k, _ in TABLE_METRICS}}
     budget = {k: v for k, v in asdict(base).items() if k not in ("variant", "seed")}
     title = (f"Stage Advantage variants on {heldout_table.num_episodes} held-out episodes, interval {interval}, "

@@ -26,7 +26,7 @@ from chi0.advantage.model import AdvantageEstimator, load_estimator
 from chi0.advantage.table import EpisodeTable, load_table
 from chi0.data import open_dataset, with_columns
 from chi0.data.tools import check_destination
-from chi0.keys import with_indicator
+from chi0.keys import INDICATOR_KEY, with_indicator
 from chi0.utils import get_logger, progress, summary_line, write_result
 
 log = get_logger(__name__)
@@ -196,7 +196,7 @@ def label_dataset(root: str | os.PathLike[str], estimator: str | os.PathLike[str
                                       batch_size=batch_size, device=device)
     columns = {
         "advantage": ({"dtype": "float32", "shape": [1], "names": None}, adv),
-        "advantage_indicator": ({"dtype": "bool", "shape": [1], "names": None}, flags),
+        INDICATOR_KEY: ({"dtype": "bool", "shape": [1], "names": None}, flags),
     }
 
     def task_fn(task: str, episode_index: int, frame_index: int) -> str:

@@ -13,8 +13,9 @@ self-contained: `config.json` + `model.safetensors`, no pickle.
 
 from __future__ import annotations
 
+import dataclasses
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -22,16 +23,21 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from chi0.keys import STATE_KEY
 from chi0.policy.backbone import SmallCNN, build_backbone, load_backbone
 from chi0.policy.folder import CONFIG_FILE, MODEL_FILE, read_safetensors, write_safetensors
 from chi0.utils import read_json, write_json
+from chi0.utils.config import coerce, from_dict, to_dict
 
 Variant = Literal["stage", "direct", "value"]
 VARIANTS: tuple[str, ...] = ("stage", "direct", "value")
 CHECKPOINT_TAG = "chi0_advantage_estimator"
+# Keys an estimator's config.json may hold for fields removed since it was written: none so far (every field
+# since the first estimator still exists); a field removed later is named here so old checkpoints still load.
+LEGACY_CONFIG_KEYS: tuple[str, ...] = ()
 
 
-@dataclass
+@dataclass(frozen=True)
 class EstimatorConfig:
     """Shape and size of an estimator; stored as `config.json` beside the weights."""
 
@@ -44,7 +50,7 @@ class EstimatorConfig:
     image_size: tuple[int, int] = (64, 64)
     image_channels: int = 32
     dropout: float = 0.0
-    state_keys: tuple[str, ...] = ("observation.state",)
+    state_keys: tuple[str, ...] = (STATE_KEY,)
     progress_key: str = "stage_formula"
     image_encoder: str = "cnn"  # "cnn" (the policy's small CNN) | "backbone" (a pretrained ResNet-style folder)
     backbone_path: str | None = None  # folder with config.json + model.safetensors (read when building)
@@ -61,9 +67,9 @@ class EstimatorConfig:
             raise ValueError("image_encoder='backbone' needs backbone_path (a folder written by save_backbone)")
         if self.num_stages < 1:
             raise ValueError(f"num_stages must be >= 1, got {self.num_stages}")
-        self.camera_keys = tuple(self.camera_keys)
-        self.image_size = tuple(int(v) for v in self.image_size)  # type: ignore[assignment]
-        self.state_keys = tuple(self.state_keys)
+        coerce(self, "camera_keys", tuple(self.camera_keys))
+        coerce(self, "image_size", tuple(int(v) for v in self.image_size))
+        coerce(self, "state_keys", tuple(self.state_keys))
 
     @property
     def target_scale(self) -> float:
@@ -100,24 +106,22 @@ class _FrozenAware(nn.Sequential):
         return self
 
 
-def _pretrained_encoder(cfg: EstimatorConfig) -> nn.Module:
+def _pretrained_encoder(cfg: EstimatorConfig, backbone: nn.Module | None) -> nn.Module:
     """The policy layer's pretrained backbone (real loading code) followed by a projection.
 
-    When building for training the weights come from `backbone_path`; a saved estimator
-    rebuilds the architecture from `backbone_config` and gets every weight from its own file.
+    When building for training `backbone` holds the weights read from `backbone_path`
+    (`AdvantageEstimator` loads them); a saved estimator rebuilds the architecture from
+    `backbone_config` and gets every weight from its own file.
     """
-    if cfg.backbone_config is None:
-        backbone, arch = load_backbone(cfg.backbone_path)  # type: ignore[arg-type]
-        cfg.backbone_config = dict(arch)
-    else:
-        backbone = build_backbone(cfg.backbone_config)
+    if backbone is None:
+        backbone = build_backbone(cfg.backbone_config)  # type: ignore[arg-type]
     return _FrozenAware(backbone, nn.Linear(backbone.out_dim, cfg.hidden_dim), cfg.freeze_backbone)
 
 
 class ObservationEncoder(nn.Module):
     """Normalised state through an MLP, each camera through a shared CNN, concatenated and projected."""
 
-    def __init__(self, cfg: EstimatorConfig) -> None:
+    def __init__(self, cfg: EstimatorConfig, backbone: nn.Module | None = None) -> None:
         super().__init__()
         self.camera_keys = cfg.camera_keys
         self.register_buffer("state_mean", torch.zeros(cfg.state_dim))
@@ -125,7 +129,7 @@ class ObservationEncoder(nn.Module):
         self.state_mlp = _mlp(cfg.state_dim, cfg.hidden_dim, cfg.hidden_dim, 2)
         in_dim = cfg.hidden_dim
         if cfg.camera_keys and cfg.image_encoder == "backbone":
-            self.cnn = _pretrained_encoder(cfg)
+            self.cnn = _pretrained_encoder(cfg, backbone)
             in_dim += cfg.hidden_dim * len(cfg.camera_keys)
         elif cfg.camera_keys:
 
@@ -156,8 +160,13 @@ class AdvantageEstimator(nn.Module):
 
     def __init__(self, config: EstimatorConfig) -> None:
         super().__init__()
+        backbone = None
+        if config.camera_keys and config.image_encoder == "backbone" and config.backbone_config is None:
+            backbone, arch = load_backbone(config.backbone_path)  # type: ignore[arg-type]
+            # the architecture recorded in config.json, so a saved estimator rebuilds it
+            config = dataclasses.replace(config, backbone_config=dict(arch))
         self.config = config
-        self.encoder = ObservationEncoder(config)
+        self.encoder = ObservationEncoder(config, backbone)
         h = config.hidden_dim
         if config.variant == "value":
             self.head = _mlp(h, h, 1, config.depth, config.dropout)
@@ -232,7 +241,7 @@ def save_estimator(model: AdvantageEstimator, out_dir: str | os.PathLike[str],
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     write_safetensors(out / MODEL_FILE, model.state_dict())
-    cfg = asdict(model.config)
+    cfg = to_dict(model.config)
     write_json(out / CONFIG_FILE, {CHECKPOINT_TAG: 1, "config": cfg, "training": training or {}})
     return out
 
@@ -246,8 +255,9 @@ def load_estimator(path: str | os.PathLike[str], device: str | torch.device = "c
     meta = read_json(cfg_path)
     if not isinstance(meta, dict) or meta.get(CHECKPOINT_TAG) != 1 or "config" not in meta:
         raise ValueError(f"{cfg_path}: not a chi0 advantage estimator config (missing {CHECKPOINT_TAG!r}: 1)")
-    known = set(EstimatorConfig.__dataclass_fields__)
-    cfg = EstimatorConfig(**{k: v for k, v in meta["config"].items() if k in known})
+    # every field an estimator was ever saved with is still a field (none removed), so nothing is dropped:
+    # an unknown key is a file from elsewhere or a newer chi0, refused by name
+    cfg = from_dict(EstimatorConfig, meta["config"], where=f"{cfg_path}: config", legacy=LEGACY_CONFIG_KEYS)
     model = AdvantageEstimator(cfg)
     weights = path / MODEL_FILE
     if not weights.is_file():

@@ -17,7 +17,7 @@ from torch.utils.data import Dataset, default_collate
 from chi0.advantage.table import EpisodeTable
 
 
-@dataclass
+@dataclass(frozen=True)
 class PairSampling:
     """How pairs are drawn."""
 

@@ -14,6 +14,7 @@ import numpy as np
 from chi0.advantage.stages import stage_index_from_boundaries
 from chi0.advantage.table import EpisodeTable
 from chi0.data.progress import stage_progress
+from chi0.keys import STATE_KEY
 
 
 def synthetic_episodes(n_episodes: int = 12, *, num_stages: int = 3, min_stage_len: int = 40,
@@ -44,5 +45,5 @@ def synthetic_episodes(n_episodes: int = 12, *, num_stages: int = 3, min_stage_l
         bounds_all.append(bounds)
     table = EpisodeTable(state=states, progress=progresses, stage_index=stages, num_stages=num_stages,
                          tasks=["synthetic task"] * n_episodes,
-                         state_keys=("observation.state",), progress_key="stage_formula")
+                         state_keys=(STATE_KEY,), progress_key="stage_formula")
     return table, bounds_all

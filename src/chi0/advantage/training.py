@@ -25,11 +25,12 @@ from chi0.advantage.pairs import PairDataset, PairSampling, collate_pairs
 from chi0.advantage.table import EpisodeTable, load_table
 from chi0.train import TrainConfig, fit
 from chi0.utils import get_logger, progress, summary_line, write_result
+from chi0.utils.config import coerce
 
 log = get_logger(__name__)
 
 
-@dataclass
+@dataclass(frozen=True)
 class AdvantageTrainConfig:
     """Budget and shape of one estimator training run (defaults work on a laptop CPU)."""
 
@@ -58,9 +59,9 @@ class AdvantageTrainConfig:
             raise ValueError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
         if self.steps < 1 or self.batch_size < 1:
             raise ValueError(f"steps and batch_size must be >= 1, got {self.steps}, {self.batch_size}")
-        self.camera_keys = tuple(self.camera_keys)
-        self.state_keys = tuple(self.state_keys)
-        self.image_size = tuple(self.image_size)  # type: ignore[assignment]
+        coerce(self, "camera_keys", tuple(self.camera_keys))
+        coerce(self, "state_keys", tuple(self.state_keys))
+        coerce(self, "image_size", tuple(self.image_size))
 
 
 def build_estimator(table: EpisodeTable, cfg: AdvantageTrainConfig) -> AdvantageEstimator:

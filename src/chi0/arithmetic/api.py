@@ -47,7 +47,7 @@ REPORT_NAME = "merge_report.json"
 PLOT_NAME = "merge_report.png"
 
 
-@dataclass
+@dataclass(frozen=True)
 class MergeConfig:
     """How to choose α and write the merge. Defaults follow the reference."""
 
@@ -73,7 +73,7 @@ class MergeConfig:
     chunk_length: int | None = None  # action chunk of the validation batches (default: the checkpoint's config)
     orbax_chunk_bytes: int = DEFAULT_CHUNK_BYTES  # openpi JAX checkpoints: bytes of one output chunk
 
-    def check(self) -> MergeConfig:
+    def __post_init__(self) -> None:  # a MergeConfig that exists is a valid one (chi0.utils.config)
         if not self.strategies:
             raise ValueError("strategies: give at least one")
         bad = [s for s in self.strategies if s not in ALL_STRATEGIES]
@@ -84,7 +84,6 @@ class MergeConfig:
         accumulate_dtype(self.accumulate)  # a clear error before any work
         if any(s in RELATIVE_METHODS for s in self.strategies) and self.base is None:
             raise ValueError("strategies task_arithmetic/ties need a base checkpoint (--base)")
-        return self
 
 
 def _loss_name(loss: Any) -> str:
@@ -127,7 +126,7 @@ def run_merge(candidates: Sequence[str | os.PathLike[str]], out: str | os.PathLi
     or pass any `evaluator` (`val_label` then names its data in the report).
     Returns the report dict (also written to `merge_report.json`).
     """
-    cfg = (config or MergeConfig()).check()
+    cfg = config or MergeConfig()  # validated when built
     t0 = time.perf_counter()
     out = Path(out)
     if out.exists() and not cfg.overwrite:

@@ -20,6 +20,8 @@ from typing import Any, Protocol, runtime_checkable
 import torch
 from torch import nn
 
+from chi0.keys import ACTION_KEY
+
 STATS_PREFIX = "@stats/"
 
 State = Mapping[str, torch.Tensor]
@@ -66,7 +68,7 @@ def fixed_noise_and_time(model: nn.Module, batch: Mapping[str, Any], seed: int
     The model's own `sample_time(batch_size)` is used when it has one (so the time
     distribution is the one it trained with), run under a forked, seeded RNG.
     """
-    action = batch.get("action")
+    action = batch.get(ACTION_KEY)
     if not isinstance(action, torch.Tensor):
         return None, None
     gen = torch.Generator().manual_seed(seed)

@@ -32,6 +32,7 @@ from typing import Any
 import torch
 
 from chi0.arithmetic.loss_hook import LossContext
+from chi0.keys import ACTION_PAD_KEY
 
 PREPROCESSOR_CONFIG = "policy_preprocessor.json"
 
@@ -68,7 +69,7 @@ def _load(checkpoint: Path) -> dict[str, Any]:
 def _normalised(pre: Any, batch: dict[str, Any]) -> dict[str, Any]:
     raw = {k: (v.clone() if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
     out = pre(raw)
-    out["action_is_pad"] = batch["action_is_pad"]
+    out[ACTION_PAD_KEY] = batch[ACTION_PAD_KEY]
     return out
 
 

@@ -40,7 +40,7 @@ REPORT_NAME = "model_arithmetic_report.json"
 PLOT_NAME = "model_arithmetic_report.png"
 
 
-@dataclass
+@dataclass(frozen=True)
 class WorkflowConfig:
     """Options of `run_model_arithmetic`; `train_overrides` are `TrainConfig` fields (JSON-style)."""
 

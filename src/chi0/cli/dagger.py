@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from chi0.cli.perturb import add_perturb, parse_perturb
-from chi0.dagger import CollectConfig, DetectorConfig, collect
+from chi0.dagger import DaggerCollectConfig, DetectorConfig, collect
 from chi0.dagger.events import DEFAULT_KEYMAP, Event, KeyboardEvents
 from chi0.dagger.evidence import EvidenceConfig
 from chi0.dagger.human import HumanDaggerConfig, collect_human
@@ -63,7 +63,7 @@ def _run(args: argparse.Namespace) -> int:
         args.task = args.robot.removeprefix("sim:")
 
     perturbations = parse_perturb(args.perturb)
-    cfg = CollectConfig(
+    cfg = DaggerCollectConfig(
         task=args.task, mode=args.mode, episodes=args.episodes, seed=args.seed, prompt=args.prompt,
         obs="state" if args.no_images else "pixels",
         cameras=tuple(c for c in args.cameras.split(",") if c), image_dtype=args.image_format,

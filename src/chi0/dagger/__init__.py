@@ -5,8 +5,8 @@ on disk before the next starts.
 """
 
 from chi0.dagger.collect import (
-    CollectConfig,
     CollectResult,
+    DaggerCollectConfig,
     InterruptibleRobot,
     check_policy_matches,
     collect,
@@ -16,8 +16,8 @@ from chi0.dagger.events import Event, InterventionSession, KeyboardEvents, Scrip
 from chi0.dagger.recorder import EpisodeRecorder, features_from_observation
 
 __all__ = [
-    "CollectConfig",
     "CollectResult",
+    "DaggerCollectConfig",
     "DetectorConfig",
     "EpisodeRecorder",
     "Event",

@@ -26,8 +26,9 @@ import numpy as np
 from chi0.dagger.detect import AdvantageFn, DetectorConfig, FailureDetector
 from chi0.dagger.recorder import EpisodeRecorder, features_from_observation
 from chi0.data.progress import STAGE_COLUMNS, progress_labels, stage_column_specs
-from chi0.keys import camera_name
+from chi0.keys import ACTION_KEY, STATE_KEY, camera_name
 from chi0.utils import get_logger, progress, summary_line, write_result
+from chi0.utils.config import coerce
 from chi0.utils.spaces import action_bounds
 
 log = get_logger(__name__)
@@ -38,9 +39,11 @@ PolicyRunner = Callable[[Any, Any, int], Any]
 """`runner(policy, robot, max_steps)`: drive `robot` with `policy` until `robot.done` or max_steps."""
 
 
-@dataclass
-class CollectConfig:
-    """What to collect. Defaults give a small pixel dataset of the sim benchmark's ALOHA task."""
+@dataclass(frozen=True)
+class DaggerCollectConfig:
+    """What DAgger collects. Defaults give a small pixel dataset of the sim benchmark's ALOHA task.
+
+    (`chi0.sim.collect.CollectConfig` is the other collection: expert demonstrations.)"""
 
     task: str = "transfer_cube"
     mode: str = "heuristic"
@@ -68,6 +71,17 @@ class CollectConfig:
     """Record `stage_index` (the scene's stage), `stage_progress_gt` and `progress_gt` (DESIGN.md's
     formula over the episode) like the simulator's demonstrations, so the datasets merge."""
     detector: DetectorConfig = field(default_factory=DetectorConfig)
+
+    def __post_init__(self) -> None:  # validated when built (chi0.utils.config); the failure-state library
+        # check stays in `collect`: it needs the optional [sim] extra
+        if self.mode not in MODES:
+            raise ValueError(f"mode {self.mode!r}: expected one of {MODES}")
+        if self.episodes < 1:
+            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        coerce(self, "cameras", tuple(self.cameras))
+        coerce(self, "image_size", tuple(int(v) for v in self.image_size))
+        if self.failure_states is not None:
+            coerce(self, "failure_states", tuple(self.failure_states))
 
 
 @dataclass
@@ -105,14 +119,14 @@ def _sim():
     return sim
 
 
-def _budgets(cfg: CollectConfig) -> tuple[int, int]:
+def _budgets(cfg: DaggerCollectConfig) -> tuple[int, int]:
     from chi0.sim.tasks import get_task  # optional [sim] extra (see _sim)
 
     default = int(get_task(cfg.task).max_steps)
     return (cfg.max_policy_steps or default), (cfg.max_expert_steps or default)
 
 
-def make_sim_env(cfg: CollectConfig, cameras: tuple[str, ...] | None = None) -> Any:
+def make_sim_env(cfg: DaggerCollectConfig, cameras: tuple[str, ...] | None = None) -> Any:
     sim = _sim()
     policy_steps, expert_steps = _budgets(cfg)
     return sim.make_env(cfg.task, obs=cfg.obs, init=cfg.init, perturbations=cfg.perturbations, seed=cfg.seed,
@@ -146,7 +160,7 @@ def _default_prompt(task: str) -> str:
 def _frame(obs: Mapping[str, Any], action: np.ndarray, intervention: int, prompt: str,
            keys: list[str]) -> dict[str, Any]:
     frame = {k: obs[k] for k in keys}
-    frame["action"] = np.asarray(action, dtype=np.float32)
+    frame[ACTION_KEY] = np.asarray(action, dtype=np.float32)
     frame["intervention"] = np.int64(intervention)
     frame["task"] = prompt
     return frame
@@ -254,18 +268,18 @@ def check_policy_matches(policy: Any, env: Any, task: str) -> None:
         raise ValueError(f"policy action_dim is {meta.action_dim}, task {task!r} needs {need} "
                          f"([left 6 joints, left gripper, right 6 joints, right gripper])")
     state_dim = getattr(meta, "state_dim", None)
-    have = int(env.observation_space["observation.state"].shape[0])
+    have = int(env.observation_space[STATE_KEY].shape[0])
     if state_dim is not None and int(state_dim) != have:
         raise ValueError(f"policy state_dim is {state_dim}, task {task!r} observes {have}-d observation.state")
 
 
-def _policy_cameras(policy: Any, cfg: CollectConfig) -> tuple[str, ...]:
+def _policy_cameras(policy: Any, cfg: DaggerCollectConfig) -> tuple[str, ...]:
     cams = tuple(getattr(getattr(policy, "metadata", None), "cameras", ()) or ())
     short = tuple(camera_name(c) for c in cams)
     return tuple(dict.fromkeys(short + tuple(cfg.cameras)))
 
 
-def collect(out: str | os.PathLike[str], config: CollectConfig | None = None, *, policy: Any = None,
+def collect(out: str | os.PathLike[str], config: DaggerCollectConfig | None = None, *, policy: Any = None,
             runner: PolicyRunner | None = None, advantage_fn: AdvantageFn | None = None,
             on_episode: Callable[[dict[str, Any]], None] | None = None) -> CollectResult:
     """Collect `config.episodes` DAgger episodes into the dataset at `out` (appended if it exists).
@@ -273,11 +287,7 @@ def collect(out: str | os.PathLike[str], config: CollectConfig | None = None, *,
     Heuristic mode needs nothing else; standard mode needs `policy` (a `chi0.policy.Policy`) and
     `runner` (see `PolicyRunner`). Writes `<out>.dagger.json` and prints one summary line.
     """
-    cfg = config or CollectConfig()
-    if cfg.mode not in MODES:
-        raise ValueError(f"mode {cfg.mode!r}: expected one of {MODES}")
-    if cfg.episodes < 1:
-        raise ValueError(f"episodes must be >= 1, got {cfg.episodes}")
+    cfg = config or DaggerCollectConfig()
     out = Path(out)
     sim = _sim()
     if cfg.mode == "standard":
@@ -374,7 +384,7 @@ def collect(out: str | os.PathLike[str], config: CollectConfig | None = None, *,
     return result
 
 
-def _jsonable_config(cfg: CollectConfig) -> dict[str, Any]:
+def _jsonable_config(cfg: DaggerCollectConfig) -> dict[str, Any]:
     d = asdict(cfg)
     d["cameras"] = list(cfg.cameras)
     d["image_size"] = list(cfg.image_size)

@@ -28,10 +28,12 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from chi0.keys import STATE_KEY
+
 AdvantageFn = Callable[[Mapping[str, Any], Mapping[str, Any]], float]
 
 
-@dataclass
+@dataclass(frozen=True)
 class DetectorConfig:
     """`patience`: ticks without progress before interrupting (reference: "> 10 steps"; a sim tick is
     20 ms, so the default is 2.5 s); `max_failed_grasps`: reference "> 10" consecutive failures."""
@@ -44,6 +46,11 @@ class DetectorConfig:
     min_net_motion: float = 0.05
     """Robot signals without an estimator: less net joint displacement (L2, radians) than this over
     `patience` ticks is no progress."""
+
+    def __post_init__(self) -> None:  # a DetectorConfig that exists is a valid one (chi0.utils.config)
+        if self.patience < 1 or self.max_failed_grasps < 1 or self.advantage_every < 1:
+            raise ValueError(f"detector: patience, max_failed_grasps and advantage_every must be >= 1, got "
+                             f"{self.patience}, {self.max_failed_grasps}, {self.advantage_every}")
 
 
 @dataclass
@@ -107,7 +114,7 @@ class RobotSignals:
         self.failed_in_a_row = 0
 
     def read(self, observation: Mapping[str, Any], info: Mapping[str, Any]) -> SignalReading:
-        state = np.asarray(observation["observation.state"], dtype=np.float64)
+        state = np.asarray(observation[STATE_KEY], dtype=np.float64)
         for i, g in enumerate(self.grippers):
             opening = float(state[g])
             if not self._grasping[i]:
@@ -178,8 +185,8 @@ class FailureDetector:
                     self.reason = "no_progress"
         elif reading.progress is None:
             if len(self._history) > cfg.patience:
-                then = np.asarray(self._history[0]["observation.state"], dtype=np.float64)
-                now = np.asarray(self._history[-1]["observation.state"], dtype=np.float64)
+                then = np.asarray(self._history[0][STATE_KEY], dtype=np.float64)
+                now = np.asarray(self._history[-1][STATE_KEY], dtype=np.float64)
                 if float(np.linalg.norm(now - then)) < cfg.min_net_motion:
                     self.reason = "no_progress"
         elif self.since_progress >= cfg.patience:

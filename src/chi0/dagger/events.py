@@ -29,6 +29,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from chi0.dagger.recorder import EpisodeRecorder
+from chi0.keys import STATE_KEY
 from chi0.utils import get_logger
 
 log = get_logger(__name__)
@@ -153,7 +154,7 @@ class InterventionSession:
         self.policy = policy
         self.teleop = teleop
         self.task = task
-        self.hold = hold or (lambda obs: np.asarray(obs["observation.state"], dtype=np.float32))
+        self.hold = hold or (lambda obs: np.asarray(obs[STATE_KEY], dtype=np.float32))
         self.episode_info = episode_info
         self.state = State.POLICY
         self.stats = SessionStats()

@@ -25,10 +25,10 @@ from typing import Any
 import numpy as np
 
 import chi0.data as data
-from chi0.dagger.collect import CollectConfig, PolicyRunner, collect
+from chi0.dagger.collect import DaggerCollectConfig, PolicyRunner, collect
 from chi0.dagger.detect import DetectorConfig
 from chi0.data.augment import MirrorConfig, TimeScaleConfig, mirror_dataset, time_scale_dataset
-from chi0.keys import camera_name
+from chi0.keys import ENV_KEY, camera_name
 from chi0.utils import atomic_write_text, get_logger, summary_line, write_result
 from chi0.utils.figures import metric_bars
 from chi0.utils.stats import trial_table
@@ -45,7 +45,7 @@ LoadFn = Callable[[Path], Any]
 ARMS = ("demos", "heuristic", "standard", "mirror", "time_scale")
 
 
-@dataclass
+@dataclass(frozen=True)
 class EvidenceConfig:
     task: str = "transfer_cube"
     arms: tuple[str, ...] = ARMS
@@ -62,6 +62,11 @@ class EvidenceConfig:
     max_policy_steps: int | None = None
     max_expert_steps: int | None = None
 
+    def __post_init__(self) -> None:  # an EvidenceConfig that exists is a valid one (chi0.utils.config)
+        unknown = [a for a in self.arms if a not in ARMS]
+        if unknown:
+            raise ValueError(f"evidence arms {unknown} unknown; expected some of {ARMS}")
+
     @property
     def perturbations(self) -> dict[str, Any] | None:
         return {"slip_prob": self.slip_prob} if self.slip_prob > 0 else None
@@ -71,7 +76,7 @@ def _data():
     return data
 
 
-def collect_config_for(demos: Any, cfg: EvidenceConfig, mode: str, episodes: int, seed: int) -> CollectConfig:
+def collect_config_for(demos: Any, cfg: EvidenceConfig, mode: str, episodes: int, seed: int) -> DaggerCollectConfig:
     """A DAgger collection that records exactly the observations the demonstrations hold."""
     cams = [camera_name(k) for k in demos.camera_keys]
     kwargs: dict[str, Any] = {"obs": "pixels" if cams else "state"}
@@ -80,7 +85,7 @@ def collect_config_for(demos: Any, cfg: EvidenceConfig, mode: str, episodes: int
         kwargs.update(cameras=tuple(cams), image_size=(int(spec["shape"][0]), int(spec["shape"][1])),
                       image_dtype=spec["dtype"],
                       video_codec=str((spec.get("info") or {}).get("video.codec", "h264")))
-    return CollectConfig(task=cfg.task, mode=mode, episodes=episodes, seed=seed, perturbations=cfg.perturbations,
+    return DaggerCollectConfig(task=cfg.task, mode=mode, episodes=episodes, seed=seed, perturbations=cfg.perturbations,
                          detector=cfg.detector, max_policy_steps=cfg.max_policy_steps,
                          max_expert_steps=cfg.max_expert_steps,
                          label_stages="stage_index" in demos.features, **kwargs)
@@ -141,10 +146,7 @@ def run_dagger_evidence(demos_root: str | os.PathLike[str], work_dir: str | os.P
                         train_fn: TrainFn, eval_fn: EvalFn, load_policy: LoadFn, runner: PolicyRunner,
                         config: EvidenceConfig | None = None) -> dict[str, Any]:
     """Build every arm's dataset, train one policy per arm, evaluate all under slip; return a table."""
-    cfg = config or EvidenceConfig()
-    unknown = [a for a in cfg.arms if a not in ARMS]
-    if unknown:
-        raise ValueError(f"evidence arms {unknown} unknown; expected some of {ARMS}")
+    cfg = config or EvidenceConfig()  # validated when built
     data = _data()
 
     demos_root, work = Path(demos_root), Path(work_dir)
@@ -193,7 +195,7 @@ def run_dagger_evidence(demos_root: str | os.PathLike[str], work_dir: str | os.P
                                                         for e in range(matched.num_episodes))))
             datasets["standard"] = data.merge_datasets([demos_i, s_sel], work / "train_standard", overwrite=True)
     if "mirror" in cfg.arms:
-        env_mode = "poses" if "observation.environment_state" in demos.features else "keep"
+        env_mode = "poses" if ENV_KEY in demos.features else "keep"
         datasets["mirror"] = mirror_dataset(
             demos_root, work / "train_mirror", overwrite=True,
             config=MirrorConfig(robot="aloha", ratio=cfg.mirror_ratio, merge=True, environment_state=env_mode)).out

@@ -29,6 +29,7 @@ import numpy as np
 from chi0.dagger.detect import AdvantageFn, DetectorConfig, FailureDetector, RobotSignals
 from chi0.dagger.events import Event, EventSource, KeyboardEvents
 from chi0.dagger.recorder import EpisodeRecorder, features_from_observation
+from chi0.keys import STATE_KEY
 from chi0.utils import get_logger, summary_line, write_result
 
 __all__ = ["HumanDaggerConfig", "HumanInterventionRobot", "check_teleop_matches", "collect_human"]
@@ -38,7 +39,7 @@ log = get_logger(__name__)
 _OUTCOMES = {Event.SAVE: "success", Event.FAIL: "failure", Event.DISCARD: "discard"}
 
 
-@dataclass
+@dataclass(frozen=True)
 class HumanDaggerConfig:
     episodes: int = 10
     max_steps: int = 3000
@@ -51,6 +52,13 @@ class HumanDaggerConfig:
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     image_dtype: str = "video"
     robot_type: str = "piper"
+
+    def __post_init__(self) -> None:  # a HumanDaggerConfig that exists is a valid one (chi0.utils.config)
+        if self.episodes < 1 or self.max_steps < 1:
+            raise ValueError(f"human dagger: episodes and max_steps must be >= 1, got {self.episodes}, "
+                             f"{self.max_steps}")
+        if not self.max_delta > 0:
+            raise ValueError(f"human dagger: max_delta must be > 0 radians per tick, got {self.max_delta}")
 
 
 class HumanInterventionRobot:
@@ -120,7 +128,7 @@ class HumanInterventionRobot:
             return
         obs = self.observe()
         if self.intervention:
-            command = np.asarray(self.teleop.observe()["observation.state"], dtype=np.float32)
+            command = np.asarray(self.teleop.observe()[STATE_KEY], dtype=np.float32)
         else:
             command = np.asarray(action, dtype=np.float32)
         if self._sent is not None:
@@ -149,10 +157,10 @@ class HumanInterventionRobot:
 def check_teleop_matches(robot: Any, teleop: Any) -> None:
     """Refuse, before any motion, a teleop whose joint count differs from the robot's action size.
     A robot that declares `action_dim` is checked before it is even enabled."""
-    lead = np.asarray(teleop.observe()["observation.state"])
+    lead = np.asarray(teleop.observe()[STATE_KEY])
     need = getattr(robot, "action_dim", None)
     if need is None:
-        need = int(np.asarray(robot.observe()["observation.state"]).shape[0])
+        need = int(np.asarray(robot.observe()[STATE_KEY]).shape[0])
     if lead.shape != (int(need),):
         raise ValueError(f"--teleop reports {lead.shape[0] if lead.ndim == 1 else lead.shape} joint values, the robot "
                          f"takes {need}-d actions; refusing to start")
@@ -186,7 +194,7 @@ def collect_human(out: str | os.PathLike[str], robot: Any, teleop: Any, policy: 
         teleop.reset()
         check_teleop_matches(robot, teleop)  # before robot.reset(): a mismatch never enables the arm
         first = robot.reset()
-        action_dim = int(np.asarray(first["observation.state"]).shape[0]) if dim is None else int(dim)
+        action_dim = int(np.asarray(first[STATE_KEY]).shape[0]) if dim is None else int(dim)
         features = features_from_observation(first, action_dim, image_dtype=cfg.image_dtype)
         recorder = EpisodeRecorder(out, fps=round(1.0 / float(robot.control_period)), features=features,
                                    robot_type=cfg.robot_type)

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 import chi0.data as data
-from chi0.keys import IMAGE_PREFIX
+from chi0.keys import ACTION_KEY, IMAGE_PREFIX
 from chi0.utils import get_logger, recover_interrupted
 
 log = get_logger(__name__)
@@ -49,7 +49,7 @@ def features_from_observation(observation: Mapping[str, Any], action_dim: int, *
             feats[key] = {"dtype": image_dtype, "shape": list(arr.shape), "names": ["height", "width", "channels"]}
         else:
             feats[key] = {"dtype": "float32", "shape": [int(arr.size)], "names": None}
-    feats["action"] = {"dtype": "float32", "shape": [int(action_dim)], "names": None}
+    feats[ACTION_KEY] = {"dtype": "float32", "shape": [int(action_dim)], "names": None}
     feats["intervention"] = dict(INTERVENTION_FEATURE)
     for name, spec in (extra or {}).items():
         feats[name] = dict(spec)

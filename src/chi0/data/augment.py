@@ -36,7 +36,7 @@ import numpy as np
 from chi0.data.dataset import open_dataset
 from chi0.data.format import output_version
 from chi0.data.writer import append_dataset, create_dataset
-from chi0.keys import camera_name
+from chi0.keys import ACTION_KEY, ENV_KEY, STATE_KEY, camera_name
 from chi0.utils import get_logger, progress, summary_line, write_result
 from chi0.utils.atomic import make_temp_dir, swap_into
 
@@ -76,7 +76,7 @@ ROBOT_SIGN_MAPS: dict[str, tuple[float, ...]] = {
 }
 
 # Features other than state/action that carry the dual-arm joint layout and mirror the same way.
-DEFAULT_ARM_FEATURES: tuple[str, ...] = ("observation.state", "action", "observation.velocity",
+DEFAULT_ARM_FEATURES: tuple[str, ...] = (STATE_KEY, ACTION_KEY, "observation.velocity",
                                          "observation.effort")
 
 _LEFT_RIGHT = re.compile(r"(left|right)", re.IGNORECASE)
@@ -228,7 +228,7 @@ def _swap_word(word: str) -> str:
     return swapped
 
 
-@dataclass
+@dataclass(frozen=True)
 class MirrorConfig:
     """How to mirror: `robot` is a preset name or a JSON map file; `signs` overrides it."""
 
@@ -248,6 +248,10 @@ class MirrorConfig:
     """Mirror of a source episode's metadata (given it and the sign map), merged into the mirrored
     episode's: e.g. `chi0.sim.mirror.mirror_sim_info` writes the mirrored simulator initial state and
     task, so the mirrored episodes replay in the simulator (`chi0 data mirror` uses it on sim data)."""
+
+    def __post_init__(self) -> None:  # a MirrorConfig that exists is a valid one (chi0.utils.config)
+        if self.environment_state not in ENV_STATE_MODES:
+            raise ValueError(f"environment_state: expected one of {ENV_STATE_MODES}, got {self.environment_state!r}")
 
 
 def mirror_frame(frame: Mapping[str, Any], signs: np.ndarray, camera_map: Mapping[str, str],
@@ -439,7 +443,7 @@ def mirror_dataset(src_root: str | os.PathLike[str], out: str | os.PathLike[str]
     src_root, out = Path(src_root), Path(out)
     _check_out(out, overwrite)
     src = open_dataset(src_root)
-    state_spec = src.features.get("observation.state") or src.features.get("action")
+    state_spec = src.features.get(STATE_KEY) or src.features.get(ACTION_KEY)
     if state_spec is None:
         raise KeyError(f"{src_root}: dataset has neither 'observation.state' nor 'action'; nothing to mirror")
     dim = int(state_spec["shape"][-1])
@@ -455,9 +459,7 @@ def mirror_dataset(src_root: str | os.PathLike[str], out: str | os.PathLike[str]
             raise ValueError(f"{src_root}: feature {name!r} has shape {shape}, expected [{dim}] to mirror it "
                              f"with the arm layout")
     env_mode = cfg.environment_state
-    if env_mode not in ENV_STATE_MODES:
-        raise ValueError(f"environment_state: expected one of {ENV_STATE_MODES}, got {env_mode!r}")
-    has_env = "observation.environment_state" in src.features
+    has_env = ENV_KEY in src.features
     if env_mode == "drop" and cfg.merge and has_env:
         raise ValueError("environment_state='drop' cannot be merged with originals that have it; use 'poses' "
                          "or 'keep', or do not merge")
@@ -468,14 +470,14 @@ def mirror_dataset(src_root: str | os.PathLike[str], out: str | os.PathLike[str]
     def transform(arrays: dict[str, Any]) -> dict[str, Any]:
         out = mirror_frame(arrays, signs, camera_map, arm_features)
         if has_env and env_mode == "poses":
-            out["observation.environment_state"] = mirror_poses(arrays["observation.environment_state"])
+            out[ENV_KEY] = mirror_poses(arrays[ENV_KEY])
         elif has_env and env_mode == "drop":
-            out.pop("observation.environment_state", None)
+            out.pop(ENV_KEY, None)
         if cfg.swap_task_words:
             out["task"] = np.asarray([mirror_task(str(t)) for t in arrays["task"]], dtype=object)
         return out
 
-    drop = ("observation.environment_state",) if env_mode == "drop" else ()
+    drop = (ENV_KEY,) if env_mode == "drop" else ()
     return _augment(src, src_root, out, overwrite, cfg.ratio, cfg.seed, cfg.merge, "augment.mirror",
                     transform=transform, keep_fn=None,
                     info_fn=lambda e: {**(cfg.episode_info(src.episode_info(e), signs) if cfg.episode_info else {}),
@@ -485,7 +487,7 @@ def mirror_dataset(src_root: str | os.PathLike[str], out: str | os.PathLike[str]
                                       "environment_state": env_mode if has_env else None})
 
 
-@dataclass
+@dataclass(frozen=True)
 class TimeScaleConfig:
     """`factor`: keep every N-th frame (N >= 2); `ratio`: fraction of episodes sped up."""
 
@@ -494,6 +496,9 @@ class TimeScaleConfig:
     merge: bool = False
     seed: int = 0
 
+    def __post_init__(self) -> None:  # a TimeScaleConfig that exists is a valid one (chi0.utils.config)
+        check_factor(self.factor)
+
 
 def time_scale_dataset(src_root: str | os.PathLike[str], out: str | os.PathLike[str], *,
                        config: TimeScaleConfig | None = None, overwrite: bool = False,
@@ -501,8 +506,7 @@ def time_scale_dataset(src_root: str | os.PathLike[str], out: str | os.PathLike[
     """Write sped-up copies (every `factor`-th frame, timestamps at the original fps) of a fraction
     `ratio` of the episodes of `src_root` to `out`; with `merge`, after every original episode. The
     source's LeRobot version is kept unless `format` ("v3.0" or "v2.1") says otherwise."""
-    cfg = config or TimeScaleConfig()
-    check_factor(cfg.factor)
+    cfg = config or TimeScaleConfig()  # validated when built
     src_root, out = Path(src_root), Path(out)
     _check_out(out, overwrite)
     src = open_dataset(src_root)

@@ -22,10 +22,11 @@ import torch
 from chi0.data.dataset import Dataset, EpisodeIndexError, open_dataset
 from chi0.data.format import DEFAULT_FEATURES, is_scalar
 from chi0.data.stats import Stats
+from chi0.keys import ACTION_KEY, ENV_KEY, STATE_KEY
 from chi0.utils.atomic import remove_stale_leftovers
 from chi0.utils.images import image_to_tensor
 
-SKIP_EXTRA = set(DEFAULT_FEATURES) | {"observation.state", "observation.environment_state", "action"}
+SKIP_EXTRA = set(DEFAULT_FEATURES) | {STATE_KEY, ENV_KEY, ACTION_KEY}
 
 
 class FrameCache:
@@ -132,8 +133,8 @@ class ChunkDataset(torch.utils.data.Dataset):
 
     def __init__(self, dataset_or_root: Dataset | str | os.PathLike[str], chunk_length: int = 50, *,
                  n_obs_steps: int = 1, camera_keys: Sequence[str] | None = None,
-                 episodes: Sequence[int] | None = None, action_key: str = "action",
-                 state_key: str = "observation.state", extra_keys: Sequence[str] | None = None,
+                 episodes: Sequence[int] | None = None, action_key: str = ACTION_KEY,
+                 state_key: str = STATE_KEY, extra_keys: Sequence[str] | None = None,
                  cache_mb: float = 1024.0, cache_dir: str | os.PathLike[str] | None = None,
                  task_fn: Any = None) -> None:
         self.dataset = dataset_or_root if isinstance(dataset_or_root, Dataset) else open_dataset(dataset_or_root)
@@ -146,7 +147,7 @@ class ChunkDataset(torch.utils.data.Dataset):
         if action_key not in cols:
             raise KeyError(f"{ds.root}: no {action_key!r} feature (features: {list(ds.features)})")
         self.action_key = action_key
-        self.state_keys = [k for k in (state_key, "observation.environment_state") if k in cols]
+        self.state_keys = [k for k in (state_key, ENV_KEY) if k in cols]
         if camera_keys is None:
             self.camera_keys = list(ds.camera_keys)
         else:

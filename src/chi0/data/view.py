@@ -22,13 +22,13 @@ from typing import Any
 import numpy as np
 
 from chi0.data.dataset import open_dataset
-from chi0.keys import camera_name
+from chi0.keys import ACTION_KEY, ENV_KEY, INDICATOR_KEY, STATE_KEY, camera_name
 from chi0.utils import get_logger, progress
 
 log = get_logger(__name__)
 
-CURVES = {"observation.state": "state", "action": "action", "observation.environment_state": "environment_state"}
-LABELS = ("stage_index", "stage_progress_gt", "progress_gt", "advantage", "advantage_indicator", "intervention")
+CURVES = {STATE_KEY: "state", ACTION_KEY: "action", ENV_KEY: "environment_state"}
+LABELS = ("stage_index", "stage_progress_gt", "progress_gt", "advantage", INDICATOR_KEY, "intervention")
 SKIP = {"timestamp", "frame_index", "episode_index", "index", "task_index"}
 
 

@@ -47,7 +47,7 @@ class InferenceDied(RuntimeError):
     """The inference process died and `on_death="exit"` asked the run to stop."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class ProcessPolicyConfig:
     checkpoint: str = ""
     seed: int | None = 0
@@ -64,6 +64,12 @@ class ProcessPolicyConfig:
     start_timeout_s: float = 180.0
     policy_kwargs: dict[str, Any] = field(default_factory=dict)
     """Passed to `chi0.policy.load_policy` in the child (e.g. `cfg_scale`)."""
+
+    def __post_init__(self) -> None:  # a ProcessPolicyConfig that exists is a valid one (chi0.utils.config)
+        if self.sched not in ("idle", "batch", "normal"):
+            raise ValueError(f"sched: expected 'idle', 'batch' or 'normal', got {self.sched!r}")
+        if self.on_death not in ON_DEATH:
+            raise ValueError(f"on_death: expected one of {ON_DEATH}, got {self.on_death!r}")
 
 
 class _SharedArrays:
@@ -155,11 +161,7 @@ class ProcessPolicy:
     """A `Policy` whose `predict_chunk` runs in a child process (see the module docstring)."""
 
     def __init__(self, config: ProcessPolicyConfig) -> None:
-        if config.sched not in ("idle", "batch", "normal"):
-            raise ValueError(f"sched: expected 'idle', 'batch' or 'normal', got {config.sched!r}")
-        if config.on_death not in ON_DEATH:
-            raise ValueError(f"on_death: expected one of {ON_DEATH}, got {config.on_death!r}")
-        self.config = config
+        self.config = config  # validated when built
         self.lost = threading.Event()
         self.deaths = 0
         self.restarts = 0

@@ -22,7 +22,13 @@ from chi0.deploy.episode import (
     run_episode,
 )
 from chi0.deploy.indicator import check_cfg_scale, resolve_indicator
-from chi0.deploy.inference_process import HoldOnLossBuffer, InferenceDied, ProcessPolicy, ProcessPolicyConfig
+from chi0.deploy.inference_process import (
+    ON_DEATH,
+    HoldOnLossBuffer,
+    InferenceDied,
+    ProcessPolicy,
+    ProcessPolicyConfig,
+)
 from chi0.deploy.robot import make_robot
 from chi0.deploy.runtime import AsyncRuntime
 from chi0.deploy.ticks import TickProgress, default_out, env_step_limit
@@ -47,7 +53,7 @@ def load_any_policy(spec: str, *, api_key: str | None = None, obs_format: str = 
     return load_policy(path, seed=seed, **policy_kwargs)
 
 
-@dataclass
+@dataclass(frozen=True)
 class DeployConfig:
     policy: str = ""
     robot: str = "sim:transfer_cube"
@@ -82,6 +88,12 @@ class DeployConfig:
     """Real robots: the task string the policy was trained with (sim robots know their task's)."""
     wait_for_server: float = 10.0
     """Seconds to wait for a ws:// policy server that is not answering yet when the run starts."""
+
+    def __post_init__(self) -> None:  # a DeployConfig that exists is a valid one (chi0.utils.config)
+        if self.inference not in ("process", "thread"):
+            raise ValueError(f"inference: expected 'process' or 'thread', got {self.inference!r}")
+        if self.on_inference_death not in ON_DEATH:
+            raise ValueError(f"on_inference_death: expected one of {ON_DEATH}, got {self.on_inference_death!r}")
 
     def episode(self) -> EpisodeConfig:
         """How each episode runs (the simulated clock reads `delay`; the wall clock ignores it)."""

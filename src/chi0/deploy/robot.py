@@ -11,6 +11,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from chi0.deploy.robots.piper import PiperRobot, parse_piper_spec
+from chi0.keys import STATE_KEY
 from chi0.utils.spaces import action_bounds
 
 __all__ = ["KinematicRobot", "Robot", "SimRobot", "make_robot"]
@@ -140,7 +141,7 @@ class KinematicRobot:
         return self._period
 
     def observe(self) -> dict[str, Any]:
-        return {"observation.state": self.state.copy(), "step": self.steps, "task": self.task}
+        return {STATE_KEY: self.state.copy(), "step": self.steps, "task": self.task}
 
     def act(self, action: np.ndarray) -> None:
         self.state = np.asarray(action, dtype=np.float32).copy()

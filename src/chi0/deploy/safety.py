@@ -26,7 +26,7 @@ ALOHA_JOINT_LIMITS = (
 """(lower, upper) for the 14-d dual-arm layout `[left 6, left gripper, right 6, right gripper]`."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class SafetyConfig:
     """Limits applied to every action. `None` disables a check (NaN/inf rejection is always on)."""
 
@@ -35,6 +35,25 @@ class SafetyConfig:
     max_delta: float | list[float] | None = 0.2
     """Largest allowed change of any joint between consecutive control ticks (radians/tick)."""
     action_dim: int | None = None
+
+    def __post_init__(self) -> None:  # a SafetyConfig that exists is one that can be safe (chi0.utils.config)
+        self.limits()
+
+    def limits(self) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+        """(lower, upper, max_delta) as float32 scalars or per-joint vectors (None: that check is off)."""
+        lo = _limit_vector(self.lower, "lower", self.action_dim)
+        hi = _limit_vector(self.upper, "upper", self.action_dim)
+        dmax = _limit_vector(self.max_delta, "max_delta", self.action_dim)
+        if lo is not None and hi is not None:
+            if lo.shape != hi.shape:
+                raise ValueError(f"safety: lower has {lo.size} values, upper {hi.size}")
+            if np.any(lo > hi):
+                raise ValueError(f"safety: lower {self.lower} exceeds upper {self.upper} somewhere")
+        if dmax is not None and not np.all(dmax > 0):
+            # a negative max change turns the rate clip inside out: every tick moves by |max_delta|
+            # *away* from the last action, past any limit; zero freezes the robot. Neither is safe.
+            raise ValueError(f"safety: max_delta must be > 0 per joint (None disables the check), got {self.max_delta}")
+        return lo, hi, dmax
 
 
 def _limit_vector(value: Any, name: str, action_dim: int | None) -> np.ndarray | None:
@@ -63,19 +82,7 @@ class SafetyLayer:
     actions_held: int = 0
 
     def __post_init__(self) -> None:
-        c = self.config
-        self._lo = _limit_vector(c.lower, "lower", c.action_dim)
-        self._hi = _limit_vector(c.upper, "upper", c.action_dim)
-        self._dmax = _limit_vector(c.max_delta, "max_delta", c.action_dim)
-        if self._lo is not None and self._hi is not None:
-            if self._lo.shape != self._hi.shape:
-                raise ValueError(f"safety: lower has {self._lo.size} values, upper {self._hi.size}")
-            if np.any(self._lo > self._hi):
-                raise ValueError(f"safety: lower {c.lower} exceeds upper {c.upper} somewhere")
-        if self._dmax is not None and not np.all(self._dmax > 0):
-            # a negative max change turns the rate clip inside out: every tick moves by |max_delta|
-            # *away* from the last action, past any limit; zero freezes the robot. Neither is safe.
-            raise ValueError(f"safety: max_delta must be > 0 per joint (None disables the check), got {c.max_delta}")
+        self._lo, self._hi, self._dmax = self.config.limits()
 
     def start_from(self, state: Any) -> bool:
         """Take the robot's current joint position as the last safe action, so that the very first

@@ -55,7 +55,7 @@ from websockets.http11 import Request, Response
 
 from chi0 import __version__
 from chi0.deploy.codec import DecodeError, DecodeLimitError, DecodeLimits, FrameLayout, packb, unpackb
-from chi0.keys import IMAGE_PREFIX, camera_key
+from chi0.keys import ENV_KEY, IMAGE_PREFIX, STATE_KEY, camera_key
 from chi0.policy.protocol import check_delay, check_indicator, check_prefix
 from chi0.utils import get_logger
 
@@ -69,7 +69,7 @@ class RequestError(ValueError):
     """An observation the policy cannot be asked with (missing key, wrong shape or dtype)."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class ServerConfig:
     host: str = "127.0.0.1"
     port: int = 8000
@@ -185,7 +185,7 @@ def _as_array(value: Any, key: str, *, kinds: str, ndim: int) -> np.ndarray:
     return value
 
 
-_OPENPI_KEYS = {"state": "observation.state", "prompt": "task"}
+_OPENPI_KEYS = {"state": STATE_KEY, "prompt": "task"}
 
 
 def _float_vector(value: Any) -> np.ndarray:
@@ -273,17 +273,17 @@ def plan_observation(msg: Any, metadata: Any) -> ObservationPlan:
         source[dest] = (key,)
     kwargs: dict[str, Any] = {}
     state_dim = getattr(metadata, "state_dim", None)
-    if "observation.state" not in obs:
+    if STATE_KEY not in obs:
         if state_dim:
             raise RequestError(f"observation.state: missing (expected float32 [{state_dim}])")
     else:
-        st = _as_array(obs["observation.state"], "observation.state", kinds="biuf", ndim=1)
+        st = _as_array(obs[STATE_KEY], STATE_KEY, kinds="biuf", ndim=1)
         if state_dim and st.shape[0] != state_dim:
             raise RequestError(f"observation.state: expected shape [{state_dim}], got {list(st.shape)}")
-        transform["observation.state"] = _float_vector  # NaN/inf (also after the cast): check_finite_inputs
-    if "observation.environment_state" in obs:
-        _as_array(obs["observation.environment_state"], "observation.environment_state", kinds="biuf", ndim=1)
-        transform["observation.environment_state"] = _float_vector
+        transform[STATE_KEY] = _float_vector  # NaN/inf (also after the cast): check_finite_inputs
+    if ENV_KEY in obs:
+        _as_array(obs[ENV_KEY], ENV_KEY, kinds="biuf", ndim=1)
+        transform[ENV_KEY] = _float_vector
     for key in [k for k in obs if k.startswith(IMAGE_PREFIX)]:
         img = _as_array(obs[key], key, kinds="u", ndim=3)
         if img.dtype.itemsize != 1:  # kind "u" and one byte: uint8

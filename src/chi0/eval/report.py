@@ -12,25 +12,16 @@ import math
 import os
 import re
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from chi0.eval.metrics import (
-    HIGHER_IS_BETTER,
-    METRIC_LABELS,
-    METRICS,
-    Estimate,
-    average_score,
-    retry_cost,
-    success_rate,
-    throughput,
-)
+from chi0.eval.metrics import HIGHER_IS_BETTER, METRIC_LABELS, METRICS, Estimate
 from chi0.eval.records import TrialRecord, read_many
 from chi0.eval.rubrics import RubricSet
-from chi0.utils import atomic_write_bytes, atomic_write_text, get_logger, summary_line, write_result
-
-log = get_logger(__name__)
+from chi0.eval.summary import summarise_trials
+from chi0.utils import atomic_write_bytes, atomic_write_text, summary_line, write_result
+from chi0.utils.markdown import markdown_table
 
 SE_METHOD = {
     "success_rate": "percent; SE = sample std (ddof=1) of per-trial 0/100 outcomes / sqrt(n) "
@@ -88,31 +79,10 @@ class Report:
                 "groups": [g.to_dict() for g in self.groups], "se_method": SE_METHOD}
 
 
-def _scores(task: str, items: Sequence[tuple[str, TrialRecord]], rubrics: RubricSet) -> tuple[list[float] | None, str]:
-    """Per-trial scores: from the task's rubric if there is one, else the recorded `score` field."""
-    rubric = rubrics.get(task)
-    if rubric is not None:
-        scores = []
-        for origin, rec in items:
-            s = rubric.score(rec.milestones, where=origin)
-            if rec.score is not None and abs(rec.score - s) > 1e-6:
-                log.warning("%s: recorded score %g differs from rubric %r score %g; using the rubric",
-                            origin, rec.score, rubric.name, s)
-            scores.append(s)
-        return scores, f"rubric:{rubric.name}"
-    recorded = [rec.score for _, rec in items]
-    if all(s is None for s in recorded):
-        return None, "none"
-    missing = [origin for (origin, rec) in items if rec.score is None]
-    if missing:
-        raise ValueError(f"{missing[0]}: task {task!r} has no rubric and this record has no 'score' "
-                         f"while others do; give every record a score or pass a rubric file (--rubric)")
-    return [float(s) for s in recorded if s is not None], "recorded"
-
-
 def summarise(items: Sequence[tuple[str, TrialRecord]], rubrics: RubricSet | None = None, *,
               variants: Sequence[str] | None = None, sources: Sequence[str] = ()) -> Report:
-    """Compute the metrics of every (task, variant) group of records paired with their origins."""
+    """The metrics of every (task, variant) group of records paired with their origins, each group
+    summarised by `chi0.eval.summary.summarise_trials` with its task's rubric (if it has one)."""
     if not items:
         raise ValueError("no trial records to report on")
     rubrics = rubrics or RubricSet()
@@ -132,18 +102,8 @@ def summarise(items: Sequence[tuple[str, TrialRecord]], rubrics: RubricSet | Non
     for task, task_variants in present.items():
         for variant in task_variants:
             sel = [(o, r) for o, r in items if r.task == task and r.variant == variant]
-            succ = [r.success for _, r in sel]
-            dur = [r.duration_s for _, r in sel]
-            scores, source = _scores(task, sel, rubrics)
-            hours = float(sum(dur)) / 3600.0
-            if hours <= 0:
-                raise ValueError(f"{sel[0][0]}: task {task!r}, variant {variant!r}: every duration_s is 0, "
-                                 f"so throughput is undefined; record trial durations in seconds")
-            groups.append(GroupSummary(
-                task=task, variant=variant, n=len(sel), successes=int(sum(succ)), operating_hours=hours,
-                success_rate=success_rate(succ), throughput=throughput(succ, dur),
-                retry_cost=retry_cost([r.retries for _, r in sel]),
-                average_score=None if scores is None else average_score(scores), score_source=source))
+            s = summarise_trials(sel, rubric=rubrics.get(task), label=f"task {task!r}, variant {variant!r}")
+            groups.append(GroupSummary(task=task, variant=variant, **{f.name: getattr(s, f.name) for f in fields(s)}))
     return Report(groups=groups, tasks=list(present), variants=present, sources=list(sources))
 
 
@@ -163,13 +123,10 @@ def to_markdown(report: Report, figures: dict[str, str] | None = None) -> str:
     for task in report.tasks:
         lines += [f"## {task}", ""]
         header = ["Variant", "Trials", "Successes", *[METRIC_LABELS[m] for m in METRICS], "Score from"]
-        lines.append("| " + " | ".join(header) + " |")
-        lines.append("|" + "|".join(["---", "---:", "---:", *["---:"] * len(METRICS), "---"]) + "|")
-        for variant in report.variants[task]:
-            g = report.group(task, variant)
-            cells = [variant, str(g.n), str(g.successes), *[_fmt(g.metric(m), DIGITS[m]) for m in METRICS],
-                     g.score_source]
-            lines.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
+        groups = [report.group(task, variant) for variant in report.variants[task]]
+        lines += markdown_table(header, ([g.variant, g.n, g.successes, *[_fmt(g.metric(m), DIGITS[m]) for m in METRICS],
+                                          g.score_source] for g in groups),
+                                align=["left", "right", "right", *["right"] * len(METRICS), "left"])
         lines.append("")
         if figures and task in figures:
             lines += [f"![{task}]({figures[task]})", ""]

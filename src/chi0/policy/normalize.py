@@ -13,6 +13,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from chi0.keys import ACTION_KEY, STATE_KEY
+
 STAT_NAMES = ("mean", "std", "min", "max", "q01", "q99")
 _EPS = 1e-6
 
@@ -27,7 +29,7 @@ def _as_tensor(x: np.ndarray | torch.Tensor | float, dim: int, key: str) -> torc
     return t
 
 
-def unit_stats(dim: int, keys: tuple[str, ...] = ("observation.state", "action")) -> dict[str, dict[str, np.ndarray]]:
+def unit_stats(dim: int, keys: tuple[str, ...] = (STATE_KEY, ACTION_KEY)) -> dict[str, dict[str, np.ndarray]]:
     """Stats under which every mode maps [-1, 1] to itself (mean 0, std 1, range ±1): what an untrained
     policy carries when there is no dataset to measure, in speed benchmarks and tests."""
     ones = np.ones(dim, np.float32)

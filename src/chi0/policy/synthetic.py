@@ -13,6 +13,8 @@ from typing import Any
 import torch
 from torch.utils.data import Dataset
 
+from chi0.keys import ACTION_KEY, ACTION_PAD_KEY, ENV_KEY, INDICATOR_KEY, STATE_KEY
+
 
 class SyntheticChunkDataset(Dataset):
     """`num_items` items with `observation.state [S]`, `observation.environment_state [E]`,
@@ -53,10 +55,10 @@ class SyntheticChunkDataset(Dataset):
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         item: dict[str, Any] = {
-            "observation.state": self.state[i].clone(),
-            "observation.environment_state": self.env[i].clone(),
-            "action": self.action[i].clone(),
-            "action_is_pad": self.pad[i].clone(),
+            STATE_KEY: self.state[i].clone(),
+            ENV_KEY: self.env[i].clone(),
+            ACTION_KEY: self.action[i].clone(),
+            ACTION_PAD_KEY: self.pad[i].clone(),
             "task": self.tasks[i % len(self.tasks)],
             "task_index": torch.tensor(i % len(self.tasks)),
             "episode_index": torch.tensor(i // 8),
@@ -66,7 +68,7 @@ class SyntheticChunkDataset(Dataset):
         for cam, imgs in self.images.items():
             item[cam] = imgs[i].clone()
         if self.advantage:
-            item["advantage_indicator"] = self.positive[i : i + 1].clone()
+            item[INDICATOR_KEY] = self.positive[i : i + 1].clone()
         return item
 
     def stats(self) -> dict[str, dict[str, torch.Tensor]]:
@@ -75,5 +77,5 @@ class SyntheticChunkDataset(Dataset):
             x = x.reshape(-1, x.shape[-1])
             return {"mean": x.mean(0), "std": x.std(0), "min": x.min(0).values, "max": x.max(0).values,
                     "q01": x.quantile(0.01, dim=0), "q99": x.quantile(0.99, dim=0)}
-        return {"observation.state": st(self.state), "observation.environment_state": st(self.env),
-                "action": st(self.action)}
+        return {STATE_KEY: st(self.state), ENV_KEY: st(self.env),
+                ACTION_KEY: st(self.action)}

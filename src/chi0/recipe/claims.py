@@ -12,7 +12,6 @@ when any fails, and *inconclusive* otherwise — reported with the detectable di
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -29,6 +28,7 @@ from chi0.eval.compare import (
 )
 from chi0.eval.records import TrialRecord, read_records
 from chi0.recipe.config import VARIANTS
+from chi0.utils.stats import mean_and_se, se_of
 
 CLAIMS = {
     1: "Every merge beats the single best candidate and the full-data model",
@@ -100,22 +100,6 @@ def _buffer_records(cells: list[dict[str, Any]], buffer: str, delay: int | None)
                         retries=t["retries"], seed=t["seed"], score=t["score"]) for t in row["trials"]]
 
 
-def _se(row: dict[str, Any]) -> float:
-    """A figure's standard error over estimator seeds; unknown (one seed, or none reported) is NaN,
-    so the comparison is inconclusive rather than decided on a point estimate."""
-    sem, values = row.get("sem"), row.get("values")
-    if sem is None or (values is not None and len(values) < 2):
-        return math.nan
-    return float(sem)
-
-
-def _mean_se_over_seeds(values: list[float]) -> tuple[float, float]:
-    arr = np.asarray(values, float)
-    if arr.size < 2:
-        return float(arr.mean()), 0.0
-    return float(arr.mean()), float(arr.std(ddof=1) / math.sqrt(arr.size))
-
-
 def evaluate_claims(outputs: dict[str, Any] | Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     """Every claim with its paired comparisons and verdict, from the recipe's step outputs
     (one dict, or one per training seed)."""
@@ -144,8 +128,10 @@ def evaluate_claims(outputs: dict[str, Any] | Sequence[dict[str, Any]]) -> list[
         for ref in ("single_best", "full_data"):
             if ref in ma_val["ood"]:
                 per_seed = [r["model_arithmetic"]["validation"]["ood"] for r in seeds.runs]
-                a = _mean_se_over_seeds([v[st]["loss"] for v in per_seed])
-                b = _mean_se_over_seeds([v[ref]["loss"] for v in per_seed])
+                # over training seeds, by the one rule: one seed has no SE, so the verdict is inconclusive
+                # rather than decided on a point estimate
+                a = mean_and_se([v[st]["loss"] for v in per_seed])
+                b = mean_and_se([v[ref]["loss"] for v in per_seed])
                 loss_comps.append(compare_estimates(f"OOD loss {st} < {ref}", "ood_loss", a, b, claimed="less",
                                                     n=len(per_seed)))
     add(1, comps, loss_comparisons=[c.to_dict() for c in loss_comps], loss_verdict=claim_verdict(loss_comps))
@@ -166,7 +152,7 @@ def evaluate_claims(outputs: dict[str, Any] | Sequence[dict[str, Any]]) -> list[
     if "stage" in rows and "value" in rows:
         for key, claimed, text in (("mstd", "less", "MSTD stage < value"), ("sfr", "greater", "SFR stage > value")):
             st, va = rows["stage"][key], rows["value"][key]
-            comps.append(compare_estimates(text, key, (st["mean"], _se(st)), (va["mean"], _se(va)),
+            comps.append(compare_estimates(text, key, (st["mean"], se_of(st)), (va["mean"], se_of(va)),
                                            claimed=claimed))
     comps.append(seeds.sr("SR stage-conditioned policy > value-conditioned", "grid/SA", "sa/value"))
     add(4, comps)

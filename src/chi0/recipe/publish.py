@@ -18,6 +18,7 @@ from typing import Any
 
 from chi0.recipe.report import success_bound
 from chi0.utils import atomic_write_text, read_json
+from chi0.utils.markdown import markdown_table
 
 _IMAGE = re.compile(r"!\[([^\]]*)\]\(([^)]+)\)")
 
@@ -52,8 +53,8 @@ def _media_lines(media: dict[str, Any], page_dir: Path, media_dir: Path) -> list
     kinds = list(dict.fromkeys(ex["kind"] for ex in media.get("examples", [])))
     lines = ["## What the trials look like", "",
              f"Per grid variant, the lowest-seed trial of each kind, re-run from its seed with a camera on "
-             f"({'; '.join(kinds)}).", "",
-             "| variant | " + " | ".join(kinds) + " |", "|---|" + "---|" * len(kinds)]
+             f"({'; '.join(kinds)}).", ""]
+    rows = []
     for variant, examples in by_variant.items():
         cells = []
         for kind in kinds:
@@ -67,7 +68,8 @@ def _media_lines(media: dict[str, Any], page_dir: Path, media_dir: Path) -> list
                 shutil.copyfile(src, dst)
             note = "" if ex.get("matches") in (True, None) else " (re-run differs from its record)"
             cells.append(f"![{variant} {kind}]({os.path.relpath(dst, page_dir)}) seed {ex.get('seed')}{note}")
-        lines.append(f"| {variant} | " + " | ".join(cells) + " |")
+        rows.append([variant, *cells])
+    lines += markdown_table(["variant", *kinds], rows)
     return [*lines, ""]
 
 

@@ -19,7 +19,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from chi0.keys import camera_key
+from chi0.keys import ENV_KEY, STATE_KEY, camera_key
 from chi0.sim.family import TaskFamily
 from chi0.sim.model import (
     ARM_SIDES,
@@ -106,9 +106,9 @@ class AlohaSimEnv(gym.Env):
         self.action_space = spaces.Box(lo, hi, dtype=np.float32)
         env_dim = self.environment_state_dim()
         obs_spaces: dict[str, spaces.Space] = {
-            "observation.state": spaces.Box(-np.inf, np.inf, (ACTION_DIM,), np.float32)}
+            STATE_KEY: spaces.Box(-np.inf, np.inf, (ACTION_DIM,), np.float32)}
         if self.exposes_environment_state:
-            obs_spaces["observation.environment_state"] = spaces.Box(-np.inf, np.inf, (env_dim,), np.float32)
+            obs_spaces[ENV_KEY] = spaces.Box(-np.inf, np.inf, (env_dim,), np.float32)
         if obs == "pixels":
             h, w = self.image_size
             for cam in self.cameras:
@@ -323,9 +323,9 @@ class AlohaSimEnv(gym.Env):
                               ).astype(np.float32)
 
     def _observation(self) -> dict[str, np.ndarray]:
-        obs = {"observation.state": self.joint_state()}
+        obs = {STATE_KEY: self.joint_state()}
         if self.exposes_environment_state:
-            obs["observation.environment_state"] = self.environment_state()
+            obs[ENV_KEY] = self.environment_state()
         if self.obs_mode == "pixels":
             for cam in self.cameras:
                 obs[camera_key(cam)] = self.render_camera(cam)

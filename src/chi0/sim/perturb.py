@@ -6,8 +6,10 @@ reproducible from its seed.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from typing import Any
+
+from chi0.utils.config import from_dict
 
 
 @dataclass(frozen=True)
@@ -56,9 +58,5 @@ def as_perturbations(value: Perturbations | dict[str, Any] | None) -> Perturbati
     if isinstance(value, Perturbations):
         return value
     if isinstance(value, dict):
-        known = {f.name for f in fields(Perturbations)}
-        unknown = sorted(set(value) - known)
-        if unknown:
-            raise KeyError(f"unknown perturbation field(s) {unknown}; expected some of {sorted(known)}")
-        return Perturbations(**value)
+        return from_dict(Perturbations, value, where="perturbations")  # unknown keys are refused by name
     raise TypeError(f"perturbations: expected Perturbations, dict or None, got {type(value).__name__}")

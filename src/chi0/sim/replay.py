@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from chi0.data import open_dataset
+from chi0.keys import ACTION_KEY
 from chi0.sim.tasks import TASKS, make_env
 
 
@@ -72,7 +73,7 @@ def replay_dataset(root: str | os.PathLike[str], task: str | None = None,
             raise KeyError(f"{ds.root}: episode {e} has no 'sim_task' metadata (not recorded by chi0 sim "
                            f"collect); name the task with --task (task= in Python)")
         state = initial_state_of(info, f"{ds.root} episode {e}")
-        actions = ds.episode(e)["action"]
+        actions = ds.episode(e)[ACTION_KEY]
         res = replay_actions(ep_task, state, actions)
         rows.append({"episode_index": e, "task": ep_task, "recorded_success": info.get("success"), **res})
     n = len(rows)

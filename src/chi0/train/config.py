@@ -12,13 +12,14 @@ from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 from chi0.policy.config import PolicyConfig
+from chi0.utils.config import from_dict
 
 # Passes over the data `chi0 train` makes when no step count is given: where the learning curves of the
 # simulated tasks flatten (docs/train.md); a fixed step count starves a large dataset and overtrains a small one.
 DEFAULT_EPOCHS = 20.0
 
 
-@dataclass
+@dataclass(frozen=True)
 class TrainConfig:
     """Options for `chi0.train.fit` (optimisation) and `chi0.train.train_policy` (data, policy)."""
 
@@ -58,7 +59,7 @@ class TrainConfig:
     stats_samples: int = 4096  # items used to compute stats the dataset lacks (e.g. delta actions)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
 
-    def validate(self) -> TrainConfig:
+    def __post_init__(self) -> None:  # a TrainConfig that exists is a valid one (chi0.utils.config)
         if (self.steps is not None and self.steps < 1) or self.batch_size < 1:
             raise ValueError(f"train: steps and batch_size must be >= 1, got {self.steps}, {self.batch_size}")
         if not self.epochs > 0:
@@ -75,7 +76,6 @@ class TrainConfig:
             raise ValueError(f"train.ema_decay: expected in (0, 1), got {self.ema_decay}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"train.val_fraction: expected in [0, 1), got {self.val_fraction}")
-        return self
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
@@ -84,16 +84,10 @@ class TrainConfig:
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> TrainConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"train config: unknown field(s) {unknown}")
         d = dict(d)
-        if "policy" in d and isinstance(d["policy"], dict):
+        if isinstance(d.get("policy"), dict):  # a checkpoint's policy section: old ones lack newer fields
             d["policy"] = PolicyConfig.from_json(d["policy"])
-        if "betas" in d:
-            d["betas"] = tuple(d["betas"])
-        return cls(**d).validate()
+        return from_dict(cls, d)
 
 
 def _parse_value(text: str, current: Any) -> Any:
@@ -121,14 +115,18 @@ def _parse_value(text: str, current: Any) -> Any:
 
 
 def apply_overrides(config: TrainConfig, overrides: list[str]) -> TrainConfig:
-    """Apply `key=value` overrides (`steps=500`, `policy.dim=64`, `cameras=[]`) to a copy of `config`."""
-    cfg = dataclasses.replace(config, policy=dataclasses.replace(config.policy))
+    """`config` with `key=value` overrides (`steps=500`, `policy.dim=64`, `cameras=[]`): a new, validated copy.
+
+    All overrides are gathered first and each section is rebuilt once (`dataclasses.replace`), so a pair that is
+    only valid together (`policy.chunk_length=10 policy.action_patch=5`) is checked as the whole it is.
+    """
+    changes: dict[tuple[str, ...], dict[str, Any]] = {}
     for item in overrides:
         if "=" not in item:
             raise ValueError(f"override {item!r}: expected key=value")
         key, text = item.split("=", 1)
-        target: Any = cfg
-        parts = key.strip().split(".")
+        target: Any = config
+        parts = tuple(key.strip().split("."))
         for p in parts[:-1]:
             if not dataclasses.is_dataclass(getattr(target, p, None)):
                 raise KeyError(f"override {item!r}: {p!r} is not a config section")
@@ -137,8 +135,15 @@ def apply_overrides(config: TrainConfig, overrides: list[str]) -> TrainConfig:
         if name not in {f.name for f in fields(target)}:
             raise KeyError(f"override {item!r}: unknown field {name!r} of {type(target).__name__}")
         try:
-            setattr(target, name, _parse_value(text, getattr(target, name)))
+            changes.setdefault(parts[:-1], {})[name] = _parse_value(text, getattr(target, name))
         except ValueError as exc:
             raise ValueError(f"override {item!r}: {exc}") from None
-    cfg.policy.validate()
-    return cfg.validate()
+    return _replace_at(config, (), changes)
+
+
+def _replace_at(obj: Any, path: tuple[str, ...], changes: dict[tuple[str, ...], dict[str, Any]]) -> Any:
+    """`obj` (the section at `path`) with its own changes and its changed subsections, rebuilt once."""
+    mine = dict(changes.get(path, {}))
+    for sub in {p[len(path)] for p in changes if len(p) > len(path) and p[:len(path)] == path}:
+        mine[sub] = _replace_at(getattr(obj, sub), (*path, sub), changes)
+    return dataclasses.replace(obj, **mine) if mine else obj

@@ -250,7 +250,7 @@ def fit(model: nn.Module, train_data: Dataset, *, config: TrainConfig | None = N
     """
     from accelerate.utils import set_seed
 
-    cfg = (config or TrainConfig()).validate()
+    cfg = config or TrainConfig()
     if not hasattr(model, "compute_loss"):
         raise TypeError(f"fit: {type(model).__name__} has no compute_loss(batch) method")
     out = Path(out_dir)

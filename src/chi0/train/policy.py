@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from chi0.data import BatchedChunks, ChunkDataset, compute_stats, open_dataset
-from chi0.keys import ACTION_KEY, ENV_KEY, INDICATOR_KEY, STATE_KEY, camera_key, split_task
+from chi0.keys import ACTION_KEY, ACTION_PAD_KEY, ENV_KEY, INDICATOR_KEY, STATE_KEY, camera_key, split_task
 from chi0.policy import load_state_dict
 from chi0.policy.model import FlowMatchingPolicy
 from chi0.train.config import TrainConfig
@@ -67,7 +67,7 @@ def policy_stats(chunks: Any, train_episodes: list[int], config: TrainConfig, ke
             item = plain[int(i)]
             a = item[ACTION_KEY].numpy()
             s = item[STATE_KEY].numpy().reshape(-1)[: pcfg.action_dim]
-            deltas.append((a - mask * s)[~item["action_is_pad"].numpy()])
+            deltas.append((a - mask * s)[~item[ACTION_PAD_KEY].numpy()])
         arrays[ACTION_KEY] = np.concatenate(deltas).astype(np.float32)
     stats = compute_stats(arrays, features=keys)
     return {k: {n: np.asarray(v, np.float32) for n, v in per.items() if n != "count"} for k, per in stats.items()}
@@ -104,35 +104,34 @@ def build_policy_for_dataset(dataset_root: str | os.PathLike[str], config: Train
     root = Path(dataset_root)
     ds = open_dataset(root)
     feats = ds.features
-    pcfg = dataclasses.replace(config.policy)
-    pcfg.state_dim = _feature_dim(feats, STATE_KEY, root)
-    pcfg.action_dim = _feature_dim(feats, ACTION_KEY, root)
-    pcfg.env_state_dim = _feature_dim(feats, ENV_KEY, root) if (config.use_environment_state and ENV_KEY in feats) \
-        else 0
+    sized: dict[str, Any] = {
+        "state_dim": _feature_dim(feats, STATE_KEY, root), "action_dim": _feature_dim(feats, ACTION_KEY, root),
+        "env_state_dim": _feature_dim(feats, ENV_KEY, root) if (config.use_environment_state and ENV_KEY in feats)
+        else 0}
     cams = list(ds.camera_keys) if config.cameras is None else [
         camera_key(c) for c in config.cameras]
     missing = [c for c in cams if c not in ds.camera_keys]
     if missing:
         raise KeyError(f"{root}: cameras {missing} not in the dataset (cameras: {ds.camera_keys})")
-    pcfg.cameras = cams
+    sized["cameras"] = cams
     if cams:
         h, w, c = (int(x) for x in feats[cams[0]]["shape"])
         for cam in cams[1:]:
             if [int(x) for x in feats[cam]["shape"]] != [h, w, c]:
                 raise ValueError(f"{root}: camera {cam!r} has shape {feats[cam]['shape']}, expected the same as "
                                  f"{cams[0]!r} ({[h, w, c]})")
-        pcfg.image_shape = [c, h, w]
-    pcfg.control_rate_hz = float(ds.fps)
+        sized["image_shape"] = [c, h, w]
+    sized["control_rate_hz"] = float(ds.fps)
     base_tasks = sorted({split_task(t)[0] for t in ds.tasks})
-    pcfg.tasks = base_tasks
+    sized["tasks"] = base_tasks
     suffixed = any(split_task(t)[1] is not None for t in ds.tasks)
     has_indicator = INDICATOR_KEY in feats
     if config.advantage == "on" and not (has_indicator or suffixed):
         raise KeyError(f"{root}: advantage='on' but the dataset has no {INDICATOR_KEY!r} column and no "
                        f"', Advantage: ...' task prompts")
-    pcfg.advantage_conditioned = config.advantage == "on" or (config.advantage == "auto" and
-                                                              (has_indicator or suffixed))
-    pcfg.validate()
+    sized["advantage_conditioned"] = config.advantage == "on" or (config.advantage == "auto" and
+                                                                    (has_indicator or suffixed))
+    pcfg = dataclasses.replace(config.policy, **sized)  # validated as a whole when built
 
     train_eps, val_eps = split_episodes(ds.num_episodes, config.val_fraction, config.seed)
     if config.val_dataset:
@@ -158,7 +157,7 @@ def build_policy_for_dataset(dataset_root: str | os.PathLike[str], config: Train
 def train_policy(dataset_root: str | os.PathLike[str], out_dir: str | os.PathLike[str],
                  config: TrainConfig | None = None) -> FitResult:
     """Train the built-in chunk policy on a dataset folder; `out_dir` becomes a loadable checkpoint."""
-    cfg = (config or TrainConfig()).validate()
+    cfg = config or TrainConfig()
     model, train, val, info = build_policy_for_dataset(dataset_root, cfg)
     log.info("training %s policy on %s: %d train / %d val items, advantage_conditioned=%s",
              model.config.image_encoder if model.config.cameras else "state", dataset_root, info["num_train_items"],
