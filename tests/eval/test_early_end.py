@@ -19,6 +19,7 @@ import pytest
 from chi0.deploy.episode import EpisodeConfig, ProgressWatch, run_episode
 from chi0.deploy.robot import SimRobot
 from chi0.eval.records import TrialRecord, read_records
+from chi0.eval.report import report_from_files
 from chi0.eval.sim import NO_PROGRESS_S, SimTrialConfig, run_sim_trials, would_cut_successes
 from chi0.policy.protocol import PolicyMetadata
 from chi0.sim import make_env, make_expert
@@ -113,6 +114,11 @@ def test_a_policy_that_holds_still_ends_for_no_progress(tmp_path: Path) -> None:
     assert all(r.duration_s == pytest.approx(6.0) and r.extra["would_end"] == {"reason": "no_progress", "at_s": 1.0}
                for r in late)
     assert off["early_end"] is False and off["end_reasons"] == {"time_limit": 2}
+
+    # the report says how each variant's trials ended
+    rep = report_from_files([out], tmp_path / "rep", plots=False)
+    assert rep["groups"][0]["end_reasons"] == {"no_progress": 2}
+    assert "How the trials ended: sync-d0: 2 no_progress" in (tmp_path / "rep" / "report.md").read_text()
 
 
 def test_progress_is_any_rise_of_score_milestones_or_stage() -> None:

@@ -11,6 +11,7 @@ import io
 import math
 import os
 import re
+from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -47,6 +48,7 @@ class GroupSummary:
     retry_cost: Estimate
     average_score: Estimate | None
     score_source: str  # "rubric:<name>", "recorded" or "none"
+    end_reasons: dict[str, int] = field(default_factory=dict)  # how its trials ended (records that say so)
 
     def metric(self, name: str) -> Estimate | None:
         return getattr(self, name)
@@ -58,6 +60,7 @@ class GroupSummary:
             est = self.metric(name)
             out[name] = None if est is None else est.to_dict()
         out["score_source"] = self.score_source
+        out["end_reasons"] = dict(self.end_reasons)
         return out
 
 
@@ -103,7 +106,9 @@ def summarise(items: Sequence[tuple[str, TrialRecord]], rubrics: RubricSet | Non
         for variant in task_variants:
             sel = [(o, r) for o, r in items if r.task == task and r.variant == variant]
             s = summarise_trials(sel, rubric=rubrics.get(task), label=f"task {task!r}, variant {variant!r}")
-            groups.append(GroupSummary(task=task, variant=variant, **{f.name: getattr(s, f.name) for f in fields(s)}))
+            ended = dict(Counter(r.end_reason for _, r in sel if r.end_reason is not None))
+            groups.append(GroupSummary(task=task, variant=variant, **{f.name: getattr(s, f.name) for f in fields(s)},
+                                       end_reasons=ended))
     return Report(groups=groups, tasks=list(present), variants=present, sources=list(sources))
 
 
@@ -128,6 +133,12 @@ def to_markdown(report: Report, figures: dict[str, str] | None = None) -> str:
                                           g.score_source] for g in groups),
                                 align=["left", "right", "right", *["right"] * len(METRICS), "left"])
         lines.append("")
+        ended = [g for g in groups if set(g.end_reasons) - {"success"}]
+        if ended:  # simulated trials say how they ended; early ends (docs/eval.md) show here
+            lines += ["How the trials ended: " + "; ".join(
+                f"{g.variant}: " + ", ".join(f"{n} {why}" for why, n in sorted(g.end_reasons.items(),
+                                                                           key=lambda kv: -kv[1]))
+                for g in ended), ""]
         if figures and task in figures:
             lines += [f"![{task}]({figures[task]})", ""]
     lines += ["## Metric definitions", ""]
