@@ -489,8 +489,8 @@ def write_orbax_merged(candidates: Sequence[str | os.PathLike[str] | OrbaxCheckp
         counts["mixed" if is_mixed(leaf.dtype) else "copied"] += 1
 
         def compute(box: tuple[slice, ...]) -> np.ndarray:
-            reads = [s[box].read() if box else s.read() for s in stores]  # decoded in parallel by tensorstore
-            parts = [r.result() for r in reads]
+            # one candidate at a time: decoding all at once measured no faster here and raised peak RSS
+            parts = [s[box].read().result() if box else s.read().result() for s in stores]
             return np.ascontiguousarray(mix_or_copy(parts, a, leaf.dtype, lambda: f"params {leaf.key!r} in "
                                                     f"{ref.params_dir} and the other candidates"))
 
