@@ -187,3 +187,26 @@ def test_the_early_end_cuts_no_trial_that_would_have_succeeded(tmp_path: Path) -
             assert not b.success and b.duration_s <= a.duration_s
             if b.end_reason != "time_limit":  # ended early: where the rule said it would, with early ends off
                 assert a.extra["would_end"] == {"reason": b.end_reason, "at_s": pytest.approx(b.duration_s)}
+
+
+def test_cli_no_early_end_flag_is_recorded(tmp_path: Path) -> None:
+    torch = pytest.importorskip("torch")
+    from chi0.cli.main import main
+    from chi0.policy import FlowMatchingPolicy, PolicyConfig, save_checkpoint, unit_stats
+
+    torch.manual_seed(0)
+    save_checkpoint(FlowMatchingPolicy(PolicyConfig(state_dim=14, action_dim=14, chunk_length=10, num_steps=2),
+                                       stats=unit_stats(14)), tmp_path / "ckpt")
+    common = ["eval", "sim", "--policy", str(tmp_path / "ckpt"), "--trials", "1", "--max-steps", "30",
+              "--no-progress-s", "0.2"]
+    assert main([*common, "--no-early-end", "--out", str(tmp_path / "off.jsonl")]) == 0
+    assert main([*common, "--out", str(tmp_path / "on.jsonl")]) == 0
+    off = json.loads((tmp_path / "off.result.json").read_text())
+    on = json.loads((tmp_path / "on.result.json").read_text())
+    assert off["early_end"] is False and off["config"]["early_end"] is False and off["no_progress_s"] == 0.2
+    assert on["early_end"] is True and on["config"]["no_progress_s"] == 0.2
+    late, early = read_records(tmp_path / "off.jsonl")[0], read_records(tmp_path / "on.jsonl")[0]
+    assert late.extra["steps"] == 30 and late.end_reason == "time_limit"
+    # 0.2 s is too short to reach the cube: the rule fires at 10 ticks, and with early ends on it ends there
+    assert late.extra["would_end"] == {"reason": "no_progress", "at_s": pytest.approx(0.2)}
+    assert early.end_reason == "no_progress" and early.duration_s == pytest.approx(0.2)
