@@ -155,6 +155,16 @@ def test_end_reason_is_a_record_field() -> None:
         EpisodeConfig(no_progress_steps=0)
 
 
+def test_the_no_progress_default_is_the_task_familys() -> None:
+    """25 s, but towel_fold's own 45 s (its first two-corner grasp can take a slow operator 28 s)."""
+    assert SimTrialConfig(task="transfer_cube").no_progress_limit_s == NO_PROGRESS_S == 25.0
+    assert SimTrialConfig(task="towel_fold_mirrored").no_progress_limit_s == 45.0
+    assert SimTrialConfig(task="towel_fold", no_progress_s=10).no_progress_limit_s == 10.0
+    assert SimTrialConfig(task="towel_fold", no_progress_s=0).no_progress_limit_s is None
+    assert SimTrialConfig(task="towel_fold").episode(2750).no_progress_steps == 45 * 50
+    assert SimTrialConfig(task="towel_fold", no_progress_s=0).episode(2750).no_progress_steps is None
+
+
 @pytest.mark.slow
 def test_the_early_end_cuts_no_trial_that_would_have_succeeded(tmp_path: Path) -> None:
     """'worse' operators (slow, pausing, missing grasps, dropping) on transfer_cube with a 30 s limit,

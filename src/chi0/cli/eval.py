@@ -171,6 +171,6 @@ def register(sub: argparse._SubParsersAction) -> None:
                     help="run every trial to success or its limit, even one that can no longer succeed (an object "
                          "off the table, no progress); the records still say where it would have ended")
     sm.add_argument("--no-progress-s", type=float, default=None, metavar="S",
-                    help=f"end a trial after S simulated seconds without progress (default {NO_PROGRESS_S:g}; "
-                         "0: never for that reason)")
+                    help=f"end a trial after S simulated seconds without progress (default: the task's, "
+                         f"{NO_PROGRESS_S:g} s, towel_fold 45 s; 0: never for that reason)")
     sm.set_defaults(handler=_run_sim)

@@ -38,16 +38,16 @@ from chi0.eval.env_workers import auto_env_workers, close_shared_hosts, hosted_r
 from chi0.eval.records import TrialRecord, append_record
 from chi0.eval.rubrics import find_rubric
 from chi0.eval.video import VIDEO_FORMATS, VIDEO_SIZE, RecordingRobot, video_path
-from chi0.sim import MILESTONES, make_env
+from chi0.sim import MILESTONES, get_family, make_env
 from chi0.sim.model import CONTROL_HZ
 from chi0.utils import get_logger, progress, summary_line, write_result
 
 log = get_logger(__name__)
 
 NO_PROGRESS_S = 25.0
-"""Default seconds without progress (score, milestones or live stage rising) that end a trial early:
-1.6x the longest stall measured in a successful operator episode (15.3 s, a 'worse' towel_fold fold;
-11.0 s on handover_bin, 9.2 s on transfer_cube; docs/eval.md "Early ends")."""
+"""Default seconds without progress (score, milestones or live stage rising) that end a trial early,
+where the task family sets none: 2.3x the longest stall of a successful operator episode on
+handover_bin (11.0 s), 2.7x on transfer_cube (9.2 s); towel_fold sets 45 s (docs/eval.md "Early ends")."""
 
 
 @dataclass(frozen=True)
@@ -91,8 +91,9 @@ class SimTrialConfig:
     with its `end_reason`; off: every trial runs to success or its limit, and the records say where
     the rules would have ended it (`extra.would_end`). Trials that could still succeed are the same."""
     no_progress_s: float | None = None
-    """Simulated seconds without progress that end a trial (with `early_end`); None: `NO_PROGRESS_S`;
-    0: no such rule (only the task's check ends a trial early)."""
+    """Simulated seconds without progress that end a trial (with `early_end`); None: the task family's
+    (`TaskFamily.no_progress_s`; towel_fold 45 s) or else `NO_PROGRESS_S`; 0: no such rule (only the
+    task's check ends a trial early)."""
 
     def __post_init__(self) -> None:  # a SimTrialConfig that exists is a valid one (chi0.utils.config)
         if self.trials < 1:
@@ -111,7 +112,7 @@ class SimTrialConfig:
             raise ValueError(f"batch: must be >= 1 environment (1 = one trial at a time), got {self.batch}")
         if self.no_progress_s is not None and not self.no_progress_s >= 0:
             raise ValueError(f"no_progress_s: must be >= 0 seconds (0 = no such rule; None = "
-                             f"{NO_PROGRESS_S:g}), got {self.no_progress_s}")
+                             f"the task's), got {self.no_progress_s}")
         make_buffer(self.buffer)  # unknown buffer names fail before any env is built
 
     @property
@@ -121,7 +122,13 @@ class SimTrialConfig:
     @property
     def no_progress_limit_s(self) -> float | None:
         """The no-progress rule's seconds in force (None: no such rule)."""
-        s = NO_PROGRESS_S if self.no_progress_s is None else float(self.no_progress_s)
+        s = self.no_progress_s
+        if s is None:
+            try:
+                s = get_family(self.task).no_progress_s
+            except KeyError:  # not a registered task: make_env refuses it with the list of tasks
+                s = None
+        s = NO_PROGRESS_S if s is None else float(s)
         return s if s > 0 else None
 
     def episode(self, max_steps: int, control_hz: float = CONTROL_HZ) -> EpisodeConfig:

@@ -89,6 +89,7 @@ class TaskFamily:
     stages: tuple[str, ...]  # the stage names, stage index order (ground truth for Stage Advantage)
     rubric: Rubric  # milestone conditions, stage detector, goal and prerequisites
     hopeless: Hopeless | None = None  # why a trial can no longer succeed (None: never says so)
+    no_progress_s: float | None = None  # seconds without progress that end a trial early; None: evaluation's default
 
     def __post_init__(self) -> None:
         for spec in self.specs:

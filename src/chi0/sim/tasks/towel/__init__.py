@@ -43,4 +43,7 @@ FAMILY = TaskFamily(
     mirror=MirrorMap(environment_state=mirror_descriptor, object_qpos=mirror_towel_vertices,
                      object_qvel=mirror_towel_vertices),
     stages=("grasp", "lift and spread", "fold", "release and smooth"), rubric=Rubric(_conditions, _stage, goal="release"),
-    hopeless=towel_on_floor)
+    hopeless=towel_on_floor,
+    # a slow operator's first grasp of two corners took up to 28 s of retries (no milestone, no stage until
+    # both corners are pinned) before a fold that succeeded; 1.6x that (docs/eval.md "Early ends")
+    no_progress_s=45.0)
