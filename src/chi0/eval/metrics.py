@@ -104,11 +104,19 @@ def average_score(scores: Sequence[float] | np.ndarray) -> Estimate:
     return mean_se(arr, name="average_score")
 
 
-METRICS = ("success_rate", "throughput", "retry_cost", "average_score")
+def mean_duration(durations_s: Sequence[float] | np.ndarray) -> Estimate:
+    """Seconds a trial took (success or not): beside SR, so a slower policy is visibly slower even when
+    the trial limit lets it finish."""
+    return mean_se(durations_s, name="duration")
+
+
+METRICS = ("success_rate", "throughput", "retry_cost", "average_score", "duration")
 METRIC_LABELS = {
     "success_rate": "Success rate (%)",
     "throughput": "Throughput (tasks/h)",
     "retry_cost": "Retry cost (retries/episode)",
     "average_score": "Average score (/100)",
+    "duration": "Duration (s)",
 }
-HIGHER_IS_BETTER = {"success_rate": True, "throughput": True, "retry_cost": False, "average_score": True}
+HIGHER_IS_BETTER = {"success_rate": True, "throughput": True, "retry_cost": False, "average_score": True,
+                    "duration": False}

@@ -31,6 +31,7 @@ SE_METHOD = {
                   "3600 * std(x - R*y, ddof=1) / (mean(y) * sqrt(n)), R = mean(x)/mean(y)",
     "retry_cost": "mean retries per trial; SE = std(ddof=1)/sqrt(n)",
     "average_score": "mean rubric score (0-100) per trial; SE = std(ddof=1)/sqrt(n)",
+    "duration": "mean seconds per trial (success or not); SE = std(ddof=1)/sqrt(n)",
 }
 
 
@@ -48,6 +49,7 @@ class GroupSummary:
     retry_cost: Estimate
     average_score: Estimate | None
     score_source: str  # "rubric:<name>", "recorded" or "none"
+    duration: Estimate | None = None
     end_reasons: dict[str, int] = field(default_factory=dict)  # how its trials ended (records that say so)
 
     def metric(self, name: str) -> Estimate | None:
@@ -116,7 +118,7 @@ def _fmt(est: Estimate | None, digits: int) -> str:
     return "—" if est is None else est.format(digits)
 
 
-DIGITS = {"success_rate": 1, "throughput": 2, "retry_cost": 2, "average_score": 1}
+DIGITS = {"success_rate": 1, "throughput": 2, "retry_cost": 2, "average_score": 1, "duration": 1}
 
 
 def to_markdown(report: Report, figures: dict[str, str] | None = None) -> str:

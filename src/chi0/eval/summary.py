@@ -17,7 +17,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from chi0.eval.metrics import METRICS, Estimate, average_score, retry_cost, success_rate, throughput
+from chi0.eval.metrics import METRICS, Estimate, average_score, mean_duration, retry_cost, success_rate, throughput
 from chi0.eval.records import TrialRecord, read_many
 from chi0.eval.rubrics import Rubric
 from chi0.utils import get_logger
@@ -39,6 +39,7 @@ class TrialSummary:
     retry_cost: Estimate
     average_score: Estimate | None
     score_source: str  # "rubric:<name>", "recorded" or "none"
+    duration: Estimate | None = None  # seconds per trial, success or not
 
     def metrics(self) -> dict[str, dict[str, Any] | None]:
         """Each metric as `{"mean", "se", "n"}` (None for a score no trial has)."""
@@ -78,7 +79,8 @@ def summarise_trials(items: Sequence[tuple[str, TrialRecord]], *, rubric: Rubric
     return TrialSummary(n=len(recs), successes=int(sum(succ)), operating_hours=hours,
                         success_rate=success_rate(succ), throughput=throughput(succ, dur),
                         retry_cost=retry_cost([r.retries for r in recs]),
-                        average_score=average_score(scores) if scores else None, score_source=source)
+                        average_score=average_score(scores) if scores else None, score_source=source,
+                        duration=mean_duration(dur))
 
 
 def summarise_records(records_path: str | os.PathLike[str] | list[str | os.PathLike[str]]) -> dict[str, Any]:

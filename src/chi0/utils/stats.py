@@ -43,10 +43,11 @@ def format_pm(metric: dict | None, digits: int = 1) -> str:
 
 def trial_table(rows: dict[str, dict], first: tuple[str, ...] = ("model",),
                 extra: dict[str, list[str]] | None = None) -> list[str]:
-    """Markdown table lines: SR, throughput, retries, score (mean ± SE) per row.
+    """Markdown table lines: SR, throughput, duration, retries, score (mean ± SE) per row.
 
     `extra[name]` gives the values of the leading columns after the row name (`first[1:]`)."""
-    head = [*first, "SR %", "throughput /h", "retries", "score"]
+    head = [*first, "SR %", "throughput /h", "duration s", "retries", "score"]
     return markdown_table(head, ([name, *((extra or {}).get(name, [])), format_pm(m.get("success_rate")),
-                                  format_pm(m.get("throughput")), format_pm(m.get("retry_cost"), 2),
+                                  format_pm(m.get("throughput")), format_pm(m.get("duration")),
+                                  format_pm(m.get("retry_cost"), 2),
                                   format_pm(m.get("average_score"))] for name, m in rows.items()))
