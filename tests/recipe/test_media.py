@@ -13,7 +13,7 @@ from PIL import Image
 
 from chi0.eval.records import append_records, read_records
 from chi0.recipe.config import VARIANTS
-from chi0.recipe.media import grid_examples, render_examples
+from chi0.recipe.media import CLIP_SIZE, grid_examples, render_examples
 
 pytestmark = [pytest.mark.slow, pytest.mark.sim]
 
@@ -44,7 +44,7 @@ def test_clips_are_small_gifs_of_the_recorded_trial(media) -> None:
         assert ex["matches"] is True, ex  # trials are deterministic per seed: the re-run is the record
         assert ex["success"] == (ex["kind"] == "success")
         with Image.open(ex["path"]) as im:
-            assert im.format == "GIF" and im.size == (128, 96)
+            assert im.format == "GIF" and im.size == (CLIP_SIZE[1], CLIP_SIZE[0])  # W×H, large enough to read
             assert im.n_frames == 1 + ex["steps"] // 4  # the reset, then every 4th tick
             im.seek(im.n_frames // 2)
             assert np.asarray(im.convert("RGB")).std() > 5  # a rendered scene, not a blank frame

@@ -67,8 +67,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except RuntimeError as exc:
+        if not getattr(exc, "one_line", False):  # a robot's fault says what happened in one line (PiperFault)
+            raise
+        print(f"chi0: error: {exc}", file=sys.stderr)
+        return 1
     except (ValueError, FileNotFoundError, FileExistsError, KeyError, PermissionError, ConnectionError,
-            ImportError) as exc:
+            ImportError, TimeoutError) as exc:
         # Library errors already name the file/key/shape (a ConnectionError: the server or Ray cluster
         # that is not answering; an ImportError: the optional extra to install); no traceback.
         print(f"chi0: error: {exc}", file=sys.stderr)

@@ -93,7 +93,8 @@ class HumanInterventionRobot:
 
     @property
     def done(self) -> bool:
-        return self.outcome is not None or self.steps >= self.config.max_steps
+        # a robot that ends the episode itself (a faulted Piper: teach button, e-stop, lost bus) ends it here too
+        return self.outcome is not None or self.steps >= self.config.max_steps or bool(getattr(self.robot, "done", False))
 
     def observe(self) -> dict[str, Any]:
         obs = dict(self.robot.observe())

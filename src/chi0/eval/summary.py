@@ -17,7 +17,15 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from chi0.eval.metrics import METRICS, Estimate, average_score, mean_duration, retry_cost, success_rate, throughput
+from chi0.eval.metrics import (
+    METRICS,
+    Estimate,
+    average_score,
+    mean_duration,
+    retry_cost,
+    success_rate,
+    throughput,
+)
 from chi0.eval.records import TrialRecord, read_many
 from chi0.eval.rubrics import Rubric
 from chi0.utils import get_logger

@@ -63,11 +63,13 @@ def _trial_config(records: Path, run_folder: Path, first: TrialRecord) -> SimTri
     """How the records' trials ran: the config their job result saved, else the recipe's settings."""
     result = records.with_name(records.stem + ".result.json")
     if result.is_file():  # every field a trial config was ever saved with is still one: unknown keys are refused
-        return from_dict(SimTrialConfig, read_json(result).get("config") or {}, where=f"{result}: config")
+        saved = dict(read_json(result).get("config") or {})
+        saved.setdefault("early_end", False)  # trials saved before early ends existed ran to their limit
+        return from_dict(SimTrialConfig, saved, where=f"{result}: config")
     # a run whose sharded evaluation predates merged results: the evaluate step's own settings
     recipe = read_json(run_folder / "recipe_config.json")
     extra = first.extra or {}
-    return SimTrialConfig(task=first.task, buffer=extra.get("buffer", "smoothing"),
+    return SimTrialConfig(task=first.task, buffer=extra.get("buffer", "smoothing"), early_end=False,
                           latency=int(extra.get("latency", recipe.get("latency", 0))), variant=first.variant,
                           init=extra.get("init", "default"), max_steps=recipe.get("max_steps"),
                           request_every=recipe.get("request_every"),

@@ -118,6 +118,8 @@ def joints_from_sdk(mdeg: list[int]) -> np.ndarray:
 class PiperFault(RuntimeError):
     """The arm cannot be (or stay) commanded: the message says why, in one line."""
 
+    one_line = True  # the CLI prints it as `chi0: error: ...`, without a traceback
+
 
 @dataclass(frozen=True)
 class PiperConfig:
