@@ -29,6 +29,22 @@ def test_every_preset_trains_and_samples_the_chunk_shape(preset):
     assert model.eval().sample(batch, num_steps=2).shape == (3, H, A)
 
 
+@pytest.mark.parametrize("preset", ["default", "mlp"])
+def test_a_sampled_row_is_the_same_at_any_batch_size(preset):
+    """Batched trials must equal one-at-a-time trials bit for bit; a small model (2 heads, 2 tokens) once showed
+    rounding-level differences from batched attention products."""
+    cfg = policy_preset(preset, PolicyConfig(state_dim=A, action_dim=A, chunk_length=H, dim=32, depth=1, heads=2,
+                                             num_steps=2))
+    torch.manual_seed(0)
+    model = FlowMatchingPolicy(cfg, unit_stats(A)).eval()
+    state, noise = torch.randn(5, A), torch.randn(5, H, A)
+    whole = model.sample({"observation.state": state, "task": "t"}, noise=noise)
+    for size in (1, 3):
+        parts = [model.sample({"observation.state": state[i:i + size], "task": "t"}, noise=noise[i:i + size])
+                 for i in range(0, 5, size)]
+        assert torch.equal(torch.cat(parts), whole)
+
+
 def test_auto_patch_is_the_largest_divisor_up_to_five():
     assert [PolicyConfig(chunk_length=h).patch for h in (50, 16, 12, 7, 10)] == [5, 4, 4, 1, 5]
     with pytest.raises(ValueError, match="action_patch"):

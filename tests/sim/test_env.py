@@ -73,7 +73,7 @@ def test_bad_input_errors() -> None:
         make_env("transfer_cube", init="sideways")
     with pytest.raises(ValueError, match="obs"):
         make_env("transfer_cube", obs="depth")
-    with pytest.raises(KeyError, match="slip"):
+    with pytest.raises(ValueError, match=r"unknown field\(s\) \['slipp_prob'\].*slip_prob"):
         make_env("transfer_cube", perturbations={"slipp_prob": 0.1})
     with pytest.raises(ValueError, match="probability"):
         make_env("transfer_cube", perturbations={"slip_prob": 2.0})

@@ -23,10 +23,10 @@ def test_rows_of_another_width_are_refused():
 
 def test_trial_table_and_the_one_se_key():
     rows = {"m": {"success_rate": {"mean": 50.0, "se": None}, "throughput": {"mean": 12.0, "se": 1.5},
-                  "retry_cost": None, "average_score": {"mean": 70.0, "se": 2.0}}}
+                  "duration": {"mean": 6.25, "se": 0.5}, "retry_cost": None, "average_score": {"mean": 70.0, "se": 2.0}}}
     assert trial_table(rows, ("model", "buffer"), {"m": ["sync"]}) == [
-        "| model | buffer | SR % | throughput /h | retries | score |", "|---|---|---|---|---|---|",
-        "| m | sync | 50.0 ± n/a | 12.0 ± 1.5 | — | 70.0 ± 2.0 |"]
+        "| model | buffer | SR % | throughput /h | duration s | retries | score |", "|---|---|---|---|---|---|---|",
+        "| m | sync | 50.0 ± n/a | 12.0 ± 1.5 | 6.2 ± 0.5 | — | 70.0 ± 2.0 |"]
     assert se_of({"mean": 1.0, "se": 0.5}) == 0.5
     assert se_of({"mean": 1.0, "se": None}) != se_of({"mean": 1.0, "se": None})  # NaN: undefined below two values
     assert format_pm({"mean": 1.0}) == "1.0 ± n/a"

@@ -100,8 +100,14 @@ class ExpertBlock(nn.Module):
         # contiguous heads: a batched product over strided views also picked its kernel by batch size
         q, k, v = lin(self.qkv, self.norm1(x)).reshape(b, t, 3, self.heads, d // self.heads).permute(
             2, 0, 3, 1, 4).contiguous()
-        att = torch.softmax(q @ k.transpose(-1, -2).contiguous() / math.sqrt(d // self.heads), dim=-1)
-        x = x + self.drop(lin(self.proj, (att @ v).transpose(1, 2).reshape(b, t, d)))
+        scale = 1.0 / math.sqrt(d // self.heads)
+        if per_row:  # products as elementwise sums over the innermost dim: the same order at any batch size
+            att = torch.softmax((q[..., :, None, :] * k[..., None, :, :]).sum(-1) * scale, dim=-1)
+            mixed = (att[..., :, None, :] * v.transpose(-1, -2).contiguous()[..., None, :, :]).sum(-1)
+        else:
+            att = torch.softmax(q @ k.transpose(-1, -2) * scale, dim=-1)
+            mixed = att @ v
+        x = x + self.drop(lin(self.proj, mixed.transpose(1, 2).reshape(b, t, d)))
         return x + self.drop(lin(self.fc2, F.gelu(lin(self.fc1, self.norm2(x)))))
 
 
