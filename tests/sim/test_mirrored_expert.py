@@ -124,7 +124,8 @@ CASES = [
     # the first cube's hand-over, the receiver's roll over the bin and its release (the whole episode
     # is 1036 steps; the later cubes repeat the same motions)
     pytest.param("handover_bin", 0, 450, id="handover_bin-0-first-cube"),
-    pytest.param("towel_fold", 0, 400, id="towel_fold-0-grasp-and-lift", marks=pytest.mark.slow),
+    pytest.param("towel_fold", 0, 400, id="towel_fold-0-grasp-and-lift",
+                 marks=pytest.mark.evidence),  # cloth: 22-55 s; its figure is in docs/sim.md (make test stays < 15 min)
 ]
 
 
