@@ -33,7 +33,7 @@ from chi0.data.dataset import Dataset
 from chi0.data.format import DEFAULT_FEATURES, arrow_type, is_video, is_visual, to_arrow
 from chi0.data.stats import Stats
 from chi0.data.video import PacketCopier, count_frames
-from chi0.data.writer import RESERVED_EPISODE_COLUMNS, DatasetWriter
+from chi0.data.writer import DatasetWriter
 from chi0.utils import get_logger
 
 log = get_logger(__name__)
@@ -205,17 +205,7 @@ class DatasetWriterV21(DatasetWriter):
 
     def _commit_episode(self, cols: dict[str, Any], tasks: list[str], visual_stats: Stats,
                         info: dict[str, Any] | None) -> int:
-        n = len(tasks)
-        info = dict(info or {})
-        clash = [k for k in info if k in RESERVED_EPISODE_COLUMNS or k.startswith(("stats/", "videos/", "data/", "meta/"))]
-        if clash:
-            raise ValueError(f"{self.root}: episode info keys {clash} clash with LeRobot's episode fields")
-        ep = self.num_episodes
-        for t in tasks:
-            self._tasks.setdefault(t, len(self._tasks))
-        cols["episode_index"] = np.full(n, ep, dtype=np.int64)
-        cols["index"] = np.arange(self._num_frames, self._num_frames + n, dtype=np.int64)
-        cols["task_index"] = np.asarray([self._tasks[t] for t in tasks], dtype=np.int64)
+        n, ep, info = self._index_episode(cols, tasks, info)
         table = pa.Table.from_arrays([to_arrow(self.features[f.name], cols[f.name]).cast(f.type) for f in self._schema],
                                      schema=self._schema)
         path = self._episode_path(V21_DATA_PATH, ep)

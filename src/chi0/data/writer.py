@@ -393,8 +393,10 @@ class DatasetWriter:
             sink.close()
         self._video_loc[key] = _next_location(*self._video_loc[key], self.chunks_size)
 
-    def _commit_episode(self, cols: dict[str, Any], tasks: list[str], visual_stats: Stats,
-                        info: dict[str, Any] | None) -> int:
+    def _index_episode(self, cols: dict[str, Any], tasks: list[str], info: dict[str, Any] | None
+                       ) -> tuple[int, int, dict[str, Any]]:
+        """The episode's frame count, number and checked info; fills its episode/index/task_index columns
+        (the part of committing an episode that every LeRobot version shares)."""
         n = len(tasks)
         info = dict(info or {})
         clash = [k for k in info if k in RESERVED_EPISODE_COLUMNS or k.startswith(("stats/", "videos/", "data/", "meta/"))]
@@ -406,6 +408,11 @@ class DatasetWriter:
         cols["episode_index"] = np.full(n, ep, dtype=np.int64)
         cols["index"] = np.arange(self._num_frames, self._num_frames + n, dtype=np.int64)
         cols["task_index"] = np.asarray([self._tasks[t] for t in tasks], dtype=np.int64)
+        return n, ep, info
+
+    def _commit_episode(self, cols: dict[str, Any], tasks: list[str], visual_stats: Stats,
+                        info: dict[str, Any] | None) -> int:
+        n, ep, info = self._index_episode(cols, tasks, info)
         table = pa.Table.from_arrays(
             [to_arrow(self.features[f.name], cols[f.name]) for f in self._schema], schema=self._schema)
 
