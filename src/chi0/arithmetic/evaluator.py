@@ -61,6 +61,14 @@ def _to_device(batch: Mapping[str, Any], device: torch.device) -> dict[str, Any]
     return {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
 
 
+def batch_indices(num_batches: int, batches: Sequence[int] | None) -> list[int]:
+    """Which fixed validation batches a loss call uses: all of them, or the given ones (wrapping around)."""
+    idx = list(range(num_batches)) if batches is None else [int(i) % num_batches for i in batches]
+    if not idx:
+        raise ValueError("validation: empty batch selection")
+    return idx
+
+
 def fixed_noise_and_time(model: nn.Module, batch: Mapping[str, Any], seed: int
                          ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
     """One draw of flow noise (shaped like `batch["action"]`) and flow time `[B]` for a batch.
@@ -112,10 +120,7 @@ class TorchLossEvaluator:
         return len(self.batches)
 
     def _indices(self, batches: Sequence[int] | None) -> list[int]:
-        idx = list(range(self.num_batches)) if batches is None else [int(i) % self.num_batches for i in batches]
-        if not idx:
-            raise ValueError("validation: empty batch selection")
-        return idx
+        return batch_indices(self.num_batches, batches)
 
     def _load(self, state: State) -> None:
         weights, stats = split_stats(state)

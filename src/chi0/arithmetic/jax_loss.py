@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from chi0.arithmetic.evaluator import fixed_batches, fixed_noise_and_time
+from chi0.arithmetic.evaluator import batch_indices, fixed_batches, fixed_noise_and_time
 from chi0.arithmetic.loss_hook import load_loss_function
 from chi0.arithmetic.orbax_io import OrbaxCheckpoint, is_mixed, mix_or_copy, restore_params
 from chi0.arithmetic.stats_mix import mix_norm_stats, read_norm_stats
@@ -107,10 +107,7 @@ class JaxHookEvaluator:
         return len(self.batches)
 
     def _indices(self, batches: Sequence[int] | None) -> list[int]:
-        idx = list(range(self.num_batches)) if batches is None else [int(i) % self.num_batches for i in batches]
-        if not idx:
-            raise ValueError("validation: empty batch selection")
-        return idx
+        return batch_indices(self.num_batches, batches)
 
     def _context(self, idx: list[int], norm_stats: NormStats) -> JaxLossContext:
         import jax  # optional extra chi0[jax]

@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from chi0.arithmetic.merge import normalize_weights
+from chi0.arithmetic.merge import MergeResult, normalize_weights
 from chi0.arithmetic.stats_mix import NORM_STATS_NAME, mix_assets
 from chi0.utils import atomic_dir, get_logger, progress, refuse_output_over_inputs, write_result
 
@@ -437,27 +437,8 @@ def _read_context(cache_bytes: int) -> Any:
     return ts.Context({"cache_pool": {"total_bytes_limit": int(cache_bytes)}, "data_copy_concurrency": {"limit": 4}})
 
 
-@dataclass
-class OrbaxMergeResult:
-    """What an orbax merge wrote, for reports (the same fields as `MergeResult` where they mean the same)."""
-
-    out: Path
-    format: str
-    method: str
-    alpha: list[float]
-    accumulate: str = "float64"
-    workers: int = 1
-    num_tensors: int = 0
-    mixed_tensors: int = 0
-    copied_tensors: int = 0
-    bytes_written: int = 0
-    seconds: float = 0.0
-    files: list[str] = field(default_factory=list)
-    copied_files: list[str] = field(default_factory=list)
-    mixed_files: list[str] = field(default_factory=list)
-
-    def to_dict(self) -> dict:
-        return {k: (str(v) if isinstance(v, Path) else v) for k, v in self.__dict__.items()}
+# what an orbax merge wrote: the same record as a safetensors merge's (the fields mean the same)
+OrbaxMergeResult = MergeResult
 
 
 def _tree_size(path: Path) -> int:
