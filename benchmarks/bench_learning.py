@@ -11,7 +11,7 @@ trial limit) and records success rate (95 % Wilson interval), task score, durati
 Resumable: demonstrations, each point's checkpoint and its trial records are kept under `--out/<task>/`
 and reused when the run is started again (a point is recomputed only when missing). Prints one JSON line
 per point as it finishes and a final JSON line with the whole curve; writes `curve.json` and
-`curve.png` beside them. Run it on an otherwise idle machine: the budget is wall time.
+`curve.png` beside them. Run it on an otherwise idle machine: the budget is wall time (`--threads`, default 1).
 """
 
 from __future__ import annotations
@@ -47,6 +47,8 @@ def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
 
 
 def _point(root: Path, demos: Path, task: str, minutes: float, trials: int, seed: int) -> dict[str, Any]:
+    import torch
+
     from chi0.eval.records import read_records
     from chi0.eval.sim import SimTrialConfig, end_reason_counts, run_sim_trials
     from chi0.eval.summary import summarise_records
@@ -68,7 +70,7 @@ def _point(root: Path, demos: Path, task: str, minutes: float, trials: int, seed
     wins = sum(1 for r in recs if r.success)
     lo, hi = wilson(wins, len(recs))
     durations = [r.duration_s for r in recs]
-    return {"task": task, "minutes": minutes, "train_time_s": round(float(trained["train_time_s"]), 1),
+    return {"task": task, "minutes": minutes, "threads": torch.get_num_threads(), "train_time_s": round(float(trained["train_time_s"]), 1),
             "steps": int(trained["steps"]), "epochs": round(float(trained.get("epochs") or 0.0), 2),
             "val_loss": trained.get("val_loss"), "trials": len(recs), "successes": wins,
             "success_rate": round(wins / max(1, len(recs)), 3), "sr_ci95": [round(lo, 3), round(hi, 3)],
@@ -87,7 +89,7 @@ def _plot(points: list[dict[str, Any]], path: Path) -> None:
            [100 * (p["sr_ci95"][1] - p["success_rate"]) for p in points]]
     ax.errorbar(xs, sr, yerr=err, marker="o", capsize=3, label="success rate (95 % Wilson)")
     ax.plot(xs, [p["score"]["mean"] if p["score"] else float("nan") for p in points], "s--", label="task score")
-    ax.set_xlabel("training minutes (wall, 2 cores)")
+    ax.set_xlabel(f"training minutes (wall, {points[0].get('threads', 1)} torch thread(s))")
     ax.set_ylabel("% / score of 100")
     ax.set_ylim(0, 100)
     ax.set_title(f"{points[0]['task']}: learning curve of the default policy")
@@ -105,8 +107,13 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=2, help="processes collecting demonstrations")
     ap.add_argument("--out", type=Path, default=Path("runs/learning"))
+    ap.add_argument("--threads", type=int, default=1, help="torch threads of the training (default 1: what each "
+                                                            "recipe worker gets, and robust to a busy second core)")
     args = ap.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
+    import torch
+
+    torch.set_num_threads(args.threads)
     from chi0.utils import write_json
 
     root = args.out / args.task

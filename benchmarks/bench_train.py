@@ -4,17 +4,18 @@ Both train on the same episodes of one dataset in this process, in alternating t
 busy machine slows both alike and the ratios stay meaningful:
 
 - throughput: `samples_per_s_old` (the `transformer50` preset — 50 action tokens — fed item by item
-  and collated, as `chi0 train` did before) vs `samples_per_s_new` (the default preset fed by
-  `BatchedChunks`), and their ratio `speedup`;
+  and collated at batch 64, as `chi0 train` did before) vs `samples_per_s_new` (the default preset fed
+  by `BatchedChunks` at the batch size and learning rate it was tuned with, `PRESET_OPTIM`), and their
+  ratio `speedup`;
 - quality: each trains for the same wall time — the baseline `--old-steps` steps, the new model the
   steps the measured speed ratio buys in that time (`old_steps × speedup`), each with its cosine
-  schedule sized to its own steps; counting steps rather than timing slices keeps a machine whose
+  schedule sized to its own steps (at equal wall time the new model sees `speedup` times the samples); counting steps rather than timing slices keeps a machine whose
   load changes from handing one model more of the budget. `val_loss_old` / `val_loss_new` is then
   the flow-matching loss on held-out episodes with the same fixed noise and flow times for both.
 
 Prints one JSON line. Target: speedup >= 5 with val_loss_new <= val_loss_old.
 
-    .venv/bin/python benchmarks/bench_train.py [--dataset DIR] [--old-steps 1000] [--threads 1]
+    .venv/bin/python benchmarks/bench_train.py [--dataset DIR] [--old-steps 1000] [--threads 1] [--batch-size N]
 """
 
 from __future__ import annotations
@@ -50,7 +51,7 @@ class _Run:
         from chi0.train.policy import build_policy_for_dataset
         from chi0.train.presets import policy_preset
 
-        self.name = name
+        self.name, self.batch_size = name, batch_size
         cfg = TrainConfig(batch_size=batch_size, lr=lr, seed=seed, policy=policy_preset(preset))
         self.model, train, val, _ = build_policy_for_dataset(dataset, cfg)
         data = BatchedChunks(train) if batched else train
@@ -83,8 +84,8 @@ class _Run:
             self.step += 1
         self.busy_s += time.perf_counter() - t0
 
-    def samples_per_s(self, batch_size: int) -> float:
-        return self.step * batch_size / max(self.busy_s, 1e-9)
+    def samples_per_s(self) -> float:
+        return self.step * self.batch_size / max(self.busy_s, 1e-9)
 
     @torch.no_grad()
     def val_loss(self, batches: int = 16) -> float:
@@ -110,45 +111,49 @@ def main() -> int:
     ap.add_argument("--throughput-s", type=float, default=20.0, help="wall time each model gets to measure speed")
     ap.add_argument("--slice-s", type=float, default=2.0, help="length of one alternating time slice")
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--batch-size", type=int, default=64)
+    ap.add_argument("--batch-size", type=int, help="one batch size for both (default: each preset's tuned one)")
     ap.add_argument("--old", default="transformer50", help="baseline policy preset")
     ap.add_argument("--new", default="default", help="policy preset under test")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     os.environ.setdefault("CHI0_NO_PROGRESS", "1")
     torch.set_num_threads(args.threads)
-    from chi0.train.presets import preset_lr
+    from chi0.train.presets import preset_optim
 
     with tempfile.TemporaryDirectory() as tmp:
         dataset = args.dataset or _collect(Path(tmp) / "demos", 40)
 
+        optim = {name: preset_optim(preset) for name, preset in (("old", args.old), ("new", args.new))}
+        batch = {name: args.batch_size or o.batch_size for name, o in optim.items()}
+
         def pair() -> list[_Run]:
-            return [_Run("old", args.old, dataset, batched=False, batch_size=args.batch_size,
-                         lr=preset_lr(args.old), seed=args.seed),
-                    _Run("new", args.new, dataset, batched=True, batch_size=args.batch_size,
-                         lr=preset_lr(args.new), seed=args.seed)]
+            return [_Run(name, preset, dataset, batched=name == "new", batch_size=batch[name], lr=optim[name].lr,
+                         seed=args.seed) for name, preset in (("old", args.old), ("new", args.new))]
 
         speed = pair()
         for r in speed:
             r.train_for(1.0)  # warm-up (allocator, first-call overheads)
             r.step, r.busy_s = 0, 0.0
         _interleave(speed, args.throughput_s, args.slice_s)
-        sps = {r.name: r.samples_per_s(args.batch_size) for r in speed}
+        sps = {r.name: r.samples_per_s() for r in speed}
 
         quality = pair()
         for r in quality:
-            r.total = max(1, round(args.old_steps * sps[r.name] / sps["old"]))
+            # the steps its speed buys in the baseline's wall time
+            r.total = max(1, round(args.old_steps * batch["old"] / batch[r.name] * sps[r.name] / sps["old"]))
             r.train_for(math.inf, max_steps=r.total)
         val = {r.name: r.val_loss() for r in quality}
         figures = {
             "bench": "train", "dataset": str(args.dataset or "transfer_cube mixed operators, 40 attempts"),
-            "old": args.old, "new": args.new, "threads": args.threads, "batch_size": args.batch_size,
+            "old": args.old, "new": args.new, "threads": args.threads,
+            "batch_size_old": batch["old"], "batch_size_new": batch["new"],
+            "lr_old": optim["old"].lr, "lr_new": optim["new"].lr,
             "params_old": sum(p.numel() for p in quality[0].model.parameters()),
             "params_new": sum(p.numel() for p in quality[1].model.parameters()),
             "samples_per_s_old": round(sps["old"], 1), "samples_per_s_new": round(sps["new"], 1),
             "speedup": round(sps["new"] / sps["old"], 2),
             "steps_old": quality[0].step, "steps_new": quality[1].step,
-            "equal_time_s": round(args.old_steps * args.batch_size / sps["old"], 1),
+            "equal_time_s": round(args.old_steps * batch["old"] / sps["old"], 1),
             "val_loss_old": round(val["old"], 5), "val_loss_new": round(val["new"], 5),
             "target_met": bool(sps["new"] / sps["old"] >= 5 and val["new"] <= val["old"]),
         }

@@ -10,7 +10,7 @@ import torch
 from chi0.cli.args import positive_float, positive_int, seconds
 from chi0.train import TrainConfig, apply_overrides, train_policy
 from chi0.train.config import DEFAULT_EPOCHS
-from chi0.train.presets import PRESETS, policy_preset
+from chi0.train.presets import PRESETS, policy_preset, preset_optim
 from chi0.utils import get_logger, read_json, summary_line
 from chi0.utils.cores import free_cores, usable_cores
 
@@ -29,8 +29,10 @@ def _run(args: argparse.Namespace) -> int:
     threads = args.threads or free_cores()
     torch.set_num_threads(threads)  # the free cores, not all of them: oversubscribed torch runs ~10x slower
     config = TrainConfig.from_json(read_json(args.config)) if args.config else TrainConfig()
-    if args.preset:
-        config = dataclasses.replace(config, policy=policy_preset(args.preset, config.policy))
+    if args.preset:  # its architecture and the batch size / lr it was tuned with (--batch-size, --lr win)
+        optim = preset_optim(args.preset)
+        config = dataclasses.replace(config, policy=policy_preset(args.preset, config.policy),
+                                     batch_size=optim.batch_size, lr=optim.lr)
     overrides = list(args.overrides)
     for flag, key in ((args.steps, "steps"), (args.epochs, "epochs"), (args.max_time, "max_time_s"),
                       (args.batch_size, "batch_size"), (args.lr, "lr")):

@@ -26,8 +26,8 @@ class TrainConfig:
     # optimisation
     steps: int | None = None  # None: sized from `epochs` over the training items (printed when training starts)
     epochs: float = DEFAULT_EPOCHS  # passes over the training items when `steps` is None
-    batch_size: int = 64
-    lr: float = 1e-3
+    batch_size: int = 256  # the default preset's tuned pair (chi0.train.presets.PRESET_OPTIM)
+    lr: float = 4e-3
     weight_decay: float = 1e-4
     betas: tuple[float, float] = (0.9, 0.95)
     warmup_steps: int = 100

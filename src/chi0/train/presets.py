@@ -19,8 +19,25 @@ PRESETS: dict[str, dict[str, Any]] = {
     "mlp": {"expert": "mlp", "input_skip": True},
 }
 
-# learning rate each preset was tuned with on this CPU (batch 64)
-PRESET_LR: dict[str, float] = {"default": 1e-3, "transformer50": 1e-3, "transformer10": 1e-3, "mlp": 1e-3}
+
+@dataclasses.dataclass(frozen=True)
+class PresetOptim:
+    """The batch size and learning rate a preset was tuned with on a 2-core CPU.
+
+    The cheap experts gain most per sample at a large batch (one thread, quiet machine: 2,900 samples/s at
+    batch 64, 5,200 at 256, where transformer50 stays at ~930), and at equal samples batch 256 with the
+    learning rate scaled linearly (4e-3) reaches the validation loss of batch 64 at 1e-3 (docs/train.md)."""
+
+    batch_size: int
+    lr: float
+
+
+PRESET_OPTIM: dict[str, PresetOptim] = {
+    "default": PresetOptim(256, 4e-3),
+    "transformer50": PresetOptim(64, 1e-3),
+    "transformer10": PresetOptim(256, 4e-3),
+    "mlp": PresetOptim(256, 4e-3),
+}
 
 
 def policy_preset(name: str, base: PolicyConfig | None = None) -> PolicyConfig:
@@ -30,7 +47,8 @@ def policy_preset(name: str, base: PolicyConfig | None = None) -> PolicyConfig:
     return dataclasses.replace(base or PolicyConfig(), **PRESETS[name])
 
 
-def preset_lr(name: str) -> float:
-    if name not in PRESET_LR:
-        raise KeyError(f"policy preset {name!r}: expected one of {sorted(PRESET_LR)}")
-    return PRESET_LR[name]
+def preset_optim(name: str) -> PresetOptim:
+    """The batch size and learning rate preset `name` was tuned with."""
+    if name not in PRESET_OPTIM:
+        raise KeyError(f"policy preset {name!r}: expected one of {sorted(PRESET_OPTIM)}")
+    return PRESET_OPTIM[name]
