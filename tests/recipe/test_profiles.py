@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from chi0.recipe.config import PROFILES, RecipeConfig, profile_config
-from chi0.recipe.eta import TRAIN_STEP_S, RecipeClock, format_duration, step_costs, step_walls
+from chi0.recipe.eta import RecipeClock, format_duration, step_costs, step_walls, train_step_s
 from chi0.recipe.pipeline import STEP_FUNCTIONS
 from chi0.sim import TASKS
 from chi0.sim.tasks import get_task
@@ -64,7 +64,7 @@ def test_wall_estimates_count_rounds_of_jobs_not_a_flat_share_of_the_workers() -
     one = RecipeConfig.quick(workers=1)
     assert step_walls(one) == pytest.approx(step_costs(one))  # one process: wall = CPU
     two = RecipeConfig.quick(workers=2, n_subsets=4)
-    train = two.train_steps * TRAIN_STEP_S * two.batch_size / 64  # one fine-tuning
+    train = two.train_steps * train_step_s(two.batch_size)  # one fine-tuning
     merges = step_costs(two)["model_arithmetic"] - 5 * train
     # 5 trainings on 2 processes: 3 rounds, not 2.5; the pretrain's one training gets no second process
     assert step_walls(two)["model_arithmetic"] == pytest.approx(3 * train + merges)
@@ -74,3 +74,17 @@ def test_wall_estimates_count_rounds_of_jobs_not_a_flat_share_of_the_workers() -
 def test_format_duration() -> None:
     assert format_duration(59.6) == "1 min 00 s"
     assert format_duration(3 * 3600 + 125) == "3 h 02 min"
+
+
+def test_shared_pretraining_is_paid_once_in_the_eta() -> None:
+    own = RecipeConfig.quick(seeds=(0, 1, 2))
+    shared = own.replace(share_pretrain=True)
+    assert shared.shares_pretrain and not own.shares_pretrain
+    assert not RecipeConfig.quick(share_pretrain=True).shares_pretrain  # one seed: nothing to share
+    saved = RecipeClock(own).total_wall - RecipeClock(shared).total_wall
+    assert saved == pytest.approx(2 * step_walls(own)["pretrain"])
+
+
+def test_a_training_step_costs_more_at_a_bigger_batch_but_less_per_sample() -> None:
+    assert train_step_s(256) > train_step_s(64)
+    assert train_step_s(256) / 256 < train_step_s(64) / 64

@@ -48,6 +48,10 @@ class RecipeConfig:
     pretrain_task: str | None = None
     pretrain_episodes: int = 40
     pretrain_steps: int = 1000  # 0: no pretraining (policies start from random init)
+    share_pretrain: bool = False
+    """Several training seeds fine-tune one base pretrained with the first seed (`<out>/pretrain_shared`),
+    as χ0's fine-tunes all start from one π0.5: the claims are about fine-tunes, and the pretraining is then
+    paid once. False: every training seed pretrains its own base."""
     train_steps: int = 400
     batch_size: int = 64
     n_subsets: int = 4
@@ -157,6 +161,11 @@ class RecipeConfig:
     @property
     def training_seeds(self) -> tuple[int, ...]:
         return self.seeds if self.seeds is not None else (self.seed,)
+
+    @property
+    def shares_pretrain(self) -> bool:
+        """Whether the pretraining runs once for every training seed (it has several to share it)."""
+        return self.share_pretrain and len(self.training_seeds) > 1 and self.pretrain_steps > 0
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from chi0.recipe.config import RecipeConfig
 from chi0.recipe.eta import RecipeClock, format_duration
-from chi0.recipe.pipeline import build_steps
+from chi0.recipe.pipeline import build_steps, pretrain_step
 from chi0.recipe.report import write_recipe_report
 from chi0.recipe.runner import StepRunner
 from chi0.utils import get_logger, read_json, summary_line, write_json
@@ -17,6 +18,9 @@ from chi0.utils.backend import make_backend
 from chi0.utils.cores import free_cores, usable_cores
 
 log = get_logger(__name__)
+
+SHARED_PRETRAIN = "pretrain_shared"
+"""Folder (in the run's output) of the pretraining every training seed fine-tunes when they share it."""
 
 
 def run_demo(out: str | os.PathLike[str], config: RecipeConfig | None = None) -> dict[str, Any]:
@@ -52,17 +56,7 @@ def run_demo(out: str | os.PathLike[str], config: RecipeConfig | None = None) ->
         print(f"[{i + 1}/{n}] {name}: {state}", flush=True)
 
     seeds = cfg.training_seeds
-    outputs_by_seed: list[dict[str, Any]] = []
-    seconds: dict[str, float] = {}
-    for k, seed in enumerate(seeds):
-        seed_cfg = cfg.replace(seed=seed, seeds=None)
-        folder = out if len(seeds) == 1 else out / f"seed_{seed}"
-        if len(seeds) > 1:
-            print(f"== training seed {seed} ({k + 1}/{len(seeds)}) in {folder}", flush=True)
-        runner = StepRunner(folder, build_steps(seed_cfg))
-        outputs_by_seed.append(runner.run(on_step=announce, on_done=clock.finished))
-        for name, sec in runner.seconds().items():
-            seconds[name] = seconds.get(name, 0.0) + sec
+    outputs_by_seed, seconds = run_seeds(out, cfg, on_step=announce, on_done=clock.finished)
     payload = write_recipe_report(outputs_by_seed, out, config=cfg.to_json(), seconds=seconds, seeds=list(seeds))
     verdicts = {f"claim{c['claim']}": c["verdict"] for c in payload["claims"]}
     grid = payload["models"]
@@ -71,3 +65,35 @@ def run_demo(out: str | os.PathLike[str], config: RecipeConfig | None = None) ->
                        chi0_sr=grid["grid/chi0"]["success_rate"]["mean"], report=str(out / "report.md"),
                        **verdicts), flush=True)
     return payload
+
+
+def run_seeds(out: Path, cfg: RecipeConfig, on_step: Callable[[int, int, str, bool], None] | None = None,
+              on_done: Callable[[str, float | None], None] | None = None
+              ) -> tuple[list[dict[str, Any]], dict[str, float]]:
+    """Run (or resume) the steps of every training seed; each seed's outputs and the seconds per step summed
+    over the seeds. With `cfg.shares_pretrain` the pretraining runs once, first, and every seed fine-tunes it
+    (`on_done` then hears of it once)."""
+    seeds = cfg.training_seeds
+    outputs_by_seed: list[dict[str, Any]] = []
+    seconds: dict[str, float] = {}
+    shared = None
+    if cfg.shares_pretrain:
+        folder = out / SHARED_PRETRAIN
+        print(f"== pretraining shared by the training seeds (seed {seeds[0]}) in {folder}", flush=True)
+        shared_runner = StepRunner(folder, [pretrain_step(cfg.replace(seed=seeds[0], seeds=None))])
+        shared = shared_runner.run(on_step=on_step, on_done=on_done)["pretrain"]
+        seconds.update(shared_runner.seconds())
+
+    def finished(name: str, sec: float | None) -> None:
+        if on_done and not (shared is not None and name == "pretrain"):  # the shared one was heard once
+            on_done(name, sec)
+
+    for k, seed in enumerate(seeds):
+        folder = out if len(seeds) == 1 else out / f"seed_{seed}"
+        if len(seeds) > 1:
+            print(f"== training seed {seed} ({k + 1}/{len(seeds)}) in {folder}", flush=True)
+        runner = StepRunner(folder, build_steps(cfg.replace(seed=seed, seeds=None), shared_pretrain=shared))
+        outputs_by_seed.append(runner.run(on_step=on_step, on_done=finished))
+        for name, sec in runner.seconds().items():
+            seconds[name] = seconds.get(name, 0.0) + sec
+    return outputs_by_seed, seconds

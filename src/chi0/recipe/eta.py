@@ -16,11 +16,17 @@ from chi0.recipe.config import BUFFERS, VARIANTS, RecipeConfig
 from chi0.sim.tasks import get_task
 
 # CPU-seconds per unit, measured on the development machine (one core, 1 torch thread)
-TRAIN_STEP_S = 0.025  # one optimiser step at batch 64 of the default PolicyConfig, the MLP expert (data included;
-# ~4x cheaper than the transformer50 step's 0.08-0.13 s, benchmarks/bench_train.py)
+TRAIN_STEP_FIXED_S = 0.012  # one optimiser step of the default policy, the part that does not grow with the batch
+TRAIN_SAMPLE_S = 0.00021  # ... and its cost per sample of the batch (data, loss, backward, AdamW; the training loop
+# measured at 15 steps/s at batch 256 with the other core busy, 2026-12-22; compute alone: 22 ms at 64, 49 ms at 256)
 EPISODE_STEP_S = 0.0025  # one control step of an expert collection episode (expert + writer)
 ESTIMATOR_STEP_S = 0.02  # one optimiser step of an advantage estimator (a small MLP: 10-12 s per 600 steps measured)
 TRIAL_STEP_S = 0.00115  # one control step of a batched simulated trial (sim + its share of the policy; handover_bin, bench_eval in-process)
+
+
+def train_step_s(batch_size: int) -> float:
+    """CPU-seconds of one optimiser step of the default policy at `batch_size`."""
+    return TRAIN_STEP_FIXED_S + TRAIN_SAMPLE_S * batch_size
 
 
 def _episode_steps(cfg: RecipeConfig) -> int:
@@ -32,7 +38,7 @@ def step_parts(cfg: RecipeConfig) -> dict[str, list[tuple[float, int]]]:
     n jobs runs on min(n, workers) processes, one part after another (a training is one job, a
     collection's episodes or an evaluation's trial shards are many)."""
     ep = _episode_steps(cfg)
-    train = cfg.train_steps * TRAIN_STEP_S * cfg.batch_size / 64
+    train = cfg.train_steps * train_step_s(cfg.batch_size)
     collect = ep * EPISODE_STEP_S
     trial = ep * TRIAL_STEP_S
     n_strategies = len(cfg.merge_strategies)
@@ -40,7 +46,7 @@ def step_parts(cfg: RecipeConfig) -> dict[str, list[tuple[float, int]]]:
     shards = max(1, -(-cfg.trials // max(1, cfg.trial_shard)))
     return {
         "pretrain": [(cfg.pretrain_episodes * collect, cfg.pretrain_episodes),
-                     (cfg.pretrain_steps * TRAIN_STEP_S * cfg.batch_size / 64, 1)],
+                     (cfg.pretrain_steps * train_step_s(cfg.batch_size), 1)],
         "demos": [(cfg.demo_episodes * collect * (1.5 if cfg.operators else 1.0), cfg.demo_episodes)],
         "heuristic_dagger": [(cfg.heuristic_episodes * collect * 1.5, 1)],
         "model_arithmetic": [((cfg.n_subsets + 1) * train, cfg.n_subsets + 1),
@@ -87,6 +93,9 @@ class RecipeClock:
         seeds = len(self.cfg.training_seeds)
         self.total = sum(self._costs.values()) * seeds
         self.total_wall = sum(self._walls.values()) * seeds
+        if self.cfg.shares_pretrain:  # paid once, not once per seed
+            self.total -= self._costs["pretrain"] * (seeds - 1)
+            self.total_wall -= self._walls["pretrain"] * (seeds - 1)
 
     def finished(self, step: str, seconds: float | None) -> None:
         """Count `step` as done; `seconds` is its measured wall time (None: reused from an earlier run)."""

@@ -373,8 +373,18 @@ STEP_FUNCTIONS = {
 }
 
 
-def build_steps(cfg: RecipeConfig) -> list[Step]:
-    """The recipe as resumable steps, in order."""
+def build_steps(cfg: RecipeConfig, shared_pretrain: dict[str, Any] | None = None) -> list[Step]:
+    """The recipe as resumable steps, in order. `shared_pretrain`: the outputs of a pretraining run once
+    for every training seed (`RecipeConfig.share_pretrain`), which this seed's pretrain step hands on."""
     settings = cfg.to_json()
-    return [Step(name, make(cfg), {k: settings[k] for k in STEP_FIELDS[name]})
-            for name, make in STEP_FUNCTIONS.items()]
+    steps = [Step(name, make(cfg), {k: settings[k] for k in STEP_FIELDS[name]})
+             for name, make in STEP_FUNCTIONS.items()]
+    if shared_pretrain is not None:
+        outputs = dict(shared_pretrain)
+        steps[0] = Step("pretrain", lambda folder, prev: dict(outputs), {"shared": outputs})
+    return steps
+
+
+def pretrain_step(cfg: RecipeConfig) -> Step:
+    """The pretrain step alone (run once when the training seeds share it)."""
+    return build_steps(cfg)[0]
