@@ -1,7 +1,7 @@
 """Benchmark of the recipe's buffers table: cells in lockstep (`chi0.recipe.parts.LockstepCells`) vs one episode at a time.
 Prints ONE JSON line.
 
-Both runners fill the same buffers × delays table (`chi0.deploy.evidence.compare_buffers`) with the
+Both runners fill the same buffers × delays table (`chi0.eval.evidence.compare_buffers`) with the
 same policy (the recipe's default `PolicyConfig`, untrained weights seeded 0: speed depends on the
 architecture, not on the weights), seeds and perturbations (the recipe's slips), in this process.
 Rounds alternate which runner goes first, so a machine shared with other work slows both alike.
@@ -56,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("CHI0_NO_PROGRESS", "1")
     import torch
 
-    from chi0.deploy.evidence import compare_buffers
+    from chi0.eval.evidence import compare_buffers
     from chi0.recipe.parts import LockstepCells
 
     torch.set_num_threads(args.threads)

@@ -38,8 +38,8 @@ from chi0.deploy import (
     make_buffer,
     smoothing_reference,
 )
-from chi0.deploy.client import WebsocketPolicy
-from chi0.deploy.codec import packb
+from chi0.deploy.serve.client import WebsocketPolicy
+from chi0.deploy.serve.codec import packb
 
 H, A, K = 50, 14, 8
 
@@ -141,7 +141,7 @@ def bench_jitter(policy, ckpt: Path, ticks: int, load: str, realtime: bool, roun
     With `rounds` > 1 the modes run interleaved, round after round, and each figure pools the
     periods of all its rounds: on a shared machine a burst of someone else's load then hits every
     mode alike instead of whichever ran at that moment."""
-    from chi0.deploy.inference_process import ProcessPolicy, ProcessPolicyConfig
+    from chi0.deploy.serve.inference_process import ProcessPolicy, ProcessPolicyConfig
 
     period = 0.01
 
@@ -211,8 +211,8 @@ ROUNDTRIP_SERVERS = """
 import asyncio, sys, threading
 import numpy as np
 from websockets.asyncio.server import serve
-from chi0.deploy import ReplayPolicy
-from chi0.deploy.server import PolicyServer, ServerConfig
+from chi0.policy.scripted import ReplayPolicy
+from chi0.deploy.serve.server import PolicyServer, ServerConfig
 chunk = np.random.default_rng(0).standard_normal((1, 50, 14)).astype(np.float32)
 echo_reply = b"\\x00" * int(sys.argv[1])
 

@@ -1,7 +1,7 @@
 """Evidence table: every buffer × delay {0,4,8,12} in simulated time on the benchmark; prints ONE JSON line.
 
 Policy: `--policy CKPT` (a trained chi0 checkpoint) or, by default, the expert-oracle chunk policy
-(`chi0.deploy.evidence.ExpertChunkPolicy`, the scripted expert rolled out H steps ahead in a cloned
+(`chi0.eval.evidence.ExpertChunkPolicy`, the scripted expert rolled out H steps ahead in a cloned
 simulation, with per-chunk noise `--chunk-noise` modelling a learned policy's chunk-to-chunk
 inconsistency). Writes `deploy_compare.json` under `--out`.
 
@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from chi0.deploy.evidence import DEFAULT_BUFFERS, compare_buffers, format_table
+from chi0.eval.evidence import DEFAULT_BUFFERS, compare_buffers, format_table
 
 
 def main() -> None:
@@ -33,7 +33,7 @@ def main() -> None:
         policy = load_any_policy(args.policy)
         info = None
     else:
-        from chi0.deploy.evidence import ExpertChunkPolicy
+        from chi0.eval.evidence import ExpertChunkPolicy
 
         def policy(robot, seed):
             return ExpertChunkPolicy(robot, chunk_length=50, chunk_noise=args.chunk_noise, seed=seed)

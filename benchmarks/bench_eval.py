@@ -1,4 +1,4 @@
-"""Benchmark of simulated trials: trials/s batched (`chi0.eval.batched`), in-process and with env workers, vs one at a time,
+"""Benchmark of simulated trials: trials/s batched (`chi0.deploy.episode.run_lockstep`), in-process and with env workers, vs one at a time,
 and against the simulator-bound ceiling. Prints ONE JSON line.
 
 Three runners evaluate the same policy (the recipe's default `PolicyConfig`, untrained weights

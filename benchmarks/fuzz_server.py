@@ -46,7 +46,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
 from bench_deploy import _serve_subprocess, tiny_policy
-from chi0.deploy.codec import packb, unpackb
+from chi0.deploy.serve.codec import packb, unpackb
 
 A, H = 14, 50
 LIMIT_CLOSE_CODES = {1009, 1008, 1001}  # message too big, frame timeout, idle

@@ -146,8 +146,8 @@ def main() -> None:
     buffers = list(BUFFERS)
     server = client = None
     if args.ws_every:
-        from chi0.deploy.client import WebsocketPolicy
-        from chi0.deploy.server import PolicyServer, ServerConfig
+        from chi0.deploy.serve.client import WebsocketPolicy
+        from chi0.deploy.serve.server import PolicyServer, ServerConfig
 
         server_policy = FaultyPolicy(np.random.default_rng(args.seed + 1), args.fault_rate / 2, faults)
         server = PolicyServer(server_policy, ServerConfig(port=0)).start()

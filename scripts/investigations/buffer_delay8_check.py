@@ -1,6 +1,6 @@
 """Is `smoothing+rtc` worse than `smoothing` at delay 8, and if so why? (issue 19, 3b)
 
-Runs the buffer comparison (`chi0.deploy.evidence.compare_buffers`, paired episodes: the same
+Runs the buffer comparison (`chi0.eval.evidence.compare_buffers`, paired episodes: the same
 seeds, the policy re-seeded per episode) at one delay for a few buffers, and the same policy with
 RTC guidance at lower strength, then reports paired success differences against `smoothing`. Public chi0 APIs only (docs/eval.md "Findings").
 
@@ -14,9 +14,9 @@ from pathlib import Path
 
 import torch
 
-from chi0.deploy.evidence import compare_buffers
 from chi0.deploy.jobs import load_any_policy
 from chi0.eval.compare import compare_records
+from chi0.eval.evidence import compare_buffers
 from chi0.eval.records import TrialRecord
 from chi0.utils import atomic_write_text, write_json
 

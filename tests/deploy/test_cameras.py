@@ -7,7 +7,7 @@ import time
 import numpy as np
 import pytest
 
-from chi0.deploy.cameras import FakeCamera, PyAVCamera, open_cameras, parse_camera_spec, parse_device
+from chi0.deploy.robots.cameras import FakeCamera, PyAVCamera, open_cameras, parse_camera_spec, parse_device
 
 
 def test_spec_parsing_and_bad_items():

@@ -11,7 +11,12 @@ import numpy as np
 import pytest
 
 from chi0.deploy import AsyncRuntime, KinematicRobot, SafetyConfig, SafetyLayer, make_buffer
-from chi0.deploy.inference_process import HoldOnLossBuffer, InferenceDied, ProcessPolicy, ProcessPolicyConfig
+from chi0.deploy.serve.inference_process import (
+    HoldOnLossBuffer,
+    InferenceDied,
+    ProcessPolicy,
+    ProcessPolicyConfig,
+)
 
 from .conftest import ACTION_DIM, CHUNK
 

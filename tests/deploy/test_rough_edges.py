@@ -16,7 +16,7 @@ needs_sim = pytest.mark.skipif(importlib.util.find_spec("mujoco") is None, reaso
 
 @pytest.fixture
 def keyed_server(tiny_checkpoint):
-    from chi0.deploy.server import PolicyServer, ServerConfig
+    from chi0.deploy.serve.server import PolicyServer, ServerConfig
     from chi0.policy import load_policy
 
     server = PolicyServer(load_policy(tiny_checkpoint, seed=0),
@@ -40,7 +40,7 @@ def test_deploy_shows_progress_writes_json_by_default_and_honours_steps(tiny_che
                                                                         monkeypatch):
     monkeypatch.delenv("CHI0_NO_PROGRESS", raising=False)
     monkeypatch.chdir(tmp_path)
-    from chi0.deploy.robot import SimRobot
+    from chi0.sim import SimRobot
     from chi0.deploy.ticks import env_step_limit
 
     robot = SimRobot("transfer_cube")

@@ -13,16 +13,15 @@ from chi0.deploy import (
     EpisodeConfig,
     KinematicRobot,
     LatencyEstimator,
-    ReplayPolicy,
     SafetyConfig,
     SafetyLayer,
-    TrajectoryPolicy,
     make_buffer,
     run_simulated,
     smoothness,
 )
-from chi0.deploy.client import WebsocketPolicy
-from chi0.deploy.server import PolicyServer, ServerConfig
+from chi0.deploy.serve.client import WebsocketPolicy
+from chi0.policy.scripted import ReplayPolicy, TrajectoryPolicy
+from chi0.deploy.serve.server import PolicyServer, ServerConfig
 
 
 def test_safety_rejects_nonfinite_chunks_and_limits_actions():
@@ -189,7 +188,7 @@ def test_realtime_priority_is_the_control_threads_only():
 
 
 def test_compare_buffers_table(tmp_path):
-    from chi0.deploy.evidence import compare_buffers, format_table
+    from chi0.eval.evidence import compare_buffers, format_table
     from chi0.utils import read_json
 
     traj = _sine(300, 4)

@@ -12,10 +12,10 @@ from hypothesis import strategies as st
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
-from chi0.deploy import ReplayPolicy
-from chi0.deploy.client import WebsocketPolicy
-from chi0.deploy.codec import packb, unpackb
-from chi0.deploy.server import PolicyServer, ServerConfig
+from chi0.policy.scripted import ReplayPolicy
+from chi0.deploy.serve.client import WebsocketPolicy
+from chi0.deploy.serve.codec import packb, unpackb
+from chi0.deploy.serve.server import PolicyServer, ServerConfig
 
 openpi_ws = pytest.importorskip("openpi_client.websocket_client_policy")
 # openpi-client 0.1.2 uses websockets' pre-17.1 connect() style; not our code
@@ -103,7 +103,7 @@ def test_chi0_client_sends_rtc_prefix_and_indicator():
         np.testing.assert_array_equal(chunk, policy.chunks[0])
         bad = obs()
         bad["observation.state"] = np.zeros((2, 7), np.float32)
-        from chi0.deploy.client import ServerError
+        from chi0.deploy.serve.client import ServerError
 
         with pytest.raises(ServerError, match=r"observation.state: expected 1 dimensions"):
             client.predict_chunk(bad)

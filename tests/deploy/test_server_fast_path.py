@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from websockets.sync.client import connect
 
-from chi0.deploy.codec import DecodeLimitError, DecodeLimits, FrameLayout, packb, unpackb
+from chi0.deploy.serve.codec import DecodeLimitError, DecodeLimits, FrameLayout, packb, unpackb
 
 from .test_server_hardening import ask, serve
 

@@ -15,9 +15,10 @@ import pytest
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
-from chi0.deploy import ReplayPolicy, codec
-from chi0.deploy.codec import DecodeError, packb, unpackb
-from chi0.deploy.server import PolicyServer, ServerConfig
+from chi0.deploy.serve import codec
+from chi0.policy.scripted import ReplayPolicy
+from chi0.deploy.serve.codec import DecodeError, packb, unpackb
+from chi0.deploy.serve.server import PolicyServer, ServerConfig
 
 
 def obs(**extra) -> dict:
@@ -163,7 +164,7 @@ def test_huge_but_finite_inputs_never_yield_non_finite_actions(tiny_checkpoint):
 def test_idle_connection_is_closed_with_a_logged_reason(caplog):
     server = serve(idle_timeout_s=0.3)
     try:
-        with caplog.at_level(logging.WARNING, logger="chi0.deploy.server"):
+        with caplog.at_level(logging.WARNING, logger="chi0.deploy.serve.server"):
             with connect(server.url) as ws:
                 ws.recv(timeout=10)
                 t0 = time.perf_counter()

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from chi0.deploy.episode import EpisodeConfig, ProgressWatch, run_episode
-from chi0.deploy.robot import SimRobot
+from chi0.sim import SimRobot
 from chi0.eval.records import TrialRecord, read_records
 from chi0.eval.report import report_from_files
 from chi0.eval.sim import NO_PROGRESS_S, SimTrialConfig, run_sim_trials, would_cut_successes

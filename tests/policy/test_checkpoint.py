@@ -77,9 +77,9 @@ def test_observation_errors_name_the_key_and_shape(tmp_path):
     assert policy.metadata.cameras == ("top",)
     with pytest.raises(KeyError, match=CAM):
         policy.predict_chunk(_obs())
-    with pytest.raises(ValueError, match=r"observation.images.top.*\(24, 32, 3\).*\(48, 64, 3\)"):
+    with pytest.raises(ValueError, match=r"observation.images.top.*\[24, 32, 3\].*\[48, 64, 3\]"):
         policy.predict_chunk(_obs(image=np.zeros((48, 64, 3), np.uint8)))
-    with pytest.raises(ValueError, match=r"observation.state.*\(14,\)"):
+    with pytest.raises(ValueError, match=r"observation.state.*\[14\]"):
         policy.predict_chunk(_obs(state_dim=12, image=img))
     obs = _obs(image=img)
     del obs["observation.environment_state"]

@@ -44,7 +44,7 @@ def test_lockstep_buffer_cells_equal_one_at_a_time() -> None:
     pytest.importorskip("chi0.sim")
     import torch
 
-    from chi0.deploy.evidence import compare_buffers
+    from chi0.eval.evidence import compare_buffers
     from chi0.policy import FlowMatchingPolicy, PolicyConfig, unit_stats
     from chi0.policy.adapter import FlowPolicyAdapter
     from chi0.recipe.parts import LockstepCells

@@ -9,9 +9,9 @@ from chi0.dagger import DaggerCollectConfig, DetectorConfig, collect
 from chi0.dagger.events import DEFAULT_KEYMAP, Event, KeyboardEvents
 from chi0.dagger.evidence import EvidenceConfig
 from chi0.dagger.human import HumanDaggerConfig, collect_human
-from chi0.deploy.cameras import parse_camera_spec
 from chi0.deploy.jobs import load_any_policy, load_wallclock_policy
-from chi0.deploy.robot import make_robot
+from chi0.deploy.robots.cameras import parse_camera_spec
+from chi0.deploy.robots.robot import make_robot
 from chi0.recipe.parts import (
     estimator_advantage_fn,
     make_deploy_runner,

@@ -7,8 +7,8 @@ import json
 import signal
 
 from chi0.cli.args import int_at_least, non_negative_float, positive_float, positive_int
-from chi0.deploy.evidence import compare_buffers, format_table
 from chi0.deploy.jobs import DeployConfig, load_any_policy, run_deploy
+from chi0.eval.evidence import compare_buffers, format_table
 
 
 def _params(items: list[str]) -> dict:
@@ -32,7 +32,7 @@ def _sigterm(signum: int, frame: object) -> None:
 
 def _dry_run(args: argparse.Namespace) -> int:
     """Connect to the Piper arms without enabling them; print status, faults and limits as JSON."""
-    from chi0.deploy.cameras import parse_camera_spec
+    from chi0.deploy.robots.cameras import parse_camera_spec
     from chi0.deploy.robots.piper import parse_piper_spec, piper_dry_run
 
     kind, _, body = args.robot.partition(":")

@@ -11,7 +11,7 @@ import sys
 from chi0.cli.args import non_negative_float, port, positive_float, positive_int
 from chi0.deploy.indicator import check_cfg_scale, resolve_indicator
 from chi0.deploy.jobs import load_any_policy
-from chi0.deploy.server import PolicyServer, ServerConfig
+from chi0.deploy.serve.server import PolicyServer, ServerConfig
 
 
 def _is_loopback(host: str) -> bool:

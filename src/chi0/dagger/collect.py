@@ -26,10 +26,10 @@ import numpy as np
 from chi0.dagger.detect import AdvantageFn, DetectorConfig, FailureDetector
 from chi0.dagger.recorder import EpisodeRecorder, features_from_observation
 from chi0.data.progress import STAGE_COLUMNS, progress_labels, stage_column_specs
-from chi0.keys import ACTION_KEY, STATE_KEY, camera_name
+from chi0.keys import ACTION_KEY, camera_name
+from chi0.observation import ObservationError, conversions
 from chi0.utils import get_logger, progress, summary_line, write_result
 from chi0.utils.config import coerce
-from chi0.utils.spaces import action_bounds
 
 log = get_logger(__name__)
 
@@ -149,14 +149,6 @@ def _label_progress(ep: _Episode, task: str) -> None:
     ep.recorder.set_column("progress_gt", prog)
 
 
-def _default_prompt(task: str) -> str:
-    try:
-        from chi0.sim.collect import TASK_PROMPTS  # optional [sim] extra: a plain task otherwise
-    except ImportError:
-        return task
-    return TASK_PROMPTS.get(task, task)
-
-
 def _frame(obs: Mapping[str, Any], action: np.ndarray, intervention: int, prompt: str,
            keys: list[str]) -> dict[str, Any]:
     frame = {k: obs[k] for k in keys}
@@ -167,24 +159,29 @@ def _frame(obs: Mapping[str, Any], action: np.ndarray, intervention: int, prompt
 
 
 class _Episode:
-    """Steps one env, records each (observation, action) pair with its intervention label."""
+    """One DAgger episode on the benchmark's sim robot (`chi0.sim.robot.SimRobot`, the one sim adapter,
+    whose `env`, `info`, `done`, `reset` and `observe` it shows as its own): every step records its
+    (observation, action) pair with the intervention label (0 policy, 1 expert), the scene's raw
+    stage and the drops the env reports."""
 
-    def __init__(self, env: Any, recorder: EpisodeRecorder, prompt: str) -> None:
-        self.env = env
-        self.recorder = recorder
+    def __init__(self, env: Any, recorder: EpisodeRecorder, prompt: str, task: str) -> None:
+        from chi0.sim.robot import SimRobot  # optional [sim] extra (see _sim)
+
+        self.robot = SimRobot(task, env=env, seed=None, prompt=prompt)
         self.prompt = prompt
+        self.recorder = recorder
         self.keys = [k for k in recorder.features if k.startswith("observation.")]
-        self.obs: dict[str, Any] = {}
-        self.info: dict[str, Any] = {}
-        self.terminated = self.truncated = False
         self.counts = {0: 0, 1: 0}
         self.stages: list[int] = []
         self.drops: list[tuple[int, str]] = []  # (frame, object) landings reported by the env
 
-    def reset(self, seed: int, options: dict[str, Any] | None = None) -> None:
-        obs, info = self.env.reset(seed=seed, options=options)
-        self.obs, self.info = dict(obs), dict(info)
-        self.terminated = self.truncated = False
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.robot, name)
+
+    @property
+    def obs(self) -> dict[str, Any]:
+        """The env's latest observation as it returned it (no task added)."""
+        return self.robot.last_obs
 
     def step(self, action: np.ndarray, intervention: int) -> None:
         frame = _frame(self.obs, action, intervention, self.prompt, self.keys)
@@ -197,14 +194,8 @@ class _Episode:
                 frame[name] = stage if name == "stage_index" else 0.0  # progress filled in at save time
         self.recorder.add_frame(frame)
         self.counts[intervention] += 1
-        obs, _, terminated, truncated, info = self.env.step(action)
-        self.drops.extend((len(self.stages) - 1, obj) for obj in info.get("drops", ()))
-        self.obs, self.info = dict(obs), dict(info)
-        self.terminated, self.truncated = bool(terminated), bool(truncated)
-
-    @property
-    def done(self) -> bool:
-        return self.terminated or self.truncated
+        self.robot.act(action)
+        self.drops.extend((len(self.stages) - 1, obj) for obj in self.info.get("drops", ()))
 
     def run_expert(self, max_steps: int) -> bool:
         """Let the scripted expert act from the current state until success, time-out or `max_steps`."""
@@ -219,32 +210,16 @@ class _Episode:
 
 class InterruptibleRobot:
     """The deploy runtime's `Robot` view of a recorded episode: `act` records a policy frame and
-    feeds the failure detector; once it fires, `done` turns true and the runtime stops."""
+    feeds the failure detector; once it fires, `done` turns true and the runtime stops. Everything
+    else (`control_period`, `action_limits`, `observe`, `info`, `env`) is the episode's own."""
 
     def __init__(self, episode: _Episode, detector: FailureDetector) -> None:
         self.episode = episode
         self.detector = detector
-        self.env = episode.env
         self.interrupted: str | None = None
-        fps = float(getattr(episode.env, "metadata", {}).get("render_fps", 50) or 50)
-        self._period = 1.0 / fps
 
-    @property
-    def control_period(self) -> float:
-        return self._period
-
-    @property
-    def action_limits(self) -> tuple[np.ndarray, np.ndarray] | None:
-        return action_bounds(self.env)
-
-    @property
-    def info(self) -> dict[str, Any]:
-        return self.episode.info
-
-    def observe(self) -> dict[str, Any]:
-        obs = dict(self.episode.obs)
-        obs.setdefault("task", self.episode.prompt)
-        return obs
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.episode, name)
 
     def act(self, action: np.ndarray) -> None:
         if self.done:
@@ -267,10 +242,13 @@ def check_policy_matches(policy: Any, env: Any, task: str) -> None:
     if int(meta.action_dim) != need:
         raise ValueError(f"policy action_dim is {meta.action_dim}, task {task!r} needs {need} "
                          f"([left 6 joints, left gripper, right 6 joints, right gripper])")
-    state_dim = getattr(meta, "state_dim", None)
-    have = int(env.observation_space[STATE_KEY].shape[0])
-    if state_dim is not None and int(state_dim) != have:
-        raise ValueError(f"policy state_dim is {state_dim}, task {task!r} observes {have}-d observation.state")
+    # what the env will observe (zeros of each observation space), through the checks a server or
+    # the checkpoint adapter runs on it: a state of another size, or a camera the env lacks, fails here
+    sample = {key: np.zeros(space.shape, space.dtype) for key, space in env.observation_space.items()}
+    try:
+        conversions(sample, state_dim=getattr(meta, "state_dim", None), cameras=tuple(getattr(meta, "cameras", ()) or ()))
+    except ObservationError as exc:
+        raise ValueError(f"task {task!r} does not observe what the policy reads: {exc}") from None
 
 
 def _policy_cameras(policy: Any, cfg: DaggerCollectConfig) -> tuple[str, ...]:
@@ -308,7 +286,7 @@ def collect(out: str | os.PathLike[str], config: DaggerCollectConfig | None = No
             raise KeyError(f"failure states {unknown or list(states)} are not in the {cfg.task!r} library "
                            f"{list(library)}")
     policy_steps, expert_steps = _budgets(cfg)
-    prompt = cfg.prompt or _default_prompt(cfg.task)
+    prompt = cfg.prompt or sim.task_prompt(cfg.task)
     first_obs, _ = env.reset(seed=cfg.seed)
     features = features_from_observation(first_obs, int(env.action_space.shape[0]), image_dtype=cfg.image_dtype,
                                          extra=stage_column_specs() if cfg.label_stages else None)
@@ -320,7 +298,7 @@ def collect(out: str | os.PathLike[str], config: DaggerCollectConfig | None = No
     bar = progress(range(cfg.episodes), desc=f"dagger {cfg.mode}", unit="episode")
     try:
         for i in bar:
-            ep = _Episode(env, recorder, prompt)
+            ep = _Episode(env, recorder, prompt, cfg.task)
             seed = cfg.seed + i
             info: dict[str, Any] = {"dagger_mode": cfg.mode, "seed": seed}
             if cfg.mode == "heuristic":

@@ -11,8 +11,6 @@ from typing import Any
 import numpy as np
 
 from chi0.deploy.buffers import make_buffer
-from chi0.deploy.cameras import parse_camera_spec
-from chi0.deploy.client import connect_waiting
 from chi0.deploy.episode import (
     EpisodeConfig,
     RunResult,
@@ -22,15 +20,17 @@ from chi0.deploy.episode import (
     run_episode,
 )
 from chi0.deploy.indicator import check_cfg_scale, resolve_indicator
-from chi0.deploy.inference_process import (
+from chi0.deploy.robots.cameras import parse_camera_spec
+from chi0.deploy.robots.robot import make_robot
+from chi0.deploy.runtime import AsyncRuntime
+from chi0.deploy.serve.client import connect_waiting
+from chi0.deploy.serve.inference_process import (
     ON_DEATH,
     HoldOnLossBuffer,
     InferenceDied,
     ProcessPolicy,
     ProcessPolicyConfig,
 )
-from chi0.deploy.robot import make_robot
-from chi0.deploy.runtime import AsyncRuntime
 from chi0.deploy.ticks import TickProgress, default_out, env_step_limit
 from chi0.policy import load_policy
 from chi0.utils import get_logger, progress, summary_line, write_result
@@ -83,7 +83,7 @@ class DeployConfig:
     on_inference_death: str = "restart"
     """`restart` the inference process or `exit` the run when it dies (the robot holds either way)."""
     cameras: str | None = None
-    """Real robots: `top=/dev/video0,wrist=fake` (see `chi0.deploy.cameras`)."""
+    """Real robots: `top=/dev/video0,wrist=fake` (see `chi0.deploy.robots.cameras`)."""
     prompt: str | None = None
     """Real robots: the task string the policy was trained with (sim robots know their task's)."""
     wait_for_server: float = 10.0

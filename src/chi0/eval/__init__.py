@@ -1,7 +1,7 @@
 """Evaluation protocol of the χ0 paper: trial records, metrics (mean ± SE), milestone rubrics, reports.
 
 The same JSONL trial records come from real-robot operators (`chi0 eval log`, `log_trial`) and
-from the simulator (`chi0 eval sim`, `run_sim_trials`, batched by `chi0.eval.batched`); `chi0 eval report` turns them into the
+from the simulator (`chi0 eval sim`, `run_sim_trials`, batched by `chi0.deploy.episode.run_lockstep`); `chi0 eval report` turns them into the
 paper's table and figures: success rate, throughput, retry cost and average score per variant.
 """
 

@@ -1,14 +1,14 @@
 """Simulated robots whose environments step in worker processes, for batched trials.
 
-`chi0.eval.batched.run_lockstep` calls the policy once per tick for every environment; the
+`chi0.deploy.episode.run_lockstep` calls the policy once per tick for every environment; the
 environments themselves are the other half of a trial's time (about 1 ms per control step). With
 `env_workers` > 0, `run_sim_trials` spreads its lockstep environments over that many spawned
 processes (`chi0.sim.vector.EnvHosts`) and drives each through a `HostedSimRobot`: `act` only
 queues the step, the runner sends every queued step at once, and with an injected delay that
 happens before the policy call, so the workers simulate while the policy computes.
 
-A worker replies with exactly what `env.step` / `env.reset` returned, and `HostedSimRobot` keeps
-the state `chi0.deploy.robot.SimRobot` keeps from it, so the records are the same as in-process.
+`HostedSimRobot` is `chi0.sim.robot`'s (a `SimRobot` whose env lives in a worker), so the records
+are the same as in-process.
 Whether workers pay depends on the machine: `auto_env_workers` keeps in-process stepping where it
 measured faster (see docs/eval.md "Batched trials").
 """
@@ -17,16 +17,12 @@ from __future__ import annotations
 
 import atexit
 import os
-from types import SimpleNamespace
 from typing import Any
 
-import numpy as np
-
-from chi0.sim import TASK_PROMPTS
+from chi0.sim.robot import HostedSimRobot
 from chi0.sim.vector import EnvHosts
-from chi0.utils.spaces import action_bounds
 
-__all__ = ["MIN_ENVS_PER_WORKER", "MIN_ENV_STEPS", "HostedSimRobot", "auto_env_workers", "close_shared_hosts",
+__all__ = ["MIN_ENVS_PER_WORKER", "MIN_ENV_STEPS", "auto_env_workers", "close_shared_hosts",
            "hosted_robots", "shared_hosts"]
 
 MIN_ENVS_PER_WORKER = 4
@@ -79,91 +75,6 @@ def close_shared_hosts() -> None:
 
 
 atexit.register(close_shared_hosts)
-
-
-class HostedSimRobot:
-    """`SimRobot`'s interface and state over env `index` of an `EnvHosts`; `act` does not wait.
-
-    The step's reply is collected when anything of its outcome is read (`observe`, `info`, `done`,
-    `reward`), so stepping many of these in a row runs their envs in parallel.
-    """
-
-    def __init__(self, hosts: EnvHosts, index: int, task: str, *, seed: int | None = 0,
-                 prompt: str | None = None) -> None:
-        self.hosts, self.index = hosts, index
-        self.task = task
-        self.prompt = prompt or TASK_PROMPTS.get(task, task)
-        self.seed = seed
-        self._period = 1.0 / float(hosts.metadata.get("render_fps", 50) or 50)
-        self.steps = 0
-        self._info: dict[str, Any] = {}
-        self._terminated = self._truncated = False
-        self._reward = 0.0
-        self._obs: dict[str, Any] | None = None
-        self._stepping = False
-
-    @property
-    def control_period(self) -> float:
-        return self._period
-
-    @property
-    def action_limits(self) -> tuple[np.ndarray, np.ndarray] | None:
-        return action_bounds(SimpleNamespace(action_space=self.hosts.action_space))
-
-    def _collect(self) -> None:
-        if self._stepping:
-            obs, reward, terminated, truncated, info = self.hosts.result(self.index)
-            self._obs, self._info = dict(obs), dict(info)
-            self._reward, self._terminated, self._truncated = float(reward), bool(terminated), bool(truncated)
-            self._stepping = False
-
-    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None) -> dict[str, Any]:
-        self._collect()
-        obs, info = self.hosts.reset(self.index, self.seed if seed is None else seed, options)
-        self._obs, self._info = dict(obs), dict(info)
-        self.steps, self._terminated, self._truncated, self._reward = 0, False, False, 0.0
-        return self.observe()
-
-    def observe(self) -> dict[str, Any]:
-        self._collect()
-        if self._obs is None:
-            return self.reset()
-        obs = dict(self._obs)
-        obs.setdefault("task", self.prompt)
-        return obs
-
-    def act(self, action: np.ndarray) -> None:
-        self._collect()
-        self.hosts.step_async(self.index, np.asarray(action, dtype=np.float32))
-        self._stepping = True
-        self.steps += 1
-
-    @property
-    def info(self) -> dict[str, Any]:
-        self._collect()
-        return self._info
-
-    @property
-    def reward(self) -> float:
-        self._collect()
-        return self._reward
-
-    @property
-    def terminated(self) -> bool:
-        self._collect()
-        return self._terminated
-
-    @property
-    def truncated(self) -> bool:
-        self._collect()
-        return self._truncated
-
-    @property
-    def done(self) -> bool:
-        return self.terminated or self.truncated
-
-    def close(self) -> None:
-        """The hosts own the env (closed with them)."""
 
 
 def hosted_robots(task: str, n_envs: int, workers: int, env_kwargs: dict[str, Any], *, seed: int | None

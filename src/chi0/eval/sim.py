@@ -4,7 +4,7 @@ Each trial resets a benchmark env with seed `seed + i` (and re-seeds a stochasti
 sampling noise with it), runs one `chi0.deploy.episode` episode in simulated time (the env
 advances `latency` control steps while the policy computes), and appends one `TrialRecord` as soon as it and the trials before it end, so an interrupted run keeps
 its finished trials. By default `batch` envs run in lockstep with one batched policy call per tick
-(`chi0.eval.batched`); the records are the same as one trial at a time.
+(`chi0.deploy.episode.run_lockstep`); the records are the same as one trial at a time.
 `duration_s` is simulated time: executed control steps / control rate.
 
 Early ends (`early_end`, on by default; docs/eval.md "Early ends"): a trial that can no longer succeed
@@ -28,17 +28,15 @@ from pathlib import Path
 from typing import Any
 
 from chi0.deploy.buffers import make_buffer
-from chi0.deploy.episode import EpisodeConfig, RunResult, env_kwargs_for, run_episode
+from chi0.deploy.episode import EpisodeConfig, RunResult, env_kwargs_for, noise_streams, run_lockstep
 from chi0.deploy.indicator import check_cfg_scale, resolve_indicator
 from chi0.deploy.jobs import load_any_policy
-from chi0.deploy.robot import SimRobot
 from chi0.deploy.ticks import env_step_limit
-from chi0.eval.batched import noise_streams, run_lockstep
 from chi0.eval.env_workers import auto_env_workers, close_shared_hosts, hosted_robots
 from chi0.eval.records import TrialRecord, append_record
 from chi0.eval.rubrics import find_rubric
 from chi0.eval.video import VIDEO_FORMATS, VIDEO_SIZE, RecordingRobot, video_path
-from chi0.sim import MILESTONES, get_family, make_env
+from chi0.sim import MILESTONES, SimRobot, get_family, make_env
 from chi0.sim.model import CONTROL_HZ
 from chi0.utils import get_logger, progress, summary_line, write_result
 
@@ -82,7 +80,7 @@ class SimTrialConfig:
     """Film every `video_every`-th control tick (GIFs stay small with 4)."""
     batch: int = 32
     """Environments run in lockstep, their chunk requests answered by one batched policy call
-    (`chi0.eval.batched`); 1 = one trial at a time (the same records, slower)."""
+    (`chi0.deploy.episode.run_lockstep`); 1 = one trial at a time (the same records, slower)."""
     env_workers: int | None = None
     """Processes the lockstep environments step in (`chi0.eval.env_workers`); 0 = in this process;
     None = `auto_env_workers` (in-process wherever workers measured slower). The same records."""
@@ -155,8 +153,9 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
 
     `env`: an env already made with `chi0.sim.make_env` for `config.task` (the caller keeps
     owning it, e.g. to drive an expert on the same env); trials then run one at a time on it. By
-    default envs are made from `config`: `config.batch` of them in lockstep (`chi0.eval.batched`)
-    when the policy batches (`predict_chunks` with per-trial `noise_stream`s), else one. Records are written in trial order either way and are the
+    default envs are made from `config`: `config.batch` of them in lockstep
+    when the policy batches (`predict_chunks` with per-trial `noise_stream`s), else one (both through
+    `chi0.deploy.episode.run_lockstep`). Records are written in trial order either way and are the
     same for the same seeds. Returns the job result (also written to `<out stem>.result.json`).
     `on_trial(index, result)`: called with each finished trial's `RunResult` (its executed actions,
     progress ticks), in the order trials finish — benchmarks replay them, tests read the progress.
@@ -229,12 +228,9 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
             records.append(record)
 
     try:
-        if n_envs == 1:
-            for i in range(cfg.trials):
-                finished(i, run_episode(pol, reset(robots[0], i), episode))  # fresh buffer and safety layer
-        else:
-            run_lockstep(pol, robots, seeds, episode, finished, reset=reset,
-                         dispatch=None if hosts is None else hosts.dispatch)
+        # one pool of `n_envs` robots (one robot: trials one at a time), a fresh buffer and safety layer per trial
+        run_lockstep(pol, robots, seeds, episode, finished, reset=reset,
+                     dispatch=None if hosts is None else hosts.dispatch)
     finally:
         bar.close()
         for recorder in filming.values():  # trials that did not finish leave no half video

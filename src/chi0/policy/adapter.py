@@ -1,7 +1,7 @@
 """`load_policy(path) -> Policy`: a checkpoint folder behind the `Policy` protocol (numpy in, chunk out).
 
-The adapter checks every observation against what the checkpoint expects and names the
-key and shape on a mismatch, so a wrong camera or state layout fails loudly at the
+The adapter checks every observation against what the checkpoint expects with `chi0.observation`'s
+checks (the server's and DAgger's) and names the key and shape on a mismatch, so a wrong camera or state layout fails loudly at the
 first call instead of producing plausible garbage.
 """
 
@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from chi0.keys import ENV_KEY, STATE_KEY, camera_name, split_task
+from chi0.observation import MissingKey, check_image, check_vector, to_float32
 from chi0.policy.checkpoint import load_checkpoint
 from chi0.policy.model import FlowMatchingPolicy
 from chi0.policy.protocol import (
@@ -85,14 +86,13 @@ class FlowPolicyAdapter:
     def metadata(self) -> PolicyMetadata:
         return self._metadata
 
-    def _vector(self, observation: Observation, key: str, dim: int) -> torch.Tensor:
+    def _require(self, observation: Observation, key: str) -> np.ndarray:
         if key not in observation:
-            raise KeyError(f"observation: missing {key!r} (checkpoint {self.source or '?'} expects keys "
-                           f"{self.expected_keys()})")
-        arr = np.asarray(observation[key], dtype=np.float32)
-        if arr.shape != (dim,):
-            raise ValueError(f"observation {key!r}: expected shape ({dim},), got {arr.shape}")
-        return torch.from_numpy(arr.copy())[None]
+            raise MissingKey(f"{key}: missing (checkpoint {self.source or '?'} expects keys {self.expected_keys()})")
+        return np.asarray(observation[key])
+
+    def _vector(self, observation: Observation, key: str, dim: int) -> torch.Tensor:
+        return torch.from_numpy(to_float32(check_vector(self._require(observation, key), key, dim)))[None]
 
     def expected_keys(self) -> list[str]:
         cfg = self.model.config
@@ -105,12 +105,9 @@ class FlowPolicyAdapter:
         if cfg.env_state_dim > 0:
             batch[ENV_KEY] = self._vector(observation, ENV_KEY, cfg.env_state_dim)
         for cam in cfg.cameras:
-            if cam not in observation:
-                raise KeyError(f"observation: missing camera {cam!r} (checkpoint expects {self.expected_keys()})")
-            img = np.asarray(observation[cam])
-            c, h, w = cfg.image_shape
-            if img.shape != (h, w, c):
-                raise ValueError(f"observation {cam!r}: expected uint8 HWC shape {(h, w, c)}, got {img.shape}")
+            img = self._require(observation, cam)
+            if check_image(img, cam, (cfg.image_shape[1], cfg.image_shape[2])):  # CHW, as openpi clients send
+                img = img.transpose(1, 2, 0)
             batch[cam] = image_to_tensor(img)[None]
         batch["task"] = [self.task_of(observation)]
         return batch

@@ -18,11 +18,10 @@ import torch
 from chi0.advantage.model import load_estimator
 from chi0.dagger.evidence import run_dagger_evidence, write_evidence_report
 from chi0.deploy.buffers import make_buffer
-from chi0.deploy.episode import EpisodeConfig, robot_safety, run_episode
-from chi0.deploy.inference_process import HoldOnLossBuffer
+from chi0.deploy.episode import EpisodeConfig, noise_streams, robot_safety, run_episode, run_lockstep
 from chi0.deploy.jobs import load_any_policy
 from chi0.deploy.runtime import AsyncRuntime
-from chi0.eval.batched import noise_streams, run_lockstep
+from chi0.deploy.serve.inference_process import HoldOnLossBuffer
 from chi0.eval.records import read_records
 from chi0.eval.sim import SimTrialConfig, run_sim_trials
 from chi0.eval.summary import summarise_records
@@ -44,7 +43,7 @@ def make_deploy_runner(buffer: str = "smoothing", delay: int = 0, max_delta: flo
 
 
 class LockstepCells:
-    """A `compare_buffers` cell runner: a cell's episodes in lockstep (`chi0.eval.batched.run_lockstep`),
+    """A `compare_buffers` cell runner: a cell's episodes in lockstep (`chi0.deploy.episode.run_lockstep`),
     one batched policy call per request tick, on up to `batch` robots built once and reused by every
     cell. The same results as one episode at a time (per-trial noise streams; tested), at a fraction
     of the cost: an env built per episode and a policy call per row dominated the buffers table."""

@@ -19,8 +19,8 @@ from chi0.advantage import AdvantageTrainConfig, compare_estimators, label_datas
 from chi0.arithmetic import WorkflowConfig, run_model_arithmetic
 from chi0.data import merge_datasets, open_dataset, select_episodes, with_columns
 from chi0.data.augment import MirrorConfig, TimeScaleConfig, mirror_dataset, time_scale_dataset
-from chi0.deploy.evidence import compare_buffers
 from chi0.deploy.jobs import load_any_policy
+from chi0.eval.evidence import compare_buffers
 from chi0.eval.sim import SimTrialConfig
 from chi0.eval.summary import summarise_records
 from chi0.recipe.config import BUFFERS, VARIANTS, RecipeConfig

@@ -24,6 +24,7 @@ from chi0.sim.family import TaskFamily
 from chi0.sim.mirror import aloha_mirror_sign_map, mirror_episode
 from chi0.sim.perturb import Perturbations
 from chi0.sim.replay import replay_dataset
+from chi0.sim.robot import HostedSimRobot, SimRobot, task_prompt
 from chi0.sim.tasks import (
     FAILURE_STATES,
     FAMILIES,
@@ -50,7 +51,9 @@ __all__ = [
     "TASK_PROMPTS",
     "AlohaSimEnv",
     "Expert",
+    "HostedSimRobot",
     "Perturbations",
+    "SimRobot",
     "TaskFamily",
     "aloha_mirror_sign_map",
     "apply_failure_state",
@@ -59,4 +62,5 @@ __all__ = [
     "make_expert",
     "mirror_episode",
     "replay_dataset",
+    "task_prompt",
 ]

@@ -1,4 +1,4 @@
-"""Drivers for real robots behind the `Robot` protocol (`chi0.deploy.robot`).
+"""Drivers for real robots behind the `Robot` protocol (`chi0.deploy.robots.robot`).
 
 `piper` — AgileX Piper over CAN through `piper_sdk` (`pip install 'chi0[piper]'`), with its status and
 limit reading in `piper_status` and the process guards (SIGTERM, thread exceptions, signals held during

@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from chi0.deploy.cameras import check_camera_frames, open_cameras
+from chi0.deploy.robots.cameras import check_camera_frames, open_cameras
 from chi0.deploy.robots.guards import StopGuard, signals_deferred
 from chi0.deploy.robots.piper_status import (
     SDK_VERSIONS_TESTED,
@@ -161,7 +161,7 @@ class PiperConfig:
     disable_timeout_s: float = 2.0
     query_firmware_limits: bool = True
     cameras: dict[str, str] = field(default_factory=dict)
-    """Camera name → device (`/dev/v4l/by-id/…`, `…@640x480@30`) or `fake`; see `chi0.deploy.cameras`."""
+    """Camera name → device (`/dev/v4l/by-id/…`, `…@640x480@30`) or `fake`; see `chi0.deploy.robots.cameras`."""
     task: str = ""
     leader: bool = False
     """Leader (master) arms for teleoperation: never enabled or commanded; their state is the joint and

@@ -32,7 +32,6 @@ from typing import Any
 import numpy as np
 
 from chi0.deploy.episode import EpisodeConfig, RunResult, env_kwargs_for, run_episode
-from chi0.deploy.robot import SimRobot
 from chi0.policy.protocol import Indicator, Observation, PolicyMetadata
 from chi0.policy.rtc import prefix_weights
 from chi0.utils import progress, summary_line, write_result
@@ -73,13 +72,15 @@ def compare_buffers(
     `ExpertChunkPolicy` need the robot). `robot_factory(seed)` overrides the simulated robot
     (default: `SimRobot(task)` with the observations the policy needs). `run_cell` runs one
     cell's episodes for a fixed `policy` some other way (the recipe passes the lockstep runner of
-    `chi0.eval.batched`, which must give the same results as one at a time); default: one at a time.
+    `chi0.deploy.episode.run_lockstep`, which must give the same results as one at a time); default: one at a time.
     """
     fixed = hasattr(policy, "predict_chunk")
 
     def get_robot(s: int) -> Any:
         if robot_factory is not None:
             return robot_factory(s)
+        from chi0.sim.robot import SimRobot  # optional [sim] extra (as the oracle's below)
+
         kw = dict(env_kwargs_for(policy) if fixed else {"obs": "state"}, **(env_kwargs or {}))
         return SimRobot(task, seed=s, **kw)
 

@@ -18,7 +18,7 @@ worker under the full limits, so no request can hold the loop. A connection send
 every time; its previous frame's layout (`codec.FrameLayout`) lets the next one skip the msgpack walk.
 
 Hostile or careless clients are bounded (see `ServerConfig`): decoding stops at the first crossed
-element/depth/byte limit (`chi0.deploy.codec.DecodeLimits`), every numeric input is checked for
+element/depth/byte limit (`chi0.deploy.serve.codec.DecodeLimits`), every numeric input is checked for
 NaN/inf after the cast to the policy's dtype and every action chunk before it is sent (a text
 error frame instead), and connections are closed — with the reason logged — when idle, when a
 frame stays incomplete, or refused (HTTP 503) beyond a connection cap. A frame announced larger
@@ -35,38 +35,36 @@ conditioning; openpi clients simply never send them.
 from __future__ import annotations
 
 import asyncio
-import contextlib
-import functools
 import hmac
 import http
-import math
-import queue
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any
 
-import numpy as np
 from websockets.asyncio.server import Server, ServerConnection, serve
-from websockets.exceptions import ConnectionClosed, PayloadTooBig
+from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
 from chi0 import __version__
-from chi0.deploy.codec import DecodeError, DecodeLimitError, DecodeLimits, FrameLayout, packb, unpackb
-from chi0.keys import ENV_KEY, IMAGE_PREFIX, STATE_KEY, camera_key
-from chi0.policy.protocol import check_delay, check_indicator, check_prefix
+from chi0.deploy.serve.codec import DecodeError, DecodeLimitError, DecodeLimits, FrameLayout, packb, unpackb
+from chi0.deploy.serve.guard import GuardedConnection, Worker, watchdog
+from chi0.deploy.serve.requests import (
+    ObservationPlan,
+    PolicyOutputError,
+    RequestError,
+    check_actions,
+    check_finite_inputs,
+    normalize_observation,
+    plan_observation,
+)
 from chi0.utils import get_logger
 
-__all__ = ["ObservationPlan", "PolicyServer", "RequestError", "ServerConfig", "check_finite_inputs",
-           "normalize_observation", "plan_observation"]
+__all__ = ["PolicyServer", "RequestError", "ServerConfig", "metadata_dict"]
 
 log = get_logger(__name__)
-
-
-class RequestError(ValueError):
-    """An observation the policy cannot be asked with (missing key, wrong shape or dtype)."""
 
 
 @dataclass(frozen=True)
@@ -117,216 +115,6 @@ INLINE_POLICY_CALLS = 16
 """How many consecutive fast policy calls make a policy count as fast enough to run inline."""
 
 
-POLICY_DTYPE = np.dtype(np.float32)
-"""What numeric inputs become before the policy sees them; finiteness is checked after this cast,
-because a float64 1e300 is finite but turns into inf as float32."""
-
-
-class PolicyOutputError(RuntimeError):
-    """The policy produced something that must not be sent (non-finite or mis-shaped actions)."""
-
-
-def to_policy_dtype(value: np.ndarray) -> np.ndarray:
-    """A writeable `POLICY_DTYPE` copy; float64 beyond float32's range becomes ±inf silently here and
-    is refused by `check_finite_inputs` with the key named (no RuntimeWarning in the log)."""
-    if value.dtype == POLICY_DTYPE:
-        return value.copy()
-    with np.errstate(over="ignore", invalid="ignore"):
-        return value.astype(POLICY_DTYPE)
-
-
-def all_finite(values: np.ndarray) -> bool:
-    """Whether a float array holds no NaN/inf, in one numpy call: its float64 sum is finite exactly
-    then (NaN and ±inf propagate, inf − inf is NaN; finite float32/float64 values of any realistic
-    count cannot overflow a float64 sum... except float64 near 1.8e308, which the cast to float32
-    has already turned into inf)."""
-    return math.isfinite(values.sum(dtype=np.float64))
-
-
-def check_finite_inputs(obs: Mapping[str, Any], kwargs: Mapping[str, Any]) -> None:
-    """Raise `RequestError` naming the key if any float input is NaN/inf as `POLICY_DTYPE`.
-
-    Runs after `normalize_observation` (which has cast state/environment state/prefix); integer
-    inputs (images) are finite by construction.
-    """
-    for key, value in (*obs.items(), *kwargs.items()):
-        if type(value) is np.ndarray and value.dtype.kind == "f":
-            cast = value if value.dtype == POLICY_DTYPE else to_policy_dtype(value)
-            if not all_finite(cast):
-                bad = int(np.size(cast) - np.count_nonzero(np.isfinite(cast)))
-                raise RequestError(f"{key}: {bad} value(s) NaN or inf as {POLICY_DTYPE} (the policy's dtype)")
-
-
-def check_actions(chunk: Any) -> np.ndarray:
-    """The policy's chunk as float32 `[H, A]`, or `PolicyOutputError`: nothing non-finite is ever sent."""
-    actions = np.asarray(chunk, dtype=np.float32)
-    if actions.ndim != 2:
-        raise PolicyOutputError(f"policy returned actions of shape {list(actions.shape)}, expected [H, A]")
-    if not all_finite(actions):
-        bad = int(actions.size - np.count_nonzero(np.isfinite(actions)))
-        raise PolicyOutputError(f"policy returned {bad} of {actions.size} action values NaN or inf; not sent")
-    return actions
-
-
-def _as_array(value: Any, key: str, *, kinds: str, ndim: int) -> np.ndarray:
-    if type(value) is np.ndarray and value.dtype.kind in kinds and value.ndim == ndim:  # the usual case
-        return value
-    if isinstance(value, list):
-        try:
-            value = np.asarray(value)
-        except ValueError as exc:
-            raise RequestError(f"{key}: not a rectangular array ({exc})") from None
-    if not isinstance(value, np.ndarray):
-        raise RequestError(f"{key}: expected a numpy array, got {type(value).__name__}")
-    if value.dtype.kind not in kinds:
-        raise RequestError(f"{key}: dtype {value.dtype} not allowed (expected kinds {kinds!r})")
-    if value.ndim != ndim:
-        raise RequestError(f"{key}: expected {ndim} dimensions, got shape {list(value.shape)}")
-    return value
-
-
-_OPENPI_KEYS = {"state": STATE_KEY, "prompt": "task"}
-
-
-def _float_vector(value: Any) -> np.ndarray:
-    return to_policy_dtype(np.asarray(value) if isinstance(value, list) else value)
-
-
-def _hwc_image(value: np.ndarray) -> np.ndarray:
-    return np.ascontiguousarray(value.transpose(1, 2, 0))
-
-
-def _checked_prefix(value: Any, action_dim: int | None) -> np.ndarray:
-    try:
-        with np.errstate(over="ignore", invalid="ignore"):  # overflow to inf: refused with the key named
-            return check_prefix(_as_array(value, "prefix", kinds="biuf", ndim=2), action_dim)
-    except RequestError:
-        raise
-    except ValueError as exc:
-        raise RequestError(str(exc)) from None
-
-
-class ObservationPlan:
-    """How `normalize_observation` turned one request into (observation, kwargs): for every output
-    key, where in the request it came from and what was done to it.
-
-    Every check that plan made depends only on the request's structure — keys, dtypes, shapes,
-    strings and numbers — never on array contents, so it holds for any request of the same
-    `codec.FrameLayout` (whose bytes outside the array payloads are identical): `apply` replays
-    the plan on such a request without redoing the checks. Value checks (NaN/inf) stay per request.
-    """
-
-    __slots__ = ("steps",)
-
-    def __init__(self, steps: list[tuple[bool, str, tuple[Any, ...] | None, Any]]) -> None:
-        self.steps = steps
-        """(into kwargs?, key, source path in the request or None for a constant, transform or constant)"""
-
-    def apply(self, msg: Mapping[Any, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
-        obs: dict[str, Any] = {}
-        kwargs: dict[str, Any] = {}
-        for to_kwargs, key, path, fn in self.steps:
-            if path is None:
-                value = fn
-            else:
-                value = msg[path[0]] if len(path) == 1 else msg[path[0]][path[1]]
-                if fn is not None:
-                    value = fn(value)
-            (kwargs if to_kwargs else obs)[key] = value
-        return obs, kwargs
-
-
-def normalize_observation(msg: Any, metadata: Any) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Turn a decoded request into (LeRobot observation, predict_chunk kwargs), validating it.
-
-    Accepts LeRobot or openpi key names; checks `observation.state` against `state_dim`, each
-    metadata camera as uint8 `[H, W, 3]` (CHW is transposed), and the RTC/indicator extensions.
-    """
-    return plan_observation(msg, metadata).apply(msg)
-
-
-def plan_observation(msg: Any, metadata: Any) -> ObservationPlan:
-    """Validate a decoded request's structure and return the plan that normalises it (see
-    `ObservationPlan`); `RequestError` names the first problem."""
-    if not isinstance(msg, Mapping):
-        raise RequestError(f"request: expected a map (observation dict), got {type(msg).__name__}")
-    obs: dict[str, Any] = {}
-    source: dict[str, tuple[Any, ...]] = {}
-    transform: dict[str, Any] = {}
-    for key, value in msg.items():
-        if type(key) is not str and not isinstance(key, str):
-            raise RequestError(f"request: keys must be strings, got {key!r}")
-        if key.startswith("observation"):
-            dest = key
-            if key.startswith("observation/"):  # openpi's flat LIBERO/DROID style
-                dest = "observation." + key.split("/", 1)[1].replace("/", ".")
-        elif key == "images":
-            if not isinstance(value, Mapping):
-                raise RequestError(f"images: expected a map camera -> array, got {type(value).__name__}")
-            for cam, img in value.items():
-                obs[camera_key(cam)] = img
-                source[camera_key(cam)] = (key, cam)
-            continue
-        else:
-            dest = _OPENPI_KEYS.get(key, key)
-        obs[dest] = value
-        source[dest] = (key,)
-    kwargs: dict[str, Any] = {}
-    state_dim = getattr(metadata, "state_dim", None)
-    if STATE_KEY not in obs:
-        if state_dim:
-            raise RequestError(f"observation.state: missing (expected float32 [{state_dim}])")
-    else:
-        st = _as_array(obs[STATE_KEY], STATE_KEY, kinds="biuf", ndim=1)
-        if state_dim and st.shape[0] != state_dim:
-            raise RequestError(f"observation.state: expected shape [{state_dim}], got {list(st.shape)}")
-        transform[STATE_KEY] = _float_vector  # NaN/inf (also after the cast): check_finite_inputs
-    if ENV_KEY in obs:
-        _as_array(obs[ENV_KEY], ENV_KEY, kinds="biuf", ndim=1)
-        transform[ENV_KEY] = _float_vector
-    for key in [k for k in obs if k.startswith(IMAGE_PREFIX)]:
-        img = _as_array(obs[key], key, kinds="u", ndim=3)
-        if img.dtype.itemsize != 1:  # kind "u" and one byte: uint8
-            raise RequestError(f"{key}: expected uint8, got {img.dtype}")
-        shape = img.shape
-        if shape[-1] != 3 and shape[0] == 3:
-            transform[key] = _hwc_image
-            shape = (*shape[1:], shape[0])
-        if shape[-1] != 3:
-            raise RequestError(f"{key}: expected [H, W, 3] or [3, H, W], got {list(shape)}")
-    for cam in getattr(metadata, "cameras", ()) or ():
-        if camera_key(cam) not in obs:
-            raise RequestError(f"observation.images.{cam}: missing (the policy uses camera {cam!r})")
-    task = obs.get("task", "")
-    if not isinstance(task, str):
-        raise RequestError(f"task: expected a string, got {type(task).__name__}")
-    obs["task"] = task
-    try:  # the policy layer's own checks: what the server accepts, the policy accepts
-        prefix = obs.pop("prefix", None)
-        if prefix is not None:
-            transform["prefix"] = functools.partial(_checked_prefix, action_dim=getattr(metadata, "action_dim", None))
-            transform["prefix"](prefix)  # its shape is checked now (its values again per request)
-            kwargs["prefix"] = prefix
-        if "delay" in obs:
-            kwargs["delay"] = check_delay(obs.pop("delay"))
-        if "indicator" in obs:
-            kwargs["indicator"] = check_indicator(obs.pop("indicator"))
-    except RequestError:
-        raise
-    except ValueError as exc:
-        raise RequestError(str(exc)) from None
-    steps: list[tuple[bool, str, tuple[Any, ...] | None, Any]] = []
-    for to_kwargs, values in ((False, obs), (True, kwargs)):
-        for key, value in values.items():
-            if key in transform:  # a source value and what is done to it
-                steps.append((to_kwargs, key, source[key], transform.get(key)))
-            elif isinstance(value, str | int | type(None)) and not isinstance(value, bool | np.ndarray):
-                steps.append((to_kwargs, key, None, value))  # task, delay, indicator: immutable constants
-            else:
-                steps.append((to_kwargs, key, source[key], None))  # passed through as sent
-    return ObservationPlan(steps)
-
-
 def metadata_dict(policy: Any) -> dict[str, Any]:
     """What the server sends on connect: the policy's metadata plus protocol facts."""
     meta = policy.metadata
@@ -336,62 +124,6 @@ def metadata_dict(policy: Any) -> dict[str, Any]:
     out["chi0_version"] = __version__
     out["accepts_prefix"] = True
     return out
-
-
-class _Worker:
-    """One thread that runs request work in order; cheaper to hand work to than `asyncio.to_thread`.
-
-    A single thread serialises policy calls (the policy is not assumed thread-safe) and keeps every
-    request's CPU work — decode, validate, infer, encode — off the event loop.
-    """
-
-    def __init__(self) -> None:
-        self._jobs: queue.SimpleQueue[tuple[Callable[[], Any], asyncio.AbstractEventLoop, asyncio.Future] | None]
-        self._jobs = queue.SimpleQueue()
-        self.pending = 0
-        """Jobs submitted and not yet settled; read and written on the event loop thread only, so 0
-        there means the worker runs nothing (its last job returned before settling)."""
-        self._thread = threading.Thread(target=self._run, name="chi0-serve-worker", daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        while (job := self._jobs.get()) is not None:
-            fn, loop, fut = job
-            try:
-                result, error = fn(), None
-            except BaseException as exc:  # handed back to the awaiting coroutine
-                result, error = None, exc
-            with contextlib.suppress(RuntimeError):  # the loop closed while this ran (server stopping)
-                loop.call_soon_threadsafe(self._settle, fut, result, error)
-
-    def _settle(self, fut: asyncio.Future, result: Any, error: BaseException | None) -> None:
-        self.pending -= 1
-        _settle(fut, result, error)
-
-    def submit(self, fn: Callable[[], Any]) -> asyncio.Future:
-        loop = asyncio.get_running_loop()
-        fut = loop.create_future()
-        self.pending += 1
-        self._jobs.put((fn, loop, fut))
-        return fut
-
-    def stop(self) -> None:
-        self._jobs.put(None)
-        self._thread.join(timeout=10.0)
-
-
-def _settle(fut: asyncio.Future, result: Any, error: BaseException | None) -> None:
-    if fut.done():  # the awaiting handler was cancelled
-        return
-    if error is None:
-        fut.set_result(result)
-    else:
-        fut.set_exception(error)
-
-
-OVERSIZED_DROP_S = 1.0
-"""How long a connection that announced an oversized frame is kept (not read) after its 1009 close
-frame went out, so a well-behaved client can read the code before the connection is dropped."""
 
 
 class _RequestCache:
@@ -404,53 +136,6 @@ class _RequestCache:
         self.layout = FrameLayout()
         self.plan: ObservationPlan | None = None
 
-
-class _GuardedConnection(ServerConnection):
-    """A server connection that knows when its pending request began arriving (for the frame timeout),
-    keeps the server's open-connection count (for the connection cap), and never reads the rest of
-    an oversized frame."""
-
-    open_count = 0  # replaced per server by a subclass attribute
-    on_limit: Callable[[str, ServerConnection, str], None] | None = None  # the server's `_closed`
-
-    def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        type(self).open_count += 1
-        self.partial_since: float | None = None
-        self.last_request = time.monotonic()
-        self.oversized = False
-        super().connection_made(transport)
-
-    def connection_lost(self, exc: Exception | None) -> None:
-        type(self).open_count -= 1
-        super().connection_lost(exc)
-
-    def _drop_oversized(self) -> None:
-        """The frame header announced more than `max_size`: websockets has sent close 1009 and would
-        now read and discard the rest (31 MiB of an attacker's bomb, over and over, costing this
-        process the CPU the policy needs). Stop reading instead — the sender blocks once the socket
-        buffers fill — and drop the connection shortly after."""
-        self.oversized = True
-        self.transport.pause_reading()
-        asyncio.get_running_loop().call_later(OVERSIZED_DROP_S, self.transport.abort)
-        if self.on_limit is not None:
-            self.on_limit("message_size", self, "frame larger than the message size limit; closed (1009), not read")
-
-    def data_received(self, data: bytes) -> None:
-        if self.oversized:  # bytes already read before reading paused
-            return
-        super().data_received(data)
-        if isinstance(getattr(self.protocol, "parser_exc", None), PayloadTooBig):
-            self._drop_oversized()
-            return
-        # Incomplete = bytes of a frame still buffered, or a fragmented message still open. Control
-        # frames (keepalive pings from openpi's client) are complete on arrival and never count.
-        protocol = self.protocol
-        reader = getattr(protocol, "reader", None)
-        pending = bool(reader is not None and len(reader.buffer)) or getattr(protocol, "current_size", None) is not None
-        if not pending:
-            self.partial_since = None
-        elif self.partial_since is None:
-            self.partial_since = time.monotonic()
 
 
 class PolicyServer:
@@ -468,8 +153,8 @@ class PolicyServer:
         self._server: Server | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
-        self._worker: _Worker | None = None
-        self._connection_type = type("_Connection", (_GuardedConnection,), {"open_count": 0, "on_limit": self._closed})
+        self._worker: Worker | None = None
+        self._connection_type = type("_Connection", (GuardedConnection,), {"open_count": 0, "on_limit": self._closed})
         self.requests = 0
         self.errors = 0
         self.closed_reasons: dict[str, int] = {}
@@ -585,33 +270,14 @@ class PolicyServer:
         return await self._worker.submit(lambda: self._guard(lambda: self._infer(*prepared, prev_total)))
 
     # -- one connection ----------------------------------------------------------------------------
-    async def _watchdog(self, ws: _GuardedConnection, busy: list[bool]) -> None:
-        """Close `ws` when it idles or leaves a request half-sent past the configured timeouts."""
-        idle, frame = self.config.idle_timeout_s, self.config.frame_timeout_s
-        limits = [t for t in (idle, frame) if t]
-        if not limits:
-            return
-        poll = min(max(min(limits) / 4, 0.02), 1.0)
-        while True:
-            await asyncio.sleep(poll)
-            if busy[0]:
-                continue
-            now = time.monotonic()
-            if frame and ws.partial_since is not None and now - ws.partial_since > frame:
-                self._closed("frame", ws, f"request incomplete after {frame:g}s; closing")
-                # no closing handshake: the peer is mid-frame and could not answer one; drop the bytes now
-                ws.transport.abort()
-                return
-            if idle and now - ws.last_request > idle:
-                self._closed("idle", ws, f"no request for {idle:g}s; closing")
-                await ws.close(code=1001, reason=f"idle for {idle:g}s")
-                return
-
     async def _handler(self, ws: ServerConnection) -> None:
         assert self._worker is not None
-        guarded = ws if isinstance(ws, _GuardedConnection) else None
+        guarded = ws if isinstance(ws, GuardedConnection) else None
         busy = [False]
-        watchdog = asyncio.ensure_future(self._watchdog(guarded, busy)) if guarded is not None else None
+        dog = None
+        if guarded is not None:
+            dog = asyncio.ensure_future(watchdog(guarded, busy, idle_s=self.config.idle_timeout_s,
+                                                 frame_s=self.config.frame_timeout_s, closed=self._closed))
         try:
             await ws.send(self._packed_metadata)
             prev_total: float | None = None
@@ -634,12 +300,12 @@ class PolicyServer:
                     guarded.last_request = time.monotonic()
                 prev_total = time.monotonic() - start
         finally:
-            if watchdog is not None:
-                watchdog.cancel()
+            if dog is not None:
+                dog.cancel()
 
     # -- lifecycle -------------------------------------------------------------------------------
     async def _start(self) -> Server:
-        self._worker = _Worker()
+        self._worker = Worker()
         self._server = await serve(
             self._handler,
             self.config.host,

@@ -16,9 +16,10 @@ import numpy as np
 from websockets.exceptions import InvalidStatus, InvalidURI, WebSocketException
 from websockets.sync.client import ClientConnection, connect
 
-from chi0.deploy.codec import DecodeError, packb, unpackb
 from chi0.deploy.episode import PolicyUnavailable
-from chi0.keys import IMAGE_PREFIX, STATE_KEY, TASK_KEY, with_indicator
+from chi0.deploy.serve.codec import DecodeError, packb, unpackb
+from chi0.keys import TASK_KEY, with_indicator
+from chi0.observation import to_openpi
 from chi0.policy.protocol import Indicator, Observation, PolicyMetadata
 from chi0.utils import get_logger
 
@@ -150,17 +151,7 @@ class WebsocketPolicy:
     def _request(self, obs: Observation, prefix: np.ndarray | None, delay: int, indicator: Indicator) -> dict:
         msg: dict[str, Any]
         if self.obs_format == "openpi":
-            msg = {"images": {}}
-            for key, value in obs.items():
-                if key == STATE_KEY:
-                    msg["state"] = np.asarray(value)
-                elif key.startswith(IMAGE_PREFIX):
-                    img = np.asarray(value)
-                    msg["images"][key.rsplit(".", 1)[1]] = np.ascontiguousarray(img.transpose(2, 0, 1))
-                elif key == TASK_KEY:
-                    msg["prompt"] = value
-            if indicator is not None:
-                msg["prompt"] = with_indicator(msg.get("prompt", ""), indicator)
+            msg = to_openpi(obs, indicator=indicator)
         else:
             msg = {k: (np.asarray(v) if isinstance(v, list) else v) for k, v in obs.items()}
             if self.server_metadata.get("accepts_prefix"):
@@ -169,7 +160,7 @@ class WebsocketPolicy:
                 msg["delay"] = int(delay)
                 msg["indicator"] = indicator
             elif indicator is not None:
-                msg["task"] = with_indicator(msg.get("task", ""), indicator)
+                msg[TASK_KEY] = with_indicator(msg.get(TASK_KEY, ""), indicator)
         return msg
 
     def predict_chunk(
