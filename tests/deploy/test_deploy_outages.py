@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 from chi0.deploy import AsyncRuntime, KinematicRobot, SafetyConfig, SafetyLayer, make_buffer
-from chi0.policy.scripted import ReplayPolicy
 from chi0.deploy.episode import EpisodeConfig, PolicyUnavailable, run_simulated
 from chi0.deploy.serve.client import WebsocketPolicy
 from chi0.deploy.serve.server import PolicyServer, ServerConfig
+from chi0.policy.scripted import ReplayPolicy
 
 
 class ResettingListener:

@@ -40,8 +40,8 @@ def test_deploy_shows_progress_writes_json_by_default_and_honours_steps(tiny_che
                                                                         monkeypatch):
     monkeypatch.delenv("CHI0_NO_PROGRESS", raising=False)
     monkeypatch.chdir(tmp_path)
-    from chi0.sim import SimRobot
     from chi0.deploy.ticks import env_step_limit
+    from chi0.sim import SimRobot
 
     robot = SimRobot("transfer_cube")
     limit = env_step_limit(robot)

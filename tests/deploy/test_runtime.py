@@ -20,8 +20,8 @@ from chi0.deploy import (
     smoothness,
 )
 from chi0.deploy.serve.client import WebsocketPolicy
-from chi0.policy.scripted import ReplayPolicy, TrajectoryPolicy
 from chi0.deploy.serve.server import PolicyServer, ServerConfig
+from chi0.policy.scripted import ReplayPolicy, TrajectoryPolicy
 
 
 def test_safety_rejects_nonfinite_chunks_and_limits_actions():

@@ -12,10 +12,10 @@ from hypothesis import strategies as st
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
-from chi0.policy.scripted import ReplayPolicy
 from chi0.deploy.serve.client import WebsocketPolicy
 from chi0.deploy.serve.codec import packb, unpackb
 from chi0.deploy.serve.server import PolicyServer, ServerConfig
+from chi0.policy.scripted import ReplayPolicy
 
 openpi_ws = pytest.importorskip("openpi_client.websocket_client_policy")
 # openpi-client 0.1.2 uses websockets' pre-17.1 connect() style; not our code

@@ -16,9 +16,9 @@ from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
 from chi0.deploy.serve import codec
-from chi0.policy.scripted import ReplayPolicy
 from chi0.deploy.serve.codec import DecodeError, packb, unpackb
 from chi0.deploy.serve.server import PolicyServer, ServerConfig
+from chi0.policy.scripted import ReplayPolicy
 
 
 def obs(**extra) -> dict:

@@ -11,8 +11,8 @@ pytestmark = pytest.mark.sim
 
 def test_oracle_chunks_solve_transfer_cube_through_smoothing_with_latency():
     from chi0.deploy import EpisodeConfig, make_buffer, robot_safety, run_simulated
-    from chi0.sim import SimRobot
     from chi0.eval.evidence import ExpertChunkPolicy
+    from chi0.sim import SimRobot
 
     robot = SimRobot("transfer_cube", seed=0)
     robot.reset(seed=0)

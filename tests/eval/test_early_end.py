@@ -17,12 +17,11 @@ import numpy as np
 import pytest
 
 from chi0.deploy.episode import EpisodeConfig, ProgressWatch, run_episode
-from chi0.sim import SimRobot
 from chi0.eval.records import TrialRecord, read_records
 from chi0.eval.report import report_from_files
 from chi0.eval.sim import NO_PROGRESS_S, SimTrialConfig, run_sim_trials, would_cut_successes
 from chi0.policy.protocol import PolicyMetadata
-from chi0.sim import make_env, make_expert
+from chi0.sim import SimRobot, make_env, make_expert
 from chi0.sim.operators import Operator
 
 pytestmark = pytest.mark.sim

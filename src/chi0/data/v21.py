@@ -29,8 +29,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from chi0.data.dataset import Dataset
-from chi0.data.format import DEFAULT_FEATURES, arrow_type, is_video, is_visual, to_arrow
+from chi0.data.format import arrow_type, is_video, is_visual, to_arrow
 from chi0.data.stats import Stats
 from chi0.data.video import PacketCopier, count_frames
 from chi0.data.writer import DatasetWriter
@@ -158,35 +157,14 @@ class DatasetWriterV21(DatasetWriter):
 
     # ------------------------------------------------------------------ append
     def _init_append(self, ds: Any) -> None:
-        assert isinstance(ds, Dataset)
-        old_user = {k: v for k, v in ds.features.items() if k not in DEFAULT_FEATURES}
-        mine = {k: v for k, v in self.features.items() if k not in DEFAULT_FEATURES}
-        for k in set(old_user) | set(mine):
-            a, b = old_user.get(k), mine.get(k)
-            if a is None or b is None or a["dtype"] != b["dtype"] or list(a["shape"]) != list(b["shape"]):
-                raise ValueError(f"{ds.root}: cannot append, feature {k!r} differs ({a} vs {b})")
-        self.features = {k: dict(v) for k, v in ds.features.items()}
         # rewritten here; a meta/stats.json of another writer would be stale (LeRobot 0.3.3 ignores it in v2.1)
-        rewritten = {Path(p) for p in (*V21_META_FILES, "meta/stats.json")}
-        for src in ds.root.rglob("*"):
-            rel = src.relative_to(ds.root)
-            if src.is_dir() or rel in rewritten:
-                continue
-            dst = self._tmp / rel
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            try:
-                os.link(src, dst)  # never modified: appending only adds files
-            except OSError:
-                shutil.copy2(src, dst)
+        self._adopt(ds, {Path(p) for p in (*V21_META_FILES, "meta/stats.json")})
         meta = ds.root / "meta"
         self._v21_episodes = [ln for ln in (meta / "episodes.jsonl").read_text(encoding="utf-8").splitlines()
                               if ln.strip()]
         stats = meta / "episodes_stats.jsonl"
         self._v21_stats = [ln for ln in stats.read_text(encoding="utf-8").splitlines() if ln.strip()] \
             if stats.is_file() else []
-        self._tasks = {t: i for i, t in enumerate(ds.tasks)}
-        self._num_old_episodes = ds.num_episodes
-        self._num_frames = ds.num_frames
 
     # ------------------------------------------------------------------ episodes
     def _append_video(self, key: str, path: Path, start: float, n: int, fps: float) -> None:
@@ -255,7 +233,10 @@ class DatasetWriterV21(DatasetWriter):
             "features": self.features,
         }
 
+    _LAYOUT = " (v2.1)"
+
     def _write_meta(self) -> None:
+        """meta/ of the v2.1 layout: info.json and the three jsonl files (tasks, episodes, episode stats)."""
         meta = self._tmp / "meta"
         meta.mkdir(parents=True, exist_ok=True)
         tasks = sorted(self._tasks, key=self._tasks.get)
@@ -264,27 +245,6 @@ class DatasetWriterV21(DatasetWriter):
         for name, rows in lines.items():
             (meta / name).write_text("".join(f"{r}\n" for r in rows), encoding="utf-8")
         (meta / "info.json").write_text(json.dumps(self._info(), indent=4, ensure_ascii=False), encoding="utf-8")
-
-    def finalize(self) -> Path:
-        """Write meta/ (info.json and the three jsonl files) and move the dataset into place."""
-        if self._closed:
-            return self.root
-        if self._n:
-            raise ValueError(f"{self.root}: {self._n} frames were added but not saved (call save_episode first)")
-        if self.num_episodes == 0:
-            self.abort()
-            raise ValueError(f"{self.root}: no episodes were saved; nothing written")
-        try:
-            shutil.rmtree(self._tmp / ".episode", ignore_errors=True)
-            self._write_meta()
-        except BaseException as exc:
-            self._closed = True
-            self._ctx.__exit__(type(exc), exc, exc.__traceback__)
-            raise
-        self._closed = True
-        self._ctx.__exit__(None, None, None)
-        log.info("wrote %s (v2.1): %d episodes, %d frames", self.root, self.num_episodes, self._num_frames)
-        return self.root
 
 
 __all__ = ["V21", "V21_DATA_PATH", "V21_STAT_NAMES", "V21_VIDEO_PATH", "DatasetWriterV21", "numeric_stats",

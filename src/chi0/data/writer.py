@@ -177,7 +177,9 @@ class DatasetWriter:
         return stats
 
     # ------------------------------------------------------------------ append
-    def _init_append(self, ds: Any) -> None:
+    def _adopt(self, ds: Any, rewritten: set[Path]) -> None:
+        """Start from dataset `ds` (either layout): its features must match ours; every file that stays
+        as it is is hard-linked (appending only adds files), those in `rewritten` are written fresh."""
         assert isinstance(ds, Dataset)
         old_user = {k: v for k, v in ds.features.items() if k not in DEFAULT_FEATURES}
         mine = {k: v for k, v in self.features.items() if k not in DEFAULT_FEATURES}
@@ -186,10 +188,6 @@ class DatasetWriter:
             if a is None or b is None or a["dtype"] != b["dtype"] or list(a["shape"]) != list(b["shape"]):
                 raise ValueError(f"{ds.root}: cannot append, feature {k!r} differs ({a} vs {b})")
         self.features = {k: dict(v) for k, v in ds.features.items()}  # keep the existing info (codec etc.)
-        for k in self.video_keys:
-            self.features[k].setdefault("info", {})
-        # hard-link every file that stays as it is; meta files that change are written fresh
-        rewritten = {Path("meta/info.json"), Path("meta/stats.json"), Path("meta/tasks.parquet")}
         for src in ds.root.rglob("*"):
             rel = src.relative_to(ds.root)
             if src.is_dir() or rel in rewritten:
@@ -203,6 +201,11 @@ class DatasetWriter:
         self._tasks = {t: i for i, t in enumerate(ds.tasks)}
         self._num_old_episodes = ds.num_episodes
         self._num_frames = ds.num_frames
+
+    def _init_append(self, ds: Any) -> None:
+        self._adopt(ds, {Path("meta/info.json"), Path("meta/stats.json"), Path("meta/tasks.parquet")})
+        for k in self.video_keys:
+            self.features[k].setdefault("info", {})
         self._episode_stats = [ds.episode_stats(e) for e in range(ds.num_episodes)]
         last = ds.episode_info(ds.num_episodes - 1) if ds.num_episodes else {}
         cs = self.chunks_size
@@ -532,8 +535,24 @@ class DatasetWriter:
             "features": self.features,
         }
 
+    def _write_meta(self) -> None:
+        """meta/ of the v3.0 layout: episodes, tasks, stats and info."""
+        meta = self._tmp / "meta"
+        meta.mkdir(parents=True, exist_ok=True)
+        if self._episode_rows:
+            path = self._tmp / EPISODES_PATH.format(chunk_index=self._meta_loc[0], file_index=self._meta_loc[1])
+            path.parent.mkdir(parents=True, exist_ok=True)
+            _write_episode_files(self._episodes_table(), path, meta / "episodes")
+        pq.write_table(self._tasks_table(), meta / "tasks.parquet", compression="snappy")
+        stats = aggregate_stats(self._episode_stats)
+        (meta / "stats.json").write_text(json.dumps(stats_to_json(stats), indent=4))
+        (meta / "info.json").write_text(json.dumps(self._info(), indent=4))
+
+    _LAYOUT = ""
+    """How `finalize` names the layout in its log line (the v2.1 writer: " (v2.1)")."""
+
     def finalize(self) -> Path:
-        """Close all files, write meta/ (info, stats, tasks, episodes) and move the dataset into place."""
+        """Close all files, write meta/ (`_write_meta`: the layout's own) and move the dataset into place."""
         if self._closed:
             return self.root
         if self._n:
@@ -549,23 +568,14 @@ class DatasetWriter:
                 w.close()
             self._videos.clear()
             shutil.rmtree(self._tmp / ".episode", ignore_errors=True)
-            meta = self._tmp / "meta"
-            meta.mkdir(parents=True, exist_ok=True)
-            if self._episode_rows:
-                path = self._tmp / EPISODES_PATH.format(chunk_index=self._meta_loc[0], file_index=self._meta_loc[1])
-                path.parent.mkdir(parents=True, exist_ok=True)
-                _write_episode_files(self._episodes_table(), path, meta / "episodes")
-            pq.write_table(self._tasks_table(), meta / "tasks.parquet", compression="snappy")
-            stats = aggregate_stats(self._episode_stats)
-            (meta / "stats.json").write_text(json.dumps(stats_to_json(stats), indent=4))
-            (meta / "info.json").write_text(json.dumps(self._info(), indent=4))
+            self._write_meta()
         except BaseException as exc:
             self._closed = True
             self._ctx.__exit__(type(exc), exc, exc.__traceback__)
             raise
         self._closed = True
         self._ctx.__exit__(None, None, None)
-        log.info("wrote %s: %d episodes, %d frames", self.root, self.num_episodes, self._num_frames)
+        log.info("wrote %s%s: %d episodes, %d frames", self.root, self._LAYOUT, self.num_episodes, self._num_frames)
         return self.root
 
     def abort(self) -> None:

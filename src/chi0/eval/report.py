@@ -20,7 +20,7 @@ from typing import Any
 from chi0.eval.metrics import HIGHER_IS_BETTER, METRIC_LABELS, METRICS, Estimate
 from chi0.eval.records import TrialRecord, read_many
 from chi0.eval.rubrics import RubricSet
-from chi0.eval.summary import summarise_trials
+from chi0.eval.summary import TrialSummary, summarise_trials
 from chi0.utils import atomic_write_bytes, atomic_write_text, summary_line, write_result
 from chi0.utils.markdown import markdown_table
 
@@ -35,35 +35,22 @@ SE_METHOD = {
 }
 
 
-@dataclass
-class GroupSummary:
-    """Metrics of one variant on one task."""
+@dataclass(frozen=True)
+class GroupSummary(TrialSummary):
+    """Metrics of one variant on one task: its trials' `TrialSummary` (the one summariser's fields,
+    inherited rather than listed again) and how they ended."""
 
-    task: str
-    variant: str
-    n: int
-    successes: int
-    operating_hours: float
-    success_rate: Estimate
-    throughput: Estimate
-    retry_cost: Estimate
-    average_score: Estimate | None
-    score_source: str  # "rubric:<name>", "recorded" or "none"
-    duration: Estimate | None = None
-    end_reasons: dict[str, int] = field(default_factory=dict)  # how its trials ended (records that say so)
+    task: str = field(kw_only=True)
+    variant: str = field(kw_only=True)
+    end_reasons: dict[str, int] = field(default_factory=dict, kw_only=True)  # records that say how they ended
 
     def metric(self, name: str) -> Estimate | None:
         return getattr(self, name)
 
     def to_dict(self) -> dict[str, Any]:
-        out: dict[str, Any] = {"task": self.task, "variant": self.variant, "n": self.n,
-                               "successes": self.successes, "operating_hours": self.operating_hours}
-        for name in METRICS:
-            est = self.metric(name)
-            out[name] = None if est is None else est.to_dict()
-        out["score_source"] = self.score_source
-        out["end_reasons"] = dict(self.end_reasons)
-        return out
+        return {"task": self.task, "variant": self.variant, "n": self.n, "successes": self.successes,
+                "operating_hours": self.operating_hours, **self.metrics(), "score_source": self.score_source,
+                "end_reasons": dict(self.end_reasons)}
 
 
 @dataclass
