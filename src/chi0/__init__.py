@@ -2,7 +2,8 @@
 
 Layers, each importing only layers below it (docs/DESIGN.md lists every edge):
 
-    keys, utils                  the vocabulary and the plumbing, below everything
+    keys, observation, utils     the vocabulary, the observation (both key conventions, its checks),
+                                 the plumbing: below everything
     data, policy                 LeRobot datasets; the flow-matching chunk policy
     sim, train                   the simulated benchmark (on data; knows no policy); the trainer
     arithmetic, advantage        pillars that train (on train, policy, data)
