@@ -1,4 +1,5 @@
-"""One deployment episode: its config, the per-tick step both clocks share, and the simulated loop.
+"""One deployment episode: its config, the per-tick step both clocks share, the simulated loop and
+the same loop N-wide (`run_lockstep`: many episodes, one batched policy call per tick).
 
 Every job that runs a policy on a robot — `chi0 deploy`, the buffer × delay comparison, the
 simulated evaluation trials, DAgger's policy runner — runs the same episode: a buffer built by
