@@ -1,4 +1,8 @@
-"""Drivers for real robots behind the `Robot` protocol (`chi0.deploy.robots.robot`).
+"""Hardware: the `Robot` protocol and the drivers behind it.
+
+`robot` — the `Robot` protocol the control loop drives, `KinematicRobot` (no physics: dry runs and
+benchmarks) and `make_robot(spec)` (`sim:` robots are `chi0.sim.SimRobot`, loaded on use); `cameras` —
+camera specs and readers (devices opened with PyAV, a synthetic `fake`).
 
 `piper` — AgileX Piper over CAN through `piper_sdk` (`pip install 'chi0[piper]'`), with its status and
 limit reading in `piper_status` and the process guards (SIGTERM, thread exceptions, signals held during
