@@ -175,7 +175,9 @@ class _Episode:
         self.stages: list[int] = []
         self.drops: list[tuple[int, str]] = []  # (frame, object) landings reported by the env
 
-    def __getattr__(self, name: str) -> Any:
+    def __getattr__(self, name: str) -> Any:  # only for names not found on the episode itself
+        if name == "robot":  # not set yet (a copy being built): no recursion
+            raise AttributeError(name)
         return getattr(self.robot, name)
 
     @property
@@ -218,7 +220,9 @@ class InterruptibleRobot:
         self.detector = detector
         self.interrupted: str | None = None
 
-    def __getattr__(self, name: str) -> Any:
+    def __getattr__(self, name: str) -> Any:  # only for names not found on the view itself
+        if name == "episode":  # not set yet (a copy being built): no recursion
+            raise AttributeError(name)
         return getattr(self.episode, name)
 
     def act(self, action: np.ndarray) -> None:
