@@ -32,9 +32,10 @@ from typing import Any
 
 import numpy as np
 
+from chi0.arithmetic.array_mix import is_mixed, mix_or_copy
 from chi0.arithmetic.evaluator import batch_indices, fixed_batches, fixed_noise_and_time
 from chi0.arithmetic.loss_hook import load_loss_function
-from chi0.arithmetic.orbax_io import OrbaxCheckpoint, is_mixed, mix_or_copy, restore_params
+from chi0.arithmetic.orbax_io import OrbaxCheckpoint, restore_params
 from chi0.arithmetic.stats_mix import mix_norm_stats, read_norm_stats
 from chi0.arithmetic.strategies import MergeProblem
 from chi0.data import ChunkDataset

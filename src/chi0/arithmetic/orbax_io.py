@@ -25,6 +25,7 @@ say what to install).
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import itertools
 import os
@@ -32,13 +33,14 @@ import shutil
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from chi0.arithmetic.array_mix import is_mixed, mix_or_copy
 from chi0.arithmetic.merge import MergeResult, normalize_weights
 from chi0.arithmetic.stats_mix import NORM_STATS_NAME, mix_assets
 from chi0.utils import atomic_dir, get_logger, progress, refuse_output_over_inputs, write_result
@@ -238,70 +240,14 @@ def check_same_trees(ckpts: Sequence[OrbaxCheckpoint]) -> None:
 
 
 # ---------------------------------------------------------------------------------------------------
-# Arithmetic: one function for the streamed chunks, the in-memory mixes of the α search and the naive
-# merge, so that all three agree bit for bit.
-
-
-def is_mixed(dtype: np.dtype) -> bool:
-    """Floating leaves are mixed; integer and bool leaves must be identical and are copied."""
-    return np.issubdtype(dtype, np.floating) or dtype.kind == "V" or "float" in dtype.name
-
-
-BLOCK_ELEMENTS = 1 << 20  # float64 work buffers per thread: 8 MB each, reused (fresh big arrays cost page faults)
-_LOCAL = threading.local()
-
-
-def _work_buffers() -> tuple[np.ndarray, np.ndarray]:
-    bufs = getattr(_LOCAL, "bufs", None)
-    if bufs is None:
-        bufs = _LOCAL.bufs = (np.empty(BLOCK_ELEMENTS, np.float64), np.empty(BLOCK_ELEMENTS, np.float64))
-    return bufs
-
-
-def mix_arrays(parts: Sequence[np.ndarray], alpha: Sequence[float], dtype: np.dtype) -> np.ndarray:
-    """Σ αᵢ partsᵢ in float64, cast back to `dtype` (round to nearest even; bf16 stays bf16).
-
-    Terms are added in order, each converted, scaled and added as separate IEEE operations, block by block in
-    reused buffers — the same value as `sum(a * p.astype(float64) for ...).astype(dtype)`, without a float64
-    copy of the whole array. Only non-zero weights take part, so a one-hot α reproduces that candidate exactly."""
-    used = [(np.asarray(p).reshape(-1), float(a)) for p, a in zip(parts, alpha) if a != 0.0]
-    shape = np.shape(parts[0])
-    size = used[0][0].size
-    out = np.empty(size, dtype=dtype)
-    acc_buf, tmp_buf = _work_buffers()
-    for start in range(0, size, BLOCK_ELEMENTS):
-        stop = min(size, start + BLOCK_ELEMENTS)
-        acc, tmp = acc_buf[: stop - start], tmp_buf[: stop - start]
-        np.copyto(acc, used[0][0][start:stop], casting="unsafe")
-        acc *= used[0][1]
-        for flat, a in used[1:]:
-            np.copyto(tmp, flat[start:stop], casting="unsafe")
-            tmp *= a
-            acc += tmp
-        np.copyto(out[start:stop], acc, casting="unsafe")
-    return out.reshape(shape)
-
-
-def mix_or_copy(parts: Sequence[np.ndarray], alpha: Sequence[float], dtype: np.dtype, where: Callable[[], str]
-                ) -> np.ndarray:
-    if is_mixed(dtype):
-        return mix_arrays(parts, alpha, dtype)
-    for p in parts[1:]:
-        if not np.array_equal(parts[0], p):
-            raise ValueError(f"{where()}: {dtype} array differs between candidates; integer/bool arrays must be "
-                             "identical across candidates")
-    return np.asarray(parts[0])
-
-
-# ---------------------------------------------------------------------------------------------------
 # The streaming writer: orbax writes the checkpoint, our handler fills each array chunk by chunk.
 
 
 class LazyMix:
-    """A leaf orbax is asked to save: the shape and dtype of an output array and how to compute any box of it."""
+    """A leaf orbax is asked to save: the shape and dtype of an output array; `_MixPipeline` computes it."""
 
-    def __init__(self, leaf: LeafInfo, compute: Callable[[tuple[slice, ...]], np.ndarray]) -> None:
-        self.leaf, self.compute = leaf, compute
+    def __init__(self, leaf: LeafInfo, whole: bool) -> None:
+        self.leaf, self.whole = leaf, whole  # whole: computed as one piece (each input chunk decoded once)
         self.shape, self.dtype = leaf.shape, leaf.dtype
         self.ndim, self.size = len(leaf.shape), int(np.prod(leaf.shape, dtype=np.int64))
 
@@ -319,8 +265,8 @@ def chunk_boxes(shape: Sequence[int], chunk: Sequence[int]) -> Iterator[tuple[sl
 
 
 class _Abort:
-    """Shared by the handler's pieces: stop at the next chunk once the merge fails or is interrupted, and let
-    the caller wait until no chunk is in flight before it deletes the temporary folder."""
+    """Shared by the handler's pieces: stop at the next piece once the merge fails or is interrupted, and let
+    the caller wait until no piece is in flight before it deletes the temporary folder."""
 
     def __init__(self) -> None:
         self.event = threading.Event()
@@ -344,8 +290,178 @@ class _Abort:
             self._cond.wait_for(lambda: self._inflight == 0, timeout=timeout)
 
 
-def _streaming_handler(workers: int, abort: _Abort, on_bytes: Callable[[int], None]) -> Any:
-    """A `NumpyHandler` whose writes compute each chunk on demand (`LazyMix`) instead of holding the array."""
+class _BoundedReads:
+    """Run tensorstore reads `limit` at a time, the next one started as one finishes (from tensorstore's
+    callback). Each job is (start, dst): `start()` gives a tensorstore future; `futures[i]` gives `dst` once
+    the read has filled it, or the future's own array where `dst` is None. (A class, not closures calling
+    themselves: such a cycle kept every read's array alive until the garbage collector ran.)"""
+
+    def __init__(self, jobs: Sequence[tuple[Callable[[], Any], np.ndarray | None]], limit: int) -> None:
+        self.futures: list[Future] = [Future() for _ in jobs]
+        self._queue = collections.deque(enumerate(jobs))
+        self._lock = threading.Lock()
+        for _ in range(max(1, limit)):
+            self._launch()
+
+    def _launch(self) -> None:
+        with self._lock:
+            if not self._queue:
+                return
+            i, (start, dst) = self._queue.popleft()
+        try:
+            start().add_done_callback(lambda f: self._done(i, dst, f))
+        except BaseException as exc:
+            self.futures[i].set_exception(exc)
+            self._launch()
+
+    def _done(self, i: int, dst: np.ndarray | None, f: Any) -> None:
+        try:
+            got = f.result()
+            self.futures[i].set_result(got if dst is None else dst)
+        except BaseException as exc:
+            self.futures[i].set_exception(exc)
+        self._launch()
+
+
+class _MixPipeline:
+    """Computes every piece of the merged tree in a thread of its own, overlapped: while piece k is mixed
+    (split across `workers` threads), tensorstore is already decoding the candidates' boxes of piece k+1
+    (`workers` candidates at a time, into two reused banks of buffers) and encoding and writing piece k-1
+    (several output chunks at once). The old design (each worker read, mixed and wrote one chunk at a time)
+    left a core idle whenever both workers were waiting on a write, and at the tail. Memory stays bounded:
+    the two banks (the piece being mixed, the one being read) and at most `ahead` mixed pieces that orbax's
+    writes have not finished with.
+
+    Orbax opens every output array concurrently; each of its writes `register`s the boxes of its array
+    (known only once orbax has chosen the output chunks) and waits for their pieces. The pipeline takes the
+    arrays in the order they were registered."""
+
+    POLL_S = 0.1  # how often a waiting pipeline looks at the abort flag
+
+    def __init__(self, leaves: Sequence[LeafInfo], stores: dict[str, list[Any]], alpha: Sequence[float],
+                 where: Callable[[LeafInfo], str], workers: int, abort: _Abort, ahead: int = 2) -> None:
+        self.leaves, self.stores, self.alpha, self.where = list(leaves), stores, list(alpha), where
+        self.workers, self.abort = workers, abort
+        self.pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="merge")
+        self.slots = threading.Semaphore(ahead)
+        # what each array's write registered, until the pipeline takes it; the pieces taken and not yet
+        # delivered. Nothing here holds a delivered piece: its memory goes as soon as its write is done.
+        self._registered: collections.deque[tuple[LeafInfo, list[tuple[tuple[slice, ...], Future]]]] = (
+            collections.deque())
+        self._arrived = threading.Semaphore(0)
+        self._current: collections.deque[tuple[tuple[slice, ...], Future]] = collections.deque()
+        self._taken: set[Future] = set()
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._run, name="merge-pipeline", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def register(self, leaf: LeafInfo, boxes: list[tuple[slice, ...]]) -> list[Future]:
+        """The futures of `leaf`'s pieces, one per box (called by orbax's write of that array)."""
+        pieces: list[Future] = [Future() for _ in boxes]
+        with self._lock:
+            self._registered.append((leaf, list(zip(boxes, pieces))))
+        self._arrived.release()
+        return pieces
+
+    def written(self) -> None:
+        """One mixed piece is written: its memory is free for the next."""
+        self.slots.release()
+
+    def close(self) -> None:
+        self.abort.event.set()
+        self._thread.join(timeout=60)
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+    def _wait(self, ready: Callable[[float], bool]) -> None:
+        while not ready(self.POLL_S):
+            if self.abort.event.is_set():
+                raise RuntimeError("merge interrupted")
+
+    def _units(self) -> Iterator[tuple[LeafInfo, tuple[slice, ...], Future]]:
+        for _ in self.leaves:  # in the order orbax's writes ask (one that never asks cannot block the others)
+            self._wait(lambda t: self._arrived.acquire(timeout=t))
+            with self._lock:
+                leaf, pairs = self._registered.popleft()
+                self._current = collections.deque(pairs)
+            while self._current:
+                with self._lock:
+                    box, piece = self._current.popleft()
+                    self._taken.add(piece)
+                yield leaf, box, piece
+
+    def _fail(self, exc: BaseException) -> None:
+        """Every write still waiting for a piece hears of `exc` (orbax raises the first)."""
+        with self._lock:
+            waiting = [*self._taken, *(p for _, p in self._current),
+                       *(p for _, pairs in self._registered for _, p in pairs)]
+        for p in waiting:
+            if not p.done():
+                p.set_exception(exc)
+
+    def _read(self, unit: tuple[LeafInfo, tuple[slice, ...], Future] | None, bank: list[np.ndarray]
+              ) -> list[Future]:
+        """Start decoding `unit`'s box of every candidate into the reused buffers of `bank`, `workers` at a
+        time (each read holds tensorstore's own compressed and decoded copies of its chunk while it runs: all
+        candidates at once raised the peak by ~200 MB for no speed on two cores). The futures give the arrays.
+
+        Reused buffers on purpose: on this kind of machine a fresh page costs ~4 µs to fault in, about as much
+        as decoding it, and reading into a new array every time was a third of what a read cost."""
+        import tensorstore as ts  # optional extra chi0[jax]
+
+        if unit is None:
+            return []
+        leaf, box, _ = unit
+        shape = tuple(b.stop - b.start for b in box) if box else leaf.shape
+        nbytes = int(np.prod(shape, dtype=np.int64)) * leaf.dtype.itemsize
+        jobs = []
+        for i, s in enumerate(self.stores[leaf.key]):
+            src = s[box] if box else s
+            if nbytes == 0:
+                jobs.append((src.read, None))
+                continue
+            if i == len(bank):
+                bank.append(np.empty(0, np.uint8))
+            if bank[i].size < nbytes:
+                bank[i] = np.empty(nbytes, np.uint8)
+            dst = bank[i][:nbytes].view(leaf.dtype).reshape(shape)
+            jobs.append((lambda src=src, dst=dst: ts.array(dst, copy=False, write=True).write(src), dst))
+        return _BoundedReads(jobs, self.workers).futures
+
+    def _run(self) -> None:
+        banks: tuple[list[np.ndarray], list[np.ndarray]] = ([], [])  # piece k is read into bank k % 2
+        try:
+            units = self._units()
+            unit = next(units, None)
+            reads = self._read(unit, banks[0])
+            k = 0
+            while unit is not None:
+                leaf, _, piece = unit
+                self.abort.enter()
+                try:
+                    parts = [r.result() for r in reads]
+                    unit = next(units, None)
+                    k += 1
+                    reads = self._read(unit, banks[k % 2])  # the next piece decodes while this one is mixed
+                    self._wait(lambda t: self.slots.acquire(timeout=t))
+                    out = mix_or_copy(parts, self.alpha, leaf.dtype, lambda leaf=leaf: self.where(leaf),
+                                      pool=self.pool, pieces=self.workers)
+                    if not is_mixed(leaf.dtype):
+                        out = np.array(out)  # a copy: the bank is overwritten by the piece after next
+                    del parts
+                    piece.set_result(np.ascontiguousarray(out))
+                    with self._lock:
+                        self._taken.discard(piece)
+                    del out, piece
+                finally:
+                    self.abort.leave()
+        except BaseException as exc:
+            self._fail(exc)
+
+
+def _streaming_handler(pipeline: _MixPipeline, abort: _Abort, on_bytes: Callable[[int], None]) -> Any:
+    """A `NumpyHandler` whose writes take each array's pieces from `pipeline` (`LazyMix`: no array is held)."""
     import tensorstore as ts  # optional extra chi0[jax]
     from orbax.checkpoint import type_handlers
 
@@ -355,41 +471,32 @@ def _streaming_handler(workers: int, abort: _Abort, on_bytes: Callable[[int], No
                 super().__init__(deepcopy_host_arrays=False)  # a LazyMix holds no data to copy
             except TypeError:  # orbax < 0.12 has no such option (and copies nothing)
                 super().__init__()
-            self.pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="merge")
-            self._sem: dict[int, tuple[asyncio.Semaphore, asyncio.Semaphore]] = {}
 
         def typestr(self) -> str:
             return "np.ndarray"  # what orbax records, so the standard handlers restore the leaf
-
-        def _semaphores(self) -> tuple[asyncio.Semaphore, asyncio.Semaphore]:
-            """(chunks in flight, chunks being read and mixed), both `workers`: they bound the memory. (Letting a
-            chunk's write overlap the next read, 2×workers in flight, measured no faster on 2 busy cores and
-            raised the benchmark's peak RSS from 0.28 to 0.34 of the naive merge's.)"""
-            loop = id(asyncio.get_running_loop())
-            if loop not in self._sem:
-                self._sem[loop] = (asyncio.Semaphore(workers), asyncio.Semaphore(workers))
-            return self._sem[loop]
 
         async def _open_and_write(self, value: Any, tspec: dict[str, Any], ts_context: Any) -> None:
             if not isinstance(value, LazyMix):
                 return await super()._open_and_write(value, tspec, ts_context)
             t = await ts.open(ts.Spec(tspec), create=True, open=True, context=ts_context)
+            full = tuple(slice(0, s) for s in value.shape)
             chunk = tuple(t.chunk_layout.write_chunk.shape or value.shape)
-            loop = asyncio.get_running_loop()
-            inflight, computing = self._semaphores()
+            boxes = [full] if value.whole else list(chunk_boxes(value.shape, chunk))
+            pieces: list[Future | None] = list(pipeline.register(value.leaf, boxes))
 
-            async def one(box: tuple[slice, ...]) -> None:
-                async with inflight:
-                    abort.enter()
-                    try:
-                        async with computing:
-                            piece = await loop.run_in_executor(self.pool, value.compute, box)
-                        await t[box].write(piece)
-                        on_bytes(piece.nbytes)
-                    finally:
-                        abort.leave()
+            async def one(i: int) -> None:
+                data = await asyncio.wrap_future(pieces[i])
+                pieces[i] = None  # the piece's memory goes with its write, not with the whole array's
+                abort.enter()
+                try:
+                    # the piece is never changed after: tensorstore may encode straight from it (no copy)
+                    await t[boxes[i]].write(data, can_reference_source_data_indefinitely=True)
+                    on_bytes(data.nbytes)
+                finally:
+                    abort.leave()
+                    pipeline.written()
 
-            await asyncio.gather(*(one(box) for box in chunk_boxes(value.shape, chunk)))
+            await asyncio.gather(*(one(i) for i in range(len(boxes))))
             return None
 
     return StreamingHandler()
@@ -409,26 +516,26 @@ def _input_chunks(ck: OrbaxCheckpoint) -> dict[str, tuple[int, ...]]:
     return out
 
 
-def _plan_chunks(ck: OrbaxCheckpoint, n: int, chunk_bytes: int, workers: int) -> tuple[dict[str, int], int]:
-    """(output chunk bytes per array, read cache bytes).
+def _plan_chunks(ck: OrbaxCheckpoint, n: int, chunk_bytes: int, workers: int) -> tuple[set[str], int]:
+    """(the arrays computed as one piece, read cache bytes).
 
     An array stored as one chunk of at most `WHOLE_ARRAY_BYTES` (what orbax writes from one device) is
-    written as one chunk too: each candidate's chunk is decoded once and the output keeps the input's layout.
-    Larger or sharded arrays get output chunks of `chunk_bytes`, read through a cache that holds the decoded
-    input chunks of every candidate for each worker (capped at `MAX_CACHE_BYTES`: beyond it an input chunk
-    is decoded again per output chunk, slower but within memory)."""
+    computed as one piece, so each candidate's chunk is decoded once; it is still written in output chunks of
+    `chunk_bytes`, which tensorstore encodes in parallel (one 64 MB zstd chunk is one thread's work) and which
+    cost less to encode and to decode than one large chunk. Larger or sharded arrays are computed output chunk
+    by output chunk, read through a cache that holds the decoded input chunks of every candidate for the
+    pieces being read and mixed (capped at `MAX_CACHE_BYTES`: beyond it an input chunk is decoded again per
+    output chunk, slower but within memory)."""
     chunks = _input_chunks(ck)
-    out, cached = {}, 0
+    whole, cached = set(), 0
     for leaf in ck.leaves:
-        whole = chunks[leaf.key] == leaf.shape
-        if whole and leaf.nbytes <= max(chunk_bytes, WHOLE_ARRAY_BYTES):
-            out[leaf.key] = max(leaf.nbytes, 1)
+        if chunks[leaf.key] == leaf.shape and leaf.nbytes <= max(chunk_bytes, WHOLE_ARRAY_BYTES):
+            whole.add(leaf.key)
         else:
-            out[leaf.key] = int(chunk_bytes)
             chunk = int(np.prod(chunks[leaf.key], dtype=np.int64)) * leaf.dtype.itemsize
             cached = max(cached, chunk)
     cache = min(MAX_CACHE_BYTES, max(16 << 20, cached * n * (workers + 1)))
-    return out, cache
+    return whole, cache
 
 
 def _read_context(cache_bytes: int) -> Any:
@@ -461,23 +568,14 @@ def write_orbax_merged(candidates: Sequence[str | os.PathLike[str] | OrbaxCheckp
 
     workers = max(1, workers if workers is not None else (os.cpu_count() or 1))
     ref = ckpts[0]
-    out_chunk_bytes, cache_bytes = _plan_chunks(ref, len(ckpts), chunk_bytes, workers)
+    whole, cache_bytes = _plan_chunks(ref, len(ckpts), chunk_bytes, workers)
     context = _read_context(cache_bytes)
     counts = {"mixed": 0, "copied": 0}
-
-    def lazy(leaf: LeafInfo) -> LazyMix:
-        stores = [ck.store(next(x for x in ck.leaves if x.key == leaf.key), context) for ck in ckpts]
+    stores = {}
+    for leaf in ref.leaves:
+        stores[leaf.key] = [ck.store(next(x for x in ck.leaves if x.key == leaf.key), context) for ck in ckpts]
         counts["mixed" if is_mixed(leaf.dtype) else "copied"] += 1
-
-        def compute(box: tuple[slice, ...]) -> np.ndarray:
-            # one candidate at a time: decoding all at once measured no faster here and raised peak RSS
-            parts = [s[box].read().result() if box else s.read().result() for s in stores]
-            return np.ascontiguousarray(mix_or_copy(parts, a, leaf.dtype, lambda: f"params {leaf.key!r} in "
-                                                    f"{ref.params_dir} and the other candidates"))
-
-        return LazyMix(leaf, compute)
-
-    by_key = {leaf.keypath: lazy(leaf) for leaf in ref.leaves}
+    by_key = {leaf.keypath: LazyMix(leaf, leaf.key in whole) for leaf in ref.leaves}
 
     def rebuild(tree: Any, prefix: tuple[str, ...] = ()) -> Any:
         if isinstance(tree, dict):
@@ -488,6 +586,8 @@ def write_orbax_merged(candidates: Sequence[str | os.PathLike[str] | OrbaxCheckp
 
     item = rebuild(ref.tree)
     abort = _Abort()
+    pipeline = _MixPipeline(ref.leaves, stores, a, lambda leaf: f"params {leaf.key!r} in {ref.params_dir} and the "
+                            "other candidates", workers, abort)
     total = sum(leaf.nbytes for leaf in ref.leaves)
     with progress(total=total, desc="merge", unit="B", unit_scale=True) as bar:
         lock = threading.Lock()
@@ -496,18 +596,19 @@ def write_orbax_merged(candidates: Sequence[str | os.PathLike[str] | OrbaxCheckp
             with lock:
                 bar.update(n)
 
-        handler = _streaming_handler(workers, abort, on_bytes)
+        handler = _streaming_handler(pipeline, abort, on_bytes)
         registry = ocp.type_handlers.create_type_handler_registry((LazyMix, handler))  # every leaf is a LazyMix
-        save_args = jax.tree.map(lambda x: ocp.SaveArgs(chunk_byte_size=out_chunk_bytes[x.leaf.key]), item,
+        save_args = jax.tree.map(lambda x: ocp.SaveArgs(chunk_byte_size=int(chunk_bytes)), item,
                                  is_leaf=lambda x: isinstance(x, LazyMix))
         checkpointer = ocp.Checkpointer(ocp.PyTreeCheckpointHandler(type_handler_registry=registry))
+        pipeline.start()
         try:
             checkpointer.save(target / PARAMS_DIR, args=ocp.args.PyTreeSave(item, save_args=save_args))
         except BaseException:
-            abort.stop_and_wait()  # no chunk may still be writing when the caller deletes the folder
+            abort.stop_and_wait()  # no piece may still be writing when the caller deletes the folder
             raise
         finally:
-            handler.pool.shutdown(wait=True, cancel_futures=True)
+            pipeline.close()
             with contextlib.suppress(Exception):
                 checkpointer.close()
     result = OrbaxMergeResult(out=target, format=FORMAT, method="linear", alpha=a, workers=workers,
