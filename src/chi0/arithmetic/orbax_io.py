@@ -403,11 +403,11 @@ class _MixPipeline:
     def _read(self, unit: tuple[LeafInfo, tuple[slice, ...], Future] | None, bank: list[np.ndarray]
               ) -> list[Future]:
         """Start decoding `unit`'s box of every candidate into the reused buffers of `bank`, `workers` at a
-        time (each read holds tensorstore's own compressed and decoded copies of its chunk while it runs: all
-        candidates at once raised the peak by ~200 MB for no speed on two cores). The futures give the arrays.
+        time (each read holds tensorstore's own compressed and decoded copies of its chunk while it runs, so
+        fewer at once bound that memory; two cores decode no faster with more). The futures give the arrays.
 
-        Reused buffers on purpose: on this kind of machine a fresh page costs ~4 µs to fault in, about as much
-        as decoding it, and reading into a new array every time was a third of what a read cost."""
+        Reused buffers on purpose: on this kind of machine a fresh 4 KB page costs ~4 µs to fault in, and
+        reading the 4 benchmark candidates into new arrays cost ~25 % more CPU than into reused ones."""
         import tensorstore as ts  # optional extra chi0[jax]
 
         if unit is None:
