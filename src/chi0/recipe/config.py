@@ -105,21 +105,38 @@ class RecipeConfig:
         """Every step at decisive size on the long-horizon, mixed-operator setting (`--profile paper`).
 
         handover_bin (three cubes, six stages, ≥ 20 s expert episodes) demonstrated by a mix of
-        better / okay / worse operators; three training seeds; 70 paired trials per model per seed
-        (210 paired trials per cell over the seeds, which the hierarchical bootstrap resamples as
-        seeds, then trials) under slips and the 8-step inference delay, each trial under the task's own
-        limit (1.5x the mean kept mixed-operator demonstration, docs/sim.md "Trial limits"; the 25 s
-        cap it had until 2026-12-22 was shorter than the average demonstration it imitated). Measured on 2 CPU cores (2026-12-21, docs/results.md): seed 0 alone about 70 min
-        beside a low-priority test suite; the three seeds in 2 h 23 min with seed 2 in a second
-        process beside seeds 0-1 (`--seeds 2`, then copied into `seed_2/`); `chi0.recipe.eta` gives
-        2 h 39 min for one process. `--trials 50 --buffer-trials 50` (150 paired trials per
-        cell) saves about 20 minutes.
+        better / okay / worse operators, under slips and the 8-step inference delay, each trial under the
+        task's own limit (1.5x the mean kept mixed-operator demonstration, docs/sim.md "Trial limits").
+
+        Sized from the learning curve (docs/train.md): a handover_bin policy leaves the floor only after
+        ~6,000 steps at batch 256 (26 % at 10 minutes, 38 % at 20 on one core, delay 0), where the run of
+        2026-12-21 gave each fine-tune 1,000 steps at batch 64 and every variant sat at 0 %. The budget
+        goes where the curve says it matters: 5,000-step fine-tunes of one base pretrained once for both
+        training seeds (`share_pretrain`; the claims are about fine-tunes), three candidates per merge
+        instead of four (20 fine-tunes per seed instead of 24), and two training seeds of 100 paired trials
+        each (200 per cell, as the three seeds of 70 gave 210).
         """
-        base = dict(budget_s=4 * 3600.0, task="handover_bin", seeds=(0, 1, 2), demo_episodes=80, pretrain_episodes=40,
-                    pretrain_steps=1500, train_steps=1000, heuristic_episodes=16, standard_episodes=8,
-                    estimator_steps=600, trials=70, buffer_trials=70, buffer_delays=(8,), latency=8,
-                    slip_prob=0.01, trial_shard=35,
+        base = dict(budget_s=4 * 3600.0, task="handover_bin", seeds=(0, 1), share_pretrain=True, demo_episodes=80,
+                    pretrain_episodes=60, pretrain_steps=6000, train_steps=5000, batch_size=256, n_subsets=3,
+                    heuristic_episodes=16, standard_episodes=8, estimator_steps=600, trials=100, buffer_trials=100,
+                    buffer_delays=(8,), latency=8, slip_prob=0.01, trial_shard=50,
                     merge_strategies=("average", "gradient_descent", "greedy"))
+        base.update(overrides)
+        return cls(**base)
+
+    @classmethod
+    def towel(cls, **overrides: Any) -> RecipeConfig:
+        """The paper profile's recipe on the garment task (`--profile towel`): towel_fold, one training seed.
+
+        Not yet run to the end (2026-12-22). The cloth costs several times a rigid task per control step,
+        so it has one training seed (claims on success then use the exact McNemar test over its 100
+        paired trials) and 4,000-step fine-tunes; the ETA rescales its cost model after the first step
+        and says before the first one if the 4 h do not fit.
+        """
+        base = dict(budget_s=4 * 3600.0, task="towel_fold", seeds=None, demo_episodes=60, pretrain_episodes=40,
+                    pretrain_steps=4000, train_steps=4000, batch_size=256, n_subsets=3, heuristic_episodes=12,
+                    standard_episodes=6, estimator_steps=600, trials=100, buffer_trials=50, buffer_delays=(8,),
+                    latency=8, slip_prob=0.01, trial_shard=25, merge_strategies=("average", "gradient_descent", "greedy"))
         base.update(overrides)
         return cls(**base)
 
@@ -178,6 +195,7 @@ PROFILES = {
     "default": lambda **overrides: RecipeConfig(**overrides),
     "quick": RecipeConfig.quick,
     "paper": RecipeConfig.paper,
+    "towel": RecipeConfig.towel,
 }
 """Named recipe sizes (`chi0 demo --profile NAME`)."""
 
