@@ -14,9 +14,11 @@ from typing import Any
 from chi0.policy.config import PolicyConfig
 from chi0.utils.config import from_dict
 
-# Passes over the data `chi0 train` makes when no step count is given: where the learning curves of the
-# simulated tasks flatten (docs/train.md); a fixed step count starves a large dataset and overtrains a small one.
-DEFAULT_EPOCHS = 20.0
+# Passes over the data `chi0 train` makes when no step count is given, read off the learning curves of
+# docs/train.md (batch 256): transfer_cube 48 / 64 / 74 / 82 % success at 21 / 37 / 78 / 143 epochs, handover_bin
+# 6 / 26 / 38 % at 17 / 39 / 70 — competence on both from ~60 (4 min on one core for 10k frames); a fixed step
+# count starves a large dataset and overtrains a small one.
+DEFAULT_EPOCHS = 60.0
 
 
 @dataclass(frozen=True)
