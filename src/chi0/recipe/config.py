@@ -47,14 +47,17 @@ class RecipeConfig:
     # training: every policy fine-tunes one base pretrained on a related task (None: `<task>_mirrored`)
     pretrain_task: str | None = None
     pretrain_episodes: int = 40
-    pretrain_steps: int = 1000  # 0: no pretraining (policies start from random init)
+    pretrain_steps: int = 1500  # 0: no pretraining (policies start from random init)
     share_pretrain: bool = False
     """Several training seeds fine-tune one base pretrained with the first seed (`<out>/pretrain_shared`),
     as χ0's fine-tunes all start from one π0.5: the claims are about fine-tunes, and the pretraining is then
     paid once. False: every training seed pretrains its own base."""
-    train_steps: int = 400
-    batch_size: int = 64
-    n_subsets: int = 4
+    train_steps: int = 1000
+    """Steps of every fine-tune. transfer_cube's learning curve (docs/train.md) gives 48 % at ~800 steps and 64 % at
+    ~1,450 (delay 0, no slips); 500 steps left the recipe's baseline at 20 % under its delay and slips."""
+    batch_size: int = 256  # the default policy's tuned batch (chi0.train.presets.PRESET_OPTIM)
+    n_subsets: int = 3
+    """Candidates per merge: three, not four, so that each fine-tune can have the steps it needs in 20 minutes."""
     merge_strategies: tuple[str, ...] = ("average", "gradient_descent", "greedy")
     """The paper's strategies (uniform, gradient-descent α, greedy); `chi0.arithmetic` also has
     `inverse_loss` and `greedy_soup` (the quick profile runs every one)."""
