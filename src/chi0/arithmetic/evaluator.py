@@ -69,6 +69,19 @@ def batch_indices(num_batches: int, batches: Sequence[int] | None) -> list[int]:
     return idx
 
 
+class FixedBatches:
+    """An evaluator's fixed validation batches, which a loss call picks by index (torch and JAX alike)."""
+
+    batches: list[Any]
+
+    @property
+    def num_batches(self) -> int:
+        return len(self.batches)
+
+    def _indices(self, batches: Sequence[int] | None) -> list[int]:
+        return batch_indices(self.num_batches, batches)
+
+
 def fixed_noise_and_time(model: nn.Module, batch: Mapping[str, Any], seed: int
                          ) -> tuple[torch.Tensor | None, torch.Tensor | None]:
     """One draw of flow noise (shaped like `batch["action"]`) and flow time `[B]` for a batch.
@@ -92,7 +105,7 @@ def fixed_noise_and_time(model: nn.Module, batch: Mapping[str, Any], seed: int
     return noise, time
 
 
-class TorchLossEvaluator:
+class TorchLossEvaluator(FixedBatches):
     """`LossEvaluator` for a torch model with `compute_loss(batch, *, noise=None, time=None)`.
 
     The model is put in eval mode (no dropout) and reused: each call copies the state into it.
@@ -114,13 +127,6 @@ class TorchLossEvaluator:
                                     None if time is None else time.to(self.device)))
         self._load_stats = load_stats
         self.calls = 0
-
-    @property
-    def num_batches(self) -> int:
-        return len(self.batches)
-
-    def _indices(self, batches: Sequence[int] | None) -> list[int]:
-        return batch_indices(self.num_batches, batches)
 
     def _load(self, state: State) -> None:
         weights, stats = split_stats(state)

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from chi0.arithmetic.array_mix import is_mixed, mix_or_copy
-from chi0.arithmetic.evaluator import batch_indices, fixed_batches, fixed_noise_and_time
+from chi0.arithmetic.evaluator import FixedBatches, fixed_batches, fixed_noise_and_time
 from chi0.arithmetic.loss_hook import load_loss_function
 from chi0.arithmetic.orbax_io import OrbaxCheckpoint, restore_params
 from chi0.arithmetic.stats_mix import mix_norm_stats, read_norm_stats
@@ -83,7 +83,7 @@ def _numpy_batch(batch: Mapping[str, Any]) -> dict[str, Any]:
     return {k: (v.detach().cpu().numpy() if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
 
 
-class JaxHookEvaluator:
+class JaxHookEvaluator(FixedBatches):
     """Scores openpi params trees with a user JAX loss on fixed batches, keys, noise and time."""
 
     def __init__(self, fn: JaxLossFunction, batches: Sequence[Mapping[str, Any]], ck: OrbaxCheckpoint, *,
@@ -102,13 +102,6 @@ class JaxHookEvaluator:
         self._path = hook_keypath(ck)
         self.cache: dict[str, Any] = {}
         self.calls = 0
-
-    @property
-    def num_batches(self) -> int:
-        return len(self.batches)
-
-    def _indices(self, batches: Sequence[int] | None) -> list[int]:
-        return batch_indices(self.num_batches, batches)
 
     def _context(self, idx: list[int], norm_stats: NormStats) -> JaxLossContext:
         import jax  # optional extra chi0[jax]

@@ -81,6 +81,43 @@ def _train(dataset: Path, out: Path, cfg: Any) -> Path:
     return Path(result.checkpoint)
 
 
+@dataclass(frozen=True)
+class TrainingPlan:
+    """What `run_model_arithmetic` trains: `jobs` of `(dataset, out, TrainConfig)`, one per subset and then the
+    full-data model, over the `split` (its subset folders and in-domain validation folder)."""
+
+    jobs: list[tuple[Path, Path, Any]]
+    subset_dirs: list[Path]
+    val_dir: Path | None
+    split: dict[str, Any]
+    train_config: Any
+
+
+def training_jobs(dataset_root: str | os.PathLike[str], out_dir: str | os.PathLike[str],
+                  config: WorkflowConfig | None = None) -> TrainingPlan:
+    """The trainings `run_model_arithmetic` needs; splits the dataset on first use. A caller may train
+    `plan.jobs` beside others first (one parallel batch), and `run_model_arithmetic` then reuses them."""
+    cfg = config or WorkflowConfig()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    split_dir = out / "split"
+    if (split_dir / "split.json").is_file() and not cfg.overwrite:
+        split = read_json(split_dir / "split.json")
+    else:
+        split = split_dataset(dataset_root, cfg.n_subsets, cfg.seed, split_dir, val_episodes=cfg.val_episodes,
+                              overwrite=cfg.overwrite)
+    subset_dirs = [split_dir / d for d in split["subset_dirs"]]
+    val_dir = split_dir / split["val_dir"] if split.get("val_dir") else None
+    train_cfg = _train_config(cfg.train_overrides, val_dir)
+    jobs = [(d, out / "candidates" / f"candidate_{i}", train_cfg) for i, d in enumerate(subset_dirs)]
+    if cfg.full_baseline:
+        union = out / "full_data"
+        if not (union / "meta" / "info.json").is_file():
+            merge_datasets(subset_dirs, union, overwrite=True)
+        jobs.append((union, out / "full_baseline", train_cfg))
+    return TrainingPlan(jobs, subset_dirs, val_dir, split, train_cfg)
+
+
 def run_model_arithmetic(dataset_root: str | os.PathLike[str], out_dir: str | os.PathLike[str],
                          config: WorkflowConfig | None = None, *,
                          ood_val: str | os.PathLike[str] | None = None,
@@ -97,24 +134,9 @@ def run_model_arithmetic(dataset_root: str | os.PathLike[str], out_dir: str | os
         raise ValueError("model arithmetic: sim_task needs an eval_fn (chi0.recipe.parts.sim_eval_fn builds one)")
     t0 = time.perf_counter()
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    split_dir = out / "split"
-    if (split_dir / "split.json").is_file() and not cfg.overwrite:
-        split = read_json(split_dir / "split.json")
-    else:
-        split = split_dataset(dataset_root, cfg.n_subsets, cfg.seed, split_dir, val_episodes=cfg.val_episodes,
-                              overwrite=cfg.overwrite)
-    subset_dirs = [split_dir / d for d in split["subset_dirs"]]
-    val_dir = split_dir / split["val_dir"] if split.get("val_dir") else None
-    train_cfg = _train_config(cfg.train_overrides, val_dir)
-
-    jobs = [(d, out / "candidates" / f"candidate_{i}", train_cfg) for i, d in enumerate(subset_dirs)]
-    if cfg.full_baseline:
-        union = out / "full_data"
-        if not (union / "meta" / "info.json").is_file():
-            merge_datasets(subset_dirs, union, overwrite=True)
-        jobs.append((union, out / "full_baseline", train_cfg))
-    trained = train_many(jobs) if train_many is not None else [_train(*job) for job in jobs]
+    plan = training_jobs(dataset_root, out, cfg)
+    split, subset_dirs, val_dir, train_cfg = plan.split, plan.subset_dirs, plan.val_dir, plan.train_config
+    trained = train_many(plan.jobs) if train_many is not None else [_train(*job) for job in plan.jobs]
     candidates = trained[:len(subset_dirs)]
     full = trained[len(subset_dirs)] if cfg.full_baseline else None
 

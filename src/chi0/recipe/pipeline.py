@@ -17,6 +17,7 @@ import numpy as np
 from chi0 import dagger
 from chi0.advantage import AdvantageTrainConfig, compare_estimators, label_dataset
 from chi0.arithmetic import WorkflowConfig, run_model_arithmetic
+from chi0.arithmetic.workflow import training_jobs
 from chi0.data import merge_datasets, open_dataset, select_episodes, with_columns
 from chi0.data.augment import MirrorConfig, TimeScaleConfig, mirror_dataset, time_scale_dataset
 from chi0.deploy.jobs import load_any_policy
@@ -107,12 +108,17 @@ def _merge_aligned(roots: list[Path], out: Path, folder: Path) -> Path:
     return out
 
 
-def _ma(cfg: RecipeConfig, dataset: Path, out: Path, ood_val: Path, *, strategies: tuple[str, ...],
-        full_baseline: bool, val_episodes: int, base: str | None) -> dict[str, Any]:
-    wcfg = WorkflowConfig(n_subsets=cfg.n_subsets, seed=42, val_episodes=val_episodes, strategies=list(strategies),
+def _ma_config(cfg: RecipeConfig, *, strategies: tuple[str, ...], full_baseline: bool, val_episodes: int,
+               base: str | None) -> WorkflowConfig:
+    return WorkflowConfig(n_subsets=cfg.n_subsets, seed=42, val_episodes=val_episodes, strategies=list(strategies),
                           train_overrides=_train_overrides(cfg, base),
                           full_baseline=full_baseline, batch_size=cfg.batch_size, num_batches=cfg.merge_val_batches,
                           gd_iterations=cfg.gd_iterations)
+
+
+def _ma(cfg: RecipeConfig, dataset: Path, out: Path, ood_val: Path, *, strategies: tuple[str, ...],
+        full_baseline: bool, val_episodes: int, base: str | None) -> dict[str, Any]:
+    wcfg = _ma_config(cfg, strategies=strategies, full_baseline=full_baseline, val_episodes=val_episodes, base=base)
     return run_model_arithmetic(dataset, out, wcfg, ood_val=ood_val,
                                 train_many=lambda jobs: _train_all(cfg, jobs))
 
@@ -263,12 +269,16 @@ def step_combinations(cfg: RecipeConfig):
         if not (tda_sa / "meta" / "info.json").is_file():
             label_dataset(tda["tda_data"], sa["stage_estimator"], tda_sa, interval=cfg.advantage_interval,
                           top=cfg.advantage_top, per_stage=True, overwrite=True)
-        sa_tda = train_checkpoint(tda_sa, folder / "policy_sa_tda", _train_config(cfg, _base(prev)))
+        combos = {"MA+SA": Path(sa["labelled"]["stage"]), "MA+TDA": Path(tda["tda_data"]), "chi0": tda_sa}
+        # every training of the step in one parallel batch (10 jobs: 5 rounds on 2 workers, not 1 + 3 x 2)
+        ma_kwargs = {"strategies": ("greedy",), "full_baseline": False, "val_episodes": 0, "base": _base(prev)}
+        jobs = [(tda_sa, folder / "policy_sa_tda", _train_config(cfg, _base(prev)))]
+        for name, data in combos.items():
+            jobs += training_jobs(data, folder / name.replace("+", "_"), _ma_config(cfg, **ma_kwargs)).jobs
+        sa_tda = _train_all(cfg, jobs)[0]
         merged: dict[str, str] = {}
-        for name, data in (("MA+SA", Path(sa["labelled"]["stage"])), ("MA+TDA", Path(tda["tda_data"])),
-                           ("chi0", tda_sa)):
-            report = _ma(cfg, data, folder / name.replace("+", "_"), ood_val, strategies=("greedy",),
-                         full_baseline=False, val_episodes=0, base=_base(prev))
+        for name, data in combos.items():  # their candidates are trained: the merges reuse them
+            report = _ma(cfg, data, folder / name.replace("+", "_"), ood_val, **ma_kwargs)
             merged[name] = report["validation"]["ood"]["models"]["greedy"]["checkpoint"]
         return {"policy_sa_tda": str(sa_tda), "merged": merged, "tda_stage_labelled": str(tda_sa)}
 
