@@ -77,6 +77,8 @@ def test_wall_estimates_count_rounds_of_jobs_not_a_flat_share_of_the_workers() -
     # 5 trainings on 2 processes: 3 rounds, not 2.5; the pretrain's one training gets no second process
     assert step_walls(two)["model_arithmetic"] == pytest.approx(3 * train + merges)
     assert step_walls(two)["pretrain"] > step_costs(two)["pretrain"] / 2
+    # the combinations step trains SA+TDA and three merges' candidates in one batch: 13 jobs, 7 rounds
+    assert step_walls(two)["combinations"] == pytest.approx(7 * train)
 
 
 def test_format_duration() -> None:
@@ -96,3 +98,17 @@ def test_shared_pretraining_is_paid_once_in_the_eta() -> None:
 def test_a_training_step_costs_more_at_a_bigger_batch_but_less_per_sample() -> None:
     assert train_step_s(256) > train_step_s(64)
     assert train_step_s(256) / 256 < train_step_s(64) / 64
+
+
+def test_fine_tunes_take_their_own_learning_rate_and_the_pretraining_keeps_the_trainers() -> None:
+    from chi0.recipe.pipeline import _train_overrides, build_steps
+    from chi0.train import TrainConfig
+
+    cfg = RecipeConfig(fine_tune_lr=1e-3)
+    assert _train_overrides(cfg, "base/ckpt")["lr"] == 1e-3
+    assert "lr" not in _train_overrides(cfg, None, steps=cfg.pretrain_steps)  # the pretraining: TrainConfig's rate
+    assert "lr" not in _train_overrides(RecipeConfig(), "base/ckpt")
+    assert TrainConfig(**_train_overrides(cfg, "base/ckpt")).lr == 1e-3
+    # a new rate re-runs the fine-tunes (and everything after them), never the pretraining or the data
+    old, new = ({s.name: s.fingerprint() for s in build_steps(c)} for c in (RecipeConfig(), cfg))
+    assert [name for name in old if old[name] != new[name]] == ["model_arithmetic"]

@@ -14,7 +14,7 @@ from chi0.recipe.media import CLIP_SIZE, EXAMPLE_KINDS, render_examples
 from chi0.recipe.publish import publish_results
 from chi0.utils import read_json, summary_line
 
-_SCALE_FLAGS = ("task", "obs", "seed", "operators", "demo_episodes", "heuristic_episodes", "standard_episodes", "train_steps",
+_SCALE_FLAGS = ("task", "obs", "seed", "operators", "demo_episodes", "heuristic_episodes", "standard_episodes", "train_steps", "fine_tune_lr",
                 "pretrain_steps", "batch_size", "estimator_steps", "trials", "latency", "buffer_trials", "slip_prob", "workers")
 
 

@@ -56,6 +56,9 @@ class RecipeConfig:
     """Steps of every fine-tune. transfer_cube's learning curve (docs/train.md) gives 48 % at ~800 steps and 64 % at
     ~1,450 (delay 0, no slips); 500 steps left the recipe's baseline at 20 % under its delay and slips."""
     batch_size: int = 256  # the default policy's tuned batch (chi0.train.presets.PRESET_OPTIM)
+    fine_tune_lr: float | None = None
+    """Peak learning rate of every fine-tune of the pretrained base. None: the trainer's own (4e-3, the rate
+    tuned for training from scratch). The pretraining always uses the trainer's rate."""
     n_subsets: int = 3
     """Candidates per merge: three, not four, so that each fine-tune can have the steps it needs in 20 minutes."""
     merge_strategies: tuple[str, ...] = ("average", "gradient_descent", "greedy")

@@ -53,7 +53,7 @@ def step_parts(cfg: RecipeConfig) -> dict[str, list[tuple[float, int]]]:
                              (2 * n_strategies * cfg.merge_val_batches * 0.5, 1)],
         "stage_advantage": [(3 * len(cfg.estimator_seeds) * cfg.estimator_steps * ESTIMATOR_STEP_S, 1), (3 * train, 3)],
         "tda_data": [(cfg.standard_episodes * trial * 1.5, 1), (2 * train, 2)],
-        "combinations": [(train, 1)] + [(cfg.n_subsets * train, cfg.n_subsets)] * 3,
+        "combinations": [((1 + 3 * cfg.n_subsets) * train, 1 + 3 * cfg.n_subsets)],  # one batch: SA+TDA + 3 merges' candidates
         "buffers": [(len(BUFFERS) * len(cfg.buffer_delays) * cfg.buffer_trials * trial, len(BUFFERS))],
         "evaluate": [(models * cfg.trials * trial, models * shards)],
     }

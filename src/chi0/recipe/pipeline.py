@@ -54,6 +54,8 @@ def _train_overrides(cfg: RecipeConfig, base: str | None, steps: int | None = No
     out = {"steps": steps, "batch_size": cfg.batch_size, "seed": cfg.seed,
            "warmup_steps": min(100, max(1, steps // 10)), "val_every": max(steps, 1), "val_batches": 2,
            "init_checkpoint": base}
+    if base is not None and cfg.fine_tune_lr is not None:
+        out["lr"] = cfg.fine_tune_lr
     if cfg.max_train_time_s is not None:  # only when set: a run without it keeps its steps' fingerprints
         out["max_time_s"] = cfg.max_train_time_s
     return out
@@ -361,7 +363,7 @@ STEP_FIELDS: dict[str, tuple[str, ...]] = {
     "pretrain": ("task", "obs", "seed", "pretrain_task", "pretrain_episodes", "pretrain_steps", "batch_size"),
     "demos": ("demo_episodes", "operators"),
     "heuristic_dagger": ("heuristic_episodes",),
-    "model_arithmetic": ("train_steps", "batch_size", "n_subsets", "merge_strategies", "merge_val_batches",
+    "model_arithmetic": ("train_steps", "batch_size", "fine_tune_lr", "n_subsets", "merge_strategies", "merge_val_batches",
                          "gd_iterations"),
     "stage_advantage": ("estimator_steps", "estimator_seeds", "advantage_interval", "advantage_top"),
     "tda_data": ("standard_episodes", "mirror_ratio", "time_scale_ratio", "latency", "request_every"),
