@@ -117,14 +117,15 @@ class RecipeConfig:
         Sized from the learning curve (docs/train.md): a handover_bin policy leaves the floor only after
         ~6,000 steps at batch 256 (26 % at 10 minutes, 38 % at 20 on one core, delay 0), where the run of
         2026-12-21 gave each fine-tune 1,000 steps at batch 64 and every variant sat at 0 %. The budget
-        goes where the curve says it matters: 5,000-step fine-tunes of one base pretrained once for both
-        training seeds (`share_pretrain`; the claims are about fine-tunes), three candidates per merge
-        instead of four (20 fine-tunes per seed instead of 24), and two training seeds of 100 paired trials
-        each (200 per cell, as the three seeds of 70 gave 210).
+        goes where the curve says it matters: 5,000-step fine-tunes of a base pretrained 6,000 steps, three
+        candidates per merge instead of four (20 fine-tunes instead of 24), and one training seed of 150
+        paired trials per cell (claims on success then use the exact McNemar test). One seed, not two of 100
+        trials sharing one pretraining (`--seeds 0,1 --trials 100`, ~4 h; `share_pretrain` is on): the run
+        must finish in one sitting of about 2 hours, because a run folder does not outlive the machine.
         """
-        base = dict(budget_s=4 * 3600.0, task="handover_bin", seeds=(0, 1), share_pretrain=True, demo_episodes=80,
+        base = dict(budget_s=4 * 3600.0, task="handover_bin", seeds=None, share_pretrain=True, demo_episodes=80,
                     pretrain_episodes=60, pretrain_steps=6000, train_steps=5000, batch_size=256, n_subsets=3,
-                    heuristic_episodes=16, standard_episodes=8, estimator_steps=600, trials=100, buffer_trials=100,
+                    heuristic_episodes=16, standard_episodes=8, estimator_steps=600, trials=150, buffer_trials=100,
                     buffer_delays=(8,), latency=8, slip_prob=0.01, trial_shard=50,
                     merge_strategies=("average", "gradient_descent", "greedy"))
         base.update(overrides)
