@@ -25,21 +25,6 @@ LEGACY_ARCHITECTURE: dict[str, Any] = {"expert": "transformer", "action_patch": 
 
 
 @dataclass(frozen=True)
-class FeatureSpec:
-    """Shape of one input or output feature the model was built for."""
-
-    name: str
-    shape: tuple[int, ...]
-
-    def to_json(self) -> dict[str, Any]:
-        return {"name": self.name, "shape": list(self.shape)}
-
-    @classmethod
-    def from_json(cls, d: dict[str, Any]) -> FeatureSpec:
-        return from_dict(cls, d)
-
-
-@dataclass(frozen=True)
 class PolicyConfig:
     """Sizes and switches of `FlowMatchingPolicy`; the defaults train on a laptop CPU in minutes.
 
