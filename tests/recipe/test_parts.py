@@ -68,6 +68,26 @@ def test_lockstep_buffer_cells_equal_one_at_a_time() -> None:
     assert len({c["mean_abs_jerk"] for c in together["cells"]}) == 2  # the buffers really differ
 
 
+@pytest.mark.sim
+def test_buffer_trials_run_to_the_tasks_own_limit() -> None:
+    """The buffers table once cut every trial at 400 ticks (8 s: transfer_cube's limit), so on handover_bin
+    (45 s) no buffer could succeed. Unset, the limit is the task's, as in `chi0 eval sim`."""
+    pytest.importorskip("chi0.sim")
+    import torch
+
+    from chi0.eval.evidence import compare_buffers
+    from chi0.policy import FlowMatchingPolicy, PolicyConfig, unit_stats
+    from chi0.policy.adapter import FlowPolicyAdapter
+    from chi0.sim.tasks import get_task
+
+    torch.manual_seed(0)
+    untrained = FlowPolicyAdapter(FlowMatchingPolicy(PolicyConfig(chunk_length=12, num_steps=2), stats=unit_stats(14)),
+                                  seed=0)  # never succeeds: every trial runs to the limit
+    table = compare_buffers(untrained, task="insertion", buffers=["sync"], delays=[0], episodes=1)
+    assert table["max_steps"] == get_task("insertion").max_steps == 500
+    assert table["cells"][0]["steps"] == 500
+
+
 def test_lockstep_cells_refuse_a_policy_that_cannot_batch() -> None:
     from chi0.deploy.episode import EpisodeConfig
     from chi0.recipe.parts import LockstepCells

@@ -62,7 +62,7 @@ def _run(args: argparse.Namespace) -> int:
         result = compare_buffers(
             policy, task=task, buffers=[b for b in args.buffers.split(",") if b],
             delays=[int(d) for d in args.delays.split(",") if d], episodes=args.episodes, seed=args.seed,
-            max_steps=args.steps or 400, out=args.out)
+            max_steps=args.steps, out=args.out)
         print(format_table(result))
         return 0
 

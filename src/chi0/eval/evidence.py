@@ -57,7 +57,7 @@ def compare_buffers(
     delays: Sequence[int] = DEFAULT_DELAYS,
     episodes: int = 5,
     seed: int = 0,
-    max_steps: int = 400,
+    max_steps: int | None = None,
     max_delta: float | None = 0.2,
     robot_factory: Callable[[int], Any] | None = None,
     env_kwargs: dict[str, Any] | None = None,
@@ -75,6 +75,10 @@ def compare_buffers(
     `chi0.deploy.episode.run_lockstep`, which must give the same results as one at a time); default: one at a time.
     """
     fixed = hasattr(policy, "predict_chunk")
+    if max_steps is None:  # the sim task's own trial limit (docs/sim.md "Trial limits"), as `chi0 eval sim` uses
+        from chi0.sim.tasks import get_task  # optional [sim] extra (as below)
+
+        max_steps = 400 if robot_factory is not None else int(get_task(task).max_steps)
 
     def get_robot(s: int) -> Any:
         if robot_factory is not None:

@@ -302,7 +302,7 @@ def step_buffers(cfg: RecipeConfig):
     def run(folder: Path, prev: dict[str, Any]) -> dict[str, Any]:
         ckpt = prev["tda_data"]["policy_tda"]
         kwargs = {"task": cfg.task, "delays": list(cfg.buffer_delays), "episodes": cfg.buffer_trials,
-                  "seed": cfg.seed + 30_000, "max_steps": cfg.max_steps or 400, "policy_seed": cfg.seed,
+                  "seed": cfg.seed + 30_000, "max_steps": cfg.max_steps, "policy_seed": cfg.seed,
                   "env_kwargs": {"perturbations": _perturbations(cfg)}}
         per_buffer = run_parallel(_buffer_cells, [(ckpt, b, dict(kwargs)) for b in BUFFERS], **fan_out(cfg))
         cells = [c for rows in per_buffer for c in rows]
