@@ -1,7 +1,7 @@
 """The `Policy` protocol: the one surface every other layer uses to get actions.
 
-Built-in checkpoints and policies behind an openpi-protocol server implement it (a LeRobot policy
-reaches chi0 through such a server), so deployment, evaluation and DAgger never care where a chunk comes from.
+Built-in checkpoints and policies behind an openpi-protocol server implement it (anything else, a LeRobot
+policy included, comes in behind such a server), so deployment, evaluation and DAgger never care where a chunk comes from.
 
 Observation convention (LeRobot names): `observation.state` float32 `[S]`,
 `observation.images.<camera>` uint8 HWC, optional `observation.environment_state`,
