@@ -163,3 +163,16 @@ def test_score_decides_where_no_trial_fully_succeeds(tmp_path: Path) -> None:
     assert f"by task score: **{claims[7]['score_verdict']}**" in claim7
     varied = pooled_models([_full(_outputs(tmp_path / "varied2", 0, RATES))])
     assert success_bound(varied) is None
+
+
+def test_an_inconclusive_verdict_quotes_the_range_of_detectable_differences() -> None:
+    """The smallest detectable difference alone would oversell a claim whose weakest comparison needs more."""
+    from chi0.recipe.publish import _verdict_lines
+
+    claim = {"claim": 1, "text": "merges win", "verdict": "inconclusive",
+             "comparisons": [{"metric": "success_rate", "mdd": 1.9}, {"metric": "success_rate", "mdd": 9.2},
+                             {"metric": "score", "mdd": 40.0}]}
+    (line,) = _verdict_lines([claim])
+    assert "about 2–9 points or more" in line
+    (same,) = _verdict_lines([{**claim, "comparisons": claim["comparisons"][:1]}])
+    assert "about 2 points or more" in same

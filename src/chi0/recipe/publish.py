@@ -38,7 +38,9 @@ def _verdict_lines(claims: list[dict[str, Any]], bound: str | None = None) -> li
         if bound is not None:
             tail = f" — every grid variant is at the success {bound}, so success cannot separate them"
         elif c["verdict"] == "inconclusive" and detectable:
-            tail = f" — this run could detect success-rate differences of about {min(detectable):.0f} points or more"
+            low, high = min(detectable), max(detectable)  # the smallest alone would oversell the weakest comparison
+            size = f"{low:.0f}" if round(low) == round(high) else f"{low:.0f}–{high:.0f}"
+            tail = f" — this run could detect success-rate differences of about {size} points or more, by comparison"
         if c.get("score_verdict"):
             tail += f"; by task score: **{c['score_verdict']}**"
         lines.append(f"- **Claim {c['claim']}** ({c['text']}): **{c['verdict']}**{tail}.")
