@@ -122,11 +122,17 @@ class RecipeConfig:
         paired trials per cell (claims on success then use the exact McNemar test). One seed, not two of 100
         trials sharing one pretraining (`--seeds 0,1 --trials 100`, ~4 h; `share_pretrain` is on): the run
         must finish in one sitting of about 2 hours, because a run folder does not outlive the machine.
+
+        Slips at 0.001 per held control step (about one every 20 s of carrying), not 0.01: handover_bin
+        carries three cubes for most of a trial, and the 2026-12-22 run's full-data policy (sync, delay 8,
+        50 trials) succeeded 56 % of the time without slips, 42 % at 0.001, 26 % at 0.002, 14 % at 0.004
+        and 0 % at 0.01, where nearly every trial ended on a dropped cube it never picked up again. At 0.01
+        the whole grid sat at 0-8 % and no claim could move (docs/results.md, "before").
         """
         base = dict(budget_s=4 * 3600.0, task="handover_bin", seeds=None, share_pretrain=True, demo_episodes=80,
                     pretrain_episodes=60, pretrain_steps=6000, train_steps=5000, batch_size=256, n_subsets=3,
                     heuristic_episodes=16, standard_episodes=8, estimator_steps=600, trials=150, buffer_trials=100,
-                    buffer_delays=(8,), latency=8, slip_prob=0.01, trial_shard=50,
+                    buffer_delays=(8,), latency=8, slip_prob=0.001, trial_shard=50,
                     merge_strategies=("average", "gradient_descent", "greedy"))
         base.update(overrides)
         return cls(**base)
