@@ -37,6 +37,12 @@ def test_towel_profile_is_the_recipe_on_the_garment() -> None:
     assert cfg.latency in cfg.buffer_delays and cfg.trials >= 50
 
 
+def test_a_towel_recipe_with_rigid_perturbations_is_refused_before_it_runs() -> None:
+    assert profile_config("towel").slip_prob == 0.0  # slips act on rigid objects only (docs/sim.md)
+    with pytest.raises(ValueError, match="towel_fold.*slip_prob"):
+        profile_config("towel", slip_prob=0.01)
+
+
 def test_profile_overrides_apply_and_are_validated() -> None:
     assert profile_config("paper", trials=7).trials == 7
     with pytest.raises(ValueError, match="trials=0"):

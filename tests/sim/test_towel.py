@@ -144,11 +144,10 @@ def test_failure_states_reset_reproducibly() -> None:
         np.testing.assert_array_equal(a["observation.environment_state"], b["observation.environment_state"])
 
 
-def test_rigid_perturbations_are_refused() -> None:
-    env = make_env(TASK, perturbations={"slip_prob": 0.1})
-    env.reset(seed=0)
-    with pytest.raises(ValueError, match="action_noise"):
-        env.step(env.current_action())
+def test_rigid_perturbations_are_refused_when_the_env_is_built() -> None:
+    with pytest.raises(ValueError, match="slip_prob.*supports action_noise"):
+        make_env(TASK, perturbations={"slip_prob": 0.1})
+    make_env(TASK, perturbations={"action_noise": 0.01})  # the one that acts on the cloth
 
 
 def test_pixels_show_the_towel_from_top_and_wrist_cameras() -> None:

@@ -7,6 +7,8 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from chi0.sim.operators import parse_mixture
+from chi0.sim.perturb import as_perturbations
+from chi0.sim.tasks import get_family
 from chi0.utils.config import coerce
 
 # The ablation grid: which pillars each variant uses.
@@ -76,7 +78,9 @@ class RecipeConfig:
     request_every: int = 10  # a chunk request every 10 ticks: 5 Hz inference at 50 Hz control
     buffer_delays: tuple[int, ...] = (8,)  # the recipe's injected delay (claim 6)
     buffer_trials: int = 50
-    slip_prob: float = 0.01
+    slip_prob: float = 0.001
+    """Per held control step. 0.01 halved transfer_cube's full-data policy (54 % -> 24 %, sync, delay 8, 50
+    trials) and held handover_bin's at 0 %: slips then decide every comparison, not the pillars."""
     action_noise: float = 0.0
     max_steps: int | None = None  # None: the task's episode limit
     threads: int = 1  # torch threads: small models train fastest on one thread per process
@@ -132,7 +136,7 @@ class RecipeConfig:
         base = dict(budget_s=4 * 3600.0, task="handover_bin", seeds=None, share_pretrain=True, demo_episodes=80,
                     pretrain_episodes=60, pretrain_steps=6000, train_steps=5000, batch_size=256, n_subsets=3,
                     heuristic_episodes=16, standard_episodes=8, estimator_steps=600, trials=150, buffer_trials=100,
-                    buffer_delays=(8,), latency=8, slip_prob=0.001, trial_shard=50,
+                    buffer_delays=(8,), latency=8, trial_shard=50,
                     merge_strategies=("average", "gradient_descent", "greedy"))
         base.update(overrides)
         return cls(**base)
@@ -149,7 +153,7 @@ class RecipeConfig:
         base = dict(budget_s=4 * 3600.0, task="towel_fold", seeds=None, demo_episodes=60, pretrain_episodes=40,
                     pretrain_steps=4000, train_steps=4000, batch_size=256, n_subsets=3, heuristic_episodes=12,
                     standard_episodes=6, estimator_steps=600, trials=100, buffer_trials=50, buffer_delays=(8,),
-                    latency=8, slip_prob=0.01, trial_shard=25, merge_strategies=("average", "gradient_descent", "greedy"))
+                    latency=8, slip_prob=0.0, trial_shard=25, merge_strategies=("average", "gradient_descent", "greedy"))
         base.update(overrides)
         return cls(**base)
 
@@ -187,6 +191,8 @@ class RecipeConfig:
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise ValueError(f"{name}={value}: expected in [0, 1]")
+        get_family(self.task).check_perturbations(as_perturbations(
+            {"slip_prob": self.slip_prob, "action_noise": self.action_noise}))
 
     @property
     def training_seeds(self) -> tuple[int, ...]:

@@ -83,6 +83,7 @@ class AlohaSimEnv(gym.Env):
         self.exposes_environment_state = obs == "state" or self.privileged
         self.init = check_init(init)
         self.perturbations = as_perturbations(perturbations)
+        family.check_perturbations(self.perturbations)
         self.out_of_range = out_of_range
         self.image_size = (int(image_size[0]), int(image_size[1]))
         self.cameras = tuple(cameras)

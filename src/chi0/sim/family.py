@@ -90,6 +90,7 @@ class TaskFamily:
     rubric: Rubric  # milestone conditions, stage detector, goal and prerequisites
     hopeless: Hopeless | None = None  # why a trial can no longer succeed (None: never says so)
     no_progress_s: float | None = None  # seconds without progress that end a trial early; None: evaluation's default
+    perturbations: tuple[str, ...] = ("slip_prob", "action_noise", "push_prob")  # the `Perturbations` that act here
 
     def __post_init__(self) -> None:
         for spec in self.specs:
@@ -102,6 +103,15 @@ class TaskFamily:
             if sum(spec.milestones.values()) != 100 or self.rubric.goal not in spec.milestones:
                 raise ValueError(f"task family {self.name!r}: {spec.name}'s milestones must sum to 100 and "
                                  f"hold the goal {self.rubric.goal!r}; got {spec.milestones}")
+
+    def check_perturbations(self, perturbations: Any) -> None:
+        """Refuse perturbations this family's scene cannot apply, before any episode runs (a recipe
+        would otherwise meet the error hours in, at its first perturbed trial)."""
+        unsupported = [n for n in ("slip_prob", "action_noise", "push_prob")
+                       if getattr(perturbations, n) > 0 and n not in self.perturbations]
+        if unsupported:
+            raise ValueError(f"task family {self.name!r}: {', '.join(unsupported)} do(es) not act on its scene; "
+                             f"it supports {', '.join(self.perturbations) or 'no perturbations'}")
 
     @property
     def tasks(self) -> tuple[str, ...]:

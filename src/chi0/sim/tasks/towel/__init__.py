@@ -46,4 +46,5 @@ FAMILY = TaskFamily(
     hopeless=towel_on_floor,
     # a slow operator's first grasp of two corners took up to 28 s of retries (no milestone, no stage until
     # both corners are pinned) before a fold that succeeded; 1.6x that (docs/eval.md "Early ends")
-    no_progress_s=45.0)
+    no_progress_s=45.0,
+    perturbations=("action_noise",))  # slips and pushes act on rigid objects' friction and velocity

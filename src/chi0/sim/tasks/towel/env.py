@@ -228,12 +228,6 @@ class TowelFoldEnv(AlohaSimEnv):
                 name = next((c for c, i in self.towel.corner_ids.items() if i == v), f"vertex_{v}")
                 self.reader.slipped.append(name)
 
-    def step(self, action: Any) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
-        if self.perturbations.active and (self.perturbations.slip_prob > 0 or self.perturbations.push_prob > 0):
-            raise ValueError(f"{self.task}: slip and push perturbations act on rigid objects; the towel task "
-                             "supports action_noise only")
-        return super().step(action)
-
     def _info(self) -> dict[str, Any]:
         info = super()._info()
         g = self.facts.geometry if self.facts is not None else self.towel.geometry(self.data)
