@@ -8,14 +8,14 @@ between OOD validation loss and success rate (and score), with a bootstrap inter
     .venv/bin/python scripts/investigations/ma_loss_vs_success.py --work runs/ma_rank --data runs/tda_ablation [--trials 40]
 
 `--data` is a folder holding `demos/`, `heuristic/` and `base/` (e.g. tda_data_ablation.py's, whose
-`fine_tune_overrides` gives the candidates the recipe's training settings here too). Resumable; writes
+whose
+candidates get the recipe's own training settings, `chi0.recipe.pipeline.train_overrides`). Resumable; writes
 `<work>/ma_rank.json` and `<work>/ma_rank.md`. Public chi0 APIs only (docs/eval.md "Findings").
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -28,10 +28,8 @@ from chi0.eval.records import read_records
 from chi0.eval.sim import SimTrialConfig, run_sim_trials
 from chi0.recipe.config import RecipeConfig
 from chi0.recipe.parts import train_checkpoint
+from chi0.recipe.pipeline import train_overrides
 from chi0.utils import atomic_write_text, write_json
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling investigation's training settings
-from tda_data_ablation import fine_tune_overrides
 
 
 def main() -> None:
@@ -54,7 +52,7 @@ def main() -> None:
         select_episodes(heur, list(range(n // 2)), ood, overwrite=True)
     wcfg = WorkflowConfig(n_subsets=cfg.n_subsets, seed=42, val_episodes=max(2, cfg.demo_episodes // 10),
                           strategies=["average", "inverse_loss", "gradient_descent", "greedy", "greedy_soup"],
-                          train_overrides=fine_tune_overrides(cfg, str(data / "base")), full_baseline=True,
+                          train_overrides=train_overrides(cfg, str(data / "base")), full_baseline=True,
                           batch_size=cfg.batch_size, num_batches=cfg.merge_val_batches, gd_iterations=cfg.gd_iterations)
     report = run_model_arithmetic(data / "demos", work / "ma", wcfg, ood_val=ood,
                                   train_many=lambda jobs: [train_checkpoint(*j) for j in jobs])

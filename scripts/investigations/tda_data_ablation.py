@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
@@ -31,7 +30,9 @@ from chi0.eval.records import read_records
 from chi0.eval.sim import SimTrialConfig, run_sim_trials
 from chi0.recipe.config import RecipeConfig, profile_config
 from chi0.recipe.parts import make_deploy_runner, train_checkpoint
+from chi0.recipe.pipeline import train_overrides
 from chi0.sim.collect import CollectConfig, collect
+from chi0.sim.tasks import mirrored_task
 from chi0.train import TrainConfig
 from chi0.utils import atomic_write_text, write_json
 
@@ -45,18 +46,10 @@ ARMS = {
 }
 
 
-def fine_tune_overrides(cfg: RecipeConfig, base: str | None, steps: int | None = None) -> dict[str, Any]:
-    """The `TrainConfig` fields the recipe sets for every policy it fine-tunes from `base`
-    (chi0.recipe.pipeline sets the same), so each arm trains as the recipe's TDA policy does; the rest
-    keeps the trainer's defaults. Keep in step with the recipe when it changes them."""
-    steps = steps or cfg.train_steps
-    return {"steps": steps, "batch_size": cfg.batch_size, "seed": cfg.seed,
-            "warmup_steps": min(100, max(1, steps // 10)), "val_every": max(steps, 1), "val_batches": 2,
-            "init_checkpoint": base}
-
-
 def fine_tune_config(cfg: RecipeConfig, base: str | None, steps: int | None = None) -> TrainConfig:
-    return TrainConfig(**fine_tune_overrides(cfg, base, steps))
+    """The recipe's own training settings (chi0.recipe.pipeline.train_overrides), so each arm trains as
+    the recipe's TDA policy does."""
+    return TrainConfig(**train_overrides(cfg, base, steps))
 
 
 def with_intervention(root: Path, out: Path, value: int) -> Path:
@@ -77,7 +70,7 @@ def main() -> None:
     ap.add_argument("--work", default="runs/tda_ablation")
     ap.add_argument("--trials", type=int, default=40)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--train-steps", type=int, default=None, help="default: the profile's (600)")
+    ap.add_argument("--train-steps", type=int, default=None, help="default: the profile's")
     ap.add_argument("--profile", default=None, help="a recipe profile's sizes (e.g. quick); default: the recipe's")
     ap.add_argument("--arms", default=",".join(ARMS))
     args = ap.parse_args()
@@ -86,7 +79,7 @@ def main() -> None:
 
     sizes = {"seed": args.seed, "workers": 1} | ({} if args.train_steps is None else {"train_steps": args.train_steps})
     cfg = profile_config(args.profile, **sizes) if args.profile else RecipeConfig(**sizes)
-    tag = "" if cfg.train_steps == 600 else f"_steps{cfg.train_steps}"  # policies/trials of other budgets
+    tag = "" if cfg.train_steps == RecipeConfig().train_steps else f"_steps{cfg.train_steps}"  # other budgets
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
 
@@ -95,13 +88,13 @@ def main() -> None:
 
     pre = work / "pretrain_demos"
     if not have(pre):
-        collect(pre, CollectConfig(task="transfer_cube_mirrored", episodes=cfg.pretrain_episodes, obs="state",
+        collect(pre, CollectConfig(task=cfg.pretrain_task or mirrored_task(cfg.task), episodes=cfg.pretrain_episodes, obs="state",
                                    seed=cfg.seed + 50_000, workers=1, overwrite=True))
     base = str(train_checkpoint(pre, work / "base", fine_tune_config(cfg, None, steps=cfg.pretrain_steps)))
     demos = work / "demos"
     if not have(demos):
         collect(demos, CollectConfig(task=cfg.task, episodes=cfg.demo_episodes, obs="state", seed=cfg.seed,
-                                     workers=1, overwrite=True))
+                                     operators=cfg.operators, workers=1, overwrite=True))  # as the recipe's
     demos_i = with_intervention(demos, work / "demos_intervention", 1)
     heur = work / "heuristic"
     if not have(heur):

@@ -108,14 +108,14 @@ def test_a_training_step_costs_more_at_a_bigger_batch_but_less_per_sample() -> N
 
 
 def test_fine_tunes_take_their_own_learning_rate_and_the_pretraining_keeps_the_trainers() -> None:
-    from chi0.recipe.pipeline import _train_overrides, build_steps
+    from chi0.recipe.pipeline import build_steps, train_overrides
     from chi0.train import TrainConfig
 
     cfg = RecipeConfig(fine_tune_lr=1e-3)
-    assert _train_overrides(cfg, "base/ckpt")["lr"] == 1e-3
-    assert "lr" not in _train_overrides(cfg, None, steps=cfg.pretrain_steps)  # the pretraining: TrainConfig's rate
-    assert "lr" not in _train_overrides(RecipeConfig(), "base/ckpt")
-    assert TrainConfig(**_train_overrides(cfg, "base/ckpt")).lr == 1e-3
+    assert train_overrides(cfg, "base/ckpt")["lr"] == 1e-3
+    assert "lr" not in train_overrides(cfg, None, steps=cfg.pretrain_steps)  # the pretraining: TrainConfig's rate
+    assert "lr" not in train_overrides(RecipeConfig(), "base/ckpt")
+    assert TrainConfig(**train_overrides(cfg, "base/ckpt")).lr == 1e-3
     # a new rate re-runs the fine-tunes (and everything after them), never the pretraining or the data
     old, new = ({s.name: s.fingerprint() for s in build_steps(c)} for c in (RecipeConfig(), cfg))
     assert [name for name in old if old[name] != new[name]] == ["model_arithmetic"]

@@ -44,7 +44,7 @@ def _perturbations(cfg: RecipeConfig) -> dict[str, float]:
     return {"slip_prob": cfg.slip_prob, "action_noise": cfg.action_noise}
 
 
-def _train_overrides(cfg: RecipeConfig, base: str | None, steps: int | None = None) -> dict[str, Any]:
+def train_overrides(cfg: RecipeConfig, base: str | None, steps: int | None = None) -> dict[str, Any]:
     """The `TrainConfig` fields the recipe sets; everything else keeps the trainer's defaults.
 
     Every policy is a fine-tune of one pretrained `base` (as χ0 fine-tunes π0.5), which keeps
@@ -67,7 +67,7 @@ def _collect_backend(cfg: RecipeConfig) -> dict[str, Any]:
 
 
 def _train_config(cfg: RecipeConfig, base: str | None) -> Any:
-    return TrainConfig(**_train_overrides(cfg, base))
+    return TrainConfig(**train_overrides(cfg, base))
 
 
 def _base(prev: dict[str, Any]) -> str | None:
@@ -113,7 +113,7 @@ def _merge_aligned(roots: list[Path], out: Path, folder: Path) -> Path:
 def _ma_config(cfg: RecipeConfig, *, strategies: tuple[str, ...], full_baseline: bool, val_episodes: int,
                base: str | None) -> WorkflowConfig:
     return WorkflowConfig(n_subsets=cfg.n_subsets, seed=42, val_episodes=val_episodes, strategies=list(strategies),
-                          train_overrides=_train_overrides(cfg, base),
+                          train_overrides=train_overrides(cfg, base),
                           full_baseline=full_baseline, batch_size=cfg.batch_size, num_batches=cfg.merge_val_batches,
                           gd_iterations=cfg.gd_iterations)
 
@@ -146,7 +146,7 @@ def step_pretrain(cfg: RecipeConfig):
                                         seed=cfg.seed + 50_000, workers=cfg.workers, overwrite=True,
                                         **_collect_backend(cfg)))
         base = train_checkpoint(data, folder / "base",
-                                TrainConfig(**_train_overrides(cfg, None, steps=cfg.pretrain_steps)))
+                                TrainConfig(**train_overrides(cfg, None, steps=cfg.pretrain_steps)))
         return {"base": str(base), "task": related, "dataset": str(data)}
 
     return run
