@@ -8,6 +8,7 @@ import torch
 from chi0.policy import FlowMatchingPolicy, PolicyConfig, load_checkpoint, save_checkpoint, unit_stats
 from chi0.policy.config import LEGACY_ARCHITECTURE
 from chi0.policy.folder import CONFIG_FILE
+from chi0.policy.model import ROW_BLOCK
 from chi0.train.presets import PRESETS, policy_preset
 from chi0.utils import read_json, write_json
 
@@ -37,11 +38,12 @@ def test_a_sampled_row_is_the_same_at_any_batch_size(preset):
                                              num_steps=2))
     torch.manual_seed(0)
     model = FlowMatchingPolicy(cfg, unit_stats(A)).eval()
-    state, noise = torch.randn(5, A), torch.randn(5, H, A)
+    n = ROW_BLOCK + 6  # the products cross blocks of ROW_BLOCK rows (the MLP's rows are items, the transformer's tokens)
+    state, noise = torch.randn(n, A), torch.randn(n, H, A)
     whole = model.sample({"observation.state": state, "task": "t"}, noise=noise)
-    for size in (1, 3):
+    for size in (1, 7):
         parts = [model.sample({"observation.state": state[i:i + size], "task": "t"}, noise=noise[i:i + size])
-                 for i in range(0, 5, size)]
+                 for i in range(0, n, size)]
         assert torch.equal(torch.cat(parts), whole)
 
 

@@ -42,26 +42,36 @@ def _mlp(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:
     return nn.Sequential(nn.Linear(d_in, d_hidden), nn.SiLU(), nn.Linear(d_hidden, d_out))
 
 
+ROW_BLOCK = 64
+"""Rows per GEMM while sampling: every product runs on exactly this many rows (`rowwise`)."""
+
+
 def rowwise(module: nn.Module, x: torch.Tensor) -> torch.Tensor:
     """`module(x)` for a Linear or a Sequential of Linears and activations on `[B, D]`, with each
     row's result independent of B.
 
     A 2-D `Linear` is one GEMM whose kernel (and so its summation order) BLAS picks by the number
     of rows, so a row of a batch of 40 differs from the same row alone at rounding level — and a
-    closed-loop trial amplifies that into a different trajectory. As a batch of B one-row
-    products (`bmm`), every row is computed by the same kernel whatever B is. Used by `sample`,
-    so batched trials equal one-at-a-time trials exactly; training keeps the plain GEMM.
+    closed-loop trial amplifies that into a different trajectory. Here every GEMM has exactly
+    `ROW_BLOCK` rows (the batch cut into blocks, the last one padded with zeros), so the same
+    kernel computes every row whatever B is, and a row's sum does not depend on its place in the
+    block or on the other rows (`tests/policy/test_experts.py` checks batches that cross a block).
+    Used by `sample`, so batched trials equal one-at-a-time trials exactly; training keeps the
+    plain GEMM. (One `bmm` of B one-row products gave the same guarantee at twice the cost: it was
+    half of a sampling call.)
     """
     if isinstance(module, nn.Sequential):
         for layer in module:
             x = rowwise(layer, x)
         return x
     if isinstance(module, nn.Linear) and x.dim() == 2:
-        w = module.weight.t()
-        out = torch.bmm(x[:, None, :], w.expand(x.shape[0], *w.shape))[:, 0]
-        return out if module.bias is None else out + module.bias
-    if isinstance(module, nn.Linear) and x.dim() == 3:  # [B, T, D]: every (item, token) row alone too; a bmm of
-        # B products of T rows still picks its kernel by B
+        n = x.shape[0]
+        pad = -n % ROW_BLOCK
+        if pad:
+            x = F.pad(x, (0, 0, 0, pad))
+        blocks = [F.linear(x[i:i + ROW_BLOCK], module.weight, module.bias) for i in range(0, n + pad, ROW_BLOCK)]
+        return (blocks[0] if len(blocks) == 1 else torch.cat(blocks))[:n]
+    if isinstance(module, nn.Linear) and x.dim() == 3:  # [B, T, D]: every (item, token) row alone too
         return rowwise(module, x.reshape(-1, x.shape[-1])).reshape(*x.shape[:-1], module.out_features)
     return module(x)
 
