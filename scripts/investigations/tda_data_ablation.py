@@ -17,12 +17,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from chi0.dagger import DaggerCollectConfig
 from chi0.dagger import collect as dagger_collect
-from chi0.data import merge_datasets, open_dataset, select_episodes, with_columns
+from chi0.data import open_dataset, select_episodes, with_constant_columns
 from chi0.data.augment import MirrorConfig, TimeScaleConfig, mirror_dataset, time_scale_dataset
 from chi0.deploy.jobs import load_any_policy
 from chi0.eval.compare import compare_records
@@ -30,7 +29,7 @@ from chi0.eval.records import read_records
 from chi0.eval.sim import SimTrialConfig, run_sim_trials
 from chi0.recipe.config import RecipeConfig, profile_config
 from chi0.recipe.parts import make_deploy_runner, train_checkpoint
-from chi0.recipe.pipeline import train_overrides
+from chi0.recipe.pipeline import merge_aligned, train_overrides
 from chi0.sim.collect import CollectConfig, collect
 from chi0.sim.tasks import mirrored_task
 from chi0.train import TrainConfig
@@ -50,19 +49,6 @@ def fine_tune_config(cfg: RecipeConfig, base: str | None, steps: int | None = No
     """The recipe's own training settings (chi0.recipe.pipeline.train_overrides), so each arm trains as
     the recipe's TDA policy does."""
     return TrainConfig(**train_overrides(cfg, base, steps))
-
-
-def with_intervention(root: Path, out: Path, value: int) -> Path:
-    """`root` plus a constant per-frame `intervention` column (1: a human acted), so expert demos merge
-    with DAgger data, which carry one."""
-    if (out / "meta" / "info.json").is_file():
-        return out
-    ds = open_dataset(root)
-    if "intervention" in ds.features:
-        return root
-    column = ({"dtype": "int64", "shape": [1], "names": None},
-              [np.full(n, value, dtype=np.int64) for n in ds.episode_lengths])
-    return Path(with_columns(root, out, {"intervention": column}, overwrite=True))
 
 
 def main() -> None:
@@ -95,7 +81,7 @@ def main() -> None:
     if not have(demos):
         collect(demos, CollectConfig(task=cfg.task, episodes=cfg.demo_episodes, obs="state", seed=cfg.seed,
                                      operators=cfg.operators, workers=1, overwrite=True))  # as the recipe's
-    demos_i = with_intervention(demos, work / "demos_intervention", 1)
+    demos_i = with_constant_columns(demos, work / "demos_intervention", {"intervention": 1})
     heur = work / "heuristic"
     if not have(heur):
         dagger_collect(heur, DaggerCollectConfig(task=cfg.task, mode="heuristic", episodes=cfg.heuristic_episodes,
@@ -122,11 +108,7 @@ def main() -> None:
             return out
         sources = [demos_i] + [{"heuristic": heur_train, "standard": standard}[p] for p in parts
                                if p in ("heuristic", "standard")]
-        cur = sources[0]
-        if len(sources) > 1:
-            cur = work / (name + "_merged")
-            if not have(cur):
-                merge_datasets(sources, cur, overwrite=True)
+        cur = sources[0] if len(sources) == 1 else merge_aligned(sources, work / (name + "_merged"), work)
         if "mirror" in parts:
             nxt = work / (name + "_mirror")
             if not have(nxt):

@@ -112,8 +112,7 @@ def test_stage_advantage_estimator_drives_the_interruption(tmp_path):
 
 
 def test_dagger_data_merges_with_sim_demonstrations(tmp_path):
-    from chi0.dagger.evidence import _with_intervention
-    from chi0.data import merge_datasets
+    from chi0.data import merge_datasets, with_constant_columns
     from chi0.sim.collect import CollectConfig as DemoConfig
     from chi0.sim.collect import collect as collect_demos
 
@@ -121,7 +120,7 @@ def test_dagger_data_merges_with_sim_demonstrations(tmp_path):
     collect_demos(demos, DemoConfig(task="transfer_cube", episodes=1, obs="state"))
     collect(tmp_path / "h", DaggerCollectConfig(episodes=1, obs="state", failure_states=("handover_dropped",),
                                           keep_failed=True))
-    merged = merge_datasets([_with_intervention(demos, tmp_path / "demos_i"), tmp_path / "h"], tmp_path / "m")
+    merged = merge_datasets([with_constant_columns(demos, tmp_path / "demos_i", {"intervention": 1}), tmp_path / "h"], tmp_path / "m")
     ds = open_dataset(merged)
     assert ds.num_episodes == 2 and ds.tasks == open_dataset(demos).tasks  # same prompt, one task
     h = ds.episode(1)

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from chi0.data import create_dataset, open_dataset
-from chi0.recipe.pipeline import NO_OPERATOR, _merge_aligned
+from chi0.recipe.pipeline import NO_OPERATOR, merge_aligned
 
 
 def _dataset(root: Path, extra: dict[str, int], lengths: tuple[int, ...]) -> Path:
@@ -30,7 +30,7 @@ def _column(root: Path, key: str) -> np.ndarray:
 def test_demos_from_operators_merge_with_dagger_data(tmp_path: Path) -> None:
     demos = _dataset(tmp_path / "demos", {"operator_index": 2, "intervention": 1}, (3, 4))
     dagger = _dataset(tmp_path / "dagger", {"intervention": 0}, (5,))
-    out = _merge_aligned([demos, dagger], tmp_path / "merged", tmp_path)
+    out = merge_aligned([demos, dagger], tmp_path / "merged", tmp_path)
     ds = open_dataset(out)
     assert ds.num_episodes == 3 and ds.num_frames == 12
     assert _column(out, "operator_index").tolist() == [2] * 7 + [NO_OPERATOR] * 5

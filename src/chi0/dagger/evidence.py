@@ -91,17 +91,6 @@ def collect_config_for(demos: Any, cfg: EvidenceConfig, mode: str, episodes: int
                          label_stages="stage_index" in demos.features, **kwargs)
 
 
-def _with_intervention(demos_root: Path, out: Path) -> Path:
-    """Demonstrations labelled `intervention = 1` (the expert acted), so they merge with DAgger data."""
-    data = _data()
-    ds = data.open_dataset(demos_root)
-    if "intervention" in ds.features:
-        return demos_root
-    cols = {"intervention": ({"dtype": "int64", "shape": [1], "names": None},
-                             [np.ones(n, dtype=np.int64) for n in ds.episode_lengths])}
-    return data.with_columns(demos_root, out, cols, overwrite=True)
-
-
 def _prefix_matching(ds: Any, target: int) -> list[int]:
     """The prefix of episodes whose total length is closest to `target` frames."""
     cum = np.cumsum(ds.episode_lengths)
@@ -163,7 +152,7 @@ def run_dagger_evidence(demos_root: str | os.PathLike[str], work_dir: str | os.P
 
     need_dagger = {"heuristic", "standard"} & set(cfg.arms)
     if need_dagger:
-        demos_i = _with_intervention(demos_root, work / "demos_intervention")
+        demos_i = _data().with_constant_columns(demos_root, work / "demos_intervention", {"intervention": 1})
         h_root = work / "dagger_heuristic"
         if not (h_root / "meta" / "info.json").is_file():
             collect(h_root, collect_config_for(demos, cfg, "heuristic", cfg.heuristic_episodes, cfg.seed))

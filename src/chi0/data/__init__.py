@@ -9,7 +9,14 @@
 from chi0.data.chunk import BatchedChunks, ChunkDataset, collate_batch
 from chi0.data.dataset import Dataset, EpisodeIndexError, open_dataset
 from chi0.data.stats import aggregate_stats, compute_stats
-from chi0.data.tools import copy_episodes, merge_datasets, select_episodes, split_dataset, with_columns
+from chi0.data.tools import (
+    copy_episodes,
+    merge_datasets,
+    select_episodes,
+    split_dataset,
+    with_columns,
+    with_constant_columns,
+)
 from chi0.data.writer import DatasetWriter, append_dataset, create_dataset
 
 __all__ = [
@@ -29,4 +36,5 @@ __all__ = [
     "select_episodes",
     "split_dataset",
     "with_columns",
+    "with_constant_columns",
 ]

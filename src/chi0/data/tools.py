@@ -206,4 +206,21 @@ def with_columns(src_root: Dataset | PathLike, out_root: PathLike | None,
                          columns=cols, task_fn=task_fn, desc="with_columns", format=format)
 
 
-__all__ = ["check_destination", "copy_episodes", "merge_datasets", "select_episodes", "split_dataset", "with_columns"]
+def with_constant_columns(root: PathLike, out: PathLike, values: dict[str, int]) -> Path:
+    """`root` plus a constant per-frame int64 column for each of `values` it lacks, written to `out`; `root`
+    itself when it lacks none, `out` as it is when a dataset is already there (resumable callers). Per-frame
+    tags (`intervention`, `operator_index`) must be present on both sides of a `merge_datasets`."""
+    out = Path(out)
+    if (out / "meta" / "info.json").is_file():
+        return out
+    ds = _as_dataset(root)
+    missing = {k: v for k, v in values.items() if k not in ds.features}
+    if not missing:
+        return ds.root
+    cols = {k: ({"dtype": "int64", "shape": [1], "names": None},
+                [np.full(n, v, dtype=np.int64) for n in ds.episode_lengths]) for k, v in missing.items()}
+    return Path(with_columns(ds, out, cols, overwrite=True))
+
+
+__all__ = ["check_destination", "copy_episodes", "merge_datasets", "select_episodes", "split_dataset", "with_columns",
+           "with_constant_columns"]

@@ -12,13 +12,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from chi0 import dagger
 from chi0.advantage import AdvantageTrainConfig, compare_estimators, label_dataset
 from chi0.arithmetic import WorkflowConfig, run_model_arithmetic
 from chi0.arithmetic.workflow import training_jobs
-from chi0.data import merge_datasets, open_dataset, select_episodes, with_columns
+from chi0.data import merge_datasets, open_dataset, select_episodes, with_constant_columns
 from chi0.data.augment import MirrorConfig, TimeScaleConfig, mirror_dataset, time_scale_dataset
 from chi0.deploy.jobs import load_any_policy
 from chi0.eval.evidence import compare_buffers
@@ -78,33 +76,15 @@ NO_OPERATOR = -1
 """`operator_index` of frames no simulated operator made (DAgger recoveries, policy rollouts)."""
 
 
-def _with_constants(root: Path, out: Path, values: dict[str, int]) -> Path:
-    """The same dataset with constant per-frame int64 columns it lacks (`out`), so that it merges
-    with datasets that have them; `root` itself when it lacks none."""
-    if (out / "meta" / "info.json").is_file():
-        return out
-    ds = open_dataset(root)
-    missing = {k: v for k, v in values.items() if k not in ds.features}
-    if not missing:
-        return root
-    cols = {k: ({"dtype": "int64", "shape": [1], "names": None},
-                [np.full(n, v, dtype=np.int64) for n in ds.episode_lengths]) for k, v in missing.items()}
-    return Path(with_columns(root, out, cols, overwrite=True))
-
-
-def _with_intervention(root: Path, out: Path, value: int) -> Path:
-    """The same dataset with a constant per-frame `intervention` column, so it merges with DAgger data."""
-    return _with_constants(root, out, {"intervention": value})
-
-
-def _merge_aligned(roots: list[Path], out: Path, folder: Path) -> Path:
-    """`merge_datasets` of `roots` after giving each the per-frame tag columns another one has:
-    demos from operators carry `operator_index`, DAgger data carry `intervention`."""
+def merge_aligned(roots: list[Path], out: Path, folder: Path) -> Path:
+    """`merge_datasets` of `roots` after giving each the per-frame tag columns another one has (scratch
+    copies in `folder`): demos from operators carry `operator_index`, DAgger data carry `intervention`
+    (1 on demos: the expert acted)."""
     if (out / "meta" / "info.json").is_file():
         return out
     fills = {"intervention": 1, "operator_index": NO_OPERATOR}
     present = {k for r in roots for k in open_dataset(r).features if k in fills}
-    aligned = [_with_constants(r, folder / f"{out.name}_in{i}", {k: fills[k] for k in present})
+    aligned = [with_constant_columns(r, folder / f"{out.name}_in{i}", {k: fills[k] for k in present})
                for i, r in enumerate(roots)]
     merge_datasets(aligned, out, overwrite=True)
     return out
@@ -239,9 +219,9 @@ def step_tda_data(cfg: RecipeConfig):
                                             seed=cfg.seed + 20_000, obs=cfg.obs, keep_failed=True),
                     policy=load_any_policy(baseline, seed=cfg.seed),
                     runner=make_deploy_runner(TDA_BUFFER, cfg.latency, request_every=cfg.request_every))
-        demos_i = _with_intervention(Path(ma["full_data"]), folder / "demos_intervention", 1)
-        plus_heuristic = _merge_aligned([demos_i, Path(hd["heuristic_train"])], folder / "demos_heuristic", folder)
-        dagger_all = _merge_aligned([plus_heuristic, standard], folder / "demos_dagger", folder)
+        demos_i = with_constant_columns(Path(ma["full_data"]), folder / "demos_intervention", {"intervention": 1})
+        plus_heuristic = merge_aligned([demos_i, Path(hd["heuristic_train"])], folder / "demos_heuristic", folder)
+        dagger_all = merge_aligned([plus_heuristic, standard], folder / "demos_dagger", folder)
         mirrored = folder / "demos_dagger_mirror"
         if not (mirrored / "meta" / "info.json").is_file():
             mirror_dataset(dagger_all, mirrored, config=MirrorConfig(ratio=cfg.mirror_ratio, merge=True,
