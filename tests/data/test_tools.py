@@ -7,7 +7,14 @@ import json
 import numpy as np
 import pytest
 
-from chi0.data import merge_datasets, open_dataset, select_episodes, split_dataset, with_columns
+from chi0.data import (
+    merge_datasets,
+    open_dataset,
+    select_episodes,
+    split_dataset,
+    with_columns,
+    with_constant_columns,
+)
 from chi0.data.stats import aggregate_stats
 
 from .conftest import LENGTHS
@@ -119,3 +126,16 @@ def test_with_columns_adds_values_and_rewrites_tasks(lerobot_fixtures, tmp_path)
     with pytest.raises(ValueError, match="episode 1 has"):
         with_columns(src, tmp_path / "bad", {"x": ({"dtype": "float32", "shape": [1]}, [adv[0], adv[0], adv[2]])})
     assert not (tmp_path / "bad").exists()
+
+
+def test_constant_columns_are_added_only_where_missing(synthetic, tmp_path):
+    src = open_dataset(synthetic)
+    out = with_constant_columns(synthetic, tmp_path / "tagged", {"intervention": 1, "operator_index": -1})
+    ds = open_dataset(out)
+    for e in range(ds.num_episodes):
+        ep = ds.episode(e)
+        assert np.all(ep["intervention"] == 1) and np.all(ep["operator_index"] == -1)
+        assert len(ep["intervention"]) == src.episode_lengths[e]
+    # nothing missing: the source itself, nothing written
+    assert with_constant_columns(out, tmp_path / "again", {"intervention": 5}) == ds.root
+    assert not (tmp_path / "again").exists()
