@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -305,11 +306,16 @@ def test_a_killed_merge_leaves_no_partial_params_and_no_temp_folder(tmp_path):
     proc.communicate(timeout=60)
     assert not out.exists() and list(tmp_path.glob(".tmp-merged.*"))
     # the next run removes that leftover first; a `kill` (SIGTERM) of it then cleans up after itself
-    proc = _start_merge(steps, out)
-    _wait_for_partial_params(out, proc)
-    proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode != 0, err
+    for _ in range(3):  # on a loaded machine the merge may finish between the poll and the signal: then again
+        proc = _start_merge(steps, out)
+        _wait_for_partial_params(out, proc)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+        if proc.returncode != 0:
+            break
+        assert (out / "params" / "_METADATA").is_file(), err  # it finished first: a whole merge, nothing partial
+        shutil.rmtree(out)
+    assert proc.returncode != 0, "the merge finished before SIGTERM in every attempt"
     assert not out.exists()
     assert not list(tmp_path.glob(".tmp-*")), list(tmp_path.glob(".tmp-*"))
     merge_orbax_checkpoints(steps, [1, 1], out)  # and a merge that is left alone completes
