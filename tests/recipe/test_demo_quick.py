@@ -80,6 +80,9 @@ def test_published_page_carries_the_command_verdicts_and_its_own_figures(quick_r
     links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", text)
     assert links and all((page.parent / link).is_file() for link in links)  # figures copied beside the page
     assert all(not link.startswith(str(out)) for link in links)  # never pointing into the run folder
+    assert str(out) in (out / "report.md").read_text() and str(out) not in text  # nor naming this machine's paths
+    named = publish_results(out, tmp_path / "named.md", command="chi0 demo --quick --out runs/q").read_text()
+    assert "`runs/q/" in named and str(out) not in named  # the run folder as the quoted command names it
 
 
 def test_publish_refuses_an_unfinished_run(tmp_path: Path) -> None:

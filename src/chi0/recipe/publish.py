@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 import platform
 import re
+import shlex
 import shutil
 from pathlib import Path
 from typing import Any
@@ -75,6 +76,19 @@ def _media_lines(media: dict[str, Any], page_dir: Path, media_dir: Path) -> list
     return [*lines, ""]
 
 
+def _run_label(run_dir: Path, command: str) -> str:
+    """How the page names the run folder: as the quoted command's `--out` names it (the path a reader of
+    the page would type), else by the folder's own name; never this machine's absolute path."""
+    try:
+        parts = shlex.split(command)
+    except ValueError:
+        parts = []
+    for i, part in enumerate(parts[:-1]):
+        if part == "--out":
+            return parts[i + 1].rstrip("/")
+    return run_dir.name
+
+
 def publish_results(run_dir: str | os.PathLike[str], page: str | os.PathLike[str], *, command: str,
                     media: dict[str, Any] | None = None, notes: str | None = None) -> Path:
     """Write `page` from the finished run in `run_dir`; figures go to `<page stem>/` beside it.
@@ -101,7 +115,11 @@ def publish_results(run_dir: str | os.PathLike[str], page: str | os.PathLike[str
         shutil.copyfile(src, assets / src.name)
         return f"![{alt}]({os.path.relpath(assets / src.name, page.parent)})"
 
-    body = _IMAGE.sub(relink, report_md.read_text()).splitlines()
+    text = report_md.read_text()
+    for where in {str(run_dir.resolve()), str(run_dir)}:  # the report names its files by the run's own path
+        if os.path.isabs(where):
+            text = text.replace(where, _run_label(run_dir, command))
+    body = _IMAGE.sub(relink, text).splitlines()
     if body and body[0].startswith("# "):
         body = body[1:]
     seconds = sum(float(v) for v in payload.get("seconds", {}).values())
