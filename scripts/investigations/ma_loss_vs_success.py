@@ -7,9 +7,8 @@ between OOD validation loss and success rate (and score), with a bootstrap inter
 
     .venv/bin/python scripts/investigations/ma_loss_vs_success.py --work runs/ma_rank --data runs/tda_ablation [--trials 40]
 
-`--data` is a folder holding `demos/`, `heuristic/` and `base/` (e.g. tda_data_ablation.py's, whose
-whose
-candidates get the recipe's own training settings, `chi0.recipe.pipeline.train_overrides`). Resumable; writes
+`--data` is a folder holding `demos/`, `heuristic/` and `base/` (e.g. tda_data_ablation.py's); the
+candidates get the recipe's own training settings (`chi0.recipe.pipeline.train_overrides`). Resumable; writes
 `<work>/ma_rank.json` and `<work>/ma_rank.md`. Public chi0 APIs only (docs/eval.md "Findings").
 """
 

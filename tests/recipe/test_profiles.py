@@ -41,6 +41,8 @@ def test_a_towel_recipe_with_rigid_perturbations_is_refused_before_it_runs() -> 
     assert profile_config("towel").slip_prob == 0.0  # slips act on rigid objects only (docs/sim.md)
     with pytest.raises(ValueError, match="towel_fold.*slip_prob"):
         profile_config("towel", slip_prob=0.01)
+    with pytest.raises(ValueError, match="unknown sim task 'no_such_task'"):
+        RecipeConfig(task="no_such_task")
 
 
 def test_profile_overrides_apply_and_are_validated() -> None:

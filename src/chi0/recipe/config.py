@@ -191,8 +191,16 @@ class RecipeConfig:
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise ValueError(f"{name}={value}: expected in [0, 1]")
-        get_family(self.task).check_perturbations(as_perturbations(
-            {"slip_prob": self.slip_prob, "action_noise": self.action_noise}))
+        try:
+            family = get_family(self.task)
+        except KeyError as exc:  # an unknown task is a bad value like any other here
+            raise ValueError(exc.args[0]) from None
+        family.check_perturbations(as_perturbations(self.perturbations))
+
+    @property
+    def perturbations(self) -> dict[str, float]:
+        """What the recipe's evaluation trials perturb (the `Perturbations` fields it sets)."""
+        return {"slip_prob": self.slip_prob, "action_noise": self.action_noise}
 
     @property
     def training_seeds(self) -> tuple[int, ...]:

@@ -38,10 +38,6 @@ TDA_BUFFER = "smoothing+rtc"
 PLAIN_BUFFER = "sync"
 
 
-def _perturbations(cfg: RecipeConfig) -> dict[str, float]:
-    return {"slip_prob": cfg.slip_prob, "action_noise": cfg.action_noise}
-
-
 def train_overrides(cfg: RecipeConfig, base: str | None, steps: int | None = None) -> dict[str, Any]:
     """The `TrainConfig` fields the recipe sets; everything else keeps the trainer's defaults.
 
@@ -283,7 +279,7 @@ def step_buffers(cfg: RecipeConfig):
         ckpt = prev["tda_data"]["policy_tda"]
         kwargs = {"task": cfg.task, "delays": list(cfg.buffer_delays), "episodes": cfg.buffer_trials,
                   "seed": cfg.seed + 30_000, "max_steps": cfg.max_steps, "policy_seed": cfg.seed,
-                  "env_kwargs": {"perturbations": _perturbations(cfg)}}
+                  "env_kwargs": {"perturbations": cfg.perturbations}}
         per_buffer = run_parallel(_buffer_cells, [(ckpt, b, dict(kwargs)) for b in BUFFERS], **fan_out(cfg))
         cells = [c for rows in per_buffer for c in rows]
         write_result(folder / "deploy_compare.json", "deploy_compare", {"policy": ckpt, "cells": cells, **kwargs})
@@ -327,7 +323,7 @@ def step_evaluate(cfg: RecipeConfig):
                 records = folder / (name.replace("/", "__").replace("+", "_") + ".jsonl")
                 jobs[key] = (spec["checkpoint"], records, SimTrialConfig(
                     task=cfg.task, buffer=spec["buffer"], latency=cfg.latency, trials=cfg.trials,
-                    seed=cfg.seed + 40_000, variant=name, perturbations=_perturbations(cfg),
+                    seed=cfg.seed + 40_000, variant=name, perturbations=cfg.perturbations,
                     max_steps=cfg.max_steps, indicator=spec["indicator"], request_every=cfg.request_every))
         done = run_trial_jobs(list(jobs.values()), cfg)
         summaries = {key: summarise_records(path) for key, path in zip(jobs, done)}

@@ -17,6 +17,7 @@ import mujoco
 import numpy as np
 
 from chi0.data.augment import mirror_poses
+from chi0.sim.perturb import ACTING
 from chi0.sim.scoring import Rubric
 from chi0.sim.spec import TABLE_Z, TaskSpec
 
@@ -90,7 +91,7 @@ class TaskFamily:
     rubric: Rubric  # milestone conditions, stage detector, goal and prerequisites
     hopeless: Hopeless | None = None  # why a trial can no longer succeed (None: never says so)
     no_progress_s: float | None = None  # seconds without progress that end a trial early; None: evaluation's default
-    perturbations: tuple[str, ...] = ("slip_prob", "action_noise", "push_prob")  # the `Perturbations` that act here
+    perturbations: tuple[str, ...] = ACTING  # the `Perturbations` fields that act on this family's scene
 
     def __post_init__(self) -> None:
         for spec in self.specs:
@@ -107,8 +108,7 @@ class TaskFamily:
     def check_perturbations(self, perturbations: Any) -> None:
         """Refuse perturbations this family's scene cannot apply, before any episode runs (a recipe
         would otherwise meet the error hours in, at its first perturbed trial)."""
-        unsupported = [n for n in ("slip_prob", "action_noise", "push_prob")
-                       if getattr(perturbations, n) > 0 and n not in self.perturbations]
+        unsupported = [n for n in ACTING if getattr(perturbations, n) > 0 and n not in self.perturbations]
         if unsupported:
             raise ValueError(f"task family {self.name!r}: {', '.join(unsupported)} do(es) not act on its scene; "
                              f"it supports {', '.join(self.perturbations) or 'no perturbations'}")

@@ -11,6 +11,9 @@ from typing import Any
 
 from chi0.utils.config import from_dict
 
+ACTING = ("slip_prob", "action_noise", "push_prob")
+"""The fields that switch a perturbation on (the others shape one): what a task family may or may not apply."""
+
 
 @dataclass(frozen=True)
 class Perturbations:
@@ -45,7 +48,7 @@ class Perturbations:
 
     @property
     def active(self) -> bool:
-        return self.slip_prob > 0 or self.action_noise > 0 or self.push_prob > 0
+        return any(getattr(self, name) > 0 for name in ACTING)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
