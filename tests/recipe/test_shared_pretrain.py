@@ -23,7 +23,7 @@ def calls(monkeypatch: pytest.MonkeyPatch) -> list[tuple[str, int, Path]]:
                 log.append((name, cfg.seed, folder))
                 if name == "pretrain":
                     return {"base": str(folder / "base"), "seed": cfg.seed}
-                return {"base_seen": prev["pretrain"]["base"]}
+                return {"base_seen": prev["pretrain"]["base"]} if "pretrain" in prev else {}
             return run
         monkeypatch.setitem(pipeline.STEP_FUNCTIONS, name, make)
     return log
@@ -37,7 +37,7 @@ def test_seeds_share_one_pretraining_made_with_the_first_seed(tmp_path: Path, ca
     assert [(seed, folder.parent) for _, seed, folder in pretrains] == [(3, tmp_path / SHARED_PRETRAIN)]
     base = str(tmp_path / SHARED_PRETRAIN / "pretrain" / "base")
     assert [o["pretrain"]["base"] for o in outputs] == [base] * 3
-    assert all(o["demos"]["base_seen"] == base for o in outputs)  # later steps fine-tune the shared base
+    assert all(o["model_arithmetic"]["base_seen"] == base for o in outputs)  # the fine-tunes start from it
     assert heard.count("pretrain") == 1 and heard.count("demos") == 3  # the ETA hears of it once
 
     calls.clear()

@@ -132,10 +132,15 @@ class RecipeConfig:
         50 trials) succeeded 56 % of the time without slips, 42 % at 0.001, 26 % at 0.002, 14 % at 0.004
         and 0 % at 0.01, where nearly every trial ended on a dropped cube it never picked up again. At 0.01
         the whole grid sat at 0-8 % and no claim could move (docs/results.md, "before").
+
+        300 trials per buffer, where the grid has 150 per cell: claim 6 compares buffers whose success
+        rates are small (5-18 % at 100 trials on 2026-12-22, differences of 6-7 points against a
+        detectable 10-13), and a buffer trial is cheap (one policy, no training), so its cells get the
+        trials that make such a difference decidable (detectable ~7 points at 300).
         """
         base = dict(budget_s=4 * 3600.0, task="handover_bin", seeds=None, share_pretrain=True, demo_episodes=80,
                     pretrain_episodes=60, pretrain_steps=6000, train_steps=5000, batch_size=256, n_subsets=3,
-                    heuristic_episodes=16, standard_episodes=8, estimator_steps=600, trials=150, buffer_trials=100,
+                    heuristic_episodes=16, standard_episodes=8, estimator_steps=600, trials=150, buffer_trials=300,
                     buffer_delays=(8,), latency=8, trial_shard=50,
                     merge_strategies=("average", "gradient_descent", "greedy"))
         base.update(overrides)

@@ -334,7 +334,8 @@ def step_evaluate(cfg: RecipeConfig):
     return run
 
 
-# The config fields each step's result depends on (a change reruns that step and every later one).
+# The config fields each step's result depends on (a change reruns that step and every step after it
+# that reads it, STEP_AFTER).
 STEP_FIELDS: dict[str, tuple[str, ...]] = {
     "pretrain": ("task", "obs", "seed", "pretrain_task", "pretrain_episodes", "pretrain_steps", "batch_size"),
     "demos": ("demo_episodes", "operators"),
@@ -347,6 +348,19 @@ STEP_FIELDS: dict[str, tuple[str, ...]] = {
     "buffers": ("buffer_delays", "buffer_trials", "slip_prob", "action_noise", "max_steps"),
     "evaluate": ("trials", "latency", "request_every", "slip_prob", "action_noise", "max_steps"),
 }
+
+STEP_AFTER: dict[str, tuple[str, ...]] = {
+    "pretrain": (),
+    "demos": (),
+    "heuristic_dagger": (),
+    "model_arithmetic": ("pretrain", "demos", "heuristic_dagger"),
+    "stage_advantage": ("model_arithmetic",),
+    "tda_data": ("model_arithmetic",),
+    "combinations": ("stage_advantage", "tda_data"),
+    "buffers": ("tda_data",),
+    "evaluate": ("combinations",),
+}
+"""The steps whose outputs each step reads (with theirs): more buffer trials do not redo the grid's evaluation."""
 
 STEP_FUNCTIONS = {
     "pretrain": step_pretrain,
@@ -365,11 +379,11 @@ def build_steps(cfg: RecipeConfig, shared_pretrain: dict[str, Any] | None = None
     """The recipe as resumable steps, in order. `shared_pretrain`: the outputs of a pretraining run once
     for every training seed (`RecipeConfig.share_pretrain`), which this seed's pretrain step hands on."""
     settings = cfg.to_json()
-    steps = [Step(name, make(cfg), {k: settings[k] for k in STEP_FIELDS[name]})
+    steps = [Step(name, make(cfg), {k: settings[k] for k in STEP_FIELDS[name]}, after=STEP_AFTER[name])
              for name, make in STEP_FUNCTIONS.items()]
     if shared_pretrain is not None:
         outputs = dict(shared_pretrain)
-        steps[0] = Step("pretrain", lambda folder, prev: dict(outputs), {"shared": outputs})
+        steps[0] = Step("pretrain", lambda folder, prev: dict(outputs), {"shared": outputs}, after=())
     return steps
 
 

@@ -5,11 +5,17 @@ steps already finished with the same settings and resumes at the first one that
 is not, so an interrupted 20-minute recipe does not start over. The record is
 written atomically after every step, so a crash loses at most the step in flight.
 
-A step's key chains its own settings with the keys of every step before it. A step
-interrupted mid-way is resumed in its folder (its partial outputs, e.g. a dataset
-already collected, are reused) only when its key is unchanged; when settings changed
-here or upstream, its folder is emptied first, so nothing made under other settings
-is ever reused.
+A step's key chains its own settings with the keys of the steps it reads (`Step.after`;
+by default the step just before it, which makes the steps one chain). A step whose key is
+unchanged and none of whose upstream steps re-ran is reused; so a step that reads only the
+demonstrations is not redone when the settings of an unrelated evaluation change. A step
+interrupted mid-way is resumed in its folder (its partial outputs, e.g. a dataset already
+collected, are reused) only when its key is unchanged; when settings changed here or
+upstream, its folder is emptied first, so nothing made under other settings is ever reused.
+
+Records written before steps named what they read carry the key of the one chain through
+every earlier step; such a record still counts while that chain's key holds, and is
+rewritten to the step's own key then, so an old run folder resumes without redoing work.
 """
 
 from __future__ import annotations
@@ -37,10 +43,17 @@ class Step:
     name: str
     fn: StepFn
     settings: dict[str, Any] = field(default_factory=dict)
+    after: tuple[str, ...] | None = None
+    """The earlier steps whose outputs this one reads (it gets theirs and their own upstream steps');
+    None: the step just before it."""
 
     def fingerprint(self) -> str:
         blob = json.dumps(self.settings, sort_keys=True, default=str)
         return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def _key(upstream: str, fingerprint: str) -> str:
+    return hashlib.sha256(f"{upstream}:{fingerprint}".encode()).hexdigest()[:16]
 
 
 class StepRunner:
@@ -52,6 +65,16 @@ class StepRunner:
             raise ValueError(f"step names must be unique, got {names}")
         self.work = Path(work)
         self.steps = steps
+        self.after: dict[str, tuple[str, ...]] = {}
+        self.upstream: dict[str, set[str]] = {}  # every step a step's outputs depend on
+        for i, step in enumerate(steps):
+            after = step.after if step.after is not None else tuple(names[i - 1:i])
+            unknown = [a for a in after if a not in names[:i]]
+            if unknown:
+                raise ValueError(f"step {step.name!r}: after={list(after)} names {unknown}, "
+                                 f"which is not a step before it ({names[:i]})")
+            self.after[step.name] = after
+            self.upstream[step.name] = set(after).union(*(self.upstream[a] for a in after))
         self.record_path = self.work / "steps.json"
 
     def _load(self) -> dict[str, Any]:
@@ -69,20 +92,28 @@ class StepRunner:
         self.work.mkdir(parents=True, exist_ok=True)
         record = self._load()
         outputs: dict[str, dict[str, Any]] = {}
-        invalidated = False
-        chain = ""
+        keys: dict[str, str] = {}
+        ran: set[str] = set()  # steps computed in this call: everything downstream of them is redone
+        chain = ""  # the key of the one chain of the records made before steps named what they read
         for i, step in enumerate(self.steps):
-            key = chain = hashlib.sha256(f"{chain}:{step.fingerprint()}".encode()).hexdigest()[:16]
+            fingerprint = step.fingerprint()
+            chain = _key(chain, fingerprint)
+            key = keys[step.name] = _key(":".join(keys[a] for a in self.after[step.name]), fingerprint)
+            upstream = self.upstream[step.name]
             done = record.get(step.name)
-            fresh = (not invalidated and done is not None and done.get("fingerprint") == key)
+            fresh = (not (upstream & ran) and done is not None and done.get("fingerprint") in (key, chain))
             if fresh:
+                if done["fingerprint"] != key:  # an old record: from now on under the step's own key
+                    done["fingerprint"] = key
+                    self._mark(step.name, key)
+                    write_json(self.record_path, record)
                 outputs[step.name] = done["outputs"]
                 if on_step:
                     on_step(i, len(self.steps), step.name, True)
                 if on_done:
                     on_done(step.name, None)
                 continue
-            invalidated = True  # later steps depend on this one: recompute them too
+            ran.add(step.name)
             step_dir = self.work / step.name
             marker = step_dir / MARKER
             if step_dir.exists() and (not marker.is_file() or marker.read_text().strip() != key):
@@ -90,20 +121,26 @@ class StepRunner:
                 shutil.rmtree(step_dir)
             step_dir.mkdir(parents=True, exist_ok=True)
             marker.write_text(key + "\n")
+            for later in self.steps[i + 1:]:  # made from this step's old outputs: no longer valid
+                if step.name in self.upstream[later.name]:
+                    record.pop(later.name, None)
             if on_step:
                 on_step(i, len(self.steps), step.name, False)
             start = time.perf_counter()
-            result = step.fn(step_dir, dict(outputs))
+            result = step.fn(step_dir, {a: outputs[a] for a in outputs if a in upstream})
             elapsed = time.perf_counter() - start
             outputs[step.name] = result
             record[step.name] = {"fingerprint": key, "seconds": elapsed, "outputs": result}
-            for later in self.steps[i + 1:]:
-                record.pop(later.name, None)
             write_json(self.record_path, record)
             log.info("step %s finished in %.1fs", step.name, elapsed)
             if on_done:
                 on_done(step.name, elapsed)
         return outputs
+
+    def _mark(self, name: str, key: str) -> None:
+        step_dir = self.work / name
+        if step_dir.is_dir():
+            (step_dir / MARKER).write_text(key + "\n")
 
     def seconds(self) -> dict[str, float]:
         return {name: float(v.get("seconds", 0.0)) for name, v in self._load().items()}
