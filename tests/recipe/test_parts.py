@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -98,3 +99,30 @@ def test_lockstep_cells_refuse_a_policy_that_cannot_batch() -> None:
 
     with pytest.raises(TypeError, match="RowByRow: lockstep cells need a policy that batches"):
         LockstepCells()(RowByRow(), EpisodeConfig(), [0], lambda s: None)
+
+
+def test_a_stopped_buffers_step_redoes_only_the_buffers_it_had_not_finished(tmp_path, monkeypatch) -> None:
+    """The paper profile's buffers step runs ~50 minutes; a run stopped in it resumes per buffer."""
+    from chi0.recipe import pipeline
+    from chi0.recipe.config import RecipeConfig
+
+    ran: list[str] = []
+
+    def fake(policy, *, buffers, **kwargs):
+        ran.append(buffers[0])
+        return {"cells": [{"buffer": buffers[0], "delay": 8, "trials": []}]}
+
+    monkeypatch.setattr(pipeline, "compare_buffers", fake)
+    monkeypatch.setattr(pipeline, "load_any_policy", lambda ckpt, seed: object())
+    cfg = RecipeConfig.quick(workers=1)
+    prev = {"tda_data": {"policy_tda": "ckpt"}}
+    done = pipeline.BUFFERS[:2]
+    for b in done:  # what a stopped run had finished
+        (tmp_path / f"cells_{b}.json").write_text(json.dumps({"buffer": b, "cells": [{"buffer": b, "kept": 1}]}))
+    out = pipeline.step_buffers(cfg)(tmp_path, prev)
+    assert ran == list(pipeline.BUFFERS[2:])
+    assert [c["buffer"] for c in out["cells"]] == list(pipeline.BUFFERS)
+    assert all(c.get("kept") == 1 for c in out["cells"][:2])
+    ran.clear()
+    pipeline.step_buffers(cfg)(tmp_path, prev)
+    assert ran == []

@@ -11,7 +11,7 @@ import pytest
 
 from chi0.recipe import pipeline
 from chi0.recipe.config import RecipeConfig
-from chi0.recipe.demo import SHARED_PRETRAIN, run_seeds
+from chi0.recipe.demo import SHARED_PRETRAIN, reused_steps, run_seeds
 
 
 @pytest.fixture
@@ -50,3 +50,17 @@ def test_without_sharing_every_seed_pretrains_its_own(tmp_path: Path, calls: lis
     assert sorted(seed for name, seed, _ in calls if name == "pretrain") == [0, 1]
     assert outputs[0]["pretrain"]["base"] != outputs[1]["pretrain"]["base"]
     assert not (tmp_path / SHARED_PRETRAIN).exists()
+
+
+def test_a_resumed_run_knows_what_it_reuses(tmp_path: Path, calls: list) -> None:
+    """What the ETA counts as done before the first step; more buffer trials redo the buffers alone."""
+    cfg = RecipeConfig.quick(seeds=(3, 4), share_pretrain=True)
+    assert reused_steps(tmp_path, cfg) == []
+    run_seeds(tmp_path, cfg)
+    per_seed = [n for n in pipeline.STEP_FUNCTIONS if n != "pretrain"]
+    assert reused_steps(tmp_path, cfg) == ["pretrain"] + per_seed * 2
+    more = cfg.replace(buffer_trials=cfg.buffer_trials + 1)
+    assert reused_steps(tmp_path, more) == ["pretrain"] + [n for n in per_seed if n != "buffers"] * 2
+    calls.clear()
+    run_seeds(tmp_path, more)
+    assert [c[0] for c in calls] == ["buffers", "buffers"]

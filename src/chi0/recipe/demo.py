@@ -40,6 +40,12 @@ def run_demo(out: str | os.PathLike[str], config: RecipeConfig | None = None) ->
     t0 = time.perf_counter()
 
     clock = RecipeClock(cfg)
+    reused = reused_steps(out, cfg)
+    for name in reused:  # an earlier run finished these: what is left is the rest
+        clock.finished(name, None)
+    if reused:
+        log.info("%d step run(s) already finished here are reused (%s): about %s of work left", len(reused),
+                 ", ".join(sorted(set(reused))), format_duration(clock.eta_s()))
     if cfg.budget_s is not None and clock.total_wall > cfg.budget_s:
         log.warning("this run is estimated at %s, over the %s it is sized for (chi0.recipe.eta's cost model for "
                     "%d worker(s)); it will still run — lower --trials / --train-steps, or raise --workers on a "
@@ -56,7 +62,12 @@ def run_demo(out: str | os.PathLike[str], config: RecipeConfig | None = None) ->
         print(f"[{i + 1}/{n}] {name}: {state}", flush=True)
 
     seeds = cfg.training_seeds
-    outputs_by_seed, seconds = run_seeds(out, cfg, on_step=announce, on_done=clock.finished)
+
+    def finished(name: str, sec: float | None) -> None:
+        if sec is not None:  # reused steps were counted above
+            clock.finished(name, sec)
+
+    outputs_by_seed, seconds = run_seeds(out, cfg, on_step=announce, on_done=finished)
     payload = write_recipe_report(outputs_by_seed, out, config=cfg.to_json(), seconds=seconds, seeds=list(seeds))
     verdicts = {f"claim{c['claim']}": c["verdict"] for c in payload["claims"]}
     grid = payload["models"]
@@ -65,6 +76,31 @@ def run_demo(out: str | os.PathLike[str], config: RecipeConfig | None = None) ->
                        chi0_sr=grid["grid/chi0"]["success_rate"]["mean"], report=str(out / "report.md"),
                        **verdicts), flush=True)
     return payload
+
+
+def _seed_runners(out: Path, cfg: RecipeConfig, shared: dict[str, Any] | None) -> list[StepRunner]:
+    seeds = cfg.training_seeds
+    return [StepRunner(out if len(seeds) == 1 else out / f"seed_{seed}",
+                       build_steps(cfg.replace(seed=seed, seeds=None), shared_pretrain=shared)) for seed in seeds]
+
+
+def _shared_runner(out: Path, cfg: RecipeConfig) -> StepRunner:
+    return StepRunner(out / SHARED_PRETRAIN, [pretrain_step(cfg.replace(seed=cfg.training_seeds[0], seeds=None))])
+
+
+def reused_steps(out: Path, cfg: RecipeConfig) -> list[str]:
+    """The steps (one entry per seed that has them) a `run_seeds` now would reuse from an earlier run in
+    `out`, as `on_done` hears them; so a resumed run's ETA counts only what is left."""
+    shared = None
+    reused: list[str] = []
+    if cfg.shares_pretrain:
+        outputs = _shared_runner(out, cfg).reused_outputs()
+        if "pretrain" not in outputs:
+            return []  # a new pretraining: every fine-tune after it is new too
+        shared, reused = outputs["pretrain"], ["pretrain"]
+    for runner in _seed_runners(out, cfg, shared):
+        reused += [name for name in runner.reused_outputs() if not (shared is not None and name == "pretrain")]
+    return reused
 
 
 def run_seeds(out: Path, cfg: RecipeConfig, on_step: Callable[[int, int, str, bool], None] | None = None,
@@ -78,9 +114,8 @@ def run_seeds(out: Path, cfg: RecipeConfig, on_step: Callable[[int, int, str, bo
     seconds: dict[str, float] = {}
     shared = None
     if cfg.shares_pretrain:
-        folder = out / SHARED_PRETRAIN
-        print(f"== pretraining shared by the training seeds (seed {seeds[0]}) in {folder}", flush=True)
-        shared_runner = StepRunner(folder, [pretrain_step(cfg.replace(seed=seeds[0], seeds=None))])
+        shared_runner = _shared_runner(out, cfg)
+        print(f"== pretraining shared by the training seeds (seed {seeds[0]}) in {shared_runner.work}", flush=True)
         shared = shared_runner.run(on_step=on_step, on_done=on_done)["pretrain"]
         seconds.update(shared_runner.seconds())
 
@@ -88,11 +123,9 @@ def run_seeds(out: Path, cfg: RecipeConfig, on_step: Callable[[int, int, str, bo
         if on_done and not (shared is not None and name == "pretrain"):  # the shared one was heard once
             on_done(name, sec)
 
-    for k, seed in enumerate(seeds):
-        folder = out if len(seeds) == 1 else out / f"seed_{seed}"
+    for k, (seed, runner) in enumerate(zip(seeds, _seed_runners(out, cfg, shared))):
         if len(seeds) > 1:
-            print(f"== training seed {seed} ({k + 1}/{len(seeds)}) in {folder}", flush=True)
-        runner = StepRunner(folder, build_steps(cfg.replace(seed=seed, seeds=None), shared_pretrain=shared))
+            print(f"== training seed {seed} ({k + 1}/{len(seeds)}) in {runner.work}", flush=True)
         outputs_by_seed.append(runner.run(on_step=on_step, on_done=finished))
         for name, sec in runner.seconds().items():
             seconds[name] = seconds.get(name, 0.0) + sec

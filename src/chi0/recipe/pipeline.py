@@ -30,7 +30,7 @@ from chi0.recipe.trials import run_trial_jobs
 from chi0.sim import TASKS
 from chi0.sim import collect as sim_collect
 from chi0.train import TrainConfig
-from chi0.utils import get_logger, read_json, write_result
+from chi0.utils import get_logger, read_json, write_json, write_result
 
 log = get_logger(__name__)
 
@@ -263,14 +263,18 @@ def step_combinations(cfg: RecipeConfig):
     return run
 
 
-def _buffer_cells(checkpoint: str, buffer: str, kwargs: dict[str, Any]) -> list[dict[str, Any]]:
-    """One buffer's rows of the buffers × delays table (a worker-process job)."""
+def _buffer_cells(checkpoint: str, buffer: str, kwargs: dict[str, Any], path: str) -> list[dict[str, Any]]:
+    """One buffer's rows of the buffers × delays table (a worker-process job), kept in `path`: a run
+    stopped mid-step redoes only the buffers it had not finished."""
+    if Path(path).is_file():
+        return read_json(path)["cells"]
     cells = LockstepCells()
     try:
         table = compare_buffers(load_any_policy(checkpoint, seed=kwargs.pop("policy_seed")), buffers=[buffer],
                                 run_cell=cells, **kwargs)
     finally:
         cells.close()
+    write_json(path, {"buffer": buffer, "cells": table["cells"]})
     return table["cells"]
 
 
@@ -280,7 +284,8 @@ def step_buffers(cfg: RecipeConfig):
         kwargs = {"task": cfg.task, "delays": list(cfg.buffer_delays), "episodes": cfg.buffer_trials,
                   "seed": cfg.seed + 30_000, "max_steps": cfg.max_steps, "policy_seed": cfg.seed,
                   "env_kwargs": {"perturbations": cfg.perturbations}}
-        per_buffer = run_parallel(_buffer_cells, [(ckpt, b, dict(kwargs)) for b in BUFFERS], **fan_out(cfg))
+        jobs = [(ckpt, b, dict(kwargs), str(folder / f"cells_{b}.json")) for b in BUFFERS]
+        per_buffer = run_parallel(_buffer_cells, jobs, **fan_out(cfg))
         cells = [c for rows in per_buffer for c in rows]
         write_result(folder / "deploy_compare.json", "deploy_compare", {"policy": ckpt, "cells": cells, **kwargs})
         return {"table": str(folder / "deploy_compare.json"), "policy": ckpt, "cells": cells}

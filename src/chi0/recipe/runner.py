@@ -92,17 +92,10 @@ class StepRunner:
         self.work.mkdir(parents=True, exist_ok=True)
         record = self._load()
         outputs: dict[str, dict[str, Any]] = {}
-        keys: dict[str, str] = {}
-        ran: set[str] = set()  # steps computed in this call: everything downstream of them is redone
-        chain = ""  # the key of the one chain of the records made before steps named what they read
-        for i, step in enumerate(self.steps):
-            fingerprint = step.fingerprint()
-            chain = _key(chain, fingerprint)
-            key = keys[step.name] = _key(":".join(keys[a] for a in self.after[step.name]), fingerprint)
+        for i, (step, key, reuse) in enumerate(self._plan(record)):
             upstream = self.upstream[step.name]
-            done = record.get(step.name)
-            fresh = (not (upstream & ran) and done is not None and done.get("fingerprint") in (key, chain))
-            if fresh:
+            if reuse:
+                done = record[step.name]
                 if done["fingerprint"] != key:  # an old record: from now on under the step's own key
                     done["fingerprint"] = key
                     self._mark(step.name, key)
@@ -113,7 +106,6 @@ class StepRunner:
                 if on_done:
                     on_done(step.name, None)
                 continue
-            ran.add(step.name)
             step_dir = self.work / step.name
             marker = step_dir / MARKER
             if step_dir.exists() and (not marker.is_file() or marker.read_text().strip() != key):
@@ -136,6 +128,33 @@ class StepRunner:
             if on_done:
                 on_done(step.name, elapsed)
         return outputs
+
+    def _plan(self, record: dict[str, Any]) -> list[tuple[Step, str, bool]]:
+        """(step, key, reused) for every step: reused when its record holds its key (or the old one-chain
+        key) and no step it reads is computed in this run."""
+        plan: list[tuple[Step, str, bool]] = []
+        keys: dict[str, str] = {}
+        ran: set[str] = set()
+        chain = ""  # the key of the one chain of the records made before steps named what they read
+        for step in self.steps:
+            fingerprint = step.fingerprint()
+            chain = _key(chain, fingerprint)
+            key = keys[step.name] = _key(":".join(keys[a] for a in self.after[step.name]), fingerprint)
+            done = record.get(step.name)
+            reuse = not (self.upstream[step.name] & ran) and done is not None and done.get("fingerprint") in (key, chain)
+            if not reuse:
+                ran.add(step.name)
+            plan.append((step, key, reuse))
+        return plan
+
+    def pending(self) -> list[str]:
+        """The steps a `run()` now would compute (the others it reuses), in order."""
+        return [step.name for step, _, reuse in self._plan(self._load()) if not reuse]
+
+    def reused_outputs(self) -> dict[str, dict[str, Any]]:
+        """The recorded outputs of the steps a `run()` now would reuse."""
+        record = self._load()
+        return {step.name: record[step.name]["outputs"] for step, _, reuse in self._plan(record) if reuse}
 
     def _mark(self, name: str, key: str) -> None:
         step_dir = self.work / name
