@@ -176,3 +176,12 @@ def test_an_inconclusive_verdict_quotes_the_range_of_detectable_differences() ->
     assert "about 2–9 points or more" in line
     (same,) = _verdict_lines([{**claim, "comparisons": claim["comparisons"][:1]}])
     assert "about 2 points or more" in same
+
+
+def test_claim_2_compares_only_strategies_that_choose_weights_on_validation(tmp_path: Path) -> None:
+    """The average's weights are fixed (1/n): its OOD and in-domain merges are one model, so that comparison
+    is a tie by construction and would keep claim 2 from ever being supported."""
+    rates = {**RATES, "ma/in_domain/greedy": 0.1}  # OOD validation picked the better greedy merge
+    claims = _by_claim(evaluate_claims(_outputs(tmp_path, 0, rates)))
+    assert [c["label"] for c in claims[2]["comparisons"]] == ["SR greedy: OOD > in-domain"]
+    assert claims[2]["verdict"] == "supported"

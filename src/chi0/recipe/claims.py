@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from chi0.arithmetic.strategies import NEEDS_LOSS
 from chi0.eval.compare import (
     Comparison,
     PairedSample,
@@ -136,9 +137,10 @@ def evaluate_claims(outputs: dict[str, Any] | Sequence[dict[str, Any]]) -> list[
                                                     n=len(per_seed)))
     add(1, comps, loss_comparisons=[c.to_dict() for c in loss_comps], loss_verdict=claim_verdict(loss_comps))
 
-    # 2: the same strategy chosen on OOD vs in-domain validation
+    # 2: the same strategy chosen on OOD vs in-domain validation; only the strategies whose weights come from a
+    # validation loss (the average's are fixed: both sides are the same model, a tie by construction)
     comps = [seeds.sr(f"SR {st}: OOD > in-domain", f"ma/ood/{st}", f"ma/in_domain/{st}")
-             for st in strategies if f"ma/in_domain/{st}" in models]
+             for st in strategies if st in NEEDS_LOSS and f"ma/in_domain/{st}" in models]
     add(2, comps)
 
     # 3: greedy vs every other strategy (OOD validation)
