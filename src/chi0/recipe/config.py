@@ -125,7 +125,7 @@ class RecipeConfig:
         candidates per merge instead of four (20 fine-tunes instead of 24), and one training seed of 150
         paired trials per cell (claims on success then use the exact McNemar test). One seed, not two of 100
         trials sharing one pretraining (`--seeds 0,1 --trials 100`, ~4 h; `share_pretrain` is on): the run
-        must finish in one sitting of about 2 hours, because a run folder does not outlive the machine.
+        fits one sitting of about 3 hours on 2 cores.
 
         Slips at 0.001 per held control step (about one every 20 s of carrying), not 0.01: handover_bin
         carries three cubes for most of a trial, and the 2026-12-22 run's full-data policy (sync, delay 8,
