@@ -5,11 +5,10 @@ Three runners evaluate the same policy (the recipe's default `PolicyConfig`, unt
 seeded 0: speed depends on the architecture, not on the weights) with the same settings (the
 recipe's evaluation: smoothing buffer, injected delay 8 ticks, a request every 10 ticks, state
 observations, the task's episode limit) in this process: `sequential` (one trial at a time),
-`inprocess` (`--batch` envs in lockstep, stepped here), `thread` (the same, the batched policy call on
-a second thread while this one steps the envs: `SimTrialConfig.policy_thread`) and `workers` (the
-envs stepped in `--env-workers` processes, `chi0.eval.env_workers`). Rounds interleave the runners, so a machine
+`inprocess` (`--batch` envs in lockstep, stepped here) and `workers` (the same, the envs stepped in
+`--env-workers` processes, `chi0.eval.env_workers`). Rounds interleave the runners, so a machine
 shared with other work slows them alike. `speedup` is the ratio of total trials/s (wall clock) of
-the runner `run_sim_trials` picks by default here (`auto_env_workers`, `auto_policy_thread`) over `sequential`;
+the runner `run_sim_trials` picks by default here (`auto_env_workers`) over `sequential`;
 `speedup_cpu_time` the same ratio in CPU time of this process and its env workers (what contention
 from other processes does not inflate). `workers_vs_inprocess` compares the two batched runners;
 `load` is the 1-minute load average before and after. The records of the trials every runner ran
@@ -118,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("CHI0_NO_PROGRESS", "1")
     import torch
 
-    from chi0.eval.env_workers import auto_env_workers, auto_policy_thread
+    from chi0.eval.env_workers import auto_env_workers
     from chi0.eval.records import read_records
     from chi0.eval.sim import SimTrialConfig, run_sim_trials
 
@@ -126,9 +125,8 @@ def main(argv: list[str] | None = None) -> int:
     policy = _policy(0, args.policy_config)
     base = dict(task=args.task, buffer=args.buffer, latency=args.latency, seed=0, obs="state",
                 request_every=args.request_every or None, max_steps=args.max_steps)
-    modes = {"inprocess": dict(batch=args.batch, env_workers=0, policy_thread=False),
-             "thread": dict(batch=args.batch, env_workers=0, policy_thread=True),
-             "workers": dict(batch=args.batch, env_workers=args.env_workers, policy_thread=False),
+    modes = {"inprocess": dict(batch=args.batch, env_workers=0),
+             "workers": dict(batch=args.batch, env_workers=args.env_workers),
              "sequential": dict(batch=1)}
     times = dict.fromkeys(modes, 0.0)
     cpu = dict.fromkeys(modes, 0.0)
@@ -141,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     load_before = os.getloadavg()[0]
     limit = args.max_steps or 400  # transfer_cube's and handover_bin's episode limit
     default = ("workers" if auto_env_workers(args.batch, delay=args.latency, env_steps=args.batch * limit)
-               else "thread" if auto_policy_thread(args.batch, delay=args.latency) else "inprocess")
+               else "inprocess")
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(args.rounds):
             order = list(modes)[r % len(modes):] + list(modes)[:r % len(modes)]
@@ -171,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
                     replay_same &= outcomes == [(rec.success, int(rec.extra["steps"])) for rec in records]
             k = args.sequential_trials
             single = [asdict(x) for x in read_records(Path(tmp) / f"sequential-{r}.jsonl")]
-            for mode in ("inprocess", "thread", "workers"):
+            for mode in ("inprocess", "workers"):
                 same &= [asdict(x) for x in read_records(Path(tmp) / f"{mode}-{r}.jsonl")][:k] == single[:k]
     rate = {m: counts[m] / times[m] for m in times}
     cpu_rate = {m: counts[m] / cpu[m] for m in cpu}
@@ -191,8 +189,6 @@ def main(argv: list[str] | None = None) -> int:
         "speedup_cpu_time": round(cpu_rate[default] / cpu_rate["sequential"], 2),
         "speedup_inprocess": round(rate["inprocess"] / rate["sequential"], 2),
         "speedup_workers": round(rate["workers"] / rate["sequential"], 2),
-        "speedup_thread": round(rate["thread"] / rate["sequential"], 2),
-        "thread_vs_inprocess": round(rate["thread"] / rate["inprocess"], 2),
         "workers_vs_inprocess": round(rate["workers"] / rate["inprocess"], 2),
         "workers_vs_inprocess_cpu_time": round(cpu_rate["workers"] / cpu_rate["inprocess"], 2),
         "ceiling_trials_per_s": round(ceiling, 4),

@@ -220,35 +220,6 @@ def test_envs_in_worker_processes_give_the_same_records(tmp_path: Path, task: st
 
 
 @pytest.mark.sim
-@pytest.mark.parametrize(("task", "buffer", "latency", "perturbations"), WORKER_CASES[1:])
-def test_a_policy_thread_beside_the_envs_gives_the_same_records(tmp_path: Path, task: str, buffer: str,
-                                                                latency: int, perturbations: dict | None) -> None:
-    """In-process lockstep with the policy on a second thread while the envs step (delay > 0)."""
-    policy = _adapter(chunk=12)
-    cfg = dict(task=task, buffer=buffer, latency=latency, trials=5, seed=21, max_steps=30,
-               perturbations=perturbations)
-    run_sim_trials(policy, tmp_path / "t.jsonl", SimTrialConfig(batch=3, env_workers=0, policy_thread=True, **cfg))
-    run_sim_trials(policy, tmp_path / "s.jsonl", SimTrialConfig(batch=1, **cfg))
-    assert _records(tmp_path / "t.jsonl") == _records(tmp_path / "s.jsonl")
-
-
-def test_policy_thread_choice(monkeypatch) -> None:
-    from chi0.eval.env_workers import auto_policy_thread
-
-    monkeypatch.delenv("CHI0_TASK_WORKER", raising=False)
-    monkeypatch.setattr("os.cpu_count", lambda: 2)
-    monkeypatch.setattr("os.getloadavg", lambda: (1.0, 1.0, 1.0))  # this process alone
-    assert auto_policy_thread(8, delay=8)
-    assert not auto_policy_thread(8, delay=0)  # every action waits for its answer: nothing to overlap
-    assert not auto_policy_thread(1, delay=8)
-    monkeypatch.setattr("os.getloadavg", lambda: (2.2, 2.2, 2.2))  # another job holds the other core
-    assert not auto_policy_thread(8, delay=8)
-    monkeypatch.setattr("os.getloadavg", lambda: (1.0, 1.0, 1.0))
-    monkeypatch.setenv("CHI0_TASK_WORKER", "1")  # the recipe's shards fill every core
-    assert not auto_policy_thread(8, delay=8)
-
-
-@pytest.mark.sim
 def test_pixel_envs_in_worker_processes_give_the_same_records(tmp_path: Path) -> None:
     policy = _pixel_adapter()
     cfg = dict(task="transfer_cube", buffer="smoothing", latency=2, trials=3, seed=4, max_steps=15)

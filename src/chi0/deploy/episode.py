@@ -33,7 +33,6 @@ import math
 import statistics
 from collections import deque
 from collections.abc import Callable, Sequence
-from concurrent.futures import Executor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -662,7 +661,7 @@ def answer_requests(policy: Any, requests: Sequence[ChunkRequest], streams: Sequ
 
 def run_lockstep(policy: Any, robots: Sequence[Any], seeds: Sequence[int], config: EpisodeConfig,
                  on_result: Callable[[int, RunResult], None], *, reset: Callable[[Any, int], Any],
-                 dispatch: Callable[[], None] | None = None, overlap: Executor | None = None) -> None:
+                 dispatch: Callable[[], None] | None = None) -> None:
     """Run one episode per seed on a pool of `robots`, all advancing one tick at a time.
 
     `reset(robot, index)` prepares a pool robot for trial `index` (the env reset with
@@ -676,10 +675,6 @@ def run_lockstep(policy: Any, robots: Sequence[Any], seeds: Sequence[int], confi
     while this process goes on. With an injected delay a tick's action does not depend on its
     answer (it lands `delay` ticks later), so the actions are executed and dispatched BEFORE the
     policy call and the simulator overlaps it; without delay, right after it.
-
-    `overlap`: with an injected delay, the policy call runs on this executor's thread while this
-    thread executes the tick's actions in-process (MuJoCo's step and torch's kernels release the
-    GIL), for the same reason: the answer is not needed before `delay` ticks. The same records.
     """
     if not robots:
         raise ValueError("run_lockstep: needs at least one robot")
@@ -701,8 +696,7 @@ def run_lockstep(policy: Any, robots: Sequence[Any], seeds: Sequence[int], confi
 
     for slot in range(len(robots)):
         start(slot)
-    early = (dispatch is not None or overlap is not None) and config.delay > 0
-    overlap = overlap if early else None
+    early = dispatch is not None and config.delay > 0
 
     def execute(live: list[tuple[int, Any]]) -> None:
         for _, (_, episode, _) in live:
@@ -717,13 +711,11 @@ def run_lockstep(policy: Any, robots: Sequence[Any], seeds: Sequence[int], confi
             request = episode.begin_tick()
             if request is not None:
                 asks.append((s, request))
-        streams = [slots[s][2] for s, _ in asks] if batched and asks else None  # type: ignore[index]
-        pending = overlap.submit(answer_requests, policy, [r for _, r in asks], streams) if overlap and asks else None
         if early:
             execute(live)
         if asks:
-            answers = pending.result() if pending is not None else answer_requests(policy, [r for _, r in asks], streams)
-            for (s, _), answer in zip(asks, answers):
+            streams = [slots[s][2] for s, _ in asks] if batched else None  # type: ignore[index]
+            for (s, _), answer in zip(asks, answer_requests(policy, [r for _, r in asks], streams)):
                 episode = slots[s][1]  # type: ignore[index]
                 if isinstance(answer, BaseException):
                     episode.fail(answer)

@@ -22,7 +22,7 @@ from typing import Any
 from chi0.sim.robot import HostedSimRobot
 from chi0.sim.vector import EnvHosts
 
-__all__ = ["MIN_ENVS_PER_WORKER", "MIN_ENV_STEPS", "auto_env_workers", "auto_policy_thread", "close_shared_hosts",
+__all__ = ["MIN_ENVS_PER_WORKER", "MIN_ENV_STEPS", "auto_env_workers", "close_shared_hosts",
            "hosted_robots", "shared_hosts"]
 
 MIN_ENVS_PER_WORKER = 4
@@ -49,15 +49,6 @@ def auto_env_workers(n_envs: int, *, delay: int = 8, env_steps: int = 1 << 30, v
     free = int(cores - others + 1e-9)
     workers = min(free, cores, n_envs // MIN_ENVS_PER_WORKER)
     return workers if workers >= (1 if delay > 0 else 2) else 0
-
-
-def auto_policy_thread(n_envs: int, *, delay: int) -> bool:
-    """Whether in-process lockstep trials run the policy on a second thread by default: only with an
-    injected delay (without one every action waits for its answer), several environments, and a core
-    that nobody else is using (not inside a backend task worker, whose shards fill every core)."""
-    if delay <= 0 or n_envs < 2 or (os.cpu_count() or 1) < 2 or os.environ.get("CHI0_TASK_WORKER") == "1":
-        return False
-    return os.getloadavg()[0] - 1.0 <= (os.cpu_count() or 1) - 2 + 0.5  # the load counts this process too
 
 
 _shared: dict[str, Any] = {"key": None, "hosts": None}

@@ -23,7 +23,6 @@ from __future__ import annotations
 import os
 from collections import Counter
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -33,7 +32,7 @@ from chi0.deploy.episode import EpisodeConfig, RunResult, env_kwargs_for, noise_
 from chi0.deploy.indicator import check_cfg_scale, resolve_indicator
 from chi0.deploy.jobs import load_any_policy
 from chi0.deploy.ticks import env_step_limit
-from chi0.eval.env_workers import auto_env_workers, auto_policy_thread, close_shared_hosts, hosted_robots
+from chi0.eval.env_workers import auto_env_workers, close_shared_hosts, hosted_robots
 from chi0.eval.records import TrialRecord, append_record
 from chi0.eval.rubrics import find_rubric
 from chi0.eval.video import VIDEO_FORMATS, VIDEO_SIZE, RecordingRobot, video_path
@@ -85,10 +84,6 @@ class SimTrialConfig:
     env_workers: int | None = None
     """Processes the lockstep environments step in (`chi0.eval.env_workers`); 0 = in this process;
     None = `auto_env_workers` (in-process wherever workers measured slower). The same records."""
-    policy_thread: bool | None = None
-    """In-process lockstep with an injected delay: run the batched policy call on a second thread while
-    this one steps the environments (`run_lockstep(overlap=...)`). None = `auto_policy_thread` (when a
-    core is free). The same records."""
     early_end: bool = True
     """End a trial that can no longer succeed (the task's check, or no progress for `no_progress_s`)
     with its `end_reason`; off: every trial runs to success or its limit, and the records say where
@@ -189,10 +184,6 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
     if workers is None:
         workers = auto_env_workers(n_envs, delay=cfg.latency, env_steps=cfg.trials * step_bound,
                                    video=cfg.video > 0)
-    thread = cfg.policy_thread
-    if thread is None:
-        thread = auto_policy_thread(n_envs, delay=cfg.latency) and workers == 0
-    overlap = ThreadPoolExecutor(1, thread_name_prefix="chi0-policy") if thread and n_envs > 1 else None
     hosts = None
     if workers > 0:
         first.close()
@@ -239,10 +230,8 @@ def run_sim_trials(policy: str | os.PathLike[str] | Any, out: str | os.PathLike[
     try:
         # one pool of `n_envs` robots (one robot: trials one at a time), a fresh buffer and safety layer per trial
         run_lockstep(pol, robots, seeds, episode, finished, reset=reset,
-                     dispatch=None if hosts is None else hosts.dispatch, overlap=overlap)
+                     dispatch=None if hosts is None else hosts.dispatch)
     finally:
-        if overlap is not None:
-            overlap.shutdown()
         bar.close()
         for recorder in filming.values():  # trials that did not finish leave no half video
             recorder.abort()
