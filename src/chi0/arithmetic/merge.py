@@ -30,7 +30,7 @@ import threading
 import time
 from collections.abc import Sequence
 from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +38,8 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from chi0.arithmetic.checkpoint import Checkpoint, open_checkpoint
+from chi0.arithmetic.orbax_io import looks_like_openpi_step, merge_orbax_checkpoints
+from chi0.arithmetic.result import DEFAULT_ACCUMULATE, MergeResult, normalize_weights
 from chi0.arithmetic.safetensors_io import (
     DTYPE_SIZES,
     DTYPES,
@@ -57,7 +59,6 @@ log = get_logger(__name__)
 
 METHODS = ("linear", "task_arithmetic", "ties")
 ACCUMULATE_DTYPES = {"float64": torch.float64, "float32": torch.float32}
-DEFAULT_ACCUMULATE = "float64"
 # Elements per piece (1 MiB of float32 per candidate): large enough that the Python and GIL cost
 # per piece is small next to the copying and arithmetic, which then run in parallel across
 # threads; small enough for a piece of every candidate to stay in the CPU caches (measured best
@@ -65,21 +66,6 @@ DEFAULT_ACCUMULATE = "float64"
 DEFAULT_CHUNK_ELEMENTS = 262144
 SLAB_PIECES = 8  # pieces per unit of thread work: enough units to balance threads, few enough to be cheap
 FLUSH_BYTES = 64 << 20  # start write-back of an output file every this many bytes
-
-
-def normalize_weights(weights: Sequence[float] | np.ndarray, n: int) -> np.ndarray:
-    """Check `weights` (n of them, finite, ≥ 0, positive sum) and scale them to sum to 1."""
-    w = np.asarray(weights, dtype=np.float64).reshape(-1)
-    if w.size != n:
-        raise ValueError(f"weights: expected {n} values (one per candidate), got {w.size}")
-    if not np.all(np.isfinite(w)):
-        raise ValueError(f"weights: must be finite, got {w.tolist()}")
-    if np.any(w < 0):
-        raise ValueError(f"weights: must be ≥ 0, got {w.tolist()}")
-    total = float(w.sum())
-    if not total > 0:
-        raise ValueError(f"weights: must not sum to zero, got {w.tolist()}")
-    return w / total
 
 
 def accumulate_dtype(name: str) -> torch.dtype:
@@ -247,29 +233,6 @@ def open_candidates(candidates: Sequence[str | os.PathLike[str] | Checkpoint]) -
 
 # ---------------------------------------------------------------------------------------------
 # The streaming merge.
-
-
-@dataclass
-class MergeResult:
-    """What a merge wrote, for reports and summary lines."""
-
-    out: Path
-    format: str
-    method: str
-    alpha: list[float]
-    accumulate: str = DEFAULT_ACCUMULATE
-    workers: int = 1
-    num_tensors: int = 0
-    mixed_tensors: int = 0
-    copied_tensors: int = 0
-    bytes_written: int = 0
-    seconds: float = 0.0
-    files: list[str] = field(default_factory=list)
-    copied_files: list[str] = field(default_factory=list)
-    mixed_files: list[str] = field(default_factory=list)  # e.g. openpi assets/<id>/norm_stats.json
-
-    def to_dict(self) -> dict:
-        return {k: (str(v) if isinstance(v, Path) else v) for k, v in self.__dict__.items()}
 
 
 def _output_layout(ref: Checkpoint, ref_map: dict[str, str], max_shard_bytes: int | None,
@@ -622,9 +585,6 @@ def merge_checkpoints(candidates: Sequence[str | os.PathLike[str] | Checkpoint],
     `chi0.arithmetic.orbax_io.merge_orbax_checkpoints` (linear merges only).
     """
     out = Path(out)
-    # imported here: orbax_io imports this module (a cycle broken on purpose)
-    from chi0.arithmetic.orbax_io import looks_like_openpi_step, merge_orbax_checkpoints
-
     if any(not isinstance(c, Checkpoint) and looks_like_openpi_step(c) for c in candidates):  # openpi JAX steps
         if method != "linear":
             raise ValueError(f"method {method!r}: not available for openpi JAX checkpoints (linear merges only)")

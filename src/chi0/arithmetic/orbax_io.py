@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from chi0.arithmetic.array_mix import is_mixed, mix_or_copy
-from chi0.arithmetic.merge import MergeResult, normalize_weights
+from chi0.arithmetic.result import MergeResult, normalize_weights
 from chi0.arithmetic.stats_mix import NORM_STATS_NAME, mix_assets
 from chi0.utils import atomic_dir, get_logger, progress, refuse_output_over_inputs, write_result
 
