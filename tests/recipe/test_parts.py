@@ -101,28 +101,63 @@ def test_lockstep_cells_refuse_a_policy_that_cannot_batch() -> None:
         LockstepCells()(RowByRow(), EpisodeConfig(), [0], lambda s: None)
 
 
-def test_a_stopped_buffers_step_redoes_only_the_buffers_it_had_not_finished(tmp_path, monkeypatch) -> None:
-    """The paper profile's buffers step runs ~50 minutes; a run stopped in it resumes per buffer."""
+def test_a_stopped_buffers_step_redoes_only_the_shards_it_had_not_finished(tmp_path, monkeypatch) -> None:
+    """The paper profile's buffers step runs ~an hour; a run stopped in it resumes per shard of trials."""
     from chi0.recipe import pipeline
     from chi0.recipe.config import RecipeConfig
 
-    ran: list[str] = []
+    ran: list[tuple[str, int]] = []
 
-    def fake(policy, *, buffers, **kwargs):
-        ran.append(buffers[0])
-        return {"cells": [{"buffer": buffers[0], "delay": 8, "trials": []}]}
+    def fake(policy, *, buffers, seed, episodes, keep_episodes, **kwargs):
+        ran.append((buffers[0], seed))
+        eps = [{"seed": seed + i, "is_success": True, "score": 1.0, "sim_seconds": 1.0} for i in range(episodes)]
+        return {"cells": [{"buffer": buffers[0], "delay": 8, "episode_summaries": eps}]}
 
     monkeypatch.setattr(pipeline, "compare_buffers", fake)
     monkeypatch.setattr(pipeline, "load_any_policy", lambda ckpt, seed: object())
-    cfg = RecipeConfig.quick(workers=1)
+    cfg = RecipeConfig.quick(workers=1, buffer_trials=5, trial_shard=2)
+    base = cfg.seed + 30_000
     prev = {"tda_data": {"policy_tda": "ckpt"}}
-    done = pipeline.BUFFERS[:2]
-    for b in done:  # what a stopped run had finished
-        (tmp_path / f"cells_{b}.json").write_text(json.dumps({"buffer": b, "cells": [{"buffer": b, "kept": 1}]}))
+    done = pipeline.BUFFERS[0]
+    eps = [{"seed": base + i, "is_success": False, "score": 0.0, "sim_seconds": 1.0} for i in range(2)]
+    (tmp_path / f"cells_{done}_0.json").write_text(json.dumps(  # what a stopped run had finished
+        {"cells": [{"buffer": done, "delay": 8, "episode_summaries": eps}]}))
     out = pipeline.step_buffers(cfg)(tmp_path, prev)
-    assert ran == list(pipeline.BUFFERS[2:])
-    assert [c["buffer"] for c in out["cells"]] == list(pipeline.BUFFERS)
-    assert all(c.get("kept") == 1 for c in out["cells"][:2])
+    assert ran == [(b, base + lo) for b in pipeline.BUFFERS for lo in (0, 2, 4) if (b, lo) != (done, 0)]
+    first = out["cells"][0]
+    assert first["buffer"] == done and first["episodes"] == 5
+    assert [t["seed"] for t in first["trials"]] == [base + i for i in range(5)]  # the shards joined in seed order
+    assert first["success_rate"] == 3 / 5  # the kept shard's two failures and the new shards' three successes
     ran.clear()
     pipeline.step_buffers(cfg)(tmp_path, prev)
     assert ran == []
+
+
+@pytest.mark.sim
+def test_sharded_buffer_cells_equal_one_unsharded_table(tmp_path, monkeypatch) -> None:
+    """Shards of trial seeds joined give the table one `compare_buffers` call over all the seeds gives."""
+    pytest.importorskip("chi0.sim")
+    import torch
+
+    from chi0.eval.evidence import compare_buffers
+    from chi0.policy import FlowMatchingPolicy, PolicyConfig, unit_stats
+    from chi0.policy.adapter import FlowPolicyAdapter
+    from chi0.recipe import pipeline
+    from chi0.recipe.config import RecipeConfig
+    from chi0.recipe.parts import LockstepCells
+
+    torch.manual_seed(0)
+    policy = FlowPolicyAdapter(FlowMatchingPolicy(PolicyConfig(chunk_length=12, num_steps=2), stats=unit_stats(14)),
+                               seed=0)
+    monkeypatch.setattr(pipeline, "BUFFERS", ("sync", "smoothing+rtc"))
+    monkeypatch.setattr(pipeline, "load_any_policy", lambda ckpt, seed: policy)
+    cfg = RecipeConfig.quick(workers=1, buffer_trials=3, trial_shard=2, max_steps=40)
+    out = pipeline.step_buffers(cfg)(tmp_path, {"tda_data": {"policy_tda": "ckpt"}})
+    cells = LockstepCells()
+    try:
+        whole = compare_buffers(policy, task=cfg.task, buffers=list(pipeline.BUFFERS), delays=list(cfg.buffer_delays),
+                                episodes=3, seed=cfg.seed + 30_000, max_steps=40, run_cell=cells,
+                                env_kwargs={"perturbations": cfg.perturbations})
+    finally:
+        cells.close()
+    assert out["cells"] == whole["cells"]

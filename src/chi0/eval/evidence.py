@@ -64,6 +64,7 @@ def compare_buffers(
     out: str | Path | None = None,
     policy_info: dict[str, Any] | None = None,
     run_cell: CellRunner | None = None,
+    keep_episodes: bool = False,
 ) -> dict[str, Any]:
     """Run every buffer × delay on `episodes` paired episodes; return (and write) the table.
 
@@ -73,6 +74,8 @@ def compare_buffers(
     (default: `SimRobot(task)` with the observations the policy needs). `run_cell` runs one
     cell's episodes for a fixed `policy` some other way (the recipe passes the lockstep runner of
     `chi0.deploy.episode.run_lockstep`, which must give the same results as one at a time); default: one at a time.
+    `keep_episodes`: each cell also carries its `episode_summaries`, so that tables of disjoint seed ranges can
+    be joined into one (`summarise_cell` over their concatenation).
     """
     fixed = hasattr(policy, "predict_chunk")
     if max_steps is None:  # the sim task's own trial limit (docs/sim.md "Trial limits"), as `chi0 eval sim` uses
@@ -115,27 +118,10 @@ def compare_buffers(
             results = list(run_cell(policy, config, seeds, get_robot))
         else:
             results = [one(s, config) for s in seeds]
-        per_ep: list[dict[str, Any]] = []
-        for s, res in zip(seeds, results, strict=True):
-            summ = res.summary()
-            summ["sim_seconds"] = res.steps * res.control_period
-            summ["seed"] = s
-            per_ep.append(summ)
-        sim_s = sum(ep["sim_seconds"] for ep in per_ep)
-        successes = sum(bool(ep.get("is_success", False)) for ep in per_ep)
-        cell: dict[str, Any] = {"buffer": name, "delay": int(delay), "episodes": episodes}
-        for key, src in (("success_rate", "is_success"), ("score", "score"), ("retries", "retries"),
-                         ("mean_abs_jerk", "mean_abs_jerk"), ("boundary_jump", "boundary_jump"),
-                         ("step_change", "step_change"), ("held_ticks", "held_ticks"), ("steps", "steps")):
-            vals = [float(ep[src]) for ep in per_ep if src in ep and ep[src] is not None]
-            cell[key], cell[key + "_se"] = mean_and_se(vals)
-        cell["throughput_per_hour"] = 3600.0 * successes / sim_s if sim_s > 0 else float("nan")
-        cell["safety_rejected_chunks"] = int(sum(ep.get("chunks_rejected", 0) for ep in per_ep))
-        # per-episode outcomes, keyed by seed: every buffer runs the same seeds, so they compare paired
-        cell["trials"] = [{"seed": ep["seed"], "success": bool(ep.get("is_success", False)),
-                           "score": None if ep.get("score") is None else float(ep["score"]),
-                           "retries": int(ep.get("retries") or 0), "duration_s": float(ep["sim_seconds"])}
-                          for ep in per_ep]
+        per_ep = episode_summaries(seeds, results)
+        cell = summarise_cell(name, int(delay), per_ep)
+        if keep_episodes:
+            cell["episode_summaries"] = per_ep
         cells.append(cell)
     result: dict[str, Any] = {
         "task": task,
@@ -156,6 +142,38 @@ def compare_buffers(
     print(summary_line("deploy_compare", cells=len(cells), episodes=episodes, best_buffer=best["buffer"],
                        best_delay=best["delay"], best_success=best["success_rate"]))
     return result
+
+
+def episode_summaries(seeds: Sequence[int], results: Sequence[RunResult]) -> list[dict[str, Any]]:
+    """One summary per episode of a cell, with its seed and simulated seconds."""
+    per_ep: list[dict[str, Any]] = []
+    for s, res in zip(seeds, results, strict=True):
+        summ = res.summary()
+        summ["sim_seconds"] = res.steps * res.control_period
+        summ["seed"] = s
+        per_ep.append(summ)
+    return per_ep
+
+
+def summarise_cell(buffer: str, delay: int, per_ep: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """A buffers-table cell from its episodes' summaries (in seed order): means ± SE, throughput and the
+    per-episode outcomes the paired comparisons read."""
+    sim_s = sum(ep["sim_seconds"] for ep in per_ep)
+    successes = sum(bool(ep.get("is_success", False)) for ep in per_ep)
+    cell: dict[str, Any] = {"buffer": buffer, "delay": int(delay), "episodes": len(per_ep)}
+    for key, src in (("success_rate", "is_success"), ("score", "score"), ("retries", "retries"),
+                     ("mean_abs_jerk", "mean_abs_jerk"), ("boundary_jump", "boundary_jump"),
+                     ("step_change", "step_change"), ("held_ticks", "held_ticks"), ("steps", "steps")):
+        vals = [float(ep[src]) for ep in per_ep if src in ep and ep[src] is not None]
+        cell[key], cell[key + "_se"] = mean_and_se(vals)
+    cell["throughput_per_hour"] = 3600.0 * successes / sim_s if sim_s > 0 else float("nan")
+    cell["safety_rejected_chunks"] = int(sum(ep.get("chunks_rejected", 0) for ep in per_ep))
+    # per-episode outcomes, keyed by seed: every buffer runs the same seeds, so they compare paired
+    cell["trials"] = [{"seed": ep["seed"], "success": bool(ep.get("is_success", False)),
+                       "score": None if ep.get("score") is None else float(ep["score"]),
+                       "retries": int(ep.get("retries") or 0), "duration_s": float(ep["sim_seconds"])}
+                      for ep in per_ep]
+    return cell
 
 
 def format_table(result: dict[str, Any]) -> str:

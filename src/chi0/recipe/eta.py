@@ -54,7 +54,8 @@ def step_parts(cfg: RecipeConfig) -> dict[str, list[tuple[float, int]]]:
         "stage_advantage": [(3 * len(cfg.estimator_seeds) * cfg.estimator_steps * ESTIMATOR_STEP_S, 1), (3 * train, 3)],
         "tda_data": [(cfg.standard_episodes * trial * 1.5, 1), (2 * train, 2)],
         "combinations": [((1 + 3 * cfg.n_subsets) * train, 1 + 3 * cfg.n_subsets)],  # one batch: SA+TDA + 3 merges' candidates
-        "buffers": [(len(BUFFERS) * len(cfg.buffer_delays) * cfg.buffer_trials * trial, len(BUFFERS))],
+        "buffers": [(len(BUFFERS) * len(cfg.buffer_delays) * cfg.buffer_trials * trial,
+                     len(BUFFERS) * -(-cfg.buffer_trials // max(1, cfg.trial_shard)))],  # shards of trial_shard trials
         "evaluate": [(models * cfg.trials * trial, models * shards)],
     }
 

@@ -19,7 +19,7 @@ from chi0.arithmetic.workflow import training_jobs
 from chi0.data import merge_datasets, open_dataset, select_episodes, with_constant_columns
 from chi0.data.augment import MirrorConfig, TimeScaleConfig, mirror_dataset, time_scale_dataset
 from chi0.deploy.jobs import load_any_policy
-from chi0.eval.evidence import compare_buffers
+from chi0.eval.evidence import compare_buffers, summarise_cell
 from chi0.eval.sim import SimTrialConfig
 from chi0.eval.summary import summarise_records
 from chi0.recipe.config import BUFFERS, VARIANTS, RecipeConfig
@@ -264,29 +264,38 @@ def step_combinations(cfg: RecipeConfig):
 
 
 def _buffer_cells(checkpoint: str, buffer: str, kwargs: dict[str, Any], path: str) -> list[dict[str, Any]]:
-    """One buffer's rows of the buffers × delays table (a worker-process job), kept in `path`: a run
-    stopped mid-step redoes only the buffers it had not finished."""
+    """One buffer's cells over one range of trial seeds (a worker-process job), with their episodes' summaries,
+    kept in `path`: a run stopped mid-step redoes only the shards it had not finished."""
     if Path(path).is_file():
         return read_json(path)["cells"]
     cells = LockstepCells()
     try:
         table = compare_buffers(load_any_policy(checkpoint, seed=kwargs.pop("policy_seed")), buffers=[buffer],
-                                run_cell=cells, **kwargs)
+                                run_cell=cells, keep_episodes=True, **kwargs)
     finally:
         cells.close()
-    write_json(path, {"buffer": buffer, "cells": table["cells"]})
+    write_json(path, {"buffer": buffer, "seed": kwargs["seed"], "cells": table["cells"]})
     return table["cells"]
 
 
 def step_buffers(cfg: RecipeConfig):
+    """Every buffer at the recipe's delays on the same paired trials, in shards of `cfg.trial_shard` trials
+    (a finer progress bar, balanced workers, resumable per shard); the shards' episodes are joined in seed
+    order into one cell per buffer × delay, as one unsharded table would have them."""
     def run(folder: Path, prev: dict[str, Any]) -> dict[str, Any]:
         ckpt = prev["tda_data"]["policy_tda"]
-        kwargs = {"task": cfg.task, "delays": list(cfg.buffer_delays), "episodes": cfg.buffer_trials,
-                  "seed": cfg.seed + 30_000, "max_steps": cfg.max_steps, "policy_seed": cfg.seed,
-                  "env_kwargs": {"perturbations": cfg.perturbations}}
-        jobs = [(ckpt, b, dict(kwargs), str(folder / f"cells_{b}.json")) for b in BUFFERS]
-        per_buffer = run_parallel(_buffer_cells, jobs, **fan_out(cfg))
-        cells = [c for rows in per_buffer for c in rows]
+        seed, total = cfg.seed + 30_000, cfg.buffer_trials
+        kwargs = {"task": cfg.task, "delays": list(cfg.buffer_delays), "max_steps": cfg.max_steps,
+                  "policy_seed": cfg.seed, "env_kwargs": {"perturbations": cfg.perturbations}}
+        starts = range(0, total, cfg.trial_shard)
+        jobs = [(ckpt, b, {**kwargs, "seed": seed + lo, "episodes": min(cfg.trial_shard, total - lo)},
+                 str(folder / f"cells_{b}_{lo}.json")) for b in BUFFERS for lo in starts]
+        episodes: dict[tuple[str, int], list[dict[str, Any]]] = {}
+        for shard in run_parallel(_buffer_cells, jobs, **fan_out(cfg)):
+            for cell in shard:
+                episodes.setdefault((cell["buffer"], cell["delay"]), []).extend(cell["episode_summaries"])
+        cells = [summarise_cell(b, d, eps) for (b, d), eps in episodes.items()]
+        kwargs.update(seed=seed, episodes=total)
         write_result(folder / "deploy_compare.json", "deploy_compare", {"policy": ckpt, "cells": cells, **kwargs})
         return {"table": str(folder / "deploy_compare.json"), "policy": ckpt, "cells": cells}
 
