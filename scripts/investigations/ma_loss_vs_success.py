@@ -6,6 +6,10 @@ candidate, merge and baseline on the same paired trials, and reports the Spearma
 between OOD validation loss and success rate (and score), with a bootstrap interval over trials.
 
     .venv/bin/python scripts/investigations/ma_loss_vs_success.py --work runs/ma_rank --data runs/tda_ablation [--trials 40]
+    .venv/bin/python scripts/investigations/ma_loss_vs_success.py --work runs/ma_lr1e-3 --data runs/tda_ablation --fine-tune-lr 1e-3
+
+`--fine-tune-lr` asks the recipe's next question: do candidates fine-tuned at a lower rate stay close enough to
+the pretrained base for their average to work (the paper run's averages sit at 2 % against 33 % single best)?
 
 `--data` is a folder holding `demos/`, `heuristic/` and `base/` (e.g. tda_data_ablation.py's); the
 candidates get the recipe's own training settings (`chi0.recipe.pipeline.train_overrides`). Resumable; writes
@@ -37,11 +41,13 @@ def main() -> None:
     ap.add_argument("--data", default="runs/tda_ablation")
     ap.add_argument("--trials", type=int, default=40)
     ap.add_argument("--train-steps", type=int, default=600)
+    ap.add_argument("--fine-tune-lr", type=float, default=None,
+                    help="peak learning rate of the candidates' fine-tunes (default: the trainer's 4e-3)")
     args = ap.parse_args()
 
     torch.set_num_threads(1)  # small models: one thread, like the recipe's workers
 
-    cfg = RecipeConfig(train_steps=args.train_steps, workers=1)
+    cfg = RecipeConfig(train_steps=args.train_steps, fine_tune_lr=args.fine_tune_lr, workers=1)
     data, work = Path(args.data), Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     heur = data / "heuristic"
@@ -75,7 +81,7 @@ def main() -> None:
 
     names = list(entries)
     loss = np.array([entries[k]["loss"] for k in names])
-    out: dict = {"trials": args.trials, "models": {}}
+    out: dict = {"trials": args.trials, "train_steps": args.train_steps, "fine_tune_lr": args.fine_tune_lr, "models": {}}
     for metric in ("success", "score"):
         per = np.stack([entries[k][metric] for k in names])  # [models, trials], paired columns
         mean = per.mean(axis=1)
