@@ -216,7 +216,7 @@ def child_orbax(mode: str, root: Path, n: int) -> dict:
         restore_params,
     )
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()  # CPU of every thread of this child (tensorstore's too)
     if mode == "orbax_read":  # restore every candidate once with orbax (decoding included), one at a time
         for c in cands:
             arrays = restore_params(open_orbax(c))
@@ -232,7 +232,7 @@ def child_orbax(mode: str, root: Path, n: int) -> dict:
     elif mode.startswith("orbax_stream"):
         out = root / f"out_{mode}"
         shutil.rmtree(out, ignore_errors=True)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         merge_orbax_checkpoints(cands, [1.0] * n, out)
     elif mode == "orbax_naive":
         merge_orbax_naive(cands, [1.0] * n, root / "out_orbax_naive")
@@ -243,7 +243,7 @@ def child_orbax(mode: str, root: Path, n: int) -> dict:
         b = restore_params(open_orbax(root / "out_orbax_naive"))
         equal = a.keys() == b.keys() and all(a[k].dtype == b[k].dtype and np.array_equal(a[k], b[k]) for k in a)
         return {"equal": bool(equal)}
-    return {"seconds": time.perf_counter() - t0, "peak_rss_mb": peak_rss_mb()}
+    return {"seconds": time.perf_counter() - t0, "cpu_s": time.process_time() - c0, "peak_rss_mb": peak_rss_mb()}
 
 
 def evict_paths(paths: list[Path]) -> None:
@@ -293,6 +293,12 @@ def bench_orbax(root: Path, n: int, size_gb: float, repeats: int) -> dict:
         "cold_stream_s": [round(x, 3) for x in cold_stream],
         "throughput_vs_read": round(min(cold_read) / min(cold_stream), 3) if repeats else None,
         "warm_stream_gb_per_s": round(gbps(stream["seconds"]), 3),
+        # the CPU each does, all threads: on `cpus` cores no schedule of the merge's work can beat
+        # stream_cpu / cpus seconds, so read_s over that bounds the wall ratio the merge can reach here
+        "warm_read_cpu_s": round(read["cpu_s"], 3),
+        "warm_stream_cpu_s": round(stream["cpu_s"], 3),
+        "cpu_ratio_warm": round(read["cpu_s"] / stream["cpu_s"], 3),
+        "throughput_vs_read_warm_bound": round(read["seconds"] / (stream["cpu_s"] / (os.cpu_count() or 1)), 3),
         "read_peak_rss_mb": round(read["peak_rss_mb"], 1),
         "stream_peak_rss_mb": round(stream["peak_rss_mb"], 1),
         "naive_peak_rss_mb": round(naive["peak_rss_mb"], 1),
@@ -389,6 +395,12 @@ def main() -> None:
             "warm_naive_s": round(naive["seconds"], 3),
             "warm_read_gb_per_s": round(gbps(read_s), 3),
             "warm_stream_gb_per_s": round(gbps(stream["seconds"]), 3),
+        # the CPU each does, all threads: on `cpus` cores no schedule of the merge's work can beat
+        # stream_cpu / cpus seconds, so read_s over that bounds the wall ratio the merge can reach here
+        "warm_read_cpu_s": round(read["cpu_s"], 3),
+        "warm_stream_cpu_s": round(stream["cpu_s"], 3),
+        "cpu_ratio_warm": round(read["cpu_s"] / stream["cpu_s"], 3),
+        "throughput_vs_read_warm_bound": round(read["seconds"] / (stream["cpu_s"] / (os.cpu_count() or 1)), 3),
             "warm_naive_gb_per_s": round(gbps(naive["seconds"]), 3),
             "throughput_vs_read_warm": round(read_s / stream["seconds"], 3),
             "warm_stream_float32_s": round(stream_f32["seconds"], 3),
