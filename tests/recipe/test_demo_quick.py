@@ -85,6 +85,29 @@ def test_published_page_carries_the_command_verdicts_and_its_own_figures(quick_r
     assert "`runs/q/" in named and str(out) not in named  # the run folder as the quoted command names it
 
 
+def test_a_second_runs_section_is_added_replaced_and_kept(quick_run: tuple[Path, dict], tmp_path: Path) -> None:
+    """`--section`: the towel profile's headline beside the paper run's page, surviving a republish."""
+    from chi0.recipe.publish import publish_results, publish_section
+
+    out, _ = quick_run
+    page = tmp_path / "docs" / "results.md"
+    with pytest.raises(FileNotFoundError, match="publish the main run first"):
+        publish_section(out, page, name="towel", title="Garment", command="chi0 demo --profile towel")
+    publish_results(out, page, command="chi0 demo --quick")
+    (page.parent / "results" / "ablation_grid.png").write_bytes(b"the main run's chart")
+    publish_section(out, page, name="towel", title="Garment", command="chi0 demo --profile towel", notes="First.")
+    publish_section(out, page, name="towel", title="Garment", command="chi0 demo --profile towel", notes="Second.")
+    text = page.read_text()
+    assert text.count("## Garment") == 1 and "Second." in text and "First." not in text  # replaced, not added
+    assert "`chi0 demo --profile towel`" in text and "| baseline |" in text.split("## Garment")[1]
+    links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", text.split("## Garment")[1])
+    assert links == ["results/towel_ablation_grid.png"] and (page.parent / links[0]).is_file()
+    assert (page.parent / "results" / "ablation_grid.png").read_bytes() == b"the main run's chart"  # untouched
+    publish_results(out, page, command="chi0 demo --quick")  # the main run republished: the section stays
+    again = page.read_text()
+    assert again.count("## Garment") == 1 and "Second." in again and again.startswith("# χ0 on the simulated")
+
+
 def test_publish_refuses_an_unfinished_run(tmp_path: Path) -> None:
     from chi0.recipe.publish import publish_results
 

@@ -11,7 +11,7 @@ from chi0.cli.args import add_backend_args, backend_args, image_size, positive_i
 from chi0.recipe.config import PROFILES, RecipeConfig, profile_config
 from chi0.recipe.demo import run_demo
 from chi0.recipe.media import CLIP_SIZE, EXAMPLE_KINDS, render_examples
-from chi0.recipe.publish import publish_results
+from chi0.recipe.publish import publish_results, publish_section
 from chi0.utils import read_json, summary_line
 
 _SCALE_FLAGS = ("task", "obs", "seed", "operators", "demo_episodes", "heuristic_episodes", "standard_episodes", "train_steps", "fine_tune_lr",
@@ -53,8 +53,14 @@ def _media(args: argparse.Namespace) -> int:
 def _publish(args: argparse.Namespace) -> int:
     media = read_json(Path(args.media) / "media.json") if args.media else None
     notes = Path(args.notes).read_text() if args.notes else None
-    page = publish_results(args.run, args.page, command=args.command, media=media, notes=notes)
-    print(summary_line("demo publish", run=args.run, page=str(page), media=bool(media)))
+    if args.section:
+        if media:
+            raise ValueError("--media: a section carries its run's headline only (publish clips with the main run)")
+        page = publish_section(args.run, args.page, name=args.section, title=args.title or args.section,
+                               command=args.command, notes=notes)
+    else:
+        page = publish_results(args.run, args.page, command=args.command, media=media, notes=notes)
+    print(summary_line("demo publish", run=args.run, page=str(page), media=bool(media), section=args.section))
     return 0
 
 
@@ -100,4 +106,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     pub.add_argument("--command", required=True, help="the exact command that made the run, quoted on the page")
     pub.add_argument("--media", default=None, metavar="DIR", help="a `chi0 demo media` folder to embed")
     pub.add_argument("--notes", default=None, metavar="FILE.md", help="hand-written analysis to put above the tables")
+    pub.add_argument("--section", default=None, metavar="NAME",
+                     help="add this run's headline (verdicts, ablation grid) to an existing page as section NAME, "
+                          "replacing an earlier one of that name (e.g. the towel profile beside the paper run)")
+    pub.add_argument("--title", default=None, help="the section's heading (default: NAME)")
     pub.set_defaults(handler=_publish)

@@ -17,11 +17,12 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from chi0.recipe.report import success_bound
+from chi0.recipe.report import grid_table, success_bound
 from chi0.utils import atomic_write_text, read_json
 from chi0.utils.markdown import markdown_table
 
 _IMAGE = re.compile(r"!\[([^\]]*)\]\(([^)]+)\)")
+_SECTION = re.compile(r"<!-- chi0 section: ([\w.-]+) -->\n.*?<!-- /chi0 section: \1 -->\n", re.S)
 
 
 def _machine() -> str:
@@ -98,11 +99,8 @@ def publish_results(run_dir: str | os.PathLike[str], page: str | os.PathLike[str
     above the tables.
     """
     run_dir, page = Path(run_dir), Path(page)
-    report_md, report_json = run_dir / "report.md", run_dir / "report.json"
-    for path in (report_md, report_json):
-        if not path.is_file():
-            raise FileNotFoundError(f"{path}: no finished report in {run_dir} (run `chi0 demo` there to the end)")
-    payload = read_json(report_json)
+    report_md = run_dir / "report.md"
+    payload = _finished_report(run_dir)
     page.parent.mkdir(parents=True, exist_ok=True)
     assets = page.parent / page.stem
     assets.mkdir(exist_ok=True)
@@ -132,5 +130,49 @@ def publish_results(run_dir: str | os.PathLike[str], page: str | os.PathLike[str
     if media:
         lines += _media_lines(media, page.parent, assets)
     lines += ["## The run's report", "", *body]
-    atomic_write_text(page, "\n".join(lines) + "\n")
+    # other runs' sections (`publish_section`) outlive a new main run
+    kept = "".join(m.group(0) for m in _SECTION.finditer(page.read_text())) if page.is_file() else ""
+    atomic_write_text(page, "\n".join(lines) + "\n" + ("\n" + kept if kept else ""))
+    return page
+
+
+def _finished_report(run_dir: Path) -> dict[str, Any]:
+    report_md, report_json = run_dir / "report.md", run_dir / "report.json"
+    for path in (report_md, report_json):
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no finished report in {run_dir} (run `chi0 demo` there to the end)")
+    return read_json(report_json)
+
+
+def publish_section(run_dir: str | os.PathLike[str], page: str | os.PathLike[str], *, name: str, title: str,
+                    command: str, notes: str | None = None) -> Path:
+    """Put a second finished run's headline into an existing page (the towel profile's into docs/results.md):
+    its command, wall time, verdicts and ablation grid (chart and table), between markers named `name`, so that
+    publishing it again replaces it and `publish_results` of the main run keeps it. The rest of the page is
+    left as it is; the chart goes beside the page's own figures as `<name>_ablation_grid.png`."""
+    run_dir, page = Path(run_dir), Path(page)
+    if not re.fullmatch(r"[\w.-]+", name):
+        raise ValueError(f"section name {name!r}: use letters, digits, '.', '-' or '_'")
+    if not page.is_file():
+        raise FileNotFoundError(f"{page}: no page to add the section to (publish the main run first)")
+    payload = _finished_report(run_dir)
+    assets = page.parent / page.stem
+    assets.mkdir(exist_ok=True)
+    chart = assets / f"{name}_ablation_grid.png"
+    shutil.copyfile(run_dir / "ablation_grid.png", chart)
+    seconds = sum(float(v) for v in payload.get("seconds", {}).values())
+    models = payload["models"]
+    lines = [f"<!-- chi0 section: {name} -->", f"## {title}", "",
+             f"Made by `{command}` on {_machine()}; {seconds / 3600:.1f} h of recipe steps; "
+             f"finished {payload.get('finished_at', 'n/a')}, chi0 {payload.get('chi0_version', 'n/a')}.", "",
+             *_verdict_lines(payload["claims"], success_bound(models)), ""]
+    if notes:
+        lines += [notes.strip(), ""]
+    lines += [f"![{title}: ablation grid]({os.path.relpath(chart, page.parent)})", "",
+              *grid_table(models), "", f"<!-- /chi0 section: {name} -->", ""]
+    section = "\n".join(lines)
+    text = page.read_text()
+    old = next((m for m in _SECTION.finditer(text) if m.group(1) == name), None)
+    text = text[:old.start()] + section + text[old.end():] if old else text.rstrip("\n") + "\n\n" + section
+    atomic_write_text(page, text)
     return page

@@ -24,6 +24,11 @@ def _model_table(models: dict[str, Any], names: list[str], label: dict[str, str]
     return trial_table(rows, ("model", "buffer"), {(label or {}).get(n, n): [models[n]["buffer"]] for n in names})
 
 
+def grid_table(models: dict[str, Any]) -> list[str]:
+    """The ablation grid's rows (baseline, each pillar, pairs, full χ0) as a markdown table."""
+    return _model_table(models, [f"grid/{v}" for v in VARIANTS], {f"grid/{v}": v for v in VARIANTS})
+
+
 def _fmt(x: Any, digits: int = 4) -> str:
     if x is None:
         return "—"
@@ -228,7 +233,7 @@ def write_recipe_report(outputs: dict[str, Any] | list[dict[str, Any]], out_dir:
     if many:
         lines += _per_seed_lines(claims, seeds)
     lines += ["## Ablation grid", "", f"![ablation grid]({grid_png.name})", ""]
-    lines += _model_table(models, [f"grid/{v}" for v in VARIANTS], {f"grid/{v}": v for v in VARIANTS})
+    lines += grid_table(models)
     if many:
         lines += ["", *_grid_by_seed(runs, seeds)]
     lines += ["", "## Model Arithmetic", "", f"Validation losses and α of seed {seeds[0]}"
