@@ -120,7 +120,7 @@ def test_a_stopped_buffers_step_redoes_only_the_shards_it_had_not_finished(tmp_p
     prev = {"tda_data": {"policy_tda": "ckpt"}}
     done = pipeline.BUFFERS[0]
     eps = [{"seed": base + i, "is_success": False, "score": 0.0, "sim_seconds": 1.0} for i in range(2)]
-    (tmp_path / f"cells_{done}_0.json").write_text(json.dumps(  # what a stopped run had finished
+    (tmp_path / f"cells_{done}_0+2.json").write_text(json.dumps(  # what a stopped run had finished
         {"cells": [{"buffer": done, "delay": 8, "episode_summaries": eps}]}))
     out = pipeline.step_buffers(cfg)(tmp_path, prev)
     assert ran == [(b, base + lo) for b in pipeline.BUFFERS for lo in (0, 2, 4) if (b, lo) != (done, 0)]
@@ -131,6 +131,11 @@ def test_a_stopped_buffers_step_redoes_only_the_shards_it_had_not_finished(tmp_p
     ran.clear()
     pipeline.step_buffers(cfg)(tmp_path, prev)
     assert ran == []
+    # a stopped run with another split (trial_shard is not one of the step's settings): its shards are not
+    # joined into this one's, which would count their trials twice
+    out = pipeline.step_buffers(cfg.replace(trial_shard=3))(tmp_path, prev)
+    assert ran == [(b, base + lo) for b in pipeline.BUFFERS for lo in (0, 3)]
+    assert [t["seed"] for t in out["cells"][0]["trials"]] == [base + i for i in range(5)]
 
 
 @pytest.mark.sim

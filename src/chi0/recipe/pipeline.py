@@ -288,8 +288,10 @@ def step_buffers(cfg: RecipeConfig):
         kwargs = {"task": cfg.task, "delays": list(cfg.buffer_delays), "max_steps": cfg.max_steps,
                   "policy_seed": cfg.seed, "env_kwargs": {"perturbations": cfg.perturbations}}
         starts = range(0, total, cfg.trial_shard)
-        jobs = [(ckpt, b, {**kwargs, "seed": seed + lo, "episodes": min(cfg.trial_shard, total - lo)},
-                 str(folder / f"cells_{b}_{lo}.json")) for b in BUFFERS for lo in starts]
+        sizes = [(lo, min(cfg.trial_shard, total - lo)) for lo in starts]
+        # a shard's file names its seed range: kept shards of another split are never joined in
+        jobs = [(ckpt, b, {**kwargs, "seed": seed + lo, "episodes": n}, str(folder / f"cells_{b}_{lo}+{n}.json"))
+                for b in BUFFERS for lo, n in sizes]
         episodes: dict[tuple[str, int], list[dict[str, Any]]] = {}
         for shard in run_parallel(_buffer_cells, jobs, **fan_out(cfg)):
             for cell in shard:

@@ -120,11 +120,8 @@ def publish_results(run_dir: str | os.PathLike[str], page: str | os.PathLike[str
     body = _IMAGE.sub(relink, text).splitlines()
     if body and body[0].startswith("# "):
         body = body[1:]
-    seconds = sum(float(v) for v in payload.get("seconds", {}).values())
     lines = ["# χ0 on the simulated benchmark: results", "",
-             f"Made by `{command}` on {_machine()}; {seconds / 3600:.1f} h of recipe steps; "
-             f"finished {payload.get('finished_at', 'n/a')}, chi0 {payload.get('chi0_version', 'n/a')}.", "",
-             "## Verdicts", "", *_verdict_lines(payload["claims"], success_bound(payload["models"])), ""]
+             _made_by(command, payload), "", "## Verdicts", "", *_verdict_lines(payload["claims"], success_bound(payload["models"])), ""]
     if notes:
         lines += [notes.strip(), ""]
     if media:
@@ -134,6 +131,13 @@ def publish_results(run_dir: str | os.PathLike[str], page: str | os.PathLike[str
     kept = "".join(m.group(0) for m in _SECTION.finditer(page.read_text())) if page.is_file() else ""
     atomic_write_text(page, "\n".join(lines) + "\n" + ("\n" + kept if kept else ""))
     return page
+
+
+def _made_by(command: str, payload: dict[str, Any]) -> str:
+    """The line that says how a run was made: its command, this machine, its steps' time, when, which chi0."""
+    seconds = sum(float(v) for v in payload.get("seconds", {}).values())
+    return (f"Made by `{command}` on {_machine()}; {seconds / 3600:.1f} h of recipe steps; "
+            f"finished {payload.get('finished_at', 'n/a')}, chi0 {payload.get('chi0_version', 'n/a')}.")
 
 
 def _finished_report(run_dir: Path) -> dict[str, Any]:
@@ -160,12 +164,9 @@ def publish_section(run_dir: str | os.PathLike[str], page: str | os.PathLike[str
     assets.mkdir(exist_ok=True)
     chart = assets / f"{name}_ablation_grid.png"
     shutil.copyfile(run_dir / "ablation_grid.png", chart)
-    seconds = sum(float(v) for v in payload.get("seconds", {}).values())
     models = payload["models"]
     lines = [f"<!-- chi0 section: {name} -->", f"## {title}", "",
-             f"Made by `{command}` on {_machine()}; {seconds / 3600:.1f} h of recipe steps; "
-             f"finished {payload.get('finished_at', 'n/a')}, chi0 {payload.get('chi0_version', 'n/a')}.", "",
-             *_verdict_lines(payload["claims"], success_bound(models)), ""]
+             _made_by(command, payload), "", *_verdict_lines(payload["claims"], success_bound(models)), ""]
     if notes:
         lines += [notes.strip(), ""]
     lines += [f"![{title}: ablation grid]({os.path.relpath(chart, page.parent)})", "",

@@ -147,10 +147,6 @@ class StepRunner:
             plan.append((step, key, reuse))
         return plan
 
-    def pending(self) -> list[str]:
-        """The steps a `run()` now would compute (the others it reuses), in order."""
-        return [step.name for step, _, reuse in self._plan(self._load()) if not reuse]
-
     def reused_outputs(self) -> dict[str, dict[str, Any]]:
         """The recorded outputs of the steps a `run()` now would reuse."""
         record = self._load()
