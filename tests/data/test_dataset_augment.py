@@ -159,6 +159,31 @@ def test_mirror_environment_state_modes(tmp_path):
         mirror_dataset(src_root, tmp_path / "bad", config=MirrorConfig(environment_state="flip"))
 
 
+def test_mirror_environment_state_custom_layout(tmp_path):
+    """A layout only its task knows (the towel's 15-float descriptor): 'poses' refuses it up front,
+    naming the file, before anything is written; 'custom' applies the caller's map, held to its shape."""
+    from .augment_data import make_dataset
+
+    src_root = make_dataset(tmp_path / "env15", cameras=("top",), env_dim=15, lengths=(4, 3))
+    src = open_dataset(src_root)
+    with pytest.raises(ValueError, match=r"env15.*15 values.*custom"):
+        mirror_dataset(src_root, tmp_path / "poses", config=MirrorConfig(environment_state="poses"))
+    assert not (tmp_path / "poses").exists()
+    flip = np.r_[-np.ones(3), np.ones(12)].astype(np.float32)
+    out = mirror_dataset(src_root, tmp_path / "custom", config=MirrorConfig(
+        environment_state="custom", environment_state_mirror=lambda rows: rows * flip)).out
+    np.testing.assert_array_equal(open_dataset(out).episode(1)["observation.environment_state"],
+                                  src.episode(1)["observation.environment_state"] * flip)
+    with pytest.raises(ValueError, match="needs environment_state_mirror"):
+        MirrorConfig(environment_state="custom")
+    with pytest.raises(ValueError, match="only 'custom'"):
+        MirrorConfig(environment_state="poses", environment_state_mirror=lambda rows: rows)
+    with pytest.raises(ValueError, match=r"shape \(4, 15\) into \(4, 14\)"):
+        mirror_dataset(src_root, tmp_path / "bad", config=MirrorConfig(
+            environment_state="custom", environment_state_mirror=lambda rows: rows[:, 1:]))
+    assert not (tmp_path / "bad").exists()
+
+
 def test_augmented_episodes_keep_invariant_episode_facts(image_dataset, tmp_path):
     res = time_scale_dataset(image_dataset, tmp_path / "facts", config=TimeScaleConfig(ratio=1.0))
     ds = open_dataset(res.out)

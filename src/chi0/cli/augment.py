@@ -48,10 +48,29 @@ def _sim_info_mirror():
     return mirror_sim_info
 
 
+def _sim_env_mirror(dataset: str):
+    """`--env-state sim`: the environment_state mirror of the simulator task that recorded `dataset`
+    (its episodes' `sim_task`), e.g. the towel's cloth descriptor, which 'poses' cannot mirror."""
+    from chi0.data import open_dataset
+    try:
+        from chi0.sim.mirror import environment_state_mirror  # optional [sim] extra
+        from chi0.sim.tasks import get_family
+    except ImportError as exc:
+        raise SystemExit(f"--env-state sim needs the simulator (pip install 'chi0[sim]'): {exc}") from exc
+    ds = open_dataset(dataset)
+    tasks = {str(ds.episode_info(e).get("sim_task") or "") for e in range(ds.num_episodes)}
+    if "" in tasks or len({get_family(t).name for t in tasks}) != 1:
+        raise ValueError(f"{dataset}: --env-state sim needs every episode to name one simulator task "
+                         f"(episode info 'sim_task', written by chi0 sim collect); found {sorted(tasks)}")
+    return environment_state_mirror(sorted(tasks)[0])
+
+
 def _mirror(args: argparse.Namespace) -> int:
     signs = [float(v) for v in args.signs.split(",")] if args.signs else None
+    sim_mode = args.env_state == "sim"
     cfg = MirrorConfig(robot=args.robot, signs=signs, camera_map=_camera_map(args.camera_map), ratio=args.ratio,
-                       merge=args.merge, seed=args.seed, environment_state=args.env_state,
+                       merge=args.merge, seed=args.seed, environment_state="custom" if sim_mode else args.env_state,
+                       environment_state_mirror=_sim_env_mirror(args.dataset) if sim_mode else None,
                        swap_task_words=not args.keep_task, episode_info=_sim_info_mirror())
     mirror_dataset(args.dataset, args.out, config=cfg, overwrite=args.overwrite, format=args.format)
     return 0
@@ -74,9 +93,10 @@ def add_commands(asub: argparse._SubParsersAction) -> None:
     m.add_argument("--signs", default=None, help="explicit comma-separated ±1 per joint (7 or 14 values)")
     m.add_argument("--camera-map", default=None,
                    help="camera pairs A=B[,C=D] or JSON; default pairs *left*/*right* names, centred cameras stay")
-    m.add_argument("--env-state", choices=("keep", "poses", "drop"), default="keep",
+    m.add_argument("--env-state", choices=("keep", "poses", "drop", "sim"), default="keep",
                    help="observation.environment_state: copy, mirror as object poses (x,y,z,quat) through "
-                        "x = 0 (the simulator's layout), or drop")
+                        "x = 0, drop, or mirror as the recording simulator task's layout says (sim: rigid "
+                        "poses or the towel's cloth descriptor)")
     m.add_argument("--keep-task", action="store_true",
                    help="keep task strings as they are (default: swap the words left/right in them)")
     m.add_argument("--ratio", type=float, default=1.0, help="fraction of episodes to mirror")

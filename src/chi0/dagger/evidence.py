@@ -184,10 +184,15 @@ def run_dagger_evidence(demos_root: str | os.PathLike[str], work_dir: str | os.P
                                                         for e in range(matched.num_episodes))))
             datasets["standard"] = data.merge_datasets([demos_i, s_sel], work / "train_standard", overwrite=True)
     if "mirror" in cfg.arms:
-        env_mode = "poses" if ENV_KEY in demos.features else "keep"
+        env_mirror = None
+        if ENV_KEY in demos.features:  # the task's own layout (rigid poses, or the towel's cloth descriptor)
+            from chi0.sim.mirror import environment_state_mirror  # optional [sim] extra, as in dagger.collect
+            env_mirror = environment_state_mirror(cfg.task)
         datasets["mirror"] = mirror_dataset(
             demos_root, work / "train_mirror", overwrite=True,
-            config=MirrorConfig(robot="aloha", ratio=cfg.mirror_ratio, merge=True, environment_state=env_mode)).out
+            config=MirrorConfig(robot="aloha", ratio=cfg.mirror_ratio, merge=True,
+                                environment_state="custom" if env_mirror else "keep",
+                                environment_state_mirror=env_mirror)).out
     if "time_scale" in cfg.arms:
         datasets["time_scale"] = time_scale_dataset(
             demos_root, work / "train_time_scale", overwrite=True,

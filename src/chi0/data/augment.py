@@ -162,7 +162,7 @@ def mirror_poses(values: np.ndarray) -> np.ndarray:
     return values * signs
 
 
-ENV_STATE_MODES = ("keep", "poses", "drop")
+ENV_STATE_MODES = ("keep", "poses", "drop", "custom")
 
 
 def flip_images(images: np.ndarray) -> np.ndarray:
@@ -239,8 +239,12 @@ class MirrorConfig:
     swap_task_words: bool = True
     """Swap the words left/right in task strings ("…with the right arm" mirrors to "…with the left arm")."""
     environment_state: str = "keep"
-    """`observation.environment_state`: "keep" (copied; warned), "poses" (object poses mirrored through
-    x = 0, the simulator's world layout) or "drop" (left out of the output)."""
+    """`observation.environment_state`: "keep" (copied; warned), "poses" (rigid object poses mirrored
+    through x = 0, the simulator's world layout), "drop" (left out of the output) or "custom"
+    (`environment_state_mirror` maps the rows: a layout only its task knows)."""
+    environment_state_mirror: Callable[[np.ndarray], np.ndarray] | None = None
+    """For "custom": `[T, D]` rows -> their mirror, same shape. The data layer knows no task's layout;
+    `chi0.sim.mirror.environment_state_mirror(task)` is the simulator's (the towel's cloth descriptor)."""
     ratio: float = 1.0
     merge: bool = False
     seed: int = 0
@@ -252,6 +256,9 @@ class MirrorConfig:
     def __post_init__(self) -> None:  # a MirrorConfig that exists is a valid one (chi0.utils.config)
         if self.environment_state not in ENV_STATE_MODES:
             raise ValueError(f"environment_state: expected one of {ENV_STATE_MODES}, got {self.environment_state!r}")
+        if (self.environment_state == "custom") != (self.environment_state_mirror is not None):
+            raise ValueError("environment_state='custom' needs environment_state_mirror, and only 'custom' "
+                             f"uses one (got environment_state={self.environment_state!r})")
 
 
 def mirror_frame(frame: Mapping[str, Any], signs: np.ndarray, camera_map: Mapping[str, str],
@@ -466,11 +473,18 @@ def mirror_dataset(src_root: str | os.PathLike[str], out: str | os.PathLike[str]
     if has_env and env_mode == "keep":
         log.warning("%s: observation.environment_state is copied unmirrored (its layout is task-specific; "
                     "use environment_state='poses' for object poses)", src_root)
+    env_dim = int(src.features[ENV_KEY]["shape"][-1]) if has_env else 0
+    if has_env and env_mode == "poses" and env_dim % 7:
+        raise ValueError(f"{src_root}: {ENV_KEY} has {env_dim} values, not 7 per object (x, y, z, qw, qx, qy, qz) "
+                         f"as 'poses' mirroring expects; give the task's own mirror (environment_state='custom'; "
+                         f"`chi0 data mirror --env-state sim` for simulator data)")
 
     def transform(arrays: dict[str, Any]) -> dict[str, Any]:
         out = mirror_frame(arrays, signs, camera_map, arm_features)
         if has_env and env_mode == "poses":
             out[ENV_KEY] = mirror_poses(arrays[ENV_KEY])
+        elif has_env and env_mode == "custom":
+            out[ENV_KEY] = _custom_env_mirror(cfg.environment_state_mirror, np.asarray(arrays[ENV_KEY]), src_root)
         elif has_env and env_mode == "drop":
             out.pop(ENV_KEY, None)
         if cfg.swap_task_words:
@@ -485,6 +499,15 @@ def mirror_dataset(src_root: str | os.PathLike[str], out: str | os.PathLike[str]
                     drop=drop, format=format, extra={"signs": signs.tolist(), "robot": str(cfg.robot),
                                       "camera_map": {camera_name(k): camera_name(v) for k, v in camera_map.items()},
                                       "environment_state": env_mode if has_env else None})
+
+
+def _custom_env_mirror(fn: Callable[[np.ndarray], np.ndarray], rows: np.ndarray, root: Path) -> np.ndarray:
+    """A caller's environment_state mirror, held to the dataset's feature: same shape and dtype back."""
+    out = np.asarray(fn(rows))
+    if out.shape != rows.shape:
+        raise ValueError(f"{root}: environment_state_mirror turned {ENV_KEY} rows of shape {rows.shape} into "
+                         f"{out.shape}; it must keep the shape")
+    return out.astype(rows.dtype, copy=False)
 
 
 @dataclass(frozen=True)

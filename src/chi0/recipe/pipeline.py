@@ -29,6 +29,7 @@ from chi0.recipe.runner import Step
 from chi0.recipe.trials import run_trial_jobs
 from chi0.sim import TASKS
 from chi0.sim import collect as sim_collect
+from chi0.sim.mirror import environment_state_mirror
 from chi0.train import TrainConfig
 from chi0.utils import get_logger, read_json, write_json, write_result
 
@@ -220,9 +221,9 @@ def step_tda_data(cfg: RecipeConfig):
         dagger_all = merge_aligned([plus_heuristic, standard], folder / "demos_dagger", folder)
         mirrored = folder / "demos_dagger_mirror"
         if not (mirrored / "meta" / "info.json").is_file():
-            mirror_dataset(dagger_all, mirrored, config=MirrorConfig(ratio=cfg.mirror_ratio, merge=True,
-                                                                     environment_state="poses", seed=cfg.seed),
-                           overwrite=True)
+            mirror_dataset(dagger_all, mirrored, config=MirrorConfig(
+                ratio=cfg.mirror_ratio, merge=True, seed=cfg.seed, environment_state="custom",
+                environment_state_mirror=environment_state_mirror(cfg.task)), overwrite=True)
         tda = folder / "tda_data"
         if not (tda / "meta" / "info.json").is_file():
             time_scale_dataset(mirrored, tda, config=TimeScaleConfig(factor=2, ratio=cfg.time_scale_ratio, merge=True,

@@ -25,6 +25,7 @@ does what the mirror of the original's demonstration shows (tests/sim/test_mirro
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from typing import Any
 
 import mujoco
@@ -77,6 +78,12 @@ def _sign_map_cached() -> tuple[float, ...]:
 def aloha_mirror_sign_map() -> np.ndarray:
     """14 signs in the action layout: mirrored[left] = signs[:7] * original[right], and vice versa."""
     return np.array(_sign_map_cached(), dtype=np.float32)
+
+
+def environment_state_mirror(task: str) -> Callable[[np.ndarray], np.ndarray]:
+    """The mirror of `task`'s observation.environment_state rows (rigid poses, or the towel's cloth
+    descriptor), for `MirrorConfig(environment_state="custom", environment_state_mirror=...)`."""
+    return get_family(task).mirror.environment_state
 
 
 def mirror_physics_state(state: dict[str, Any], task: str, signs: np.ndarray | None = None
