@@ -185,3 +185,31 @@ def test_claim_2_compares_only_strategies_that_choose_weights_on_validation(tmp_
     claims = _by_claim(evaluate_claims(_outputs(tmp_path, 0, rates)))
     assert [c["label"] for c in claims[2]["comparisons"]] == ["SR greedy: OOD > in-domain"]
     assert claims[2]["verdict"] == "supported"
+
+
+def test_claim_5_pools_the_further_dagger_trials(tmp_path: Path) -> None:
+    """The `dagger_trials` step's records join the grid's for claim 5 only, paired by seed; a further trial
+    on a seed the grid already ran is refused (it would be counted twice)."""
+    outputs = _outputs(tmp_path / "grid", 0, RATES)
+    rng = np.random.default_rng(7)
+    more, extra = 480, {}
+    for name, rate in (("grid/baseline", 0.1), ("dagger/heuristic", 0.0)):
+        path = tmp_path / (name.replace("/", "__") + ".more.jsonl")
+        append_records(path, [TrialRecord(task="t", variant=name, success=bool(rng.random() < rate), duration_s=10.0,
+                                          retries=1, seed=1000 + N + i, score=0.0) for i in range(more)])
+        extra[name] = {"records": str(path)}
+    pooled = _by_claim(evaluate_claims({**outputs, "dagger_trials": {"trials": more, "models": extra}}))
+    alone = _by_claim(evaluate_claims(outputs))
+    sr = pooled[5]["comparisons"][0]
+    assert sr["n_trials"] == N + more and alone[5]["comparisons"][0]["n_trials"] == N
+    from chi0.eval.records import read_records
+
+    base = [r.success for p in (outputs["evaluate"]["models"]["grid/baseline"]["records"], extra["grid/baseline"]["records"])
+            for r in read_records(p)]
+    assert sr["b"] == pytest.approx(100.0 * np.mean(base), abs=1e-9)
+    assert pooled[7]["comparisons"] == alone[7]["comparisons"]  # the grid's claims keep the grid's trials
+    path = Path(extra["dagger/heuristic"]["records"])
+    append_records(path, [TrialRecord(task="t", variant="dagger/heuristic", success=False, duration_s=1.0, retries=0,
+                                      seed=1000, score=0.0)])  # a seed of the grid's
+    with pytest.raises(ValueError, match="two trials with seed 1000"):
+        evaluate_claims({**outputs, "dagger_trials": {"trials": more, "models": extra}})

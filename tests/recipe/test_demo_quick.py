@@ -45,6 +45,23 @@ def test_every_success_rate_is_recomputed_from_the_trial_records(quick_run: tupl
         assert model["checkpoint"] and Path(model["checkpoint"], "model.safetensors").is_file(), name
 
 
+def test_claim_5_runs_on_the_grid_trials_and_the_further_ones(quick_run: tuple[Path, dict]) -> None:
+    """`dagger_trials` above `trials`: the step runs the difference on the seeds after the grid's, and only
+    claim 5 counts them."""
+    out, payload = quick_run
+    cfg = RecipeConfig.quick()
+    step = json.loads((out / "steps.json").read_text())["dagger_trials"]["outputs"]
+    assert step["trials"] == cfg.dagger_trials - cfg.trials
+    for name, model in step["models"].items():
+        seeds = [r.seed for r in read_records(model["records"])]
+        grid = [r.seed for r in read_records(payload["models"][name]["records"])]
+        assert len(seeds) == step["trials"] and min(seeds) == max(grid) + 1, name
+    claims = {c["claim"]: c for c in payload["claims"]}
+    assert {c["n_trials"] for c in claims[5]["comparisons"]} == {cfg.dagger_trials}
+    assert {c["n_trials"] for c in claims[7]["comparisons"]} == {cfg.trials}
+    assert "further paired trials per model" in (out / "report.md").read_text()
+
+
 def test_grid_deploys_tda_variants_with_smoothing_and_sa_with_positive(quick_run: tuple[Path, dict]) -> None:
     _, payload = quick_run
     for variant, pillars in VARIANTS.items():

@@ -55,8 +55,11 @@ def test_profile_overrides_apply_and_are_validated() -> None:
 
 def test_every_step_has_a_cost_and_bigger_profiles_cost_more() -> None:
     costs = {name: step_costs(make()) for name, make in PROFILES.items()}
-    for per_step in costs.values():
-        assert set(per_step) == set(STEP_FUNCTIONS) and all(v > 0 for v in per_step.values())
+    for name, per_step in costs.items():
+        assert set(per_step) == set(STEP_FUNCTIONS)
+        cfg = PROFILES[name]()
+        off = {"dagger_trials"} if cfg.dagger_trials <= cfg.trials else set()  # claim 5's further trials: none asked
+        assert all(v > 0 for k, v in per_step.items() if k not in off) and all(per_step[k] == 0 for k in off), name
     total = {name: sum(c.values()) * len(PROFILES[name]().training_seeds) for name, c in costs.items()}
     assert total["quick"] < total["default"] < total["paper"]
 

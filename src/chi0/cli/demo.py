@@ -15,7 +15,7 @@ from chi0.recipe.publish import publish_results, publish_section
 from chi0.utils import read_json, summary_line
 
 _SCALE_FLAGS = ("task", "obs", "seed", "operators", "demo_episodes", "heuristic_episodes", "standard_episodes", "train_steps", "fine_tune_lr",
-                "pretrain_steps", "batch_size", "estimator_steps", "trials", "latency", "buffer_trials", "slip_prob", "workers")
+                "pretrain_steps", "batch_size", "estimator_steps", "trials", "latency", "buffer_trials", "dagger_trials", "slip_prob", "workers")
 
 
 def _run(args: argparse.Namespace) -> int:

@@ -56,14 +56,21 @@ class _Seeds:
     def models(self) -> dict[str, Any]:
         return self.first["evaluate"]["models"]
 
-    def records(self, name: str) -> list[list[TrialRecord]]:
+    def records(self, name: str, more: str | None = None) -> list[list[TrialRecord]]:
+        """`name`'s evaluation records per seed; with `more`, followed by that step's further trials of it
+        (a step whose outputs are {"models": {name: {"records": ...}}}, absent in older runs)."""
         out = []
         for run in self.runs:
-            path = str(run["evaluate"]["models"][name]["records"])
-            if path not in self._cache:
-                self._cache[path] = read_records(path)
-            out.append(self._cache[path])
+            paths = [run["evaluate"]["models"][name]["records"]]
+            if more and name in run.get(more, {}).get("models", {}):
+                paths.append(run[more]["models"][name]["records"])
+            out.append([r for path in paths for r in self._read(str(path))])
         return out
+
+    def _read(self, path: str) -> list[TrialRecord]:
+        if path not in self._cache:
+            self._cache[path] = read_records(path)
+        return self._cache[path]
 
     def sr(self, label: str, a: str, b: str) -> Comparison:
         return self.pair(label, self.records(a), self.records(b))
@@ -159,10 +166,12 @@ def evaluate_claims(outputs: dict[str, Any] | Sequence[dict[str, Any]]) -> list[
     comps.append(seeds.sr("SR stage-conditioned policy > value-conditioned", "grid/SA", "sa/value"))
     add(4, comps)
 
-    # 5: heuristic DAgger vs demonstrations only (retries claimed higher)
-    comps = [seeds.sr("SR +heuristic DAgger > demos only", "dagger/heuristic", "grid/baseline"),
-             compare_records("retries +heuristic DAgger > demos only", "retry_cost",
-                             seeds.records("dagger/heuristic"), seeds.records("grid/baseline"), claimed="greater")]
+    # 5: heuristic DAgger vs demonstrations only (retries claimed higher), on the grid's trials and the
+    # dagger_trials step's further ones where it ran
+    heuristic = seeds.records("dagger/heuristic", more="dagger_trials")
+    demos = seeds.records("grid/baseline", more="dagger_trials")
+    comps = [seeds.pair("SR +heuristic DAgger > demos only", heuristic, demos),
+             compare_records("retries +heuristic DAgger > demos only", "retry_cost", heuristic, demos, claimed="greater")]
     add(5, comps)
 
     # 6: buffers at the recipe's injected delay, paired over the buffer table's episodes

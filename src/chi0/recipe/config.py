@@ -23,6 +23,9 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     "chi0": ("MA", "SA", "TDA"),
 }
 
+DAGGER_MODELS = ("grid/baseline", "dagger/heuristic")
+"""The two models claim 5 compares: demonstrations only, and with heuristic DAgger."""
+
 BACKENDS = ("local", "ray")
 
 BUFFERS = ("sync", "naive_async", "temporal_ensembling", "aggregate", "rtc", "smoothing", "smoothing+rtc")
@@ -78,6 +81,10 @@ class RecipeConfig:
     request_every: int = 10  # a chunk request every 10 ticks: 5 Hz inference at 50 Hz control
     buffer_delays: tuple[int, ...] = (8,)  # the recipe's injected delay (claim 6)
     buffer_trials: int = 50
+    dagger_trials: int = 0
+    """Paired trials for claim 5's two models (demos only, + heuristic DAgger) when above `trials`: the
+    `dagger_trials` step runs the difference on the seeds after the grid's, and claim 5 pools both. 0 (or
+    at most `trials`): the grid's trials alone."""
     slip_prob: float = 0.001
     """Per held control step. 0.01 halved transfer_cube's full-data policy (54 % -> 24 %, sync, delay 8, 50
     trials) and held handover_bin's at 0 %: slips then decide every comparison, not the pillars."""
@@ -105,7 +112,7 @@ class RecipeConfig:
         """Every step of the recipe at toy counts (about 3 minutes on 2 cores): checks the wiring."""
         base = dict(budget_s=180.0, demo_episodes=8, pretrain_episodes=4, pretrain_steps=40, heuristic_episodes=4, standard_episodes=2, train_steps=40, batch_size=32,
                     merge_val_batches=2, gd_iterations=3, estimator_steps=40, estimator_seeds=(0,), trials=2,
-                    buffer_delays=(8,), buffer_trials=1, max_steps=150, workers=2,
+                    buffer_delays=(8,), buffer_trials=1, dagger_trials=3, max_steps=150, workers=2,
                     merge_strategies=("average", "inverse_loss", "gradient_descent", "greedy", "greedy_soup"))
         base.update(overrides)
         return cls(**base)
@@ -137,11 +144,15 @@ class RecipeConfig:
         rates are small (5-18 % at 100 trials on 2026-12-22, differences of 6-7 points against a
         detectable 10-13), and a buffer trial is cheap (one policy, no training), so its cells get the
         trials that make such a difference decidable (detectable ~7 points at 300).
+
+        450 paired trials for claim 5's two models (demos only, + heuristic DAgger; `dagger_trials`): at
+        the grid's 150 their −8 points had an interval of [−17.5, +2.4] against a detectable ~14, and the
+        300 further trials of two models cost ~15 minutes, not a second evaluation of the grid.
         """
         base = dict(budget_s=4 * 3600.0, task="handover_bin", seeds=None, share_pretrain=True, demo_episodes=80,
                     pretrain_episodes=60, pretrain_steps=6000, train_steps=5000, batch_size=256, n_subsets=3,
                     heuristic_episodes=16, standard_episodes=8, estimator_steps=600, trials=150, buffer_trials=300,
-                    buffer_delays=(8,), latency=8, trial_shard=50,
+                    dagger_trials=450, buffer_delays=(8,), latency=8, trial_shard=50,
                     merge_strategies=("average", "gradient_descent", "greedy"))
         base.update(overrides)
         return cls(**base)
@@ -173,6 +184,8 @@ class RecipeConfig:
             raise ValueError(f"trials={self.trials}: need >= 1 trial per model")
         if self.buffer_trials < 1:
             raise ValueError(f"buffer_trials={self.buffer_trials}: need >= 1 trial per buffer cell")
+        if self.dagger_trials < 0:
+            raise ValueError(f"dagger_trials={self.dagger_trials}: need >= 0 (0: the grid's trials alone)")
         if self.train_steps < 1:
             raise ValueError(f"train_steps={self.train_steps}: need >= 1")
         if self.seeds is not None:

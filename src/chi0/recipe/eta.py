@@ -44,6 +44,7 @@ def step_parts(cfg: RecipeConfig) -> dict[str, list[tuple[float, int]]]:
     n_strategies = len(cfg.merge_strategies)
     models = len(VARIANTS) + 2 * n_strategies + 4  # grid, both validations, single best, SA and DAgger checks
     shards = max(1, -(-cfg.trials // max(1, cfg.trial_shard)))
+    more = max(0, cfg.dagger_trials - cfg.trials)
     return {
         "pretrain": [(cfg.pretrain_episodes * collect, cfg.pretrain_episodes),
                      (cfg.pretrain_steps * train_step_s(cfg.batch_size), 1)],
@@ -57,6 +58,7 @@ def step_parts(cfg: RecipeConfig) -> dict[str, list[tuple[float, int]]]:
         "buffers": [(len(BUFFERS) * len(cfg.buffer_delays) * cfg.buffer_trials * trial,
                      len(BUFFERS) * -(-cfg.buffer_trials // max(1, cfg.trial_shard)))],  # shards of trial_shard trials
         "evaluate": [(models * cfg.trials * trial, models * shards)],
+        "dagger_trials": [(2 * more * trial, 2 * -(-more // max(1, cfg.trial_shard)))],  # claim 5's two models
     }
 
 

@@ -22,7 +22,7 @@ from chi0.deploy.jobs import load_any_policy
 from chi0.eval.evidence import compare_buffers, summarise_cell
 from chi0.eval.sim import SimTrialConfig
 from chi0.eval.summary import summarise_records
-from chi0.recipe.config import BUFFERS, VARIANTS, RecipeConfig
+from chi0.recipe.config import BUFFERS, DAGGER_MODELS, VARIANTS, RecipeConfig
 from chi0.recipe.parallel import fan_out, run_parallel
 from chi0.recipe.parts import LockstepCells, make_deploy_runner, train_checkpoint
 from chi0.recipe.runner import Step
@@ -351,6 +351,27 @@ def step_evaluate(cfg: RecipeConfig):
     return run
 
 
+def step_dagger_trials(cfg: RecipeConfig):
+    """Claim 5's two models on `dagger_trials - trials` more paired trials, the seeds after the grid's, run
+    exactly as the evaluation step runs them: its own step, so asking for more does not redo the grid."""
+    def run(folder: Path, prev: dict[str, Any]) -> dict[str, Any]:
+        more = max(0, cfg.dagger_trials - cfg.trials)
+        first_seed = cfg.seed + 40_000 + cfg.trials  # the grid's trials use seeds from cfg.seed + 40_000
+        if not more:
+            return {"trials": 0, "first_seed": first_seed, "models": {}}
+        ma, tda = prev["model_arithmetic"], prev["tda_data"]
+        checkpoints = {"grid/baseline": ma["baseline"], "dagger/heuristic": tda["policy_heuristic"]}
+        jobs = [(checkpoints[name], folder / (name.replace("/", "__") + ".jsonl"), SimTrialConfig(
+            task=cfg.task, buffer=PLAIN_BUFFER, latency=cfg.latency, trials=more, seed=first_seed, variant=name,
+            perturbations=cfg.perturbations, max_steps=cfg.max_steps, request_every=cfg.request_every))
+            for name in DAGGER_MODELS]
+        done = run_trial_jobs(jobs, cfg)
+        return {"trials": more, "first_seed": first_seed,
+                "models": {name: {"records": path, **summarise_records(path)} for name, path in zip(DAGGER_MODELS, done)}}
+
+    return run
+
+
 # The config fields each step's result depends on (a change reruns that step and every step after it
 # that reads it, STEP_AFTER).
 STEP_FIELDS: dict[str, tuple[str, ...]] = {
@@ -364,6 +385,7 @@ STEP_FIELDS: dict[str, tuple[str, ...]] = {
     "combinations": (),
     "buffers": ("buffer_delays", "buffer_trials", "slip_prob", "action_noise", "max_steps"),
     "evaluate": ("trials", "latency", "request_every", "slip_prob", "action_noise", "max_steps"),
+    "dagger_trials": ("dagger_trials", "trials", "latency", "request_every", "slip_prob", "action_noise", "max_steps"),
 }
 
 STEP_AFTER: dict[str, tuple[str, ...]] = {
@@ -376,6 +398,7 @@ STEP_AFTER: dict[str, tuple[str, ...]] = {
     "combinations": ("stage_advantage", "tda_data"),
     "buffers": ("tda_data",),
     "evaluate": ("combinations",),
+    "dagger_trials": ("model_arithmetic", "tda_data"),
 }
 """The steps whose outputs each step reads (with theirs): more buffer trials do not redo the grid's evaluation."""
 
@@ -389,6 +412,7 @@ STEP_FUNCTIONS = {
     "combinations": step_combinations,
     "buffers": step_buffers,
     "evaluate": step_evaluate,
+    "dagger_trials": step_dagger_trials,
 }
 
 

@@ -12,7 +12,7 @@ from typing import Any
 
 from chi0.eval.summary import summarise_records
 from chi0.recipe.claims import evaluate_claims
-from chi0.recipe.config import VARIANTS
+from chi0.recipe.config import DAGGER_MODELS, VARIANTS
 from chi0.utils import atomic_write_text, write_result
 from chi0.utils.figures import metric_bars, pyplot, save_png
 from chi0.utils.markdown import markdown_table
@@ -266,6 +266,17 @@ def write_recipe_report(outputs: dict[str, Any] | list[dict[str, Any]], out_dir:
     lines += _model_table(models, ["grid/baseline", "dagger/heuristic", "grid/TDA"],
                           {"grid/baseline": "demos only", "dagger/heuristic": "+ heuristic DAgger",
                            "grid/TDA": "+ DAgger + mirror + time-scale"})
+    more = outputs.get("dagger_trials", {})
+    dagger_pooled = None
+    if more.get("trials"):  # claim 5's models on the grid's trials and the further ones, pooled
+        dagger_pooled = {name: {**models[name], **summarise_records(
+            [r["evaluate"]["models"][name]["records"] for r in runs] + [r["dagger_trials"]["models"][name]["records"]
+                                                                       for r in runs])} for name in DAGGER_MODELS}
+        last = more["first_seed"] + more["trials"] - 1
+        lines += ["", f"Claim 5 on {more['trials']} further paired trials per model (seeds {more['first_seed']}–{last}"
+                  f"{' of each training seed' if many else ''}), pooled with the grid's:", ""]
+        lines += _model_table(dagger_pooled, list(DAGGER_MODELS), {"grid/baseline": "demos only",
+                                                                  "dagger/heuristic": "+ heuristic DAgger"})
     pooled_text = " (each training seed's TDA policy; episodes pooled over the seeds)" if many else ""
     lines += ["", f"Buffers with the TDA policy (`{outputs['buffers']['policy']}`){pooled_text}:", "",
               f"![buffers]({buffers_png.name})", ""]
@@ -282,7 +293,7 @@ def write_recipe_report(outputs: dict[str, Any] | list[dict[str, Any]], out_dir:
     atomic_write_text(out_dir / "report.md", "\n".join(lines) + "\n")
     payload = {"config": config, "seeds": seeds, "claims": claims, "models": models, "buffers": buffer_cells,
                "model_arithmetic": ma["validation"], "stage_advantage": sa["rows"],
-               "tda_frames": outputs["tda_data"]["frames"], "seconds": seconds,
+               "tda_frames": outputs["tda_data"]["frames"], "seconds": seconds, "dagger_trials": dagger_pooled,
                "figures": [grid_png.name, buffers_png.name]}
     write_result(out_dir / "report.json", "chi0.demo", payload)
     return payload
