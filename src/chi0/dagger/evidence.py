@@ -199,7 +199,9 @@ def run_dagger_evidence(demos_root: str | os.PathLike[str], work_dir: str | os.P
             config=TimeScaleConfig(factor=cfg.time_scale_factor, ratio=cfg.time_scale_ratio, merge=True)).out
 
     table: dict[str, dict[str, Any]] = {}
-    mirrored = cfg.task.removesuffix("_mirrored") if cfg.task.endswith("_mirrored") else f"{cfg.task}_mirrored"
+    from chi0.sim.tasks import mirrored_task  # optional [sim] extra, as in dagger.collect
+
+    mirrored = mirrored_task(cfg.task)
     for arm in cfg.arms:
         ckpt = trained(arm)
         row: dict[str, Any] = {"dataset": str(datasets[arm]),

@@ -30,6 +30,7 @@ from chi0.recipe.trials import run_trial_jobs
 from chi0.sim import TASKS
 from chi0.sim import collect as sim_collect
 from chi0.sim.mirror import environment_state_mirror
+from chi0.sim.tasks import mirrored_task
 from chi0.train import TrainConfig
 from chi0.utils import get_logger, read_json, write_json, write_result
 
@@ -114,7 +115,7 @@ def step_pretrain(cfg: RecipeConfig):
     """A base policy pretrained on a related task (the mirrored one: other arm, mirrored scene)."""
 
     def run(folder: Path, prev: dict[str, Any]) -> dict[str, Any]:
-        related = cfg.pretrain_task or f"{cfg.task}_mirrored"
+        related = cfg.pretrain_task or mirrored_task(cfg.task)
         if cfg.pretrain_steps <= 0 or related not in TASKS:
             return {"base": None, "task": None}
         data = folder / "pretrain_demos"
