@@ -7,6 +7,7 @@
 """
 
 from chi0.data.chunk import BatchedChunks, ChunkDataset, collate_batch
+from chi0.data.create import append_dataset, create_dataset
 from chi0.data.dataset import Dataset, EpisodeIndexError, open_dataset
 from chi0.data.stats import aggregate_stats, compute_stats
 from chi0.data.tools import (
@@ -17,7 +18,7 @@ from chi0.data.tools import (
     with_columns,
     with_constant_columns,
 )
-from chi0.data.writer import DatasetWriter, append_dataset, create_dataset
+from chi0.data.writer import DatasetWriter
 
 __all__ = [
     "BatchedChunks",

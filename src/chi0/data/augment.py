@@ -33,9 +33,9 @@ from typing import Any
 
 import numpy as np
 
+from chi0.data.create import append_dataset, create_dataset
 from chi0.data.dataset import open_dataset
 from chi0.data.format import output_version
-from chi0.data.writer import append_dataset, create_dataset
 from chi0.keys import ACTION_KEY, ENV_KEY, STATE_KEY, camera_name
 from chi0.utils import get_logger, progress, summary_line, write_result
 from chi0.utils.atomic import make_temp_dir, swap_into

@@ -17,9 +17,10 @@ from typing import Any
 
 import numpy as np
 
+from chi0.data.create import create_dataset
 from chi0.data.dataset import Dataset, EpisodeIndexError, open_dataset
 from chi0.data.format import DEFAULT_FEATURES, is_video, output_version
-from chi0.data.writer import DatasetWriter, create_dataset
+from chi0.data.writer import DatasetWriter
 from chi0.utils import atomic_dir, progress, write_json
 
 PathLike = str | os.PathLike[str]
