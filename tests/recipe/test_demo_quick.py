@@ -59,7 +59,7 @@ def test_claim_5_runs_on_the_grid_trials_and_the_further_ones(quick_run: tuple[P
     claims = {c["claim"]: c for c in payload["claims"]}
     assert {c["n_trials"] for c in claims[5]["comparisons"]} == {cfg.dagger_trials}
     assert {c["n_trials"] for c in claims[7]["comparisons"]} == {cfg.trials}
-    assert "further paired trials per model" in (out / "report.md").read_text()
+    assert f"{cfg.dagger_trials} trials per model in all" in (out / "report.md").read_text()
 
 
 def test_grid_deploys_tda_variants_with_smoothing_and_sa_with_positive(quick_run: tuple[Path, dict]) -> None:

@@ -273,8 +273,10 @@ def write_recipe_report(outputs: dict[str, Any] | list[dict[str, Any]], out_dir:
             [r["evaluate"]["models"][name]["records"] for r in runs] + [r["dagger_trials"]["models"][name]["records"]
                                                                        for r in runs])} for name in DAGGER_MODELS}
         last = more["first_seed"] + more["trials"] - 1
-        lines += ["", f"Claim 5 on {more['trials']} further paired trials per model (seeds {more['first_seed']}–{last}"
-                  f"{' of each training seed' if many else ''}), pooled with the grid's:", ""]
+        total = dagger_pooled[DAGGER_MODELS[0]]["success_rate"]["n"]
+        lines += ["", f"Claim 5's two models on {more['trials']} further paired trials each (seeds {more['first_seed']}–"
+                  f"{last}{' of each training seed' if many else ''}), pooled with the grid's: {total} trials per model "
+                  "in all.", ""]
         lines += _model_table(dagger_pooled, list(DAGGER_MODELS), {"grid/baseline": "demos only",
                                                                   "dagger/heuristic": "+ heuristic DAgger"})
     pooled_text = " (each training seed's TDA policy; episodes pooled over the seeds)" if many else ""
