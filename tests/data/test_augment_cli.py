@@ -35,6 +35,17 @@ def test_cli_bad_inputs(image_dataset, tmp_path):
               "front=top"])
 
 
+def test_cli_sim_env_state_needs_the_recording_task(tmp_path):
+    """`--env-state sim` on data no simulator task recorded: one error naming the file and the field."""
+    pytest.importorskip("mujoco")
+    from .augment_data import make_dataset
+
+    src = make_dataset(tmp_path / "plain", cameras=("top",), env_dim=15, lengths=(3,))
+    with pytest.raises(ValueError, match=r"plain: --env-state sim needs every episode to name one simulator task.*sim_task"):
+        _run(["data", "mirror", str(src), "--out", str(tmp_path / "m"), "--env-state", "sim"])
+    assert not (tmp_path / "m").exists()
+
+
 def test_cli_custom_json_map_with_cameras(image_dataset, tmp_path):
     mp = tmp_path / "robot.json"
     mp.write_text('{"signs": [1, 1, 1, 1, 1, 1, -1], "cameras": {"left_wrist": "left_wrist", '
