@@ -306,6 +306,24 @@ def step_buffers(cfg: RecipeConfig):
     return run
 
 
+GRID_SEED = 40_000
+"""The evaluation's trial seeds start at `cfg.seed + GRID_SEED` (the buffers' at +30 000, DAgger's at +20 000)."""
+
+
+def model_trials(cfg: RecipeConfig, name: str, spec: dict[str, Any], *, trials: int, seed: int) -> SimTrialConfig:
+    """How the recipe evaluates one model (`spec`: checkpoint, buffer, indicator): its task, delay, request
+    rate, perturbations and limit, the same for every model so that trial i is paired across models."""
+    return SimTrialConfig(task=cfg.task, buffer=spec["buffer"], latency=cfg.latency, trials=trials, seed=seed,
+                          variant=name, perturbations=cfg.perturbations, max_steps=cfg.max_steps,
+                          indicator=spec["indicator"], request_every=cfg.request_every)
+
+
+def dagger_models(ma: dict[str, Any], tda: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Claim 5's two models (`DAGGER_MODELS`): the full-data baseline and the demos + heuristic DAgger policy."""
+    return {"grid/baseline": {"checkpoint": ma["baseline"], "buffer": PLAIN_BUFFER, "indicator": None},
+            "dagger/heuristic": {"checkpoint": tda["policy_heuristic"], "buffer": PLAIN_BUFFER, "indicator": None}}
+
+
 def grid_models(prev: dict[str, Any]) -> dict[str, dict[str, Any]]:
     """Every model the evaluation step runs: the ablation grid plus the pillars' own comparisons."""
     ma, sa, tda, combo = (prev["model_arithmetic"], prev["stage_advantage"], prev["tda_data"], prev["combinations"])
@@ -327,7 +345,7 @@ def grid_models(prev: dict[str, Any]) -> dict[str, dict[str, Any]]:
     models["ma/full_data"] = {"checkpoint": ma["baseline"], "buffer": PLAIN_BUFFER, "indicator": None}
     models["sa/direct"] = {"checkpoint": sa["policy_direct"], "buffer": PLAIN_BUFFER, "indicator": "positive"}
     models["sa/value"] = {"checkpoint": sa["policy_value"], "buffer": PLAIN_BUFFER, "indicator": "positive"}
-    models["dagger/heuristic"] = {"checkpoint": tda["policy_heuristic"], "buffer": PLAIN_BUFFER, "indicator": None}
+    models["dagger/heuristic"] = dagger_models(ma, tda)["dagger/heuristic"]
     return models
 
 
@@ -339,10 +357,8 @@ def step_evaluate(cfg: RecipeConfig):
             key = (spec["checkpoint"], spec["buffer"], spec["indicator"])
             if key not in jobs:  # the same model run the same way is evaluated once
                 records = folder / (name.replace("/", "__").replace("+", "_") + ".jsonl")
-                jobs[key] = (spec["checkpoint"], records, SimTrialConfig(
-                    task=cfg.task, buffer=spec["buffer"], latency=cfg.latency, trials=cfg.trials,
-                    seed=cfg.seed + 40_000, variant=name, perturbations=cfg.perturbations,
-                    max_steps=cfg.max_steps, indicator=spec["indicator"], request_every=cfg.request_every))
+                jobs[key] = (spec["checkpoint"], records,
+                             model_trials(cfg, name, spec, trials=cfg.trials, seed=cfg.seed + GRID_SEED))
         done = run_trial_jobs(list(jobs.values()), cfg)
         summaries = {key: summarise_records(path) for key, path in zip(jobs, done)}
         results = {name: {**spec, **summaries[(spec["checkpoint"], spec["buffer"], spec["indicator"])]}
@@ -357,15 +373,12 @@ def step_dagger_trials(cfg: RecipeConfig):
     exactly as the evaluation step runs them: its own step, so asking for more does not redo the grid."""
     def run(folder: Path, prev: dict[str, Any]) -> dict[str, Any]:
         more = max(0, cfg.dagger_trials - cfg.trials)
-        first_seed = cfg.seed + 40_000 + cfg.trials  # the grid's trials use seeds from cfg.seed + 40_000
+        first_seed = cfg.seed + GRID_SEED + cfg.trials
         if not more:
             return {"trials": 0, "first_seed": first_seed, "models": {}}
-        ma, tda = prev["model_arithmetic"], prev["tda_data"]
-        checkpoints = {"grid/baseline": ma["baseline"], "dagger/heuristic": tda["policy_heuristic"]}
-        jobs = [(checkpoints[name], folder / (name.replace("/", "__") + ".jsonl"), SimTrialConfig(
-            task=cfg.task, buffer=PLAIN_BUFFER, latency=cfg.latency, trials=more, seed=first_seed, variant=name,
-            perturbations=cfg.perturbations, max_steps=cfg.max_steps, request_every=cfg.request_every))
-            for name in DAGGER_MODELS]
+        specs = dagger_models(prev["model_arithmetic"], prev["tda_data"])
+        jobs = [(specs[name]["checkpoint"], folder / (name.replace("/", "__") + ".jsonl"),
+                 model_trials(cfg, name, specs[name], trials=more, seed=first_seed)) for name in DAGGER_MODELS]
         done = run_trial_jobs(jobs, cfg)
         return {"trials": more, "first_seed": first_seed,
                 "models": {name: {"records": path, **summarise_records(path)} for name, path in zip(DAGGER_MODELS, done)}}
