@@ -94,6 +94,23 @@ def test_a_lost_object_ends_the_trial_with_its_reason(task: str, scene, reason: 
     np.testing.assert_array_equal(off.actions[:result.steps], result.actions)  # the same trial until then
 
 
+@pytest.mark.parametrize("early_end", [True, False])
+def test_a_diverged_simulation_ends_the_trial_as_unstable(early_end: bool) -> None:
+    """MuJoCo answers NaN/Inf/huge values by resetting the state to the model's defaults; the trial must not go
+    on from there as if it were the same episode (early ends on or off): it stops, unscored, and says why."""
+    robot = _robot("transfer_cube", max_steps=200)
+    for _ in range(5):
+        robot.env.step(robot.env.current_action())
+    score, milestones = robot.env.tracker.score, list(robot.env.tracker.reached)
+    robot.env.data.qvel[0] = np.inf  # a blow-up, as a stiff contact or the cloth can produce
+    result = run_episode(HoldPolicy(), robot, EpisodeConfig(buffer="sync", max_steps=200, early_end=early_end))
+    assert result.end_reason == "simulation_unstable" and result.steps == 1 and not result.info["is_success"]
+    assert robot.info["hopeless"] == "simulation_unstable" and not robot.info["is_success"]
+    assert robot.env.tracker.score == score and list(robot.env.tracker.reached) == milestones  # the reset is not scored
+    robot.reset(seed=1)  # the next episode starts clean
+    assert robot.info["hopeless"] is None and not robot.env.diverged
+
+
 def test_a_policy_that_holds_still_ends_for_no_progress(tmp_path: Path) -> None:
     out = tmp_path / "hold.jsonl"
     cfg = SimTrialConfig(task="transfer_cube", buffer="sync", trials=2, max_steps=300, no_progress_s=1.0, batch=1)

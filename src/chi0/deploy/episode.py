@@ -529,7 +529,7 @@ class SimulatedEpisode:
             if info.get("is_success"):
                 self.end_reason = "success"
             elif stopped and not getattr(robot, "truncated", False) and self.t < cfg.max_steps:
-                self.end_reason = "stopped"
+                self.end_reason = info.get("hopeless") or "stopped"  # a robot that stops itself may say why
             else:
                 self.end_reason = "time_limit"
         elif cfg.early_end and early is not None:

@@ -53,6 +53,16 @@ ACTION_DIM = 14
 OUT_OF_RANGE = ("error", "clip")
 
 
+UNSTABLE = "simulation_unstable"
+_UNSTABLE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL,
+                      mujoco.mjtWarning.mjWARN_BADQPOS)
+
+
+def unstable_warnings(data: mujoco.MjData) -> int:
+    """How often MuJoCo has found NaN, Inf or huge values in this state (each time it resets the state)."""
+    return sum(int(data.warning[w].number) for w in _UNSTABLE_WARNINGS)
+
+
 class AlohaSimEnv(gym.Env):
     """One ALOHA task of rigid objects. See `chi0.sim.make_env` for the arguments; `family` is the
     task's registry entry (chi0.sim.tasks), which make_env passes.
@@ -124,6 +134,7 @@ class AlohaSimEnv(gym.Env):
         self.facts: Facts | None = None
         self._slip_left = 0
         self._done_success = False
+        self.diverged = False  # MuJoCo found NaN/Inf/huge values this episode and reset the state
         self.last_action = np.zeros(ACTION_DIM, dtype=np.float32)
         self.episode_seed: int | None = None
 
@@ -225,6 +236,7 @@ class AlohaSimEnv(gym.Env):
         self.tracker.steps_in_stage = 0
         self.last_action = self.current_action()
         self._done_success = False
+        self.diverged = False
         return self._observation(), self._info()
 
     def current_action(self) -> np.ndarray:
@@ -273,8 +285,14 @@ class AlohaSimEnv(gym.Env):
             a = a + self._perturb_rng.normal(0.0, p.action_noise, size=a.shape)
         self.apply_action(a)
         self.tracker.note_gripper(self.data, self.arms, self.objects, {"left": a[6], "right": a[13]})
+        warned = unstable_warnings(self.data)
         mujoco.mj_step(self.model, self.data, nstep=N_SUBSTEPS)
         self.step_count += 1
+        if self.diverged or unstable_warnings(self.data) > warned:
+            # MuJoCo met NaN/Inf/huge values and reset the state to the model's defaults: what follows is not
+            # this episode. It ends here, unscored from now on, and says why (end_reason "simulation_unstable").
+            self.diverged = True
+            return self._observation(), 0.0, True, False, self._info()
         self.facts = self.reader.read(self.data)
         if p.active:
             self._perturb(self.facts)
@@ -340,7 +358,7 @@ class AlohaSimEnv(gym.Env):
                 "stage_raw": t.raw_stage, "stage_progress": float(t.stage_progress), "milestones": list(t.reached),
                 "retries": t.retries, "step": self.step_count, "drops": list(t.drops),
                 # why the episode can no longer succeed (the family's hook), or None: early ends read it
-                "hopeless": self.family.hopeless_reason(self)}
+                "hopeless": UNSTABLE if self.diverged else self.family.hopeless_reason(self)}
 
     def render_camera(self, camera: str, size: tuple[int, int] | None = None) -> np.ndarray:
         h, w = size or self.image_size
