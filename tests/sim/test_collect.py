@@ -87,3 +87,22 @@ def test_pixel_dataset_records_whether_it_is_privileged(tmp_path: Path) -> None:
     ds = data.open_dataset(priv["dataset"])
     assert "observation.environment_state" in ds.features
     assert ds.episode_info(0)["sim_privileged"] is True and priv["privileged"] is True
+
+
+def test_a_diverged_episode_ends_where_the_physics_blew_up(monkeypatch: pytest.MonkeyPatch) -> None:
+    """MuJoCo resets a blown-up state to the model's defaults; the recorded episode stops at the blow-up (no
+    frames of the reset scene, no "extra steps after success") and says it diverged."""
+    from chi0.sim.collect import run_episode
+    from chi0.sim.env import AlohaSimEnv
+
+    step = AlohaSimEnv.step
+
+    def blow_up_at_step_5(self, action):
+        if self.step_count == 5:
+            self.data.qvel[0] = np.inf
+        return step(self, action)
+
+    monkeypatch.setattr(AlohaSimEnv, "step", blow_up_at_step_5)
+    ep = run_episode(CollectConfig(task="transfer_cube", seed=0, extra_steps_after_success=20), 0)
+    assert ep["info"]["sim_diverged"] and not ep["info"]["success"]
+    assert len(ep["arrays"]["action"]) == 6  # the frames before the blow-up and the step that blew up

@@ -147,7 +147,7 @@ def run_episode(config: CollectConfig, i: int) -> dict[str, Any]:
         stages.append(expert.stage)
         obs, _, terminated, truncated, info = env.step(action)
         drops.extend((len(stages) - 1, obj) for obj in info["drops"])
-        if terminated and extra < config.extra_steps_after_success:
+        if terminated and info["is_success"] and extra < config.extra_steps_after_success:  # not a diverged one
             extra += 1
             if env.step_count < env.max_steps:
                 continue
@@ -170,6 +170,7 @@ def run_episode(config: CollectConfig, i: int) -> dict[str, Any]:
             "milestones": list(info["milestones"]), "retries": int(info["retries"]), "seed": int(seed),
             "stage_segments": [seg.to_dict() for seg in segments],
             "stage_regressions": sum(1 for seg in segments if seg.reason),
+            "sim_diverged": bool(env.diverged),  # MuJoCo reset a blown-up state: the episode ends there
             "sim_task": config.task, "sim_init": config.init, "sim_failure_state": failure or "",
             "sim_obs": config.obs, "sim_privileged": bool(env.exposes_environment_state and config.obs == "pixels"),
             "sim_perturbations": str(as_perturbations(config.perturbations).to_dict())
