@@ -65,12 +65,20 @@ def rowwise(module: nn.Module, x: torch.Tensor) -> torch.Tensor:
             x = rowwise(layer, x)
         return x
     if isinstance(module, nn.Linear) and x.dim() == 2:
-        n = x.shape[0]
-        pad = -n % ROW_BLOCK
-        if pad:
-            x = F.pad(x, (0, 0, 0, pad))
-        blocks = [F.linear(x[i:i + ROW_BLOCK], module.weight, module.bias) for i in range(0, n + pad, ROW_BLOCK)]
-        return (blocks[0] if len(blocks) == 1 else torch.cat(blocks))[:n]
+        # the whole blocks straight into one output (what F.linear runs: addmm with the bias), only the last,
+        # short block padded: no padded copy of the input and no concatenation (an eighth of a sampling call)
+        n, full = x.shape[0], x.shape[0] - x.shape[0] % ROW_BLOCK
+        out = x.new_empty(n, module.out_features)
+        w_t = module.weight.t()
+        for i in range(0, full, ROW_BLOCK):
+            if module.bias is None:
+                torch.mm(x[i:i + ROW_BLOCK], w_t, out=out[i:i + ROW_BLOCK])
+            else:
+                torch.addmm(module.bias, x[i:i + ROW_BLOCK], w_t, out=out[i:i + ROW_BLOCK])
+        if full < n:
+            tail = F.pad(x[full:], (0, 0, 0, ROW_BLOCK - (n - full)))
+            out[full:] = F.linear(tail, module.weight, module.bias)[: n - full]
+        return out
     if isinstance(module, nn.Linear) and x.dim() == 3:  # [B, T, D]: every (item, token) row alone too
         return rowwise(module, x.reshape(-1, x.shape[-1])).reshape(*x.shape[:-1], module.out_features)
     return module(x)
