@@ -21,6 +21,9 @@ seed, its executed actions stepped one after another in this process (`replay`).
 of the simulator's own speed evaluation keeps once the policy is in the loop. `replay_same` says
 whether every replayed episode ended as its record says (success, steps): the replay is the same
 episodes. Trials end early where they can no longer succeed (the default), in both.
+`ceiling_fraction_rounds` is the same ratio round by round (each run and its replay back to back) and
+`ceiling_fraction_median` their median: two rounds a minute apart have differed by a fifth on this machine,
+so read the pooled figure beside the spread.
 
     .venv/bin/python benchmarks/bench_eval.py                          # 3 rounds, 32 batched + 4 sequential trials each
     .venv/bin/python benchmarks/bench_eval.py --rounds 1 --batch 16 --request-every 0   # back-to-back requests
@@ -32,6 +35,7 @@ import argparse
 import contextlib
 import json
 import os
+import statistics
 import sys
 import tempfile
 import time
@@ -136,6 +140,7 @@ def main(argv: list[str] | None = None) -> int:
     replay_time = replay_cpu = 0.0
     replay_count = 0
     replay_same = True
+    per_round: list[float] = []  # the default runner's rate over its replay's, measured back to back
     load_before = os.getloadavg()[0]
     limit = args.max_steps or 400  # transfer_cube's and handover_bin's episode limit
     default = ("workers" if auto_env_workers(args.batch, delay=args.latency, env_steps=args.batch * limit)
@@ -154,7 +159,8 @@ def main(argv: list[str] | None = None) -> int:
                 t0, c0 = time.perf_counter(), _cpu_seconds()
                 with contextlib.redirect_stdout(sys.stderr):  # stdout carries the one JSON line only
                     run_sim_trials(policy, out, cfg, on_trial=keep if mode == default else None)
-                times[mode] += time.perf_counter() - t0
+                run_s = time.perf_counter() - t0
+                times[mode] += run_s
                 cpu[mode] += _cpu_seconds() - c0
                 counts[mode] += n
                 records = read_records(out)
@@ -165,6 +171,7 @@ def main(argv: list[str] | None = None) -> int:
                                                                enumerate(records)], env_kwargs)
                     replay_time += wall
                     replay_cpu += used
+                    per_round.append(wall / run_s)  # (n / run_s) / (n / wall)
                     replay_count += len(records)
                     replay_same &= outcomes == [(rec.success, int(rec.extra["steps"])) for rec in records]
             k = args.sequential_trials
@@ -193,6 +200,9 @@ def main(argv: list[str] | None = None) -> int:
         "workers_vs_inprocess_cpu_time": round(cpu_rate["workers"] / cpu_rate["inprocess"], 2),
         "ceiling_trials_per_s": round(ceiling, 4),
         "ceiling_fraction": round(rate[default] / ceiling, 3),
+        # the same ratio round by round (the run and its replay back to back): how far the machine drifts
+        "ceiling_fraction_rounds": [round(x, 3) for x in per_round],
+        "ceiling_fraction_median": round(statistics.median(per_round), 3),
         "ceiling_fraction_cpu_time": round(cpu_rate[default] / ceiling_cpu, 3),
         "target_ceiling_fraction": 0.7,
         "policy": _policy_name(args.policy_config),
