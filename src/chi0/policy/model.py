@@ -65,9 +65,13 @@ def rowwise(module: nn.Module, x: torch.Tensor) -> torch.Tensor:
             x = rowwise(layer, x)
         return x
     if isinstance(module, nn.Linear) and x.dim() == 2:
+        n, full = x.shape[0], x.shape[0] - x.shape[0] % ROW_BLOCK
+        if torch.is_grad_enabled():  # RTC guidance differentiates through sampling: out= has no autograd
+            x = F.pad(x, (0, 0, 0, -n % ROW_BLOCK))
+            return torch.cat([F.linear(x[i:i + ROW_BLOCK], module.weight, module.bias)
+                              for i in range(0, x.shape[0], ROW_BLOCK)])[:n]
         # the whole blocks straight into one output (what F.linear runs: addmm with the bias), only the last,
         # short block padded: no padded copy of the input and no concatenation (an eighth of a sampling call)
-        n, full = x.shape[0], x.shape[0] - x.shape[0] % ROW_BLOCK
         out = x.new_empty(n, module.out_features)
         w_t = module.weight.t()
         for i in range(0, full, ROW_BLOCK):
