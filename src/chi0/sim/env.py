@@ -54,13 +54,15 @@ OUT_OF_RANGE = ("error", "clip")
 
 
 UNSTABLE = "simulation_unstable"
-_UNSTABLE_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL,
-                      mujoco.mjtWarning.mjWARN_BADQPOS)
+_BADQACC, _BADQVEL, _BADQPOS = (int(mujoco.mjtWarning.mjWARN_BADQACC), int(mujoco.mjtWarning.mjWARN_BADQVEL),
+                                int(mujoco.mjtWarning.mjWARN_BADQPOS))
 
 
 def unstable_warnings(data: mujoco.MjData) -> int:
-    """How often MuJoCo has found NaN, Inf or huge values in this state (each time it resets the state)."""
-    return sum(int(data.warning[w].number) for w in _UNSTABLE_WARNINGS)
+    """How often MuJoCo has found NaN, Inf or huge values in this state (each time it resets the state).
+    Read twice per control step, so one view of the counters (~2 µs) rather than a struct per warning (~5 µs)."""
+    n = data.warning.number
+    return int(n[_BADQACC] + n[_BADQVEL] + n[_BADQPOS])
 
 
 class AlohaSimEnv(gym.Env):
